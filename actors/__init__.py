@@ -1,0 +1,1 @@
+"""Actor processes: environments, a behaviour (random, ppo), chunks out, weights in."""

@@ -1,0 +1,296 @@
+"""Configuration: one dataclass per component, one TOML file per run, ``--set a.b=value`` overrides.
+
+A run's config is resolved once (preset or file, then overrides), checked as a whole, printed at
+start, stored in the run folder, in MCAP metadata and in every checkpoint. A wrong key or value
+is refused before anything starts, with a message naming the key and what is allowed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+PRESET_DIR = Path(__file__).resolve().parent.parent / "deploy" / "configs"
+
+
+class ConfigError(ValueError):
+    """A config a user wrote wrong; the message says which key and what is allowed."""
+
+
+def choice(default: str, *allowed: str, doc: str = ""):
+    return field(default=default, metadata={"choices": (default, *allowed), "doc": doc})
+
+
+@dataclass
+class BusConfig:
+    """How this process joins the Zenoh bus."""
+
+    mode: str = choice("peer", "client", "router", doc="Zenoh session mode")
+    listen: list[str] = field(default_factory=list)    # endpoints to listen on, e.g. tcp/127.0.0.1:7447
+    connect: list[str] = field(default_factory=list)   # endpoints to connect to
+    multicast_scouting: bool = False                   # off: explicit endpoints only
+    shared_memory: bool = True                         # Zenoh SHM between local processes
+
+
+@dataclass
+class EnvConfig:
+    """The environments every actor runs."""
+
+    id: str = "Reacher-v5"         # any gymnasium id with Box observation and action spaces
+    num_envs: int = 8              # environments per actor process, stepped with one batched policy call
+    max_episode_steps: int = 0     # 0: the environment's own limit
+
+
+@dataclass
+class ActorConfig:
+    """An actor process: environments, a behaviour, publishing."""
+
+    behaviour: str = choice("ppo", "random", doc="how actions are chosen")
+    chunk_length: int = 64          # steps per trajectory chunk (a chunk never spans an episode end)
+    record_state: bool = False      # also send MuJoCo qpos/qvel per step
+    device: str = "cpu"
+    torch_threads: int = 1
+    stats_interval_s: float = 1.0
+    weights_timeout_s: float = 60.0  # how long to wait for the learner's first weights
+    max_env_steps: int = 0          # stop after this many steps (0: until told to stop)
+
+
+@dataclass
+class PPOConfig:
+    """PPO on environment reward (CleanRL's continuous-action settings by default)."""
+
+    hidden: list[int] = field(default_factory=lambda: [64, 64])
+    lr: float = 3e-4
+    anneal_lr: bool = True
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip: float = 0.2
+    epochs: int = 10
+    minibatch_size: int = 64
+    batch_steps: int = 2048         # env steps per update
+    ent_coef: float = 0.0
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    init_log_std: float = 0.0
+    norm_obs: bool = True
+    norm_reward: bool = True
+    obs_clip: float = 10.0
+    reward_clip: float = 10.0
+
+
+@dataclass
+class LearnerConfig:
+    """The learner process: intake, training, weights, checkpoints."""
+
+    device: str = "cpu"
+    torch_threads: int = 1
+    max_policy_lag: int = 2          # chunks more than this many versions old are dropped and counted
+    queue_chunks: int = 8192         # bounded intake queue (Zenoh FIFO), in chunks
+    checkpoint_every: int = 10       # updates between checkpoints (and one at shutdown)
+    keep_checkpoints: int = 3
+    stats_interval_s: float = 1.0
+
+
+@dataclass
+class RecorderConfig:
+    """The recorder process: every key under the run's prefix to MCAP."""
+
+    chunk_kib: int = 256
+    flush_interval_s: float = 1.0
+    max_file_mib: int = 1024
+    queue_samples: int = 65536
+
+
+@dataclass
+class LaunchConfig:
+    """What ``zforce launch`` starts and when it stops."""
+
+    actors: int = 2
+    env_steps: int = 100_000         # stop when the learner has received this many env steps
+    max_restarts: int = 3            # per actor slot
+    progress_interval_s: float = 2.0
+    port: int = 0                    # learner's listen port on 127.0.0.1 (0: pick a free one)
+    max_wall_s: float = 0.0          # stop after this long regardless (0: no limit)
+
+
+@dataclass
+class RunConfig:
+    """A whole run."""
+
+    name: str = "run"
+    seed: int = 0
+    run_dir: str = ""                # "" -> runs/<name>-<timestamp>
+    bus: BusConfig = field(default_factory=BusConfig)
+    env: EnvConfig = field(default_factory=EnvConfig)
+    actor: ActorConfig = field(default_factory=ActorConfig)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    learner: LearnerConfig = field(default_factory=LearnerConfig)
+    recorder: RecorderConfig = field(default_factory=RecorderConfig)
+    launch: LaunchConfig = field(default_factory=LaunchConfig)
+
+    def __post_init__(self):
+        checks = [
+            (self.env.num_envs >= 1, "env.num_envs", "must be >= 1"),
+            (self.actor.chunk_length >= 1, "actor.chunk_length", "must be >= 1"),
+            (self.actor.torch_threads >= 1, "actor.torch_threads", "must be >= 1"),
+            (self.learner.torch_threads >= 1, "learner.torch_threads", "must be >= 1"),
+            (self.ppo.batch_steps >= self.ppo.minibatch_size >= 1, "ppo.minibatch_size",
+             "must be between 1 and ppo.batch_steps"),
+            (self.ppo.epochs >= 1, "ppo.epochs", "must be >= 1"),
+            (0 < self.ppo.gamma <= 1 and 0 <= self.ppo.gae_lambda <= 1, "ppo.gamma",
+             "gamma in (0, 1], gae_lambda in [0, 1]"),
+            (self.ppo.lr > 0, "ppo.lr", "must be > 0"),
+            (len(self.ppo.hidden) >= 1 and all(h >= 1 for h in self.ppo.hidden), "ppo.hidden",
+             "a non-empty list of positive layer sizes"),
+            (self.learner.max_policy_lag >= 0, "learner.max_policy_lag", "must be >= 0"),
+            (self.learner.queue_chunks >= 1, "learner.queue_chunks", "must be >= 1"),
+            (self.launch.actors >= 1, "launch.actors", "must be >= 1"),
+            (self.launch.env_steps >= 1, "launch.env_steps", "must be >= 1"),
+            (0 <= self.launch.port < 65536, "launch.port", "0..65535"),
+            (self.recorder.chunk_kib >= 1 and self.recorder.max_file_mib >= 1, "recorder.chunk_kib",
+             "chunk_kib and max_file_mib must be >= 1"),
+            (self.name.replace("-", "").replace("_", "").isalnum(), "name",
+             "letters, digits, '-' and '_' only (it is a key-expression segment)"),
+        ]
+        for ok, key, message in checks:
+            if not ok:
+                raise ConfigError(f"{key}: {message}")
+        for device in (self.actor.device, self.learner.device):
+            if not (device == "cpu" or device.startswith("cuda") or device == "mps"):
+                raise ConfigError(f"device {device!r}: allowed 'cpu', 'cuda', 'cuda:N', 'mps'")
+
+
+# ------------------------------------------------------------------------------- building
+def _is_dataclass_type(tp) -> bool:
+    return isinstance(tp, type) and dataclasses.is_dataclass(tp)
+
+
+def _coerce(value: Any, tp: Any, key: str) -> Any:
+    origin = typing.get_origin(tp)
+    if origin is list:
+        (item_type,) = typing.get_args(tp)
+        if not isinstance(value, list):
+            raise ConfigError(f"{key}: expected a list, got {value!r}")
+        return [_coerce(v, item_type, f"{key}[]") for v in value]
+    if origin in (typing.Union, types.UnionType):
+        raise ConfigError(f"{key}: union types are not supported in config")
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key}: expected true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{key}: expected a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key}: expected a string, got {value!r}")
+        return value
+    raise ConfigError(f"{key}: unsupported type {tp}")
+
+
+def from_dict(cls, data: dict, prefix: str = ""):
+    """Build dataclass ``cls`` from a nested dict, refusing unknown keys and wrong types."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{prefix or 'config'}: expected a table, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        where = prefix.rstrip(".") or "top level"
+        raise ConfigError(f"unknown key {prefix}{unknown[0]!s} ({where} allows: {', '.join(fields)})")
+    kwargs = {}
+    for name, value in data.items():
+        key, tp = f"{prefix}{name}", hints[name]
+        if _is_dataclass_type(tp):
+            kwargs[name] = from_dict(tp, value, prefix=f"{key}.")
+            continue
+        kwargs[name] = _coerce(value, tp, key)
+        choices = fields[name].metadata.get("choices")
+        if choices and kwargs[name] not in choices:
+            raise ConfigError(f"{key}: {kwargs[name]!r} is not allowed (allowed: {', '.join(choices)})")
+    return cls(**kwargs)
+
+
+def to_dict(config) -> dict:
+    return dataclasses.asdict(config)
+
+
+def _parse_value(text: str) -> Any:
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text  # a bare word is a string
+
+
+def apply_override(data: dict, assignment: str) -> None:
+    if "=" not in assignment:
+        raise ConfigError(f"--set {assignment!r}: expected key=value, e.g. ppo.lr=1e-4")
+    key, text = assignment.split("=", 1)
+    parts = key.strip().split(".")
+    node = data
+    for part in parts[:-1]:
+        node = node.setdefault(part, {})
+        if not isinstance(node, dict):
+            raise ConfigError(f"--set {key}: {part} is not a table")
+    node[parts[-1]] = _parse_value(text.strip())
+
+
+def preset_names() -> list[str]:
+    return sorted(p.stem for p in PRESET_DIR.glob("*.toml"))
+
+
+def load_dict(preset_or_path: str) -> dict:
+    path = Path(preset_or_path)
+    if not path.suffix == ".toml" or not path.exists():
+        candidate = PRESET_DIR / f"{preset_or_path}.toml"
+        if not candidate.exists():
+            raise ConfigError(f"no preset or TOML file {preset_or_path!r} (presets: {', '.join(preset_names())})")
+        path = candidate
+    try:
+        return tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+
+
+def load(preset_or_path: str | None = None, overrides: list[str] | tuple = ()) -> RunConfig:
+    data = load_dict(preset_or_path) if preset_or_path else {}
+    for assignment in overrides:
+        apply_override(data, assignment)
+    return from_dict(RunConfig, data)
+
+
+def dumps_toml(config) -> str:
+    """Render a config as TOML (scalars and lists of scalars suffice for ours)."""
+
+    def render(value):
+        if isinstance(value, bool):
+            return "true" if value else "false"
+        if isinstance(value, (int, float)):
+            return repr(value)
+        if isinstance(value, str):
+            return json.dumps(value)
+        if isinstance(value, list):
+            return "[" + ", ".join(render(v) for v in value) + "]"
+        raise TypeError(value)
+
+    data = to_dict(config)
+    lines = [f"{k} = {render(v)}" for k, v in data.items() if not isinstance(v, dict)]
+    for table, values in data.items():
+        if isinstance(values, dict):
+            lines += ["", f"[{table}]"] + [f"{k} = {render(v)}" for k, v in values.items()]
+    return "\n".join(lines) + "\n"
+
+
+def loads_toml(text: str) -> RunConfig:
+    return from_dict(RunConfig, tomllib.loads(text))

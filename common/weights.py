@@ -1,0 +1,89 @@
+"""Weights on the wire and on disk: safetensors bytes, a monotonic version, sha256, model config.
+
+A checkpoint is the same thing on disk: ``<name>-v<version>.safetensors`` beside a JSON file with
+the version, digest, model config, run config and whatever training state the learner keeps.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+from pathlib import Path
+
+import torch
+from safetensors.torch import load as st_load
+from safetensors.torch import save as st_save
+
+from common.protocol import Weights
+
+log = logging.getLogger(__name__)
+
+
+def state_to_bytes(state: dict[str, torch.Tensor]) -> bytes:
+    return st_save({k: v.detach().cpu().contiguous() for k, v in state.items()})
+
+
+def bytes_to_state(data: bytes) -> dict[str, torch.Tensor]:
+    return st_load(data)
+
+
+def to_message(name: str, version: int, module: torch.nn.Module, model_config: dict) -> Weights:
+    data = state_to_bytes(module.state_dict())
+    return Weights(name=name, version=version, sha256=hashlib.sha256(data).hexdigest(), data=data,
+                   config=model_config)
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def save_checkpoint(directory: Path, name: str, version: int, states: dict[str, dict[str, torch.Tensor]],
+                    metadata: dict, keep: int = 3) -> Path:
+    """Write ``states`` (e.g. {"policy": ..., "optimizer": ...}) flattened into one safetensors file.
+
+    Keys are ``<state>/<param>``. The JSON beside it is written last, so a checkpoint whose JSON
+    exists is complete; ``latest.json`` names the newest one.
+    """
+    directory.mkdir(parents=True, exist_ok=True)
+    flat = {f"{group}/{key}": value for group, state in states.items() for key, value in state.items()}
+    data = state_to_bytes(flat)
+    stem = f"{name}-v{version:06d}"
+    _atomic_write(directory / f"{stem}.safetensors", data)
+    meta = dict(metadata, name=name, version=version, sha256=hashlib.sha256(data).hexdigest(),
+                file=f"{stem}.safetensors")
+    _atomic_write(directory / f"{stem}.json", json.dumps(meta, indent=1, default=str).encode())
+    _atomic_write(directory / f"latest-{name}.json", json.dumps({"checkpoint": f"{stem}.json"}).encode())
+    for old in sorted(directory.glob(f"{name}-v*.json"))[:-keep]:
+        old.unlink(missing_ok=True)
+        old.with_suffix(".safetensors").unlink(missing_ok=True)
+    return directory / f"{stem}.json"
+
+
+class CheckpointError(RuntimeError):
+    pass
+
+
+def load_checkpoint(path: Path, name: str = "policy") -> tuple[dict, dict[str, dict[str, torch.Tensor]]]:
+    """Load a checkpoint from its JSON file or from a directory (its latest); verify the digest."""
+    path = Path(path)
+    if path.is_dir():
+        pointer = path / f"latest-{name}.json"
+        if not pointer.exists():
+            raise CheckpointError(f"no checkpoint in {path} (expected {pointer.name})")
+        path = path / json.loads(pointer.read_text())["checkpoint"]
+    meta = json.loads(path.read_text())
+    data = (path.parent / meta["file"]).read_bytes()
+    if hashlib.sha256(data).hexdigest() != meta["sha256"]:
+        raise CheckpointError(f"{path}: weights file does not match its sha256")
+    states: dict[str, dict[str, torch.Tensor]] = {}
+    for key, value in bytes_to_state(data).items():
+        group, param = key.split("/", 1)
+        states.setdefault(group, {})[param] = value
+    return meta, states

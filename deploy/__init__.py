@@ -1,0 +1,1 @@
+"""Running the system: the zforce CLI, the launcher, the recorder, router, replay."""

@@ -1,0 +1,173 @@
+"""The ``zforce`` command: parses arguments and dispatches to one role's entry point."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+from pathlib import Path
+
+from common.config import ConfigError, RunConfig, dumps_toml, load
+
+log = logging.getLogger("zforce")
+
+
+def _config_args(parser: argparse.ArgumentParser, bus: bool = True) -> None:
+    parser.add_argument("config", help="a preset name (deploy/configs/*.toml) or a TOML file")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a config value, e.g. --set ppo.lr=1e-4 (repeatable)")
+    parser.add_argument("--run-dir", help="the run folder (default runs/<name>-<time>)")
+    if bus:
+        parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                            help="Zenoh endpoint to connect to, e.g. tcp/10.0.0.1:7447 (repeatable)")
+        parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                            help="Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
+        parser.add_argument("--mode", choices=["peer", "client", "router"], help="Zenoh session mode")
+
+
+def _resolve(args, extra: list[str] = ()) -> RunConfig:
+    overrides = list(args.overrides) + list(extra)
+    if getattr(args, "connect", None):
+        overrides.append(f"bus.connect={json.dumps(args.connect)}")
+    if getattr(args, "listen", None):
+        overrides.append(f"bus.listen={json.dumps(args.listen)}")
+    if getattr(args, "mode", None):
+        overrides.append(f"bus.mode={json.dumps(args.mode)}")
+    if getattr(args, "run_dir", None):
+        overrides.append(f"run_dir={json.dumps(args.run_dir)}")
+    return load(args.config, overrides)
+
+
+def _run_dir(config: RunConfig) -> Path:
+    from deploy.launcher import default_run_dir
+
+    return default_run_dir(config)
+
+
+def cmd_launch(args) -> int:
+    from deploy.launcher import Launcher
+
+    extra = []
+    if args.env_steps is not None:
+        extra.append(f"launch.env_steps={args.env_steps}")
+    if args.actors is not None:
+        extra.append(f"launch.actors={args.actors}")
+    config = _resolve(args, extra)
+    run_dir = _run_dir(config)
+    config = load(args.config, list(args.overrides) + extra + [f"run_dir={json.dumps(str(run_dir))}"])
+    print("zforce: resolved config\n" + dumps_toml(config), flush=True)
+    return Launcher(config, run_dir, resume=args.resume).run()
+
+
+def cmd_learner(args) -> int:
+    from learner.learner import run_learner
+
+    config = _resolve(args)
+    return run_learner(config, _run_dir(config), resume=args.resume)
+
+
+def cmd_actor(args) -> int:
+    from actors.actor import run_actor
+
+    config = _resolve(args)
+    name = args.name or f"x{os.getpid()}.{os.urandom(3).hex()}"
+    return run_actor(config, name, config.seed if args.seed is None else args.seed)
+
+
+def cmd_record(args) -> int:
+    from deploy.recorder import run_recorder
+
+    config = _resolve(args)
+    return run_recorder(config, _run_dir(config))
+
+
+def cmd_router(args) -> int:
+    from deploy.router import run_router
+
+    return run_router(args.listen or ["tcp/0.0.0.0:7447"], args.connect)
+
+
+def cmd_inspect(args) -> int:
+    from common.recording import format_summary, summarize
+
+    summary = summarize(args.file)
+    print(json.dumps(summary, default=str) if args.json else format_summary(summary))
+    return 0
+
+
+def cmd_replay(args) -> int:
+    from deploy.replay import replay
+
+    return replay(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="zforce", description=(
+        "Distributed actor-learner for long-term-future latent dynamics models (Ke et al., 2019)."))
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("launch", help="run a whole training job (learner, recorder, actors) from one config")
+    _config_args(p, bus=False)
+    p.add_argument("--env-steps", type=int, help="stop after the learner has received this many env steps")
+    p.add_argument("--actors", type=int, help="number of actor processes")
+    p.add_argument("--resume", action="store_true", help="the learner resumes from the run folder's checkpoint")
+    p.set_defaults(func=cmd_launch)
+
+    p = sub.add_parser("learner", help="run the learner role alone")
+    _config_args(p)
+    p.add_argument("--resume", action="store_true", help="continue from the run folder's latest checkpoint")
+    p.set_defaults(func=cmd_learner)
+
+    p = sub.add_parser("actor", help="run one actor process alone")
+    _config_args(p)
+    p.add_argument("--name", help="this incarnation's name, unique in the run (default: random)")
+    p.add_argument("--seed", type=int, help="environment and policy seed (default: the config's)")
+    p.set_defaults(func=cmd_actor)
+
+    p = sub.add_parser("record", help="run the recorder alone: every key of the run to MCAP")
+    _config_args(p)
+    p.set_defaults(func=cmd_record)
+
+    p = sub.add_parser("router", help="run a Zenoh router (for runs spread over machines)")
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to listen on (default tcp/0.0.0.0:7447)")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="other routers")
+    p.set_defaults(func=cmd_router)
+
+    p = sub.add_parser("inspect", help="channels, counts, time range and sequence gaps of an MCAP log")
+    p.add_argument("file", help="an .mcap file or a run folder")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(func=cmd_inspect)
+
+    p = sub.add_parser("replay", help="republish an MCAP log onto the bus")
+    p.add_argument("file", help="an .mcap file or a run folder")
+    p.add_argument("--topic", action="append", default=[], metavar="PATTERN",
+                   help="key expression to replay, e.g. 'zforce/*/traj/**' (repeatable; default all)")
+    p.add_argument("--start", type=float, help="seconds from the log's start")
+    p.add_argument("--end", type=float, help="seconds from the log's start")
+    p.add_argument("--rate", type=float, default=1.0, help="speed factor (2 = twice as fast)")
+    p.add_argument("--fast", action="store_true", help="as fast as possible")
+    p.add_argument("--run", help="republish under this run name instead of the recorded one")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
+    p.add_argument("--mode", choices=["peer", "client"], default="peer")
+    p.set_defaults(func=cmd_replay)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    try:
+        return args.func(args)
+    except ConfigError as exc:
+        print(f"zforce: bad config: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,244 @@
+"""``zforce launch``: start learner, recorder and N actors from one config, watch, stop in order.
+
+Start order: learner (it listens on 127.0.0.1), recorder (connects; it must be subscribed before
+any data flows), then the actors. Stop order: actors (they flush unfinished chunks), learner (it
+drains, checkpoints, writes its ledger), recorder (it drains, closes the MCAP file). Children run
+in their own process group, so a Ctrl-C reaches only the launcher, which then stops them in that
+order. An actor that dies is restarted as a new incarnation (bounded retries, logged).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from common.bus import Bus
+from common.config import BusConfig, RunConfig, dumps_toml, to_dict
+from common.protocol import EpisodeSummary, ProtocolError, Stats, decode
+
+log = logging.getLogger(__name__)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def default_run_dir(config: RunConfig) -> Path:
+    return Path(config.run_dir or f"runs/{config.name}-{time.strftime('%Y%m%d-%H%M%S')}")
+
+
+@dataclasses.dataclass
+class Child:
+    role: str
+    name: str
+    argv: list[str]
+    process: subprocess.Popen
+    slot: int = -1
+    incarnation: int = 0
+
+
+class Launcher:
+    def __init__(self, config: RunConfig, run_dir: Path, resume: bool = False):
+        self.config = config
+        self.run_dir = run_dir
+        self.resume = resume
+        self.children: dict[str, Child] = {}
+        self.restarts: dict[int, int] = {}
+        self.stopping = False
+        self.stop_reason = ""
+        self.actor_stats: dict[str, dict] = {}
+        self.learner_stats: dict = {}
+        self.recorder_stats: dict = {}
+        self.returns: list[float] = []
+        self.episodes = 0
+        self.events: list[dict] = []
+
+    # ---------------------------------------------------------------------------- children
+    def _spawn(self, role: str, name: str, extra: list[str], slot: int = -1, incarnation: int = 0) -> Child:
+        logs = self.run_dir / "logs"
+        logs.mkdir(parents=True, exist_ok=True)
+        argv = [sys.executable, "-m", "deploy.cli", role, str(self.run_dir / "config.toml"),
+                "--run-dir", str(self.run_dir), *extra]
+        out = open(logs / f"{name}.log", "ab")
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        process = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, start_new_session=True,
+                                   env=env, cwd=Path(__file__).resolve().parent.parent)
+        out.close()
+        child = Child(role, name, argv, process, slot, incarnation)
+        self.children[name] = child
+        self.events.append({"t": time.time(), "event": "start", "name": name, "pid": process.pid})
+        log.info("started %s (pid %d)", name, process.pid)
+        return child
+
+    def _spawn_actor(self, slot: int, incarnation: int) -> Child:
+        name = f"a{slot}.{incarnation}"
+        seed = self.config.seed * 1_000_003 + slot * 7919 + incarnation * 104_729
+        return self._spawn("actor", name, ["--connect", self.endpoint, "--name", name, "--seed", str(seed)],
+                           slot=slot, incarnation=incarnation)
+
+    def _signal(self, child: Child, sig: int) -> None:
+        if child.process.poll() is None:
+            try:
+                os.killpg(child.process.pid, sig)
+            except ProcessLookupError:
+                pass
+
+    def _stop(self, children: list[Child], timeout_s: float = 60.0) -> None:
+        for child in children:
+            self._signal(child, signal.SIGINT)
+        deadline = time.monotonic() + timeout_s
+        for child in children:
+            try:
+                child.process.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                log.error("%s did not stop in %.0f s: killing it", child.name, timeout_s)
+                self._signal(child, signal.SIGKILL)
+                child.process.wait()
+
+    # ---------------------------------------------------------------------------- bus
+    def _watch(self) -> None:
+        for received in self.stats_sub.drain(10_000):
+            try:
+                message = decode(received.payload)
+            except ProtocolError:
+                continue
+            if isinstance(message, Stats):
+                if message.role == "actor":
+                    self.actor_stats[message.id] = message.metrics
+                elif message.role == "learner":
+                    self.learner_stats = message.metrics
+                elif message.role == "recorder":
+                    self.recorder_stats = message.metrics
+        for received in self.episode_sub.drain(10_000):
+            try:
+                message = decode(received.payload)
+            except ProtocolError:
+                continue
+            if isinstance(message, EpisodeSummary):
+                self.returns.append(message.episode_return)
+                self.returns = self.returns[-100:]
+                self.episodes += 1
+
+    def _wait_for(self, key: str, what: str, timeout_s: float = 60.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.bus.alive(key, timeout_s=0.5):
+                return
+            for child in self.children.values():
+                if child.process.poll() is not None:
+                    raise SystemExit(f"{child.name} exited with {child.process.returncode} during start-up; "
+                                     f"see {self.run_dir / 'logs' / (child.name + '.log')}")
+            time.sleep(0.1)
+        raise SystemExit(f"{what} did not come up within {timeout_s:.0f} s")
+
+    def progress(self, elapsed: float) -> str:
+        steps = sum(int(s.get("actor/env_steps") or 0) for s in self.actor_stats.values())
+        rate = sum(float(s.get("rate/env_steps_per_s") or 0) for name, s in self.actor_stats.items()
+                   if name in self.children and self.children[name].process.poll() is None)
+        ls = self.learner_stats
+        mean_return = sum(self.returns) / len(self.returns) if self.returns else float("nan")
+        live = sum(1 for c in self.children.values() if c.role == "actor" and c.process.poll() is None)
+        return (f"[{elapsed:7.1f}s] env steps {steps:,} ({rate:,.0f}/s) | learner received "
+                f"{int(ls.get('learner/received_steps', 0)):,} | episodes {self.episodes} | return "
+                f"{mean_return:.2f} | updates {ls.get('learner/updates', 0)} | weights v{ls.get('learner/version', 0)}"
+                f" | rejected {ls.get('learner/rejected', 0)} dropped {ls.get('learner/dropped', 0)}"
+                f" | actors {live}/{self.config.launch.actors} | recorded {self.recorder_stats.get('recorder/messages', 0)}")
+
+    # ---------------------------------------------------------------------------- main loop
+    def run(self) -> int:
+        cfg = self.config
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        (self.run_dir / "config.toml").write_text(dumps_toml(cfg))
+        (self.run_dir / "config.json").write_text(json.dumps(to_dict(cfg), indent=1))
+        port = cfg.launch.port or free_port()
+        self.endpoint = f"tcp/127.0.0.1:{port}"
+        print(f"zforce: run {cfg.name} in {self.run_dir} (bus {self.endpoint})", flush=True)
+        self.bus = Bus(BusConfig(mode="peer", connect=[self.endpoint]), cfg.name)
+        self.stats_sub = self.bus.subscribe(self.bus.key("stats", "**"), capacity=4096, ring=True)
+        self.episode_sub = self.bus.subscribe(self.bus.key("episodes", "**"), capacity=65536)
+
+        def on_signal(signum, frame):
+            if not self.stopping:
+                self.stopping, self.stop_reason = True, f"signal {signal.Signals(signum).name}"
+                print("\nzforce: stopping (actors, then learner, then recorder) ...", flush=True)
+
+        signal.signal(signal.SIGINT, on_signal)
+        signal.signal(signal.SIGTERM, on_signal)
+        code = 0
+        try:
+            self._spawn("learner", "learner", ["--listen", self.endpoint] + (["--resume"] if self.resume else []))
+            self._wait_for(self.bus.key("alive", "learner", "**"), "the learner")
+            self._spawn("record", "recorder", ["--connect", self.endpoint])
+            self._wait_for(self.bus.key("alive", "recorder", "**"), "the recorder")
+            for slot in range(cfg.launch.actors):
+                self._spawn_actor(slot, 0)
+            code = self._supervise()
+        finally:
+            actors = [c for c in self.children.values() if c.role == "actor"]
+            self._stop(actors)
+            self._stop([c for c in self.children.values() if c.role == "learner"])
+            self._stop([c for c in self.children.values() if c.role == "record"])
+            self._watch()
+            summary = {"run_dir": str(self.run_dir), "stop_reason": self.stop_reason,
+                       "learner": self.learner_stats, "actors": self.actor_stats,
+                       "recorder": self.recorder_stats, "restarts": self.restarts,
+                       "exit_codes": {n: c.process.returncode for n, c in self.children.items()},
+                       "events": self.events}
+            (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
+            self.bus.close()
+            failed = [n for n, c in self.children.items() if c.role != "actor" and c.process.returncode not in (0,)]
+            if failed and code == 0:
+                code = 1
+                print(f"zforce: {', '.join(failed)} exited with an error; see {self.run_dir / 'logs'}", flush=True)
+        print(f"zforce: run folder {self.run_dir} ({self.stop_reason})", flush=True)
+        return code
+
+    def _supervise(self) -> int:
+        cfg = self.config
+        started = time.monotonic()
+        last_progress = 0.0
+        while not self.stopping:
+            time.sleep(0.1)
+            self._watch()
+            elapsed = time.monotonic() - started
+            for child in list(self.children.values()):
+                code = child.process.poll()
+                if code is None:
+                    continue
+                if child.role != "actor":
+                    self.stopping, self.stop_reason = True, f"{child.name} exited with {code}"
+                    print(f"zforce: {child.name} exited with {code}; stopping the run", flush=True)
+                    return 1
+                if child.name in self.children and code != 0 and child.process.returncode is not None:
+                    self.events.append({"t": time.time(), "event": "exit", "name": child.name, "code": code})
+                    del self.children[child.name]
+                    used = self.restarts.get(child.slot, 0)
+                    if used >= cfg.launch.max_restarts:
+                        log.error("actor slot %d died %d times: not restarting", child.slot, used + 1)
+                        print(f"zforce: actor slot {child.slot} died too often; running without it", flush=True)
+                        continue
+                    self.restarts[child.slot] = used + 1
+                    print(f"zforce: {child.name} died (exit {code}); restarting slot {child.slot} "
+                          f"({used + 1}/{cfg.launch.max_restarts})", flush=True)
+                    self._spawn_actor(child.slot, child.incarnation + 1)
+            if int(self.learner_stats.get("learner/received_steps", 0)) >= cfg.launch.env_steps:
+                self.stopping, self.stop_reason = True, f"budget of {cfg.launch.env_steps:,} env steps reached"
+            elif cfg.launch.max_wall_s and elapsed >= cfg.launch.max_wall_s:
+                self.stopping, self.stop_reason = True, f"wall-clock limit {cfg.launch.max_wall_s:.0f} s"
+            elif not any(c.role == "actor" and c.process.poll() is None for c in self.children.values()):
+                self.stopping, self.stop_reason = True, "no actor left running"
+            if time.monotonic() - last_progress >= cfg.launch.progress_interval_s:
+                print(self.progress(elapsed), flush=True)
+                last_progress = time.monotonic()
+        print(self.progress(time.monotonic() - started), flush=True)
+        return 0

@@ -1,0 +1,1 @@
+"""The learner process: intake and ledger, PPO, versioned weights, checkpoints."""

@@ -1,0 +1,126 @@
+"""Intake: validate incoming chunks, track every (actor, seq), keep a bounded queue.
+
+Every chunk that reaches the learner ends in exactly one ledger entry:
+  ``consumed``  used in an update
+  ``stale``     dropped because its policy version was more than ``max_policy_lag`` behind
+  ``overflow``  dropped because the queue was full (oldest first)
+  ``pending``   still queued when the learner stopped
+and every payload that fails decoding or validation is counted under ``rejected`` by reason.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+
+from common.envs import EnvSpec
+from common.protocol import MAX_TRAJ_BYTES, ProtocolError, TrajectoryChunk, check_chunk_against_space, decode
+
+log = logging.getLogger(__name__)
+
+
+class Ledger:
+    """Per actor: which sequence numbers ended where."""
+
+    OUTCOMES = ("consumed", "stale", "overflow", "pending")
+
+    def __init__(self):
+        self.actors: dict[str, dict[str, list[int]]] = {}
+        self.seen: dict[str, set[int]] = {}
+
+    def mark(self, chunk: TrajectoryChunk, outcome: str) -> None:
+        self.actors.setdefault(chunk.actor, {o: [] for o in self.OUTCOMES})[outcome].append(chunk.seq)
+
+    def last_seq(self) -> dict[str, int]:
+        return {actor: max(seqs) for actor, seqs in self.seen.items() if seqs}
+
+    def to_json(self) -> dict:
+        return {actor: {k: sorted(v) for k, v in outcomes.items()} for actor, outcomes in self.actors.items()}
+
+
+class Intake:
+    def __init__(self, spec: EnvSpec, max_policy_lag: int, capacity_steps: int, need_logp: bool = True):
+        self.spec = spec
+        self.max_policy_lag = max_policy_lag
+        self.capacity_steps = capacity_steps
+        self.need_logp = need_logp
+        self.queue: collections.deque[TrajectoryChunk] = collections.deque()
+        self.queued_steps = 0
+        self.ledger = Ledger()
+        self.rejected: collections.Counter[str] = collections.Counter()
+        self.received_steps = 0
+        self.received_chunks = 0
+        self.counts = collections.Counter()
+
+    def offer(self, payload: bytes, current_version: int) -> TrajectoryChunk | None:
+        """Decode, validate and queue one payload; never raises for bad input."""
+        try:
+            message = decode(payload, max_bytes=MAX_TRAJ_BYTES)
+            if not isinstance(message, TrajectoryChunk):
+                raise ProtocolError("wrong_kind", message.kind)
+            check_chunk_against_space(message, self.spec.obs_shape, self.spec.act_shape)
+            if message.env_id != self.spec.env_id:
+                raise ProtocolError("wrong_env", f"{message.env_id} != {self.spec.env_id}")
+            if self.need_logp and message.logp is None and message.behaviour == "ppo":
+                raise ProtocolError("missing_field", "logp (needed for PPO)")
+            seen = self.ledger.seen.setdefault(message.actor, set())
+            if message.seq in seen:
+                raise ProtocolError("duplicate", f"{message.actor} seq {message.seq}")
+        except ProtocolError as exc:
+            self.rejected[exc.reason] += 1
+            if sum(self.rejected.values()) <= 20 or self.rejected[exc.reason] == 1:
+                log.warning("rejected trajectory payload: %s", exc)
+            return None
+        seen.add(message.seq)
+        if message.policy_version > current_version:
+            # Made by weights a crashed learner published after its last checkpoint: the PPO
+            # ratio is taken against the chunk's own log-probs, so the data is still usable.
+            self.counts["future_version_chunks"] += 1
+        self.received_steps += message.steps
+        self.received_chunks += 1
+        self.queue.append(message)
+        self.queued_steps += message.steps
+        while self.queued_steps > self.capacity_steps:
+            self._drop(self.queue.popleft(), "overflow")
+        return message
+
+    def _drop(self, chunk: TrajectoryChunk, outcome: str) -> None:
+        self.queued_steps -= chunk.steps
+        self.ledger.mark(chunk, outcome)
+        self.counts[f"dropped_{outcome}"] += 1
+        self.counts[f"dropped_{outcome}_steps"] += chunk.steps
+
+    def drop_stale(self, current_version: int) -> None:
+        fresh = collections.deque()
+        for chunk in self.queue:
+            if current_version - chunk.policy_version > self.max_policy_lag:
+                self._drop(chunk, "stale")
+            else:
+                fresh.append(chunk)
+        self.queue = fresh
+
+    def ready_steps(self) -> int:
+        return self.queued_steps
+
+    def take(self, steps: int) -> list[TrajectoryChunk]:
+        """Pop chunks (oldest first) until at least ``steps`` env steps are taken."""
+        out, total = [], 0
+        while self.queue and total < steps:
+            chunk = self.queue.popleft()
+            self.queued_steps -= chunk.steps
+            total += chunk.steps
+            out.append(chunk)
+        return out
+
+    def consumed(self, chunks: list[TrajectoryChunk]) -> None:
+        for chunk in chunks:
+            self.ledger.mark(chunk, "consumed")
+        self.counts["consumed_chunks"] += len(chunks)
+        self.counts["consumed_steps"] += sum(c.steps for c in chunks)
+
+    def close(self) -> None:
+        for chunk in self.queue:
+            self.ledger.mark(chunk, "pending")
+        self.counts["pending_chunks"] += len(self.queue)
+        self.queue.clear()
+        self.queued_steps = 0

@@ -1,0 +1,220 @@
+"""The learner role: intake -> PPO updates -> versioned weights -> checkpoints.
+
+Loop::
+
+    publish weights v (and serve them on weights/policy/latest)
+    while running:
+        drain traj/** into the intake (validate, ledger, bounded queue)
+        drop chunks more than max_policy_lag versions old
+        if a batch is ready: PPO update, v += 1, publish weights, maybe checkpoint
+        publish stats every stats_interval_s
+
+On SIGINT/SIGTERM it drains what is still arriving, writes a final checkpoint and its ledger
+(``learner-ledger.json``: every (actor, seq) it saw and what became of it), and exits 0.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import time
+from pathlib import Path
+
+import torch
+
+from common.bus import Bus
+from common.config import RunConfig, to_dict
+from common.envs import env_spec
+from common.policy import GaussianPolicy
+from common.protocol import Stats, encode
+from common.weights import CheckpointError, load_checkpoint, save_checkpoint, to_message
+from learner import ppo
+from learner.intake import Intake
+
+log = logging.getLogger(__name__)
+
+
+def _optimizer_tensors(optimizer: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], list]:
+    state = optimizer.state_dict()
+    tensors = {f"{index}.{name}": torch.as_tensor(value)
+               for index, entries in state["state"].items() for name, value in entries.items()}
+    return tensors, state["param_groups"]
+
+
+def _load_optimizer(optimizer: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], groups: list) -> None:
+    state: dict[int, dict] = {}
+    for key, value in tensors.items():
+        index, name = key.split(".", 1)
+        state.setdefault(int(index), {})[name] = value
+    optimizer.load_state_dict({"state": state, "param_groups": groups})
+
+
+class Learner:
+    def __init__(self, config: RunConfig, run_dir: Path, resume: bool = False):
+        self.config = config
+        self.run_dir = Path(run_dir)
+        self.checkpoint_dir = self.run_dir / "checkpoints"
+        self.device = torch.device(config.learner.device)
+        torch.manual_seed(config.seed)
+        self.generator = torch.Generator().manual_seed(config.seed)
+        self.spec = env_spec(config.env)
+        obs_dim, act_dim = self.spec.obs_shape[0], self.spec.act_shape[0]
+        self.policy = GaussianPolicy(obs_dim, act_dim, config.ppo.hidden, config.ppo.init_log_std,
+                                     config.ppo.obs_clip).to(self.device)
+        self.optimizer = torch.optim.Adam(self.policy.parameters(), lr=config.ppo.lr, eps=1e-5)
+        self.scaler = ppo.RewardScaler(config.ppo.gamma, config.ppo.reward_clip) if config.ppo.norm_reward else None
+        capacity = max(config.ppo.batch_steps * (config.learner.max_policy_lag + 2),
+                       config.learner.queue_chunks * config.actor.chunk_length // 4)
+        self.intake = Intake(self.spec, config.learner.max_policy_lag, capacity_steps=capacity)
+        self.version = 0
+        self.updates = 0
+        self.resumed_from: int | None = None
+        if resume:
+            self._resume()
+        self.total_updates = max(1, config.launch.env_steps // config.ppo.batch_steps)
+
+    # -------------------------------------------------------------------------- checkpoints
+    def _resume(self) -> None:
+        try:
+            meta, states = load_checkpoint(self.checkpoint_dir, "policy")
+        except (CheckpointError, FileNotFoundError) as exc:
+            raise SystemExit(f"--resume: {exc}") from None
+        self.policy.load_state_dict(states["policy"])
+        _load_optimizer(self.optimizer, states.get("optimizer", {}), meta["optimizer_groups"])
+        if self.scaler is not None and meta.get("reward_scaler"):
+            self.scaler.load(meta["reward_scaler"])
+        self.version = meta["version"]
+        self.updates = meta["updates"]
+        self.intake.received_steps = meta.get("received_steps", 0)
+        self.resumed_from = self.version
+        log.info("resumed from checkpoint version %d (%d updates)", self.version, self.updates)
+
+    def checkpoint(self) -> Path:
+        tensors, groups = _optimizer_tensors(self.optimizer)
+        meta = {
+            "updates": self.updates, "received_steps": self.intake.received_steps,
+            "model_config": self.policy.model_config, "run_config": to_dict(self.config),
+            "optimizer_groups": groups, "last_seq": self.intake.ledger.last_seq(),
+            "reward_scaler": self.scaler.state() if self.scaler else None,
+        }
+        path = save_checkpoint(self.checkpoint_dir, "policy", self.version,
+                               {"policy": self.policy.state_dict(), "optimizer": tensors}, meta,
+                               keep=self.config.learner.keep_checkpoints)
+        log.info("checkpoint %s", path.name)
+        return path
+
+    # -------------------------------------------------------------------------- training
+    def weights_payload(self) -> bytes:
+        return encode(to_message("policy", self.version, self.policy, self.policy.model_config))
+
+    def train_step(self) -> dict[str, float] | None:
+        """One PPO update if enough fresh data is queued; returns its metrics."""
+        self.intake.drop_stale(self.version)
+        if self.intake.ready_steps() < self.config.ppo.batch_steps:
+            return None
+        chunks = self.intake.take(self.config.ppo.batch_steps)
+        cfg = self.config.ppo
+        if cfg.norm_obs:
+            self.policy.update_obs_stats(torch.cat([torch.as_tensor(c.obs) for c in chunks]))
+        if cfg.anneal_lr:
+            frac = max(0.0, 1.0 - self.updates / self.total_updates)
+            for group in self.optimizer.param_groups:
+                group["lr"] = cfg.lr * max(frac, 0.05)
+        start = time.perf_counter()
+        batch = ppo.build_batch(chunks, self.policy, self.scaler, cfg, self.device)
+        metrics = ppo.update(self.policy, self.optimizer, batch, cfg, self.generator)
+        self.intake.consumed(chunks)
+        lags = [self.version - c.policy_version for c in chunks]
+        self.updates += 1
+        self.version += 1
+        metrics.update({"time/update_s": time.perf_counter() - start,
+                        "lag/mean": sum(lags) / len(lags), "lag/max": max(lags),
+                        "learner/lr": self.optimizer.param_groups[0]["lr"]})
+        return metrics
+
+
+def run_learner(config: RunConfig, run_dir: Path, learner_id: str = "0", resume: bool = False) -> int:
+    torch.set_num_threads(config.learner.torch_threads)
+    learner = Learner(config, run_dir, resume=resume)
+    bus = Bus(config.bus, config.name)
+    stop = {"flag": False}
+
+    def on_signal(signum, frame):
+        stop["flag"] = True
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    latest = {"payload": learner.weights_payload()}
+    weights_pub = bus.publisher(bus.key("weights", "policy"))
+    bus.serve(bus.key("weights", "policy", "latest"), lambda: latest["payload"])
+    stats_pub = bus.publisher(bus.key("stats", "learner", learner_id), reliable=False)
+    subscription = bus.subscribe(bus.key("traj", "**"), capacity=config.learner.queue_chunks)
+    bus.token(bus.key("alive", "learner", learner_id))
+    weights_pub.put(latest["payload"])
+    log.info("learner up: version %d, env %s, obs %s, act %s", learner.version, config.env.id,
+             learner.spec.obs_shape, learner.spec.act_shape)
+    last_stats = 0.0
+    metrics: dict = {}
+    start = time.monotonic()
+
+    def publish_stats(final: bool = False) -> None:
+        counts = learner.intake.counts
+        stats = {
+            "learner/version": learner.version, "learner/updates": learner.updates,
+            "learner/received_steps": learner.intake.received_steps,
+            "learner/received_chunks": learner.intake.received_chunks,
+            "learner/queued_steps": learner.intake.queued_steps,
+            "learner/rejected": sum(learner.intake.rejected.values()),
+            "learner/dropped": sum(v for k, v in counts.items() if k.startswith("dropped_") and not k.endswith("steps")),
+            "learner/resumed_from": -1 if learner.resumed_from is None else learner.resumed_from,
+            "learner/uptime_s": time.monotonic() - start,
+            "learner/final": final,
+            **{f"rejected/{k}": v for k, v in learner.intake.rejected.items()},
+            **{f"count/{k}": v for k, v in counts.items()},
+            **metrics,
+        }
+        stats_pub.put(encode(Stats(role="learner", id=learner_id, metrics=stats)))
+
+    def drain(limit: int = 4096) -> int:
+        n = 0
+        for received in subscription.drain(limit):
+            learner.intake.offer(received.payload, learner.version)
+            n += 1
+        return n
+
+    try:
+        while not stop["flag"]:
+            got = drain()
+            result = learner.train_step()
+            if result is not None:
+                metrics = result
+                latest["payload"] = learner.weights_payload()
+                weights_pub.put(latest["payload"])
+                if learner.updates % config.learner.checkpoint_every == 0:
+                    learner.checkpoint()
+            elif got == 0:
+                time.sleep(0.002)
+            if time.monotonic() - last_stats >= config.learner.stats_interval_s:
+                publish_stats()
+                last_stats = time.monotonic()
+        # Shutdown: take in what is still on its way (actors stop before the learner).
+        idle_since = time.monotonic()
+        while time.monotonic() - idle_since < 0.5:
+            if drain():
+                idle_since = time.monotonic()
+            time.sleep(0.01)
+        learner.intake.drop_stale(learner.version)
+        learner.intake.close()
+        learner.checkpoint()
+        ledger = {"version": learner.version, "updates": learner.updates,
+                  "resumed_from": learner.resumed_from,
+                  "rejected": dict(learner.intake.rejected), "counts": dict(learner.intake.counts),
+                  "actors": learner.intake.ledger.to_json()}
+        name = "learner-ledger.json" if learner.resumed_from is None else f"learner-ledger-resumed-{learner.resumed_from}.json"
+        (learner.run_dir / name).write_text(json.dumps(ledger))
+        publish_stats(final=True)
+        log.info("learner stopped at version %d after %d updates", learner.version, learner.updates)
+    finally:
+        bus.close()
+    return 0
