@@ -142,6 +142,7 @@ class Actor:
         self.returns = collections.deque(maxlen=100)
         self.adoption_latency_ms = collections.deque(maxlen=100)
         self.weight_updates = 0
+        self.steps_this_version = 0
 
     @staticmethod
     def _state(states, index: int):
@@ -160,6 +161,7 @@ class Actor:
                 raise ProtocolError("wrong_kind", "expected policy weights")
             if self.behaviour.adopt(message):
                 self.weight_updates += 1
+                self.steps_this_version = 0
                 self.adoption_latency_ms.append((time.time_ns() - message.time_ns) / 1e6)
         except (ProtocolError, RuntimeError, KeyError, ValueError) as exc:
             log.warning("ignored weights message: %s", exc)
@@ -210,6 +212,7 @@ class Actor:
                     b.t0 += len(b)
                 b.start(next_obs[i], self._state(self.pool.states, i))
         self.env_steps += self.pool.num_envs
+        self.steps_this_version += self.pool.num_envs
 
     def finish_episode(self, index: int) -> None:
         b = self.builders[index]
@@ -222,11 +225,23 @@ class Actor:
         self.episodes += 1
         b.episode_return, b.episode_length = 0.0, 0
 
-    def flush(self) -> None:
-        """Publish every unfinished chunk; called once at shutdown."""
+    def cut_chunks(self) -> None:
+        """Publish every unfinished chunk (neither terminated nor truncated); the episodes go on
+        in new chunks from the current observation."""
         for i, b in enumerate(self.builders):
             if len(b):
                 self.publish_chunk(i, False, False)
+                b.t0 += len(b)
+                b.start(self.pool.obs[i], self._state(self.pool.states, i))
+
+    def wait_for_weights(self, stop: dict) -> None:
+        """On-policy pacing: cut the open chunks, then wait for a newer policy version."""
+        self.cut_chunks()
+        version, deadline = self.behaviour.version, time.monotonic() + self.config.actor.max_wait_s
+        while not stop["flag"] and self.behaviour.version == version and time.monotonic() < deadline:
+            self.poll_weights()
+            time.sleep(0.0005)
+        self.steps_this_version = 0
 
     def stats(self, rate: float, final: bool = False) -> None:
         latency = sorted(self.adoption_latency_ms)
@@ -261,11 +276,14 @@ def run_actor(config: RunConfig, name: str, seed: int) -> int:
             actor.step()
             if config.actor.max_env_steps and actor.env_steps >= config.actor.max_env_steps:
                 break
+            pace = config.actor.steps_per_version
+            if pace and actor.weights_sub is not None and actor.steps_this_version >= pace:
+                actor.wait_for_weights(stop)
             now = time.monotonic()
             if now - last_stats >= config.actor.stats_interval_s:
                 actor.stats((actor.env_steps - last_steps) / (now - last_stats))
                 last_stats, last_steps = now, actor.env_steps
-        actor.flush()
+        actor.cut_chunks()
         actor.stats(0.0, final=True)
         # The final stats message tells how many chunks this incarnation published; stats go
         # out with DROP, so send it twice a moment apart.

@@ -59,6 +59,11 @@ class ActorConfig:
     stats_interval_s: float = 1.0
     weights_timeout_s: float = 60.0  # how long to wait for the learner's first weights
     max_env_steps: int = 0          # stop after this many steps (0: until told to stop)
+    # On-policy pacing: after this many env steps under one policy version, publish the open
+    # chunks and wait for newer weights (0: never wait). PPO presets set batch_steps / actors,
+    # so no env step is wasted on data the learner would drop as stale.
+    steps_per_version: int = 0
+    max_wait_s: float = 30.0        # longest wait for new weights before going on regardless
 
 
 @dataclass
@@ -95,6 +100,9 @@ class LearnerConfig:
     checkpoint_every: int = 10       # updates between checkpoints (and one at shutdown)
     keep_checkpoints: int = 3
     stats_interval_s: float = 1.0
+    # Update on a partial batch when no chunk arrived for this long (every live actor is
+    # waiting for weights, e.g. because one actor died and its share will not come).
+    idle_update_s: float = 2.0
 
 
 @dataclass

@@ -73,6 +73,17 @@ class GaussianPolicy(nn.Module):
         mean = self.mean_net(self.normalize(obs))
         return torch.distributions.Normal(mean, self.log_std.exp().expand_as(mean))
 
+    def evaluate(self, obs: torch.Tensor, actions: torch.Tensor):
+        """(log pi(a|o), entropy, V(o)) for training; the Gaussian written out, which is
+        faster than ``torch.distributions`` for small batches."""
+        normed = self.normalize(obs)
+        mean = self.mean_net(normed)
+        log_std = self.log_std
+        z = (actions - mean) * torch.exp(-log_std)
+        logp = (-0.5 * z.square() - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        entropy = (log_std + 0.5 * (1.0 + math.log(2 * math.pi))).sum()
+        return logp, entropy, self.value_net(normed).squeeze(-1)
+
     def value(self, obs: torch.Tensor) -> torch.Tensor:
         return self.value_net(self.normalize(obs)).squeeze(-1)
 

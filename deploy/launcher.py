@@ -80,7 +80,18 @@ class Launcher:
         log.info("started %s (pid %d)", name, process.pid)
         return child
 
-    def _spawn_actor(self, slot: int, incarnation: int) -> Child:
+    def _next_incarnation(self, slot: int) -> int:
+        """Incarnations count up per slot for the life of the run folder, across launches
+        (``--resume``), so an actor name, and so every (actor, seq), is never reused."""
+        path = self.run_dir / "incarnations.json"
+        counters = json.loads(path.read_text()) if path.exists() else {}
+        incarnation = counters.get(str(slot), -1) + 1
+        counters[str(slot)] = incarnation
+        path.write_text(json.dumps(counters))
+        return incarnation
+
+    def _spawn_actor(self, slot: int) -> Child:
+        incarnation = self._next_incarnation(slot)
         name = f"a{slot}.{incarnation}"
         seed = self.config.seed * 1_000_003 + slot * 7919 + incarnation * 104_729
         return self._spawn("actor", name, ["--connect", self.endpoint, "--name", name, "--seed", str(seed)],
@@ -181,7 +192,7 @@ class Launcher:
             self._spawn("record", "recorder", ["--connect", self.endpoint])
             self._wait_for(self.bus.key("alive", "recorder", "**"), "the recorder")
             for slot in range(cfg.launch.actors):
-                self._spawn_actor(slot, 0)
+                self._spawn_actor(slot)
             code = self._supervise()
         finally:
             actors = [c for c in self.children.values() if c.role == "actor"]
@@ -230,7 +241,7 @@ class Launcher:
                     self.restarts[child.slot] = used + 1
                     print(f"zforce: {child.name} died (exit {code}); restarting slot {child.slot} "
                           f"({used + 1}/{cfg.launch.max_restarts})", flush=True)
-                    self._spawn_actor(child.slot, child.incarnation + 1)
+                    self._spawn_actor(child.slot)
             if int(self.learner_stats.get("learner/received_steps", 0)) >= cfg.launch.env_steps:
                 self.stopping, self.stop_reason = True, f"budget of {cfg.launch.env_steps:,} env steps reached"
             elif cfg.launch.max_wall_s and elapsed >= cfg.launch.max_wall_s:

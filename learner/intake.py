@@ -112,6 +112,15 @@ class Intake:
             out.append(chunk)
         return out
 
+    def resolved_through(self) -> dict[str, int]:
+        """Per actor, the highest seq such that it and every seq before it are resolved
+        (consumed or dropped): what a checkpoint records, so that a resumed learner re-reads
+        from the log exactly the chunks still queued or not yet arrived."""
+        through = self.ledger.last_seq()
+        for chunk in self.queue:  # FIFO in arrival order, which is seq order per actor
+            through[chunk.actor] = min(through[chunk.actor], chunk.seq - 1)
+        return through
+
     def consumed(self, chunks: list[TrajectoryChunk]) -> None:
         for chunk in chunks:
             self.ledger.mark(chunk, "consumed")

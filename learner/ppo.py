@@ -112,40 +112,34 @@ def update(policy: GaussianPolicy, optimizer: torch.optim.Optimizer, batch: Batc
            generator: torch.Generator) -> dict[str, float]:
     """Epochs of shuffled minibatches of the clipped surrogate + clipped value loss - entropy."""
     n = batch.obs.shape[0]
-    stats = {"loss/policy": 0.0, "loss/value": 0.0, "loss/entropy": 0.0, "ppo/approx_kl": 0.0,
-             "ppo/clip_frac": 0.0}
+    totals = torch.zeros(5, device=batch.obs.device)  # policy, value, entropy, approx_kl, clip_frac
     updates = 0
     for _ in range(config.epochs):
         order = torch.randperm(n, generator=generator).to(batch.obs.device)
         for start in range(0, n, config.minibatch_size):
             index = order[start: start + config.minibatch_size]
-            dist = policy.distribution(batch.obs[index])
-            logp = dist.log_prob(batch.actions[index]).sum(-1)
+            logp, entropy, value = policy.evaluate(batch.obs[index], batch.actions[index])
             log_ratio = logp - batch.logp[index]
             ratio = log_ratio.exp()
             adv = batch.advantages[index]
             if adv.numel() > 1:
                 adv = (adv - adv.mean()) / (adv.std() + 1e-8)
             policy_loss = torch.max(-adv * ratio, -adv * ratio.clamp(1 - config.clip, 1 + config.clip)).mean()
-            value = policy.value(batch.obs[index])
             old_value = batch.values[index]
             clipped_value = old_value + (value - old_value).clamp(-config.clip, config.clip)
             value_loss = 0.5 * torch.max((value - batch.returns[index]).square(),
                                          (clipped_value - batch.returns[index]).square()).mean()
-            entropy = dist.entropy().sum(-1).mean()
             loss = policy_loss + config.vf_coef * value_loss - config.ent_coef * entropy
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
-            torch.nn.utils.clip_grad_norm_(policy.parameters(), config.max_grad_norm)
+            torch.nn.utils.clip_grad_norm_(policy.parameters(), config.max_grad_norm, foreach=True)
             optimizer.step()
             with torch.no_grad():
-                stats["loss/policy"] += policy_loss.item()
-                stats["loss/value"] += value_loss.item()
-                stats["loss/entropy"] += entropy.item()
-                stats["ppo/approx_kl"] += ((ratio - 1) - log_ratio).mean().item()
-                stats["ppo/clip_frac"] += ((ratio - 1).abs() > config.clip).float().mean().item()
+                totals += torch.stack([policy_loss, value_loss, entropy, ((ratio - 1) - log_ratio).mean(),
+                                       ((ratio - 1).abs() > config.clip).float().mean()])
             updates += 1
-    stats = {k: v / max(updates, 1) for k, v in stats.items()}
+    means = (totals / max(updates, 1)).tolist()
+    stats = dict(zip(("loss/policy", "loss/value", "loss/entropy", "ppo/approx_kl", "ppo/clip_frac"), means))
     variance = batch.returns.var().item()
     stats["ppo/explained_variance"] = (
         float("nan") if variance == 0 else 1 - (batch.returns - batch.values).var().item() / variance)

@@ -1,0 +1,177 @@
+"""End to end with real processes over Zenoh on 127.0.0.1: the ``debug`` preset, 2 actors.
+
+Each test starts what it needs through the real CLI and stops everything it started.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import time
+
+import msgpack
+import pytest
+
+from common.bus import Bus
+from common.config import BusConfig
+from common.recording import read_log, summarize
+from tests.helpers import (final_actor_stats, free_port, kill_group, ledger, pid_of, run_zforce, start_zforce,
+                           stop, traj_chunks, wait_for)
+
+pytestmark = pytest.mark.timeout(300)
+
+
+def check_every_chunk_accounted(run_dir, ledgers: list[dict]) -> dict:
+    """Every (actor, seq) an actor published is in the MCAP log and in a learner ledger."""
+    summary = summarize(run_dir)
+    assert not summary["truncated"]
+    finals = final_actor_stats(run_dir)
+    outcomes: dict[str, set] = {}
+    for book in ledgers:
+        for actor, entries in book["actors"].items():
+            for seqs in entries.values():
+                outcomes.setdefault(actor, set()).update(seqs)
+    for actor, info in summary["actors"].items():
+        assert info["missing_seq"] == [] and info["duplicate_seq"] == [], (actor, info)
+        if actor in finals:  # a clean exit: it said how many chunks it published
+            assert info["chunks"] == finals[actor]["actor/chunks_published"], actor
+        assert outcomes.get(actor, set()) == set(range(info["first_seq"], info["last_seq"] + 1)), actor
+    return summary
+
+
+def test_debug_run_records_and_accounts_for_every_chunk(tmp_path):
+    run_dir = tmp_path / "run"
+    result = run_zforce("launch", "debug", "--run-dir", str(run_dir))
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "budget of 4,000 env steps reached" in result.stdout
+    assert "env steps" in result.stdout and "weights v" in result.stdout  # live progress lines
+
+    book = ledger(run_dir)
+    summary = check_every_chunk_accounted(run_dir, [book])
+    assert set(summary["actors"]) == {"a0.0", "a1.0"}
+    assert book["rejected"] == {}
+    assert book["version"] >= 5 and book["counts"]["consumed_steps"] >= 4000
+
+    # The weights' version rose, and the actors' chunks carry rising policy versions.
+    versions = [msgpack.unpackb(m.payload)["version"] for m in read_log(run_dir, topics=["zforce/*/weights/policy"])]
+    assert versions == sorted(versions) and versions[-1] > versions[0]
+    for actor in ("a0.0", "a1.0"):
+        stamped = [c["policy_version"] for c in sorted(traj_chunks(run_dir), key=lambda c: c["seq"]) if c["actor"] == actor]
+        assert stamped == sorted(stamped) and stamped[-1] >= 3, (actor, stamped)
+
+    # The run folder holds the resolved config, checkpoints and a summary; inspect agrees.
+    assert (run_dir / "config.toml").exists()
+    assert json.loads((run_dir / "checkpoints" / "latest-policy.json").read_text())["checkpoint"]
+    inspected = run_zforce("inspect", str(run_dir / "log-000.mcap"), "--json")
+    data = json.loads(inspected.stdout)
+    assert data["truncated"] is False
+    assert data["actors"]["a0.0"]["missing_seq"] == []
+    assert data["channels"]["zforce/debug/traj/a0.0"] == summary["actors"]["a0.0"]["chunks"]
+    assert "zforce/debug/weights/policy" in data["channels"]
+    assert data["config"]["name"] == "debug"
+
+
+def test_killed_actor_is_restarted_and_run_completes(tmp_path):
+    run_dir = tmp_path / "run"
+    log_path = tmp_path / "launch.log"
+    launcher = start_zforce("launch", "debug", "--run-dir", str(run_dir), "--env-steps", "8000",
+                            log_path=log_path)
+    try:
+        pid = wait_for(lambda: pid_of(log_path.read_text(), "a0.0"), 60, "actor a0.0 to start")
+        wait_for(lambda: "env steps" in log_path.read_text() and
+                 any(int(n.replace(",", "")) > 0 for n in
+                     re.findall(r"learner received ([\d,]+)", log_path.read_text())),
+                 60, "the learner to receive data")
+        os.kill(pid, signal.SIGKILL)
+        assert launcher.wait(180) == 0, log_path.read_text()
+    finally:
+        kill_group(launcher) if launcher.poll() is None else None
+    text = log_path.read_text()
+    assert "a0.0 died (exit -9); restarting slot 0" in text
+    summary = check_every_chunk_accounted(run_dir, [ledger(run_dir)])
+    assert "a0.1" in summary["actors"] and summary["actors"]["a0.1"]["chunks"] > 0
+    assert json.loads((run_dir / "summary.json").read_text())["restarts"] == {"0": 1}
+
+
+def test_garbage_on_trajectory_topic_is_rejected_and_training_goes_on(tmp_path):
+    run_dir = tmp_path / "run"
+    port = free_port()
+    log_path = tmp_path / "launch.log"
+    launcher = start_zforce("launch", "debug", "--run-dir", str(run_dir), "--env-steps", "8000",
+                            "--set", f"launch.port={port}", log_path=log_path)
+    bus = None
+    try:
+        wait_for(lambda: "weights v" in log_path.read_text(), 60, "the run to start")
+        bus = Bus(BusConfig(connect=[f"tcp/127.0.0.1:{port}"]), "debug")
+        time.sleep(1.0)
+        evil = bus.publisher(bus.key("traj", "evil"))
+        payloads = [b"", b"\x00garbage", os.urandom(300),
+                    msgpack.packb({"v": 1, "kind": "traj", "actor": "evil", "seq": 0}),
+                    msgpack.packb({"v": 1, "kind": "stats", "role": "x", "id": "y", "metrics": {}, "time_ns": 1})]
+        for payload in payloads * 4:
+            evil.put(payload)
+        assert launcher.wait(180) == 0, log_path.read_text()
+    finally:
+        if bus is not None:
+            bus.close()
+        kill_group(launcher) if launcher.poll() is None else None
+    book = ledger(run_dir)
+    assert sum(book["rejected"].values()) == len(payloads) * 4, book["rejected"]
+    assert {"malformed", "missing_field", "wrong_kind"} <= set(book["rejected"])
+    assert "evil" not in book["actors"]
+    assert book["counts"]["consumed_steps"] >= 8000
+    check_every_chunk_accounted(run_dir, [book])
+    assert summarize(run_dir)["undecodable"] >= 4  # the recorder kept the garbage, as received
+
+
+def test_truncated_log_reads_up_to_the_cut(tmp_path):
+    run_dir = tmp_path / "run"
+    assert run_zforce("launch", "debug", "--run-dir", str(run_dir)).returncode == 0
+    whole = (run_dir / "log-000.mcap").read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(whole[: len(whole) * 2 // 3])
+    result = run_zforce("inspect", str(cut), "--json")
+    assert result.returncode == 0, result.stderr
+    data = json.loads(result.stdout)
+    full = summarize(run_dir / "log-000.mcap")
+    assert data["truncated"] is True
+    assert 0 < data["messages"] < full["messages"]
+    for actor, info in data["actors"].items():  # what survives is a gap-free prefix
+        assert info["missing_seq"] == [] and info["first_seq"] == 0
+    text = run_zforce("inspect", str(cut)).stdout
+    assert "truncated: YES" in text
+
+
+def test_learner_killed_and_resumed_continues_from_its_checkpoint(tmp_path):
+    run_dir = tmp_path / "run"
+    log_path = tmp_path / "launch.log"
+    launcher = start_zforce("launch", "debug", "--run-dir", str(run_dir), "--env-steps", "1000000",
+                            "--set", "launch.max_wall_s=0", log_path=log_path)
+    try:
+        pid = wait_for(lambda: pid_of(log_path.read_text(), "learner"), 60, "the learner to start")
+        checkpoints = run_dir / "checkpoints"
+        wait_for(lambda: len(list(checkpoints.glob("policy-v*.json"))) >= 2, 90, "two checkpoints")
+        os.kill(pid, signal.SIGKILL)
+        assert launcher.wait(120) == 1  # the run stops when its learner dies
+    finally:
+        kill_group(launcher) if launcher.poll() is None else None
+    assert "learner exited with -9" in log_path.read_text()
+    saved = json.loads((checkpoints / "latest-policy.json").read_text())["checkpoint"]
+    saved_version = json.loads((checkpoints / saved).read_text())["version"]
+    received_before = json.loads((checkpoints / saved).read_text())["received_steps"]
+
+    result = run_zforce("launch", "debug", "--run-dir", str(run_dir), "--resume",
+                        "--env-steps", str(received_before + 2000))
+    assert result.returncode == 0, result.stdout + result.stderr
+    book = ledger(run_dir, f"learner-ledger-resumed-{saved_version}.json")
+    assert book["resumed_from"] == saved_version
+    assert book["version"] > saved_version
+    versions = [msgpack.unpackb(m.payload)["version"] for m in read_log(run_dir / "log-001.mcap",
+                                                                      topics=["zforce/*/weights/policy"])]
+    assert versions[0] >= saved_version and versions[-1] == book["version"]
+    # The second launch's actors are new incarnations: (actor, seq) stays unique in the run.
+    summary = summarize(run_dir)
+    assert {"a0.0", "a1.0", "a0.1", "a1.1"} <= set(summary["actors"])
+    assert all(info["duplicate_seq"] == [] for info in summary["actors"].values())
