@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 import tomllib
 import types
 import typing
@@ -169,9 +170,9 @@ class RunConfig:
         for ok, key, message in checks:
             if not ok:
                 raise ConfigError(f"{key}: {message}")
-        for device in (self.actor.device, self.learner.device):
-            if not (device == "cpu" or device.startswith("cuda") or device == "mps"):
-                raise ConfigError(f"device {device!r}: allowed 'cpu', 'cuda', 'cuda:N', 'mps'")
+        for key, device in (("actor.device", self.actor.device), ("learner.device", self.learner.device)):
+            if not (device == "cpu" or re.fullmatch(r"cuda(:\d+)?", device) or device == "mps"):
+                raise ConfigError(f"{key}: {device!r} is not a device (allowed: cpu, cuda, cuda:N, mps)")
 
 
 # ------------------------------------------------------------------------------- building
@@ -210,7 +211,7 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
 def from_dict(cls, data: dict, prefix: str = ""):
     """Build dataclass ``cls`` from a nested dict, refusing unknown keys and wrong types."""
     if not isinstance(data, dict):
-        raise ConfigError(f"{prefix or 'config'}: expected a table, got {data!r}")
+        raise ConfigError(f"{prefix.rstrip('.') or 'config'}: expected a table, got {data!r}")
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - set(fields))
@@ -241,6 +242,16 @@ def _parse_value(text: str) -> Any:
         return text  # a bare word is a string
 
 
+def _field_type(parts: list[str]) -> Any:
+    """The declared type of ``RunConfig`` field ``a.b.c`` (None for a path that is not one)."""
+    tp: Any = RunConfig
+    for part in parts:
+        if not _is_dataclass_type(tp):
+            return None
+        tp = typing.get_type_hints(tp).get(part)
+    return tp
+
+
 def apply_override(data: dict, assignment: str) -> None:
     if "=" not in assignment:
         raise ConfigError(f"--set {assignment!r}: expected key=value, e.g. ppo.lr=1e-4")
@@ -251,7 +262,12 @@ def apply_override(data: dict, assignment: str) -> None:
         node = node.setdefault(part, {})
         if not isinstance(node, dict):
             raise ConfigError(f"--set {key}: {part} is not a table")
-    node[parts[-1]] = _parse_value(text.strip())
+    value = _parse_value(text.strip())
+    if _field_type(parts) is str and not isinstance(value, (str, list, dict)):
+        # A string field given an unquoted number, bool or date (name=2024, run_dir=2024-01-01):
+        # the user meant the text.
+        value = text.strip()
+    node[parts[-1]] = value
 
 
 def preset_names() -> list[str]:

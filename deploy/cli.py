@@ -40,6 +40,17 @@ def _resolve(args, extra: list[str] = ()) -> RunConfig:
     return load(args.config, overrides)
 
 
+def _check_env(config: RunConfig) -> None:
+    """Refuse an environment id that cannot run here before any process or folder is made."""
+    from common.envs import EnvError, env_spec
+
+    try:
+        env_spec(config.env)
+    except EnvError as exc:
+        raise ConfigError(f"{exc} (env.id must be a gymnasium id with Box observation and action "
+                          f"spaces, e.g. Reacher-v5 or HalfCheetah-v5)") from None
+
+
 def _run_dir(config: RunConfig) -> Path:
     from deploy.launcher import default_run_dir
 
@@ -55,6 +66,7 @@ def cmd_launch(args) -> int:
     if args.actors is not None:
         extra.append(f"launch.actors={args.actors}")
     config = _resolve(args, extra)
+    _check_env(config)
     run_dir = _run_dir(config)
     config = load(args.config, list(args.overrides) + extra + [f"run_dir={json.dumps(str(run_dir))}"])
     print("zforce: resolved config\n" + dumps_toml(config), flush=True)
@@ -65,6 +77,7 @@ def cmd_learner(args) -> int:
     from learner.learner import run_learner
 
     config = _resolve(args)
+    _check_env(config)
     return run_learner(config, _run_dir(config), resume=args.resume)
 
 
@@ -72,6 +85,7 @@ def cmd_actor(args) -> int:
     from actors.actor import run_actor
 
     config = _resolve(args)
+    _check_env(config)
     name = args.name or f"x{os.getpid()}.{os.urandom(3).hex()}"
     return run_actor(config, name, config.seed if args.seed is None else args.seed)
 

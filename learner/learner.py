@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 
 import msgpack
+import numpy as np
 import torch
 
 from common.bus import Bus
@@ -149,7 +150,7 @@ class Learner:
         chunks = self.intake.take(self.config.ppo.batch_steps)
         cfg = self.config.ppo
         if cfg.norm_obs:
-            self.policy.update_obs_stats(torch.cat([torch.as_tensor(c.obs) for c in chunks]))
+            self.policy.update_obs_stats(torch.from_numpy(np.concatenate([c.obs for c in chunks])))
         if cfg.anneal_lr:
             frac = max(0.0, 1.0 - self.updates / self.total_updates)
             for group in self.optimizer.param_groups:

@@ -61,6 +61,23 @@ def test_debug_run_records_and_accounts_for_every_chunk(tmp_path):
         stamped = [c["policy_version"] for c in sorted(traj_chunks(run_dir), key=lambda c: c["seq"]) if c["actor"] == actor]
         assert stamped == sorted(stamped) and stamped[-1] >= 3, (actor, stamped)
 
+    # Chunks tile each episode: consecutive t0, each chunk's first observation is the previous
+    # chunk's last, and the end flags sit only on an episode's last chunk.
+    streams: dict = {}
+    for body in sorted(traj_chunks(run_dir), key=lambda c: (c["actor"], c["seq"])):
+        streams.setdefault((body["actor"], body["env_index"]), []).append(body)
+    assert len(streams) == 4  # 2 actors x 2 envs
+    for chunks in streams.values():
+        for before, after in zip(chunks, chunks[1:]):
+            steps = before["rewards"]["shape"][0]
+            ended = before["terminated"]["data"][-1] or before["truncated"]["data"][-1]
+            if ended:
+                assert after["episode"] == before["episode"] + 1 and after["t0"] == 0
+            else:
+                assert after["episode"] == before["episode"] and after["t0"] == before["t0"] + steps
+                obs_bytes = len(before["obs"]["data"]) // (steps + 1)
+                assert after["obs"]["data"][:obs_bytes] == before["obs"]["data"][-obs_bytes:]
+
     # The run folder holds the resolved config, checkpoints and a summary; inspect agrees.
     assert (run_dir / "config.toml").exists()
     assert json.loads((run_dir / "checkpoints" / "latest-policy.json").read_text())["checkpoint"]
@@ -175,3 +192,26 @@ def test_learner_killed_and_resumed_continues_from_its_checkpoint(tmp_path):
     summary = summarize(run_dir)
     assert {"a0.0", "a1.0", "a0.1", "a1.1"} <= set(summary["actors"])
     assert all(info["duplicate_seq"] == [] for info in summary["actors"].values())
+
+
+def test_recorder_killed_mid_run_leaves_a_log_readable_up_to_the_cut(tmp_path):
+    run_dir = tmp_path / "run"
+    log_path = tmp_path / "launch.log"
+    launcher = start_zforce("launch", "debug", "--run-dir", str(run_dir), "--env-steps", "1000000",
+                            "--set", "launch.max_wall_s=0", "--set", "recorder.flush_interval_s=0.2",
+                            log_path=log_path)
+    try:
+        pid = wait_for(lambda: pid_of(log_path.read_text(), "recorder"), 60, "the recorder to start")
+        wait_for(lambda: (run_dir / "log-000.mcap").exists()
+                 and (run_dir / "log-000.mcap").stat().st_size > 50_000, 90, "the log to grow")
+        os.kill(pid, signal.SIGKILL)
+        assert launcher.wait(120) == 1  # a run without its recorder stops
+    finally:
+        kill_group(launcher) if launcher.poll() is None else None
+    result = run_zforce("inspect", str(run_dir / "log-000.mcap"), "--json")
+    assert result.returncode == 0, result.stderr
+    data = json.loads(result.stdout)
+    assert data["truncated"] is True
+    assert data["kinds"]["traj"] > 0
+    for actor, info in data["actors"].items():
+        assert info["missing_seq"] == [] and info["first_seq"] == 0, (actor, info)

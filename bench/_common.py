@@ -1,0 +1,202 @@
+"""Shared plumbing for the benchmark scripts in ``bench/`` (not a benchmark itself).
+
+- :class:`Procs` starts real ``zforce`` processes (``python -m deploy.cli ...``) in their own
+  process groups, logs their output to files, and stops every one of them (SIGINT, then SIGKILL
+  after a timeout) when the ``with`` block ends, also on an exception or a signal.
+- :func:`machine`, :func:`emit` and :func:`progress` implement the benchmark convention
+  (DESIGN.md, "Conventions"): progress on stderr, the last stdout line one JSON object.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import platform
+import shlex
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+_T0 = time.monotonic()
+
+
+def progress(message: str) -> None:
+    print(f"[{time.monotonic() - _T0:7.1f}s] {message}", file=sys.stderr, flush=True)
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago (bind to port 0, read it back)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return ""
+
+
+def machine() -> dict:
+    try:
+        load = os.getloadavg()
+    except OSError:
+        load = None
+    return {"platform": platform.platform(), "cpu_count": os.cpu_count(),
+            "processor": platform.processor() or _cpu_model(), "cpu_model": _cpu_model(),
+            "python": platform.python_version(), "loadavg_at_end": load}
+
+
+def now_iso() -> str:
+    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+
+
+def command() -> str:
+    return shlex.join([sys.executable, *sys.argv])
+
+
+def emit(result: dict) -> None:
+    """The benchmark's result: one JSON object, the last line on stdout."""
+    sys.stdout.flush()
+    print(json.dumps(result, default=str), flush=True)
+
+
+def percentile(values, q: float) -> float | None:
+    """Nearest-rank percentile (q in [0, 100]) of a non-empty sequence; None if empty."""
+    ordered = sorted(values)
+    if not ordered:
+        return None
+    rank = max(1, min(len(ordered), int(-(-q * len(ordered) // 100))))  # ceil(q/100 * n)
+    return float(ordered[rank - 1])
+
+
+class Procs:
+    """Real ``zforce`` processes, each in its own process group; all stopped on exit."""
+
+    def __init__(self, log_dir: Path):
+        self.log_dir = Path(log_dir)
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.children: dict[str, subprocess.Popen] = {}
+        self._old_handlers: dict[int, object] = {}
+
+    def __enter__(self) -> "Procs":
+        # A SIGTERM (e.g. from `timeout`) must still run the finally blocks that stop children.
+        def on_term(signum, frame):
+            raise KeyboardInterrupt(f"signal {signum}")
+
+        for sig in (signal.SIGTERM, signal.SIGHUP):
+            self._old_handlers[sig] = signal.signal(sig, on_term)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        try:
+            self.stop_all()
+        finally:
+            for sig, handler in self._old_handlers.items():
+                signal.signal(sig, handler)
+
+    def start(self, name: str, *args: str, torch_threads: int = 1) -> subprocess.Popen:
+        argv = [sys.executable, "-m", "deploy.cli", *args]
+        out = open(self.log_dir / f"{name}.log", "wb")
+        env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS=str(torch_threads),
+                   MKL_NUM_THREADS=str(torch_threads))
+        try:
+            process = subprocess.Popen(argv, cwd=REPO, stdout=out, stderr=subprocess.STDOUT,
+                                       stdin=subprocess.DEVNULL, start_new_session=True, env=env)
+        finally:
+            out.close()
+        self.children[name] = process
+        progress(f"started {name} (pid {process.pid}): {shlex.join(args[:2])} ...")
+        return process
+
+    def start_python(self, name: str, argv: list[str]) -> subprocess.Popen:
+        """A helper script of ours (not the zforce CLI), same handling."""
+        out = open(self.log_dir / f"{name}.log", "wb")
+        env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+        try:
+            process = subprocess.Popen([sys.executable, *argv], cwd=REPO, stdout=out,
+                                       stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                       start_new_session=True, env=env)
+        finally:
+            out.close()
+        self.children[name] = process
+        progress(f"started {name} (pid {process.pid})")
+        return process
+
+    def log_tail(self, name: str, lines: int = 20) -> str:
+        try:
+            text = (self.log_dir / f"{name}.log").read_text(errors="replace")
+        except OSError:
+            return ""
+        return "\n".join(text.splitlines()[-lines:])
+
+    def check_alive(self, *names: str) -> None:
+        for name in names or list(self.children):
+            process = self.children[name]
+            if process.poll() is not None:
+                raise RuntimeError(f"{name} exited early with code {process.returncode}:\n"
+                                   f"{self.log_tail(name)}")
+
+    def wait(self, name: str, timeout_s: float) -> int | None:
+        """Wait for ``name`` to exit by itself; None if it is still running after the timeout."""
+        try:
+            return self.children[name].wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            return None
+
+    def stop(self, name: str, timeout_s: float = 30.0, sig: int = signal.SIGINT) -> int:
+        """Signal ``name``'s process group (clean shutdown), SIGKILL it after ``timeout_s``."""
+        process = self.children[name]
+        if process.poll() is None:
+            try:
+                os.killpg(process.pid, sig)
+            except ProcessLookupError:
+                pass
+            try:
+                process.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                progress(f"{name} did not stop within {timeout_s:.0f} s: SIGKILL")
+                self.kill(name)
+        return process.wait()
+
+    def kill(self, name: str) -> None:
+        process = self.children[name]
+        try:
+            os.killpg(process.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        process.wait()
+
+    def stop_all(self) -> None:
+        """Stop every child still running, newest first (actors before learner before recorder
+        is the caller's business: it stops them in order itself before this runs)."""
+        for name in reversed(list(self.children)):
+            if self.children[name].poll() is None:
+                try:
+                    self.stop(name, timeout_s=15.0)
+                except Exception as exc:  # never leave one behind because another failed
+                    progress(f"stopping {name}: {exc}")
+                    self.kill(name)
+
+
+def wait_alive(bus, key: str, what: str, procs: Procs, timeout_s: float = 60.0) -> None:
+    """Wait for a liveliness token under ``key``; fail early if a child died meanwhile."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if bus.alive(key, timeout_s=0.5):
+            return
+        procs.check_alive()
+        time.sleep(0.1)
+    raise RuntimeError(f"{what} did not come up within {timeout_s:.0f} s")

@@ -1,0 +1,167 @@
+"""Learner pieces in one process: GAE, reward scaling, intake and ledger, PPO, checkpoints."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from common.config import PPOConfig, RunConfig, from_dict
+from common.envs import EnvSpec
+from common.policy import GaussianPolicy
+from common.protocol import TrajectoryChunk, encode
+from common.weights import CheckpointError, load_checkpoint, save_checkpoint
+from learner import ppo
+from learner.intake import Intake
+
+OBS, ACT = 3, 2
+SPEC = EnvSpec("Fake-v0", (OBS,), (ACT,), -np.ones(ACT, np.float32), np.ones(ACT, np.float32), 50)
+
+
+def make_chunk(seq=0, steps=5, actor="a0.0", version=0, terminated=False, truncated=False, episode=0,
+               env_index=0, seed=None, rewards=None) -> TrajectoryChunk:
+    rng = np.random.default_rng(seq if seed is None else seed)
+    term = np.zeros(steps, bool)
+    trunc = np.zeros(steps, bool)
+    term[-1], trunc[-1] = terminated, truncated
+    return TrajectoryChunk(
+        actor=actor, seq=seq, env_index=env_index, episode=episode, t0=0, policy_version=version,
+        behaviour="ppo", env_id="Fake-v0", obs=rng.normal(size=(steps + 1, OBS)).astype(np.float32),
+        actions=rng.normal(size=(steps, ACT)).astype(np.float32),
+        rewards=(rng.normal(size=steps) if rewards is None else np.asarray(rewards)).astype(np.float32),
+        terminated=term, truncated=trunc, logp=np.full(steps, -1.0, np.float32))
+
+
+def reference_gae(rewards, values, last_value, gamma, lam):
+    """Textbook GAE for one segment, in plain Python."""
+    advantages, running = [], 0.0
+    for t in reversed(range(len(rewards))):
+        next_value = last_value if t == len(rewards) - 1 else values[t + 1]
+        delta = rewards[t] + gamma * next_value - values[t]
+        running = delta + gamma * lam * running
+        advantages.append(running)
+    return advantages[::-1]
+
+
+@pytest.mark.parametrize("terminated", [True, False])
+def test_gae_matches_reference_and_bootstraps_only_without_termination(terminated):
+    torch.manual_seed(0)
+    policy = GaussianPolicy(OBS, ACT, [8])
+    config = PPOConfig(gamma=0.9, gae_lambda=0.8)
+    chunks = [make_chunk(0, steps=7, terminated=terminated), make_chunk(1, steps=3, truncated=True),
+              make_chunk(2, steps=5)]
+    batch = ppo.build_batch(chunks, policy, None, config, torch.device("cpu"))
+    offset = 0
+    for chunk in chunks:
+        with torch.no_grad():
+            values = policy.value(torch.as_tensor(chunk.obs)).numpy()
+        last = 0.0 if chunk.terminated[-1] else values[-1]
+        expected = reference_gae(chunk.rewards, values[:-1], last, config.gamma, config.gae_lambda)
+        got = batch.advantages[offset: offset + chunk.steps].numpy()
+        np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(batch.returns[offset: offset + chunk.steps].numpy(),
+                                   np.asarray(expected) + values[:-1], rtol=1e-5, atol=1e-5)
+        offset += chunk.steps
+    assert batch.obs.shape == (15, OBS) and batch.actions.shape == (15, ACT)
+
+
+def test_reward_scaler_follows_each_stream_and_resets_at_episode_end():
+    scaler = ppo.RewardScaler(gamma=0.5, clip=100.0)
+    first = make_chunk(0, steps=2, rewards=[1.0, 1.0])
+    scaler.scale(first)
+    assert scaler.returns[("a0.0", 0)] == (0, pytest.approx(1.5))  # 1 * 0.5 + 1
+    scaler.scale(make_chunk(1, steps=1, rewards=[2.0], env_index=1))  # another stream
+    assert scaler.returns[("a0.0", 0)] == (0, pytest.approx(1.5))
+    scaler.scale(make_chunk(2, steps=1, rewards=[1.0], terminated=True))
+    assert scaler.returns[("a0.0", 0)] == (0, 0.0)  # reset at the episode end
+    scaled = scaler.scale(make_chunk(3, steps=3, rewards=[3.0, 3.0, 3.0], episode=1))
+    np.testing.assert_allclose(scaled, 3.0 / np.sqrt(scaler.var + 1e-8), rtol=1e-6)
+
+
+def test_intake_ledger_accounts_for_every_chunk():
+    intake = Intake(SPEC, max_policy_lag=1, capacity_steps=20)
+    for seq in range(3):
+        assert intake.offer(encode(make_chunk(seq, steps=5, version=0)), current_version=0) is not None
+    assert intake.offer(encode(make_chunk(1, steps=5)), 0) is None  # duplicate
+    assert intake.rejected["duplicate"] == 1
+    bad_shape = make_chunk(9)
+    bad_shape.obs = np.zeros((6, OBS + 1), np.float32)
+    assert intake.offer(encode(bad_shape), 0) is None and intake.rejected["wrong_obs_shape"] == 1
+    assert intake.offer(b"\x93garbage", 0) is None and intake.rejected["malformed"] == 1
+    other_env = make_chunk(10)
+    other_env.env_id = "Other-v0"
+    assert intake.offer(encode(other_env), 0) is None and intake.rejected["wrong_env"] == 1
+
+    taken = intake.take(6)  # two chunks: 5 + 5 >= 6
+    assert [c.seq for c in taken] == [0, 1]
+    intake.consumed(taken)
+    assert intake.resolved_through() == {"a0.0": 1}  # seq 2 is still queued
+    for seq in range(3, 6):  # 3 more chunks of 5 steps: queue holds 20 steps = capacity
+        intake.offer(encode(make_chunk(seq, steps=5, version=1)), current_version=2)
+    intake.offer(encode(make_chunk(6, steps=5, version=2)), current_version=2)  # overflow drops seq 2
+    intake.drop_stale(current_version=3)  # lag 2 > 1: the version-1 chunks go
+    intake.close()
+    outcomes = intake.ledger.to_json()["a0.0"]
+    assert outcomes == {"consumed": [0, 1], "overflow": [2], "stale": [3, 4, 5], "pending": [6]}
+    assert intake.received_chunks == 7
+
+
+def test_ppo_update_improves_the_surrogate_on_a_fixed_batch():
+    torch.manual_seed(0)
+    policy = GaussianPolicy(OBS, ACT, [16, 16])
+    optimizer = torch.optim.Adam(policy.parameters(), lr=1e-2, fused=True)
+    n = 256
+    obs = torch.randn(n, OBS)
+    actions = torch.randn(n, ACT)
+    with torch.no_grad():
+        logp_old = policy.evaluate(obs, actions)[0]
+    advantages = actions[:, 0].clone()  # reward actions with a large first component
+    batch = ppo.Batch(obs, actions, logp_old, advantages, torch.zeros(n), torch.zeros(n))
+    stats = ppo.update(policy, optimizer, batch, PPOConfig(epochs=4, minibatch_size=64), torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        mean_first = policy.mean_net(policy.normalize(obs))[:, 0].mean().item()
+    assert mean_first > 0.05, mean_first  # the policy moved towards the advantaged actions
+    assert stats["ppo/clip_frac"] > 0 and np.isfinite(stats["loss/value"])
+
+
+def test_checkpoint_round_trip_and_digest_check(tmp_path):
+    policy = GaussianPolicy(OBS, ACT, [8])
+    policy.update_obs_stats(torch.randn(100, OBS) * 3 + 1)
+    meta = {"updates": 4}
+    path = save_checkpoint(tmp_path, "policy", 7, {"policy": policy.state_dict()}, meta, keep=2)
+    for version in (8, 9):
+        save_checkpoint(tmp_path, "policy", version, {"policy": policy.state_dict()}, meta, keep=2)
+    assert not path.exists() and len(list(tmp_path.glob("policy-v*.json"))) == 2  # pruned
+    loaded_meta, states = load_checkpoint(tmp_path)
+    assert loaded_meta["version"] == 9 and loaded_meta["updates"] == 4
+    fresh = GaussianPolicy(OBS, ACT, [8])
+    fresh.load_state_dict(states["policy"])
+    x = torch.randn(4, OBS)
+    torch.testing.assert_close(fresh.value(x), policy.value(x))
+    torch.testing.assert_close(fresh.obs_mean, policy.obs_mean)
+    weights_file = tmp_path / loaded_meta["file"]
+    weights_file.write_bytes(weights_file.read_bytes()[:-1] + b"\x00")
+    with pytest.raises(CheckpointError, match="sha256"):
+        load_checkpoint(tmp_path)
+
+
+def test_learner_resumes_optimizer_and_version(tmp_path):
+    from learner.learner import Learner
+
+    config = from_dict(RunConfig, {"env": {"id": "Reacher-v5"}, "ppo": {"batch_steps": 100, "minibatch_size": 50,
+                                                                        "epochs": 1}})
+    learner = Learner(config, tmp_path)
+    obs_dim, act_dim = learner.spec.obs_shape[0], learner.spec.act_shape[0]
+    for seq in range(4):
+        chunk = make_chunk(seq, steps=25)
+        chunk.env_id = "Reacher-v5"
+        chunk.obs = np.random.default_rng(seq).normal(size=(26, obs_dim)).astype(np.float32)
+        chunk.actions = np.zeros((25, act_dim), np.float32)
+        learner.intake.offer(encode(chunk), learner.version)
+    assert learner.train_step() is not None and learner.version == 1
+    learner.checkpoint()
+    resumed = Learner(config, tmp_path, resume=True)
+    assert resumed.version == 1 and resumed.updates == 1
+    for key, value in learner.policy.state_dict().items():
+        torch.testing.assert_close(resumed.policy.state_dict()[key], value)
+    assert resumed.optimizer.state_dict()["state"][0]["exp_avg"].abs().sum() > 0
