@@ -73,6 +73,56 @@ def emit(result: dict) -> None:
     print(json.dumps(result, default=str), flush=True)
 
 
+def cpu_seconds(pid: int) -> float | None:
+    """utime + stime of a live process, from /proc (None when gone or without /proc)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def machine_busy_seconds() -> float | None:
+    """CPU seconds the whole machine spent busy (all cores), from /proc/stat."""
+    try:
+        fields = [int(v) for v in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+        idle = fields[3] + (fields[4] if len(fields) > 4 else 0)
+        return (sum(fields[:8]) - idle) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+class CpuMeter:
+    """Cores used by each named process between the first and the last :meth:`sample`, plus
+    this benchmark process, the whole machine, and what is left for processes not ours."""
+
+    def __init__(self, pids: dict[str, int]):
+        self.pids = dict(pids)
+        self.first: dict[str, tuple[float, float]] = {}
+        self.last: dict[str, tuple[float, float]] = {}
+
+    def sample(self) -> None:
+        now = time.monotonic()
+        values = {name: cpu_seconds(pid) for name, pid in self.pids.items()}
+        values["bench"] = cpu_seconds(os.getpid())
+        values["machine"] = machine_busy_seconds()
+        for name, value in values.items():
+            if value is not None:
+                self.first.setdefault(name, (now, value))
+                self.last[name] = (now, value)
+
+    def cores(self) -> dict[str, float]:
+        out = {}
+        for name, (t0, c0) in self.first.items():
+            t1, c1 = self.last[name]
+            if t1 - t0 > 0.5:
+                out[name] = round((c1 - c0) / (t1 - t0), 3)
+        if "machine" in out:
+            ours = sum(v for k, v in out.items() if k != "machine")
+            out["others"] = round(max(0.0, out["machine"] - ours), 3)
+        return out
+
+
 def percentile(values, q: float) -> float | None:
     """Nearest-rank percentile (q in [0, 100]) of a non-empty sequence; None if empty."""
     ordered = sorted(values)
@@ -191,12 +241,14 @@ class Procs:
                     self.kill(name)
 
 
-def wait_alive(bus, key: str, what: str, procs: Procs, timeout_s: float = 60.0) -> None:
-    """Wait for a liveliness token under ``key``; fail early if a child died meanwhile."""
+def wait_alive(bus, key: str, what: str, procs: Procs, watch: tuple[str, ...] = (),
+               timeout_s: float = 60.0) -> None:
+    """Wait for a liveliness token under ``key``; fail early if one of the children named in
+    ``watch`` (default: all) exited meanwhile."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if bus.alive(key, timeout_s=0.5):
             return
-        procs.check_alive()
+        procs.check_alive(*watch)
         time.sleep(0.1)
     raise RuntimeError(f"{what} did not come up within {timeout_s:.0f} s")

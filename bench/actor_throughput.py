@@ -7,8 +7,8 @@ weights, publishing every chunk and episode over Zenoh, reliable/BLOCK) while a 
 stats messages on the bus: ``actor/env_steps`` against the stats' publish time, from the end of
 a warm-up to its last regular stats message.
 
-Baseline: in this benchmark process, BEFORE any zforce process starts (so nothing runs
-concurrently), the same 16 ``gym.make("HalfCheetah-v5")`` environments stepped in a plain loop
+Baseline: in this benchmark process, never concurrently with the zforce processes (once BEFORE
+they start and once AFTER they have all stopped; the higher rate is the baseline), the same 16 ``gym.make("HalfCheetah-v5")`` environments stepped in a plain loop
 with the same ``GaussianPolicy`` architecture ([64, 64]), one batched ``policy.act`` per step,
 the same action clipping, torch threads 1, no chunks, no publishing.
 
@@ -21,6 +21,7 @@ with the actor for CPU; their CPU use during the window is reported too.
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import statistics
 import sys
@@ -30,7 +31,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench._common import REPO, Procs, command, emit, free_port, machine, now_iso, progress, wait_alive  # noqa: E402
+from bench._common import Procs, command, cpu_seconds, emit, machine_busy_seconds, free_port, machine, now_iso, progress, wait_alive  # noqa: E402
 
 ENV_ID = "HalfCheetah-v5"
 NUM_ENVS = 16
@@ -69,6 +70,7 @@ def bare_loop(seed: int, duration_s: float, warmup_s: float, segments: int) -> d
             return steps, time.perf_counter() - start
 
         run(warmup_s)
+        machine0, self0, wall0 = machine_busy_seconds(), cpu_seconds(os.getpid()), time.monotonic()
         rates = []
         total_steps = total_s = 0.0
         for k in range(segments):
@@ -77,22 +79,15 @@ def bare_loop(seed: int, duration_s: float, warmup_s: float, segments: int) -> d
             total_steps += steps
             total_s += seconds
             progress(f"bare loop segment {k + 1}/{segments}: {rates[-1]:,.0f} env steps/s")
-        return {"env_steps_per_s": total_steps / total_s, "segment_rates": [round(r, 1) for r in rates],
+        machine1, self1, wall1 = machine_busy_seconds(), cpu_seconds(os.getpid()), time.monotonic()
+        others = None
+        if None not in (machine0, machine1, self0, self1):
+            others = round(max(0.0, (machine1 - machine0 - (self1 - self0)) / (wall1 - wall0)), 3)
+        return {"env_steps_per_s": total_steps / total_s, "other_processes_cores": others, "segment_rates": [round(r, 1) for r in rates],
                 "env_steps": int(total_steps), "seconds": round(total_s, 3), "warmup_s": warmup_s}
     finally:
         for env in envs:
             env.close()
-
-
-def cpu_seconds(pid: int) -> float | None:
-    """utime + stime of a process, from /proc (None where there is no /proc)."""
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-        import os
-
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-    except (OSError, IndexError, ValueError):
-        return None
 
 
 def main() -> int:
@@ -102,16 +97,18 @@ def main() -> int:
     parser.add_argument("--keep", action="store_true", help="keep the run folder (logs, MCAP)")
     args = parser.parse_args()
 
-    bare_s, bare_warmup, segments = (6.0, 1.0, 2) if args.quick else (30.0, 2.0, 3)
+    bare_s, bare_warmup, segments = (5.0, 1.0, 2) if args.quick else (24.0, 2.0, 3)
     actor_target_s = 15.0 if args.quick else 75.0
     skip_stats = 1 if args.quick else 3  # regular stats messages counted as warm-up
 
-    progress(f"bare loop first (no zforce process running): {NUM_ENVS} x {ENV_ID}, {bare_s:.0f} s")
-    bare = bare_loop(args.seed, bare_s, bare_warmup, segments)
-    progress(f"bare loop: {bare['env_steps_per_s']:,.0f} env steps/s")
+    load_at_start = os.getloadavg()
+    progress(f"bare loop BEFORE the processes (none running): {NUM_ENVS} x {ENV_ID}, {bare_s:.0f} s; "
+             f"load average {load_at_start[0]:.2f}")
+    bare_before = bare_loop(args.seed, bare_s, bare_warmup, segments)
+    progress(f"bare loop before: {bare_before['env_steps_per_s']:,.0f} env steps/s")
 
     # Size the actor's run from the bare rate: about actor_target_s at ratio 1.
-    max_env_steps = int(bare["env_steps_per_s"] * actor_target_s) // NUM_ENVS * NUM_ENVS
+    max_env_steps = int(bare_before["env_steps_per_s"] * actor_target_s) // NUM_ENVS * NUM_ENVS
     run_dir = Path(tempfile.mkdtemp(prefix="zforce-bench-actor-"))
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -166,7 +163,9 @@ def main() -> int:
                                             "steps": int(message.metrics["actor/env_steps"]),
                                             "final": bool(message.metrics.get("actor/final")),
                                             "rate": message.metrics.get("rate/env_steps_per_s"),
-                                            "cpu": {n: cpu_seconds(p) for n, p in pids.items()}})
+                                            "cpu": {**{n: cpu_seconds(p) for n, p in pids.items()},
+                                                    "bench": cpu_seconds(os.getpid()),
+                                                    "machine": machine_busy_seconds()}})
                     if got and time.monotonic() - last_report > 5.0:
                         last_report = time.monotonic()
                         s = samples[-1]
@@ -192,6 +191,11 @@ def main() -> int:
             recorder_code = procs.stop("recorder", timeout_s=60.0)
             progress(f"exit codes: actor {actor_code}, learner {learner_code}, recorder {recorder_code}")
 
+        progress(f"bare loop AFTER the processes stopped: {bare_s:.0f} s")
+        bare_after = bare_loop(args.seed, bare_s, bare_warmup, segments)
+        progress(f"bare loop after: {bare_after['env_steps_per_s']:,.0f} env steps/s")
+        bare_rate = max(bare_before["env_steps_per_s"], bare_after["env_steps_per_s"])
+
         regular = [s for s in samples if not s["final"]]
         if len(regular) < skip_stats + 2:
             raise RuntimeError(f"only {len(regular)} regular stats messages from the actor; "
@@ -202,10 +206,13 @@ def main() -> int:
         interval_rates = [(b["steps"] - a["steps"]) / ((b["t_ns"] - a["t_ns"]) / 1e9)
                           for a, b in zip(regular[skip_stats:], regular[skip_stats + 1:])]
         cpu_share = {}
-        for name in ("actor", "learner", "recorder"):
+        for name in ("actor", "learner", "recorder", "bench", "machine"):
             a, b = first["cpu"].get(name), last["cpu"].get(name)
             if a is not None and b is not None:
                 cpu_share[name] = round((b - a) / window_s, 3)
+        if "machine" in cpu_share:  # what processes not started by this benchmark used
+            cpu_share["others"] = round(max(0.0, cpu_share["machine"] - sum(
+                v for k, v in cpu_share.items() if k != "machine")), 3)
 
         # Cross-check against what the recorder wrote: every env step the actor made is in a chunk.
         summary = summarize(run_dir)
@@ -213,7 +220,7 @@ def main() -> int:
         final_steps = max((s["steps"] for s in samples if s["final"]), default=None)
         mcap_stats = [m for m in read_log(run_dir, topics=[f"zforce/{run_name}/stats/actor/{actor_name}"])]
 
-        ratio = actor_rate / bare["env_steps_per_s"]
+        ratio = actor_rate / bare_rate
         result = {
             "benchmark": "actor_throughput",
             "quick": args.quick,
@@ -237,14 +244,21 @@ def main() -> int:
                 "exit_codes": {"actor": actor_code, "learner": learner_code, "recorder": recorder_code},
             },
             "baseline": {
-                "definition": (f"bare gymnasium loop in the benchmark process, measured BEFORE any zforce "
-                               f"process started (nothing concurrent): {NUM_ENVS} x gym.make('{ENV_ID}'), "
-                               f"GaussianPolicy hidden {HIDDEN}, one batched policy.act per step, same "
-                               "action clipping, torch threads 1, no chunks, no publishing"),
-                **bare,
+                "definition": (f"bare gymnasium loop in the benchmark process, never concurrent with the "
+                               f"zforce processes: measured once BEFORE they start and once AFTER they all "
+                               f"stopped; env_steps_per_s is the higher of the two (conservative). "
+                               f"{NUM_ENVS} x gym.make('{ENV_ID}'), GaussianPolicy hidden {HIDDEN}, one "
+                               "batched policy.act per step, same action clipping, torch threads 1, no "
+                               "chunks, no publishing"),
+                "env_steps_per_s": round(bare_rate, 1),
+                "before": {**bare_before, "env_steps_per_s": round(bare_before["env_steps_per_s"], 1)},
+                "after": {**bare_after, "env_steps_per_s": round(bare_after["env_steps_per_s"], 1)},
             },
             "ratio": round(ratio, 4),
             "ratio_definition": "actor_env_steps_per_s / baseline env_steps_per_s",
+            "ratio_vs_bare_before": round(actor_rate / bare_before["env_steps_per_s"], 4),
+            "ratio_vs_bare_after": round(actor_rate / bare_after["env_steps_per_s"], 4),
+            "loadavg_at_start": load_at_start,
             "target": f">= {TARGET}",
             "meets_target": ratio >= TARGET,
             "setup": {"env_id": ENV_ID, "num_envs": NUM_ENVS, "policy_hidden": HIDDEN, "behaviour": "ppo",
@@ -252,7 +266,10 @@ def main() -> int:
                       "learner listening on a free port", "processes": ["learner (no updates)", "recorder", "actor"],
                       "note": ("the learner (decoding and queueing every chunk) and the recorder (MCAP, "
                                "zstd) run during the actor measurement and share the machine's cores "
-                               "with it; see cpu_cores_used_in_window")},
+                               "with it; see cpu_cores_used_in_window. With updates off the learner's "
+                               "queue grows without bound and Intake.drop_stale, called on every "
+                               "loop pass, scans all of it, so the learner's CPU use grows over the run "
+                               "(more than a learner that trains would spend on intake)")},
             "machine": machine(),
             "date": now_iso(),
             "seeds": {"seed": args.seed, "actor_seed": args.seed, "bare_env_seeds": f"{args.seed}..{args.seed + NUM_ENVS - 1}"},
@@ -263,7 +280,7 @@ def main() -> int:
         if not args.keep:
             shutil.rmtree(run_dir, ignore_errors=True)
     progress(f"actor {result['figures']['actor_env_steps_per_s']:,.0f} env steps/s vs bare "
-             f"{bare['env_steps_per_s']:,.0f}: ratio {result['ratio']:.3f}")
+             f"{result['baseline']['env_steps_per_s']:,.0f}: ratio {result['ratio']:.3f}")
     emit(result)
     return 0
 

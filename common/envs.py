@@ -10,10 +10,27 @@ from __future__ import annotations
 import dataclasses
 import functools
 
+import logging
+
 import gymnasium as gym
 import numpy as np
 
 from common.config import EnvConfig
+
+log = logging.getLogger(__name__)
+
+
+def _route_mujoco_warnings() -> None:
+    """MuJoCo writes its warnings to MUJOCO_LOG.TXT in the working directory (gymnasium's
+    models trigger a deprecation warning on every load): send them to logging instead."""
+    try:
+        import mujoco
+    except ImportError:
+        return
+    mujoco.set_mju_user_warning(lambda message: log.debug("mujoco: %s", message))
+
+
+_route_mujoco_warnings()
 
 
 class EnvError(ValueError):

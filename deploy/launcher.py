@@ -71,8 +71,7 @@ class Launcher:
                 "--run-dir", str(self.run_dir), *extra]
         out = open(logs / f"{name}.log", "ab")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        process = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, start_new_session=True,
-                                   env=env, cwd=Path(__file__).resolve().parent.parent)
+        process = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, start_new_session=True, env=env)
         out.close()
         child = Child(role, name, argv, process, slot, incarnation)
         self.children[name] = child

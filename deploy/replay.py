@@ -8,7 +8,10 @@ paced by their recorded receive times scaled by ``--rate``, or as fast as the bu
 from __future__ import annotations
 
 import logging
+import math
+import sys
 import time
+from pathlib import Path
 
 from common.bus import ROOT, Bus
 from common.config import BusConfig
@@ -26,16 +29,49 @@ def _rename(key: str, run: str | None) -> str:
     return "/".join(parts)
 
 
+def _check_args(args) -> str | None:
+    """What is wrong with the options, or None."""
+    if not math.isfinite(args.rate) or args.rate <= 0:
+        return f"--rate {args.rate}: must be a number > 0 (2 = twice as fast; --fast for no pacing)"
+    for name in ("start", "end"):
+        value = getattr(args, name)
+        if value is not None and (not math.isfinite(value) or value < 0):
+            return f"--{name} {value}: must be seconds >= 0 from the log's start"
+    if args.start is not None and args.end is not None and args.end <= args.start:
+        return f"--end {args.end} must be after --start {args.start}"
+    if args.run is not None and not (args.run and args.run.replace("-", "").replace("_", "").isalnum()):
+        return f"--run {args.run!r}: letters, digits, '-' and '_' only (it is a key-expression segment)"
+    path = Path(args.file)
+    if not path.exists():
+        return f"{path}: no such file or folder"
+    if path.is_dir() and not any(path.glob("*.mcap")):
+        return f"{path}: a folder with no .mcap files"
+    return None
+
+
+def _wait_for_connection(bus: Bus, timeout_s: float) -> bool:
+    """Wait until the session is connected to some router or peer (an endpoint given with
+    --connect may take a moment, or be down)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        info = bus.session.info
+        if list(info.routers_zid()) or list(info.peers_zid()):
+            return True
+        time.sleep(0.05)
+    return False
+
+
 def replay(args) -> int:
-    if args.rate <= 0:
-        raise SystemExit("--rate must be > 0")
-    reader = read_log(args.file)
+    problem = _check_args(args)
+    if problem is not None:
+        print(f"zforce replay: {problem}", file=sys.stderr)
+        return 2
     first = None
     for message in read_log(args.file):
         first = message.log_time_ns
         break
     if first is None:
-        print("zforce replay: the log holds no messages")
+        print(f"zforce replay: {args.file} holds no messages", file=sys.stderr)
         return 1
     start_ns = first + int(args.start * 1e9) if args.start is not None else None
     end_ns = first + int(args.end * 1e9) if args.end is not None else None
@@ -43,10 +79,14 @@ def replay(args) -> int:
     bus = Bus(BusConfig(mode=args.mode, connect=args.connect, listen=args.listen), "replay")
     publishers: dict = {}
     sent = 0
-    t_wall0 = time.monotonic()
-    t_log0 = None
     try:
+        if args.connect and not _wait_for_connection(bus, 10.0):
+            log.warning("not connected to %s after 10 s; publishing anyway", ", ".join(args.connect))
         time.sleep(0.5)  # let subscribers' declarations reach us before the first put
+        # Pacing starts now, after the wait above: the first message goes out at once and each
+        # later one (log_time - first log_time) / rate seconds after it.
+        t_wall0 = time.monotonic()
+        t_log0 = None
         for message in reader:
             if kind_for_key(message.key) == "alive":
                 continue  # liveliness is a token, not a sample: it cannot be replayed as a put
@@ -61,9 +101,13 @@ def replay(args) -> int:
                 publishers[key] = bus.publisher(key, reliable=kind_for_key(key) != "stats")
             publishers[key].put(message.payload)
             sent += 1
+        elapsed = time.monotonic() - t_wall0
         time.sleep(0.5)  # let the last messages leave before the session closes
     finally:
         bus.close()
     note = " (the log was cut short; replayed up to the cut)" if reader.truncated else ""
-    print(f"zforce replay: {sent} messages in {time.monotonic() - t_wall0:.1f} s{note}")
+    print(f"zforce replay: {sent} messages in {elapsed:.1f} s{note}")
+    if sent == 0:
+        print("zforce replay: no message matched --topic/--start/--end", file=sys.stderr)
+        return 1
     return 0

@@ -215,3 +215,24 @@ def test_recorder_killed_mid_run_leaves_a_log_readable_up_to_the_cut(tmp_path):
     assert data["kinds"]["traj"] > 0
     for actor, info in data["actors"].items():
         assert info["missing_seq"] == [] and info["first_seq"] == 0, (actor, info)
+
+
+def test_ctrl_c_stops_in_order_and_loses_nothing(tmp_path):
+    run_dir = tmp_path / "run"
+    log_path = tmp_path / "launch.log"
+    launcher = start_zforce("launch", "debug", "--run-dir", str(run_dir), "--env-steps", "1000000",
+                            "--set", "launch.max_wall_s=0", log_path=log_path)
+    try:
+        wait_for(lambda: re.search(r"weights v([1-9]\d*)", log_path.read_text()), 90, "a few updates")
+        os.kill(launcher.pid, signal.SIGINT)  # what a terminal's Ctrl-C sends to the launcher
+        assert launcher.wait(120) == 0, log_path.read_text()
+    finally:
+        kill_group(launcher) if launcher.poll() is None else None
+    text = log_path.read_text()
+    assert "stopping (actors, then learner, then recorder)" in text and "signal SIGINT" in text
+    book = ledger(run_dir)
+    check_every_chunk_accounted(run_dir, [book])
+    exit_codes = json.loads((run_dir / "summary.json").read_text())["exit_codes"]
+    assert set(exit_codes.values()) == {0}, exit_codes
+    latest = json.loads((run_dir / "checkpoints" / "latest-policy.json").read_text())["checkpoint"]
+    assert json.loads((run_dir / "checkpoints" / latest).read_text())["version"] == book["version"]

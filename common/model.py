@@ -1,0 +1,171 @@
+"""The long-term-future latent dynamics model (Ke et al. 2019, section 2) and its baselines.
+
+Generative model, for t = 1..T (o_0 given; the chunk's actions are a_0..a_{T-1})::
+
+    h_0     = f(o_0, h_init, z_0 = 0)
+    z_t     ~ p(z_t | h_{t-1})                        sequential prior
+    a_{t-1} ~ p(a_{t-1} | h_{t-1}, z_t)               action decoder
+    o_t     ~ p(o_t | a_{t-1}, h_{t-1}, z_t)          observation decoder
+    h_t     = f(o_t, h_{t-1}, z_t)                    forward LSTM
+
+Inference: b_t = g(o_t, b_{t+1}) runs backward over o_t..o_T, and
+q(z_t | h_{t-1}, b_t) is the posterior; the auxiliary model p(b_t | z_t) forces z_t to carry
+the summary of the future that b_t holds. All distributions are diagonal Gaussians from MLPs.
+
+Only the posterior sample and the LSTM cell depend on the recurrence, so only they run in the
+time loop: the backward LSTM is one fused ``nn.LSTM`` call, the input projections of the
+posterior (b_t part) and of the LSTM cell (o_t part) are computed for all steps at once before
+the loop, and the prior, both decoders and the auxiliary model run on all steps at once after.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+LOG_VAR_CLAMP = 8.0  # as in the authors' code: log-variances clamped to [-8, 8]
+LOG_2PI = math.log(2 * math.pi)
+
+
+@dataclasses.dataclass
+class ModelConfig:
+    """Sizes of the latent model (the authors' HalfCheetah sizes are 512/512/256/256)."""
+
+    obs_dim: int
+    act_dim: int
+    embed: int = 256
+    hidden: int = 256          # forward and backward LSTM size
+    latent: int = 64           # z size
+    mlp: int = 256             # hidden width of every MLP head
+    kind: str = "latent"       # "latent" | "recurrent-policy" | "recurrent-decoder"
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def gaussian_nll(x: torch.Tensor, mean: torch.Tensor, log_var: torch.Tensor) -> torch.Tensor:
+    """-log N(x; mean, exp(log_var)), summed over the last dim."""
+    return 0.5 * (LOG_2PI + log_var + (x - mean).square() * torch.exp(-log_var)).sum(-1)
+
+
+def gaussian_kl(mean_q, log_var_q, mean_p, log_var_p) -> torch.Tensor:
+    """KL(N_q || N_p) for diagonal Gaussians, summed over the last dim."""
+    return 0.5 * (log_var_p - log_var_q
+                  + (torch.exp(log_var_q) + (mean_q - mean_p).square()) * torch.exp(-log_var_p) - 1).sum(-1)
+
+
+class GaussianHead(nn.Module):
+    """MLP -> (mean, log_var), log_var clamped."""
+
+    def __init__(self, inputs: int, hidden: int, outputs: int):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(inputs, hidden), nn.LeakyReLU(), nn.Linear(hidden, 2 * outputs))
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, log_var = self.net(x).chunk(2, dim=-1)
+        return mean, log_var.clamp(-LOG_VAR_CLAMP, LOG_VAR_CLAMP)
+
+
+@dataclasses.dataclass
+class ModelOutput:
+    """Per-step terms, each (B, T); the loss weighs and sums them."""
+
+    obs_nll: torch.Tensor
+    act_nll: torch.Tensor
+    kl: torch.Tensor
+    aux_nll: torch.Tensor
+    state: tuple[torch.Tensor, torch.Tensor]  # forward LSTM (h, c) after the last step, (B, H)
+
+
+class LatentModel(nn.Module):
+    """The z-forcing latent model: forward LSTM with latent input, backward LSTM, posterior,
+    prior, observation and action decoders, auxiliary model p(b | z)."""
+
+    def __init__(self, config: ModelConfig):
+        super().__init__()
+        self.config = config
+        c = config
+        self.embed = nn.Sequential(nn.Linear(c.obs_dim, c.embed), nn.LeakyReLU())
+        self.backward_embed = nn.Sequential(nn.Linear(c.obs_dim, c.embed), nn.LeakyReLU())
+        self.backward_lstm = nn.LSTM(c.embed, c.hidden, batch_first=True)
+        self.cell = nn.LSTMCell(c.embed + c.latent, c.hidden)
+        # Posterior MLP on [h_{t-1}, b_t], first layer split so the b_t part is batched.
+        self.post_h = nn.Linear(c.hidden, c.mlp)
+        self.post_b = nn.Linear(c.hidden, c.mlp, bias=False)
+        self.post_out = nn.Linear(c.mlp, 2 * c.latent)
+        self.prior = GaussianHead(c.hidden, c.mlp, c.latent)
+        self.action_decoder = GaussianHead(c.hidden + c.latent, c.mlp, c.act_dim)
+        self.obs_decoder = GaussianHead(c.act_dim + c.hidden + c.latent, c.mlp, c.obs_dim)
+        self.aux = GaussianHead(c.latent, c.mlp, c.hidden)
+        for name, param in self.backward_lstm.named_parameters():
+            if "weight_hh" in name:
+                nn.init.orthogonal_(param)
+
+    def initial_state(self, batch: int, device=None) -> tuple[torch.Tensor, torch.Tensor]:
+        zeros = torch.zeros(batch, self.config.hidden, device=device)
+        return zeros, zeros.clone()
+
+    def start(self, obs0: torch.Tensor, state=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """h_0 = f(o_0, h_init, z_0 = 0): the state after seeing the first observation."""
+        if state is None:
+            state = self.initial_state(obs0.shape[0], obs0.device)
+        z0 = obs0.new_zeros(obs0.shape[0], self.config.latent)
+        return self.cell(torch.cat([self.embed(obs0), z0], -1), state)
+
+    def backward_states(self, obs: torch.Tensor) -> torch.Tensor:
+        """b_t for t = 1..T from o_1..o_T: one fused LSTM over the time-reversed sequence."""
+        reversed_obs = obs[:, 1:].flip(1)                                  # (B, T, obs)
+        out, _ = self.backward_lstm(self.backward_embed(reversed_obs))
+        return out.flip(1)                                                 # (B, T, H)
+
+    def forward(self, obs: torch.Tensor, actions: torch.Tensor, state=None,
+                generator: torch.Generator | None = None) -> ModelOutput:
+        """obs (B, T+1, obs_dim), actions (B, T, act_dim); ``state`` carries the forward LSTM
+        across consecutive chunks of one episode (pass it detached)."""
+        batch, steps = actions.shape[:2]
+        c = self.config
+        # A chunk that continues an episode starts from the previous chunk's final state, which
+        # has already seen o_0 (that chunk's last observation).
+        h, cell_state = self.start(obs[:, 0]) if state is None else state
+        b = self.backward_states(obs)                                      # (B, T, H)
+        post_b = self.post_b(b)                                            # (B, T, mlp)
+        # The o_t part of the LSTM input projection, for every step at once.
+        w_embed, w_latent = self.cell.weight_ih.split([c.embed, c.latent], dim=1)
+        embedded = self.embed(obs[:, 1:])                                  # (B, T, E)
+        gates_in = F.linear(embedded, w_embed, self.cell.bias_ih + self.cell.bias_hh)  # (B, T, 4H)
+        noise = torch.randn(batch, steps, c.latent, generator=generator, device=obs.device)
+        hs, zs, post_means, post_log_vars = [], [], [], []
+        for t in range(steps):
+            hs.append(h)
+            hidden = F.leaky_relu(self.post_h(h) + post_b[:, t])
+            mean, log_var = self.post_out(hidden).chunk(2, dim=-1)
+            log_var = log_var.clamp(-LOG_VAR_CLAMP, LOG_VAR_CLAMP)
+            z = mean + torch.exp(0.5 * log_var) * noise[:, t]              # reparameterised sample
+            gates = gates_in[:, t] + F.linear(z, w_latent) + F.linear(h, self.cell.weight_hh)
+            i, f, g, o = gates.chunk(4, dim=-1)
+            cell_state = torch.sigmoid(f) * cell_state + torch.sigmoid(i) * torch.tanh(g)
+            h = torch.sigmoid(o) * torch.tanh(cell_state)
+            zs.append(z)
+            post_means.append(mean)
+            post_log_vars.append(log_var)
+        h_prev = torch.stack(hs, 1)                                        # h_{t-1}: (B, T, H)
+        z = torch.stack(zs, 1)                                             # z_t: (B, T, Z)
+        post_mean, post_log_var = torch.stack(post_means, 1), torch.stack(post_log_vars, 1)
+        prior_mean, prior_log_var = self.prior(h_prev)
+        hz = torch.cat([h_prev, z], -1)
+        act_mean, act_log_var = self.action_decoder(hz)
+        obs_mean, obs_log_var = self.obs_decoder(torch.cat([actions, hz], -1))
+        # Auxiliary cost: p(b_t | z_t) with b_t detached, so it sends no gradient into the
+        # backward LSTM (paper, section 2.4); it does train z_t, hence the posterior.
+        aux_mean, aux_log_var = self.aux(z)
+        return ModelOutput(
+            obs_nll=gaussian_nll(obs[:, 1:], obs_mean, obs_log_var),
+            act_nll=gaussian_nll(actions, act_mean, act_log_var),
+            kl=gaussian_kl(post_mean, post_log_var, prior_mean, prior_log_var),
+            aux_nll=gaussian_nll(b.detach(), aux_mean, aux_log_var),
+            state=(h, cell_state),
+        )
