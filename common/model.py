@@ -105,6 +105,10 @@ class LatentModel(nn.Module):
             if "weight_hh" in name:
                 nn.init.orthogonal_(param)
 
+    def backward_parameters(self) -> list[nn.Parameter]:
+        """The backward network g: the auxiliary cost must not train these."""
+        return [*self.backward_embed.parameters(), *self.backward_lstm.parameters()]
+
     def initial_state(self, batch: int, device=None) -> tuple[torch.Tensor, torch.Tensor]:
         zeros = torch.zeros(batch, self.config.hidden, device=device)
         return zeros, zeros.clone()
@@ -159,8 +163,8 @@ class LatentModel(nn.Module):
         hz = torch.cat([h_prev, z], -1)
         act_mean, act_log_var = self.action_decoder(hz)
         obs_mean, obs_log_var = self.obs_decoder(torch.cat([actions, hz], -1))
-        # Auxiliary cost: p(b_t | z_t) with b_t detached, so it sends no gradient into the
-        # backward LSTM (paper, section 2.4); it does train z_t, hence the posterior.
+        # Auxiliary cost p(b_t | z_t). The target is detached; the path through z_t's
+        # posterior is cut in learner/elbo.py: backpropagate().
         aux_mean, aux_log_var = self.aux(z)
         return ModelOutput(
             obs_nll=gaussian_nll(obs[:, 1:], obs_mean, obs_log_var),
@@ -169,3 +173,70 @@ class LatentModel(nn.Module):
             aux_nll=gaussian_nll(b.detach(), aux_mean, aux_log_var),
             state=(h, cell_state),
         )
+
+    # ----------------------------------------------------------------- acting (imitation policy)
+    @torch.no_grad()
+    def act(self, state, generator: torch.Generator | None = None):
+        """The imitation policy's step: z_t from the prior p(z_t | h_{t-1}), the action
+        decoder's mean for (h_{t-1}, z_t). Returns (action, z_t)."""
+        h, _ = state
+        mean, log_var = self.prior(h)
+        z = mean + torch.exp(0.5 * log_var) * torch.randn(mean.shape, generator=generator, device=h.device)
+        action, _ = self.action_decoder(torch.cat([h, z], -1))
+        return action, z
+
+    @torch.no_grad()
+    def observe(self, state, obs: torch.Tensor, z: torch.Tensor):
+        """h_t = f(o_t, h_{t-1}, z_t) after the real environment answered with o_t."""
+        return self.cell(torch.cat([self.embed(obs), z], -1), state)
+
+
+class RecurrentBaseline(nn.Module):
+    """The paper's baselines, same sizes and data: an LSTM over o_0..o_{T-1} whose state h_t
+    decodes a_t (``recurrent-policy``), and also o_{t+1} from (h_t, a_t) (``recurrent-decoder``).
+    One fused ``nn.LSTM`` call; no latent variables, so no KL and no auxiliary cost."""
+
+    def __init__(self, config: ModelConfig):
+        super().__init__()
+        if config.kind not in ("recurrent-policy", "recurrent-decoder"):
+            raise ValueError(f"RecurrentBaseline kind {config.kind!r}")
+        self.config = config
+        c = config
+        self.embed = nn.Sequential(nn.Linear(c.obs_dim, c.embed), nn.LeakyReLU())
+        self.lstm = nn.LSTM(c.embed, c.hidden, batch_first=True)
+        self.action_decoder = GaussianHead(c.hidden, c.mlp, c.act_dim)
+        self.obs_decoder = GaussianHead(c.hidden + c.act_dim, c.mlp, c.obs_dim) if c.kind == "recurrent-decoder" else None
+
+    def forward(self, obs: torch.Tensor, actions: torch.Tensor, state=None,
+                generator: torch.Generator | None = None) -> ModelOutput:
+        lstm_state = None if state is None else tuple(s.unsqueeze(0) for s in state)
+        h, (h_n, c_n) = self.lstm(self.embed(obs[:, :-1]), lstm_state)    # h_t for t = 0..T-1
+        act_mean, act_log_var = self.action_decoder(h)
+        zeros = actions.new_zeros(actions.shape[:2])
+        if self.obs_decoder is not None:
+            obs_mean, obs_log_var = self.obs_decoder(torch.cat([h, actions], -1))
+            obs_nll = gaussian_nll(obs[:, 1:], obs_mean, obs_log_var)
+        else:
+            obs_nll = zeros
+        # The state after the chunk must have seen o_T too, as the latent model's does.
+        _, (h_n, c_n) = self.lstm(self.embed(obs[:, -1:]), (h_n, c_n))
+        return ModelOutput(obs_nll=obs_nll, act_nll=gaussian_nll(actions, act_mean, act_log_var),
+                           kl=zeros, aux_nll=zeros, state=(h_n[0], c_n[0]))
+
+    def start(self, obs0: torch.Tensor):
+        _, (h, c) = self.lstm(self.embed(obs0[:, None]))
+        return h[0], c[0]
+
+    @torch.no_grad()
+    def act(self, state, generator: torch.Generator | None = None):
+        action, _ = self.action_decoder(state[0])
+        return action, None
+
+    @torch.no_grad()
+    def observe(self, state, obs: torch.Tensor, z=None):
+        _, (h, c) = self.lstm(self.embed(obs[:, None]), tuple(s.unsqueeze(0) for s in state))
+        return h[0], c[0]
+
+
+def build_model(config: ModelConfig) -> nn.Module:
+    return LatentModel(config) if config.kind == "latent" else RecurrentBaseline(config)

@@ -1,0 +1,104 @@
+"""The training objective of the latent model (Ke et al. 2019, eq. 4), in one place.
+
+    loss = sum_t [ -log p(o_t | a_{t-1}, h_{t-1}, z_t) - log p(a_{t-1} | h_{t-1}, z_t)
+                   + beta * (-log p(b_t | z_t))
+                   + w_kl(i) * KL(q(z_t | h_{t-1}, b_t) || p(z_t | h_{t-1})) ]
+
+averaged over the batch, with w_kl(i) = min(1, kl_start + kl_step * i) at iteration i (paper,
+appendix: start 0.15-0.25, step 0.0005; beta 0.0005).
+
+"We don't account for the gradients of the auxiliary cost with respect to the backward
+network" (section 2.4). Detaching the target b_t is not enough: the cost also reaches b_t
+through z_t ~ q(z_t | h_{t-1}, b_t). So :func:`backpropagate` takes the auxiliary cost's
+gradient separately, for every parameter except the backward network's, and adds it to the
+ELBO's (one extra backward pass; the baselines, which have no auxiliary cost, skip it). The baselines have no KL or auxiliary term; the same
+function trains them. Long episodes train as consecutive chunks with the forward state
+carried across and detached (truncated backpropagation; one optimiser step per chunk).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+
+from common.model import ModelOutput
+
+
+@dataclasses.dataclass
+class ElboConfig:
+    """Weights and optimisation of the latent-model objective."""
+
+    kl_start: float = 0.2       # paper: tuned in [0.15, 0.2, 0.25]
+    kl_step: float = 0.0005     # added per iteration, up to 1
+    aux_weight: float = 0.0005  # beta
+    lr: float = 1e-3            # paper: tuned in [1e-3, 5e-4, 1e-4, 5e-5]
+    grad_clip: float = 100.0    # gradient-norm clipping (authors: 100 for HalfCheetah)
+    chunk_length: int = 250     # training chunk; the paper cuts 1000 steps into 4 x 250
+
+
+def kl_weight(config: ElboConfig, iteration: int) -> float:
+    return min(1.0, config.kl_start + config.kl_step * iteration)
+
+
+def objective(out: ModelOutput, config: ElboConfig, iteration: int,
+              mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, dict[str, float]]:
+    """(ELBO part of the loss, weighted auxiliary part, metrics): per step summed over time,
+    mean over the batch; their sum is the loss. ``mask`` (B, T) marks real steps."""
+    weight = kl_weight(config, iteration)
+    if mask is None:
+        mask = torch.ones_like(out.act_nll)
+    batch = out.act_nll.shape[0]
+    elbo_loss = ((out.obs_nll + out.act_nll + weight * out.kl) * mask).sum() / batch
+    aux_loss = config.aux_weight * (out.aux_nll * mask).sum() / batch
+    loss = elbo_loss + aux_loss
+    steps = mask.sum().clamp(min=1)
+    with torch.no_grad():
+        metrics = {
+            "loss/total": loss.item(),
+            "loss/obs_nll": ((out.obs_nll * mask).sum() / steps).item(),
+            "loss/act_nll": ((out.act_nll * mask).sum() / steps).item(),
+            "loss/kl": ((out.kl * mask).sum() / steps).item(),
+            "loss/aux_nll": ((out.aux_nll * mask).sum() / steps).item(),
+            # The negative ELBO per step (no auxiliary term, full KL weight).
+            "loss/neg_elbo_per_step": (((out.obs_nll + out.act_nll + out.kl) * mask).sum() / steps).item(),
+            "schedule/kl_weight": weight,
+        }
+    return elbo_loss, aux_loss, metrics
+
+
+def backpropagate(model: torch.nn.Module, elbo_loss: torch.Tensor, aux_loss: torch.Tensor) -> None:
+    """Accumulate d(elbo)/d(all) + d(aux)/d(all but the backward network) into ``.grad``."""
+    backward_net = set(model.backward_parameters()) if hasattr(model, "backward_parameters") else set()
+    if aux_loss.requires_grad and backward_net:
+        others = [p for p in model.parameters() if p.requires_grad and p not in backward_net]
+        aux_grads = torch.autograd.grad(aux_loss, others, retain_graph=True, allow_unused=True)
+        elbo_loss.backward()
+        for param, grad in zip(others, aux_grads):
+            if grad is not None:
+                param.grad = grad if param.grad is None else param.grad + grad
+    else:
+        (elbo_loss + aux_loss).backward()
+
+
+def train_on_sequences(model: torch.nn.Module, optimizer: torch.optim.Optimizer, obs: torch.Tensor,
+                       actions: torch.Tensor, config: ElboConfig, iteration: int,
+                       mask: torch.Tensor | None = None, generator: torch.Generator | None = None) -> tuple[int, list[dict]]:
+    """Train on a batch of whole sequences, obs (B, T+1, ...), actions (B, T, ...), as
+    consecutive chunks of ``config.chunk_length`` with the forward state carried, detached.
+    Returns (iterations after, metrics per chunk)."""
+    steps = actions.shape[1]
+    state = None
+    history = []
+    for start in range(0, steps, config.chunk_length):
+        end = min(start + config.chunk_length, steps)
+        out = model(obs[:, start: end + 1], actions[:, start:end], state=state, generator=generator)
+        elbo_loss, aux_loss, metrics = objective(out, config, iteration, None if mask is None else mask[:, start:end])
+        optimizer.zero_grad(set_to_none=True)
+        backpropagate(model, elbo_loss, aux_loss)
+        metrics["grad/norm"] = float(torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip))
+        optimizer.step()
+        state = tuple(s.detach() for s in out.state)
+        iteration += 1
+        history.append(metrics)
+    return iteration, history
