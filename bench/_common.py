@@ -82,14 +82,26 @@ def cpu_seconds(pid: int) -> float | None:
         return None
 
 
-def machine_busy_seconds() -> float | None:
-    """CPU seconds the whole machine spent busy (all cores), from /proc/stat."""
+def _proc_stat() -> list[int] | None:
     try:
-        fields = [int(v) for v in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
-        idle = fields[3] + (fields[4] if len(fields) > 4 else 0)
-        return (sum(fields[:8]) - idle) / os.sysconf("SC_CLK_TCK")
+        return [int(v) for v in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
     except (OSError, IndexError, ValueError):
         return None
+
+
+def machine_busy_seconds() -> float | None:
+    """CPU seconds the whole machine spent busy, all cores, from /proc/stat; time the hypervisor
+    gave to other guests (steal) counts as busy: those cycles were not ours to use."""
+    fields = _proc_stat()
+    if fields is None or len(fields) < 8:
+        return None
+    return (sum(fields[:8]) - fields[3] - fields[4]) / os.sysconf("SC_CLK_TCK")
+
+
+def steal_seconds() -> float | None:
+    """CPU seconds the hypervisor gave to other guests (all cores), from /proc/stat."""
+    fields = _proc_stat()
+    return None if fields is None or len(fields) < 8 else fields[7] / os.sysconf("SC_CLK_TCK")
 
 
 class CpuMeter:
@@ -106,6 +118,7 @@ class CpuMeter:
         values = {name: cpu_seconds(pid) for name, pid in self.pids.items()}
         values["bench"] = cpu_seconds(os.getpid())
         values["machine"] = machine_busy_seconds()
+        values["steal"] = steal_seconds()
         for name, value in values.items():
             if value is not None:
                 self.first.setdefault(name, (now, value))
@@ -118,7 +131,7 @@ class CpuMeter:
             if t1 - t0 > 0.5:
                 out[name] = round((c1 - c0) / (t1 - t0), 3)
         if "machine" in out:
-            ours = sum(v for k, v in out.items() if k != "machine")
+            ours = sum(v for k, v in out.items() if k not in ("machine", "steal"))
             out["others"] = round(max(0.0, out["machine"] - ours), 3)
         return out
 

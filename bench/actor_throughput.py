@@ -31,7 +31,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench._common import Procs, command, cpu_seconds, emit, machine_busy_seconds, free_port, machine, now_iso, progress, wait_alive  # noqa: E402
+from bench._common import Procs, command, cpu_seconds, emit, machine_busy_seconds, steal_seconds, free_port, machine, now_iso, progress, wait_alive  # noqa: E402
 
 ENV_ID = "HalfCheetah-v5"
 NUM_ENVS = 16
@@ -165,7 +165,8 @@ def main() -> int:
                                             "rate": message.metrics.get("rate/env_steps_per_s"),
                                             "cpu": {**{n: cpu_seconds(p) for n, p in pids.items()},
                                                     "bench": cpu_seconds(os.getpid()),
-                                                    "machine": machine_busy_seconds()}})
+                                                    "machine": machine_busy_seconds(),
+                                                    "steal": steal_seconds()}})
                     if got and time.monotonic() - last_report > 5.0:
                         last_report = time.monotonic()
                         s = samples[-1]
@@ -206,13 +207,13 @@ def main() -> int:
         interval_rates = [(b["steps"] - a["steps"]) / ((b["t_ns"] - a["t_ns"]) / 1e9)
                           for a, b in zip(regular[skip_stats:], regular[skip_stats + 1:])]
         cpu_share = {}
-        for name in ("actor", "learner", "recorder", "bench", "machine"):
+        for name in ("actor", "learner", "recorder", "bench", "machine", "steal"):
             a, b = first["cpu"].get(name), last["cpu"].get(name)
             if a is not None and b is not None:
                 cpu_share[name] = round((b - a) / window_s, 3)
         if "machine" in cpu_share:  # what processes not started by this benchmark used
             cpu_share["others"] = round(max(0.0, cpu_share["machine"] - sum(
-                v for k, v in cpu_share.items() if k != "machine")), 3)
+                v for k, v in cpu_share.items() if k not in ("machine", "steal"))), 3)
 
         # Cross-check against what the recorder wrote: every env step the actor made is in a chunk.
         summary = summarize(run_dir)
@@ -226,6 +227,9 @@ def main() -> int:
             "quick": args.quick,
             "figures": {
                 "actor_env_steps_per_s": round(actor_rate, 1),
+                "cpu_note": ("cores used in the window per process; 'machine' = all busy time incl. "
+                             "hypervisor steal, 'steal' = cycles given to other guests, 'others' = "
+                             "machine minus this benchmark's processes (other work sharing the cores)"),
                 "measurement": ("actor/env_steps from the actor's own stats messages (bus, publish "
                                 f"time), from its regular stats message #{skip_stats + 1} to its last "
                                 "regular one; learner and recorder processes running"),

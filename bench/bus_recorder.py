@@ -183,7 +183,7 @@ def main() -> int:
     parser.add_argument("--keep", action="store_true", help="keep the run folder (logs, MCAP)")
     args = parser.parse_args()
 
-    max_env_steps = 48_000 if args.quick else 200_000
+    max_env_steps = 48_000 if args.quick else 300_000
     skip = 1 if args.quick else 2
     seeds = [args.seed, args.seed + 1000]
     root = Path(tempfile.mkdtemp(prefix="zforce-bench-bus-"))
@@ -311,8 +311,9 @@ def main() -> int:
                 "cpu_cores_used": {**{f"A{i + 1}": p["cpu_cores"] for i, p in enumerate(baselines)},
                                    "B": phase_b["cpu_cores"],
                                    "note": ("per process, while both actors of the phase were running; 'machine' is the "
-                                            "whole machine's busy cores, 'others' what processes not started by "
-                                            "this benchmark used")},
+                                            "whole machine's busy cores incl. hypervisor steal, 'steal' the "
+                                            "cycles given to other guests, 'others' machine minus this "
+                                            "benchmark's processes (other work sharing the cores)")},
                 "exit_codes": {**codes_a, **codes_b},
             },
             "baseline": {

@@ -142,14 +142,16 @@ class LatentModel(nn.Module):
         embedded = self.embed(obs[:, 1:])                                  # (B, T, E)
         gates_in = F.linear(embedded, w_embed, self.cell.bias_ih + self.cell.bias_hh)  # (B, T, 4H)
         noise = torch.randn(batch, steps, c.latent, generator=generator, device=obs.device)
+        # unbind, not [:, t]: the backward of T slices would write T full-size gradients.
+        post_b_steps, gates_in_steps, noise_steps = post_b.unbind(1), gates_in.unbind(1), noise.unbind(1)
         hs, zs, post_means, post_log_vars = [], [], [], []
         for t in range(steps):
             hs.append(h)
-            hidden = F.leaky_relu(self.post_h(h) + post_b[:, t])
+            hidden = F.leaky_relu(self.post_h(h) + post_b_steps[t])
             mean, log_var = self.post_out(hidden).chunk(2, dim=-1)
             log_var = log_var.clamp(-LOG_VAR_CLAMP, LOG_VAR_CLAMP)
-            z = mean + torch.exp(0.5 * log_var) * noise[:, t]              # reparameterised sample
-            gates = gates_in[:, t] + F.linear(z, w_latent) + F.linear(h, self.cell.weight_hh)
+            z = mean + torch.exp(0.5 * log_var) * noise_steps[t]           # reparameterised sample
+            gates = gates_in_steps[t] + F.linear(z, w_latent) + F.linear(h, self.cell.weight_hh)
             i, f, g, o = gates.chunk(4, dim=-1)
             cell_state = torch.sigmoid(f) * cell_state + torch.sigmoid(i) * torch.tanh(g)
             h = torch.sigmoid(o) * torch.tanh(cell_state)

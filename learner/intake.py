@@ -51,6 +51,7 @@ class Intake:
         self.received_steps = 0
         self.received_chunks = 0
         self.counts = collections.Counter()
+        self._stale_checked_version = -1
 
     def offer(self, payload: bytes, current_version: int) -> TrajectoryChunk | None:
         """Decode, validate and queue one payload; never raises for bad input."""
@@ -61,8 +62,10 @@ class Intake:
             check_chunk_against_space(message, self.spec.obs_shape, self.spec.act_shape)
             if message.env_id != self.spec.env_id:
                 raise ProtocolError("wrong_env", f"{message.env_id} != {self.spec.env_id}")
-            if self.need_logp and message.logp is None and message.behaviour == "ppo":
-                raise ProtocolError("missing_field", "logp (needed for PPO)")
+            if self.need_logp and message.logp is None:
+                # PPO's ratio needs the behaviour's log-probabilities (a random actor's
+                # chunks have none): refused and counted, not queued.
+                raise ProtocolError("missing_logp", f"{message.behaviour} chunk without logp; PPO needs it")
             seen = self.ledger.seen.setdefault(message.actor, set())
             if message.seq in seen:
                 raise ProtocolError("duplicate", f"{message.actor} seq {message.seq}")
@@ -78,8 +81,11 @@ class Intake:
             self.counts["future_version_chunks"] += 1
         self.received_steps += message.steps
         self.received_chunks += 1
-        self.queue.append(message)
         self.queued_steps += message.steps
+        if current_version - message.policy_version > self.max_policy_lag:
+            self._drop(message, "stale")  # stale on arrival: drop_stale only rescans per version
+            return message
+        self.queue.append(message)
         while self.queued_steps > self.capacity_steps:
             self._drop(self.queue.popleft(), "overflow")
         return message
@@ -91,6 +97,10 @@ class Intake:
         self.counts[f"dropped_{outcome}_steps"] += chunk.steps
 
     def drop_stale(self, current_version: int) -> None:
+        # Nothing can turn stale until the version moves: scan once per version, not per loop.
+        if current_version == self._stale_checked_version:
+            return
+        self._stale_checked_version = current_version
         fresh = collections.deque()
         for chunk in self.queue:
             if current_version - chunk.policy_version > self.max_policy_lag:

@@ -1,0 +1,83 @@
+"""Training speed: timesteps/s of the latent model's training step against the recurrent
+decoder baseline's (fused ``nn.LSTM``, same hidden size, same batch), in one script.
+
+A training step is forward + objective + backward + Adam on one batch of (B, T) steps. Both
+models use the same ``ModelConfig`` sizes; the baseline's LSTM is one fused call, the latent
+model's forward LSTM is a per-step loop (its input z_t is sampled from a posterior that depends
+on h_{t-1}), so the ratio measures what the recurrence costs. Target: latent at most 2x slower.
+
+    python bench/train_speed.py            # B=32, T=250 (the paper's chunk), HalfCheetah sizes
+    python bench/train_speed.py --quick
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from common.model import ModelConfig, build_model  # noqa: E402
+from learner.elbo import ElboConfig, backpropagate, objective  # noqa: E402
+
+
+def steps_per_second(kind: str, config: ModelConfig, batch: int, steps: int, repeats: int, seed: int) -> float:
+    torch.manual_seed(seed)
+    model = build_model(ModelConfig(**{**config.to_dict(), "kind": kind}))
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-4, fused=True)
+    generator = torch.Generator().manual_seed(seed)
+    obs = torch.randn(batch, steps + 1, config.obs_dim, generator=generator)
+    actions = torch.randn(batch, steps, config.act_dim, generator=generator)
+    elbo = ElboConfig()
+
+    def step(iteration: int) -> None:
+        out = model(obs, actions, generator=generator)
+        elbo_loss, aux_loss, _ = objective(out, elbo, iteration)
+        optimizer.zero_grad(set_to_none=True)
+        backpropagate(model, elbo_loss, aux_loss)
+        torch.nn.utils.clip_grad_norm_(model.parameters(), elbo.grad_clip)
+        optimizer.step()
+
+    step(0)  # warm-up
+    start = time.perf_counter()
+    for i in range(repeats):
+        step(i + 1)
+    return batch * steps * repeats / (time.perf_counter() - start)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (the learner's default is 1)")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    config = ModelConfig(obs_dim=17, act_dim=6)  # HalfCheetah-v5 state and action sizes
+    batch, steps, repeats = (8, 50, 3) if args.quick else (32, 250, 5)
+    seed = 0
+    results = {}
+    for kind in ("recurrent-decoder", "latent", "recurrent-policy"):
+        rate = steps_per_second(kind, config, batch, steps, repeats, seed)
+        results[kind] = rate
+        print(f"[train_speed] {kind}: {rate:,.0f} timesteps/s", file=sys.stderr, flush=True)
+    ratio = results["recurrent-decoder"] / results["latent"]
+    print(json.dumps({
+        "bench": "train_speed", "quick": args.quick, "seed": seed,
+        "timesteps_per_s": results, "baseline": "recurrent-decoder (fused nn.LSTM), same sizes and batch",
+        "slowdown_latent_vs_baseline": ratio, "target_slowdown": 2.0,
+        "sizes": config.to_dict(), "batch": batch, "steps": steps, "repeats": repeats, "threads": args.threads,
+        "command": "python bench/train_speed.py" + (" --quick" if args.quick else ""),
+        "machine": {"platform": platform.platform(), "processor": platform.processor(), "cores": os.cpu_count()},
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+    }))
+
+
+if __name__ == "__main__":
+    main()
