@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import collections
 import logging
-import signal
 import time
 
 import numpy as np
@@ -28,6 +27,7 @@ from common.bus import Bus
 from common.config import RunConfig
 from common.envs import EnvPool
 from common.policy import GaussianPolicy
+from common.process import StopFlag
 from common.protocol import EpisodeSummary, ProtocolError, Stats, TrajectoryChunk, Weights, decode, encode
 from common.weights import bytes_to_state
 
@@ -234,11 +234,11 @@ class Actor:
                 b.t0 += len(b)
                 b.start(self.pool.obs[i], self._state(self.pool.states, i))
 
-    def wait_for_weights(self, stop: dict) -> None:
+    def wait_for_weights(self, stop: StopFlag) -> None:
         """On-policy pacing: cut the open chunks, then wait for a newer policy version."""
         self.cut_chunks()
         version, deadline = self.behaviour.version, time.monotonic() + self.config.actor.max_wait_s
-        while not stop["flag"] and self.behaviour.version == version and time.monotonic() < deadline:
+        while not stop and self.behaviour.version == version and time.monotonic() < deadline:
             self.poll_weights()
             time.sleep(0.0005)
         self.steps_this_version = 0
@@ -258,13 +258,7 @@ class Actor:
 
 def run_actor(config: RunConfig, name: str, seed: int) -> int:
     torch.set_num_threads(config.actor.torch_threads)
-    stop = {"flag": False}
-
-    def on_signal(signum, frame):
-        stop["flag"] = True
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    stop = StopFlag()
     bus = Bus(config.bus, config.name)
     try:
         bus.token(bus.key("alive", "actor", name))
@@ -272,7 +266,7 @@ def run_actor(config: RunConfig, name: str, seed: int) -> int:
         log.info("actor %s up: %d x %s, behaviour %s, policy version %d", name, actor.pool.num_envs,
                  config.env.id, actor.behaviour.name, actor.behaviour.version)
         last_stats, last_steps = time.monotonic(), 0
-        while not stop["flag"]:
+        while not stop:
             actor.step()
             if config.actor.max_env_steps and actor.env_steps >= config.actor.max_env_steps:
                 break

@@ -141,17 +141,21 @@ class LatentModel(nn.Module):
         w_embed, w_latent = self.cell.weight_ih.split([c.embed, c.latent], dim=1)
         embedded = self.embed(obs[:, 1:])                                  # (B, T, E)
         gates_in = F.linear(embedded, w_embed, self.cell.bias_ih + self.cell.bias_hh)  # (B, T, 4H)
+        # Both per-step products with h_{t-1} (posterior layer, LSTM recurrence) as one matmul.
+        w_h = torch.cat([self.post_h.weight, self.cell.weight_hh], 0)      # (mlp + 4H, H)
+        post_b = post_b + self.post_h.bias
         noise = torch.randn(batch, steps, c.latent, generator=generator, device=obs.device)
         # unbind, not [:, t]: the backward of T slices would write T full-size gradients.
         post_b_steps, gates_in_steps, noise_steps = post_b.unbind(1), gates_in.unbind(1), noise.unbind(1)
         hs, zs, post_means, post_log_vars = [], [], [], []
         for t in range(steps):
             hs.append(h)
-            hidden = F.leaky_relu(self.post_h(h) + post_b_steps[t])
+            from_h = F.linear(h, w_h)
+            hidden = F.leaky_relu(from_h[:, : c.mlp] + post_b_steps[t])
             mean, log_var = self.post_out(hidden).chunk(2, dim=-1)
             log_var = log_var.clamp(-LOG_VAR_CLAMP, LOG_VAR_CLAMP)
             z = mean + torch.exp(0.5 * log_var) * noise_steps[t]           # reparameterised sample
-            gates = gates_in_steps[t] + F.linear(z, w_latent) + F.linear(h, self.cell.weight_hh)
+            gates = gates_in_steps[t] + from_h[:, c.mlp:] + F.linear(z, w_latent)
             i, f, g, o = gates.chunk(4, dim=-1)
             cell_state = torch.sigmoid(f) * cell_state + torch.sigmoid(i) * torch.tanh(g)
             h = torch.sigmoid(o) * torch.tanh(cell_state)

@@ -9,7 +9,6 @@ flushed on a timer and whenever the bus goes quiet, so a ``kill -9`` loses at mo
 from __future__ import annotations
 
 import logging
-import signal
 import time
 from pathlib import Path
 
@@ -18,6 +17,7 @@ import zenoh
 
 from common.bus import Bus
 from common.config import RunConfig, to_dict
+from common.process import StopFlag, drain_until_quiet
 from common.protocol import Stats, encode
 from common.recording import RunLog
 
@@ -25,13 +25,7 @@ log = logging.getLogger(__name__)
 
 
 def run_recorder(config: RunConfig, run_dir: Path, recorder_id: str = "0") -> int:
-    stop = {"flag": False}
-
-    def on_signal(signum, frame):
-        stop["flag"] = True
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    stop = StopFlag()
     cfg = config.recorder
     run_log = RunLog(Path(run_dir), stem="log", config=to_dict(config), chunk_size=cfg.chunk_kib * 1024,
                      flush_interval_s=cfg.flush_interval_s, max_file_bytes=cfg.max_file_mib << 20)
@@ -68,7 +62,7 @@ def run_recorder(config: RunConfig, run_dir: Path, recorder_id: str = "0") -> in
 
     unflushed = 0
     try:
-        while not stop["flag"]:
+        while not stop:
             got = drain()
             unflushed += got
             if got == 0:
@@ -79,12 +73,7 @@ def run_recorder(config: RunConfig, run_dir: Path, recorder_id: str = "0") -> in
             if time.monotonic() - last_stats >= 1.0:
                 publish_stats()
                 last_stats = time.monotonic()
-        # Shutdown: the launcher stops the recorder last; take in whatever is still arriving.
-        idle_since = time.monotonic()
-        while time.monotonic() - idle_since < 0.5:
-            if drain():
-                idle_since = time.monotonic()
-            time.sleep(0.01)
+        drain_until_quiet(drain)  # the launcher stops the recorder last
     finally:
         run_log.close()
         bus.close()

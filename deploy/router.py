@@ -7,24 +7,22 @@ Across machines, run it on the learner's host; every other process connects to i
 from __future__ import annotations
 
 import logging
-import signal
 import time
 
 from common.bus import Bus
 from common.config import BusConfig
+from common.process import StopFlag
 
 log = logging.getLogger(__name__)
 
 
 def run_router(listen: list[str], connect: list[str]) -> int:
-    stop = {"flag": False}
-    signal.signal(signal.SIGINT, lambda *_: stop.update(flag=True))
-    signal.signal(signal.SIGTERM, lambda *_: stop.update(flag=True))
+    stop = StopFlag()
     bus = Bus(BusConfig(mode="router", listen=listen, connect=connect), "router")
     log.info("router %s listening on %s", bus.session.info.zid(), ", ".join(listen))
     print(f"zforce router listening on {', '.join(listen)}", flush=True)
     try:
-        while not stop["flag"]:
+        while not stop:
             time.sleep(0.1)
     finally:
         bus.close()

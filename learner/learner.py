@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import json
 import logging
-import signal
 import time
 from pathlib import Path
 
@@ -29,6 +28,7 @@ from common.bus import Bus
 from common.config import RunConfig, to_dict
 from common.envs import env_spec
 from common.policy import GaussianPolicy
+from common.process import StopFlag, drain_until_quiet
 from common.protocol import Stats, encode
 from common.recording import read_log
 from common.weights import CheckpointError, load_checkpoint, save_checkpoint, to_message
@@ -172,13 +172,7 @@ def run_learner(config: RunConfig, run_dir: Path, learner_id: str = "0", resume:
     torch.set_num_threads(config.learner.torch_threads)
     learner = Learner(config, run_dir, resume=resume)
     bus = Bus(config.bus, config.name)
-    stop = {"flag": False}
-
-    def on_signal(signum, frame):
-        stop["flag"] = True
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    stop = StopFlag()
     latest = {"payload": learner.weights_payload()}
     weights_pub = bus.publisher(bus.key("weights", "policy"))
     bus.serve(bus.key("weights", "policy", "latest"), lambda: latest["payload"])
@@ -219,7 +213,7 @@ def run_learner(config: RunConfig, run_dir: Path, learner_id: str = "0", resume:
 
     last_arrival = time.monotonic()
     try:
-        while not stop["flag"]:
+        while not stop:
             got = drain()
             if got:
                 last_arrival = time.monotonic()
@@ -236,12 +230,7 @@ def run_learner(config: RunConfig, run_dir: Path, learner_id: str = "0", resume:
             if time.monotonic() - last_stats >= config.learner.stats_interval_s:
                 publish_stats()
                 last_stats = time.monotonic()
-        # Shutdown: take in what is still on its way (actors stop before the learner).
-        idle_since = time.monotonic()
-        while time.monotonic() - idle_since < 0.5:
-            if drain():
-                idle_since = time.monotonic()
-            time.sleep(0.01)
+        drain_until_quiet(drain)  # what is still on its way: actors stop before the learner
         learner.intake.drop_stale(learner.version)
         learner.intake.close()
         learner.checkpoint()

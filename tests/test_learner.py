@@ -88,6 +88,9 @@ def test_intake_ledger_accounts_for_every_chunk():
     bad_shape.obs = np.zeros((6, OBS + 1), np.float32)
     assert intake.offer(encode(bad_shape), 0) is None and intake.rejected["wrong_obs_shape"] == 1
     assert intake.offer(b"\x93garbage", 0) is None and intake.rejected["malformed"] == 1
+    no_logp = make_chunk(11)
+    no_logp.logp, no_logp.behaviour = None, "random"  # PPO cannot use a chunk without log-probs
+    assert intake.offer(encode(no_logp), 0) is None and intake.rejected["missing_logp"] == 1
     other_env = make_chunk(10)
     other_env.env_id = "Other-v0"
     assert intake.offer(encode(other_env), 0) is None and intake.rejected["wrong_env"] == 1
@@ -100,10 +103,12 @@ def test_intake_ledger_accounts_for_every_chunk():
         intake.offer(encode(make_chunk(seq, steps=5, version=1)), current_version=2)
     intake.offer(encode(make_chunk(6, steps=5, version=2)), current_version=2)  # overflow drops seq 2
     intake.drop_stale(current_version=3)  # lag 2 > 1: the version-1 chunks go
+    assert intake.offer(encode(make_chunk(7, steps=5, version=0)), current_version=3) is not None
     intake.close()
     outcomes = intake.ledger.to_json()["a0.0"]
-    assert outcomes == {"consumed": [0, 1], "overflow": [2], "stale": [3, 4, 5], "pending": [6]}
-    assert intake.received_chunks == 7
+    # seq 7 was stale on arrival (lag 3 > 1), without waiting for the next version's rescan.
+    assert outcomes == {"consumed": [0, 1], "overflow": [2], "stale": [3, 4, 5, 7], "pending": [6]}
+    assert intake.received_chunks == 8
 
 
 def test_ppo_update_improves_the_surrogate_on_a_fixed_batch():
