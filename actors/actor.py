@@ -19,6 +19,7 @@ from __future__ import annotations
 import collections
 import logging
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -74,6 +75,28 @@ class PPOBehaviour:
         return actions.astype(np.float32), logp.astype(np.float32)
 
 
+class ExpertBehaviour(PPOBehaviour):
+    """A trained PPO policy loaded from a checkpoint, fixed for the actor's life (experts for
+    imitation datasets). Stamps its chunks with the checkpoint's version."""
+
+    name = "expert"
+
+    def __init__(self, checkpoint: str, device: str, seed: int, deterministic: bool):
+        from common.weights import load_checkpoint
+
+        meta, states = load_checkpoint(Path(checkpoint), "policy")
+        self.device = torch.device(device)
+        self.policy = GaussianPolicy.from_config(meta["model_config"]).to(self.device)
+        self.policy.load_state_dict(states["policy"])
+        self.generator = torch.Generator(device=self.device).manual_seed(seed)
+        self.version, self.sha = meta["version"], meta["sha256"]
+        self.deterministic = deterministic
+
+    def act(self, obs: np.ndarray):
+        actions, logp = self.policy.act(obs, self.generator, deterministic=self.deterministic)
+        return actions.astype(np.float32), logp.astype(np.float32)
+
+
 class ChunkBuilder:
     """Steps of one environment since its last published chunk."""
 
@@ -126,6 +149,10 @@ class Actor:
         self.spec = self.pool.spec
         if config.actor.behaviour == "random":
             self.behaviour = RandomBehaviour(self.spec, seed)
+            self.weights_sub = None
+        elif config.actor.behaviour == "expert":
+            self.behaviour = ExpertBehaviour(config.actor.expert, config.actor.device, seed,
+                                             config.actor.deterministic)
             self.weights_sub = None
         else:
             self.behaviour = PPOBehaviour(fetch_weights(bus, config.actor.weights_timeout_s),
@@ -269,6 +296,8 @@ def run_actor(config: RunConfig, name: str, seed: int) -> int:
         while not stop:
             actor.step()
             if config.actor.max_env_steps and actor.env_steps >= config.actor.max_env_steps:
+                break
+            if config.actor.max_episodes and actor.episodes >= config.actor.max_episodes:
                 break
             pace = config.actor.steps_per_version
             if pace and actor.weights_sub is not None and actor.steps_this_version >= pace:

@@ -52,7 +52,9 @@ class EnvConfig:
 class ActorConfig:
     """An actor process: environments, a behaviour, publishing."""
 
-    behaviour: str = choice("ppo", "random", doc="how actions are chosen")
+    behaviour: str = choice("ppo", "random", "expert", doc="how actions are chosen")
+    expert: str = ""                # behaviour "expert": a PPO checkpoint (its .json, or a checkpoints folder)
+    deterministic: bool = True      # behaviour "expert": act with the policy's mean
     chunk_length: int = 64          # steps per trajectory chunk (a chunk never spans an episode end)
     record_state: bool = False      # also send MuJoCo qpos/qvel per step
     device: str = "cpu"
@@ -60,6 +62,7 @@ class ActorConfig:
     stats_interval_s: float = 1.0
     weights_timeout_s: float = 60.0  # how long to wait for the learner's first weights
     max_env_steps: int = 0          # stop after this many steps (0: until told to stop)
+    max_episodes: int = 0           # stop after this many finished episodes (0: until told to stop)
     # On-policy pacing: after this many env steps under one policy version, publish the open
     # chunks and wait for newer weights (0: never wait). PPO presets set batch_steps / actors,
     # so no env step is wasted on data the learner would drop as stale.
@@ -157,6 +160,8 @@ class RunConfig:
             (self.ppo.lr > 0, "ppo.lr", "must be > 0"),
             (len(self.ppo.hidden) >= 1 and all(h >= 1 for h in self.ppo.hidden), "ppo.hidden",
              "a non-empty list of positive layer sizes"),
+            (self.actor.behaviour != "expert" or bool(self.actor.expert), "actor.expert",
+             "behaviour 'expert' needs actor.expert = a checkpoint path"),
             (self.learner.max_policy_lag >= 0, "learner.max_policy_lag", "must be >= 0"),
             (self.learner.queue_chunks >= 1, "learner.queue_chunks", "must be >= 1"),
             (self.launch.actors >= 1, "launch.actors", "must be >= 1"),

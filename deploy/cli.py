@@ -111,6 +111,13 @@ def cmd_inspect(args) -> int:
     return 0
 
 
+def cmd_collect(args) -> int:
+    from deploy.collect import collect
+
+    return collect(args.expert, args.env, args.episodes, Path(args.out), actors=args.actors,
+                   envs_per_actor=args.envs_per_actor, seed=args.seed, stochastic=args.stochastic)
+
+
 def cmd_replay(args) -> int:
     from deploy.replay import replay
 
@@ -155,6 +162,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("file", help="an .mcap file or a run folder")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=cmd_inspect)
+
+    p = sub.add_parser("collect", help="record expert episodes (an imitation dataset) with parallel actors")
+    p.add_argument("expert", help="a PPO checkpoint: its .json file or a checkpoints folder")
+    p.add_argument("--env", required=True, help="gymnasium id, e.g. Reacher-v5")
+    p.add_argument("--episodes", type=int, required=True, help="number of finished episodes to record")
+    p.add_argument("--out", required=True, help="the dataset, an .mcap file")
+    p.add_argument("--actors", type=int, default=2, help="actor processes (default 2)")
+    p.add_argument("--envs-per-actor", type=int, default=4, help="environments per actor (default 4)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--stochastic", action="store_true", help="sample actions instead of the policy's mean")
+    p.set_defaults(func=cmd_collect)
 
     p = sub.add_parser("replay", help="republish an MCAP log onto the bus")
     p.add_argument("file", help="an .mcap file or a run folder")

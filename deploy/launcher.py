@@ -12,17 +12,16 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import os
 import signal
 import socket
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 from common.bus import Bus
 from common.config import BusConfig, RunConfig, dumps_toml, to_dict
 from common.protocol import EpisodeSummary, ProtocolError, Stats, decode
+from deploy.processes import spawn_role, stop_processes
 
 log = logging.getLogger(__name__)
 
@@ -41,7 +40,6 @@ def default_run_dir(config: RunConfig) -> Path:
 class Child:
     role: str
     name: str
-    argv: list[str]
     process: subprocess.Popen
     slot: int = -1
     incarnation: int = 0
@@ -65,18 +63,10 @@ class Launcher:
 
     # ---------------------------------------------------------------------------- children
     def _spawn(self, role: str, name: str, extra: list[str], slot: int = -1, incarnation: int = 0) -> Child:
-        logs = self.run_dir / "logs"
-        logs.mkdir(parents=True, exist_ok=True)
-        argv = [sys.executable, "-m", "deploy.cli", role, str(self.run_dir / "config.toml"),
-                "--run-dir", str(self.run_dir), *extra]
-        out = open(logs / f"{name}.log", "ab")
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        process = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, start_new_session=True, env=env)
-        out.close()
-        child = Child(role, name, argv, process, slot, incarnation)
+        process = spawn_role(role, name, self.run_dir, extra)
+        child = Child(role, name, process, slot, incarnation)
         self.children[name] = child
         self.events.append({"t": time.time(), "event": "start", "name": name, "pid": process.pid})
-        log.info("started %s (pid %d)", name, process.pid)
         return child
 
     def _next_incarnation(self, slot: int) -> int:
@@ -96,24 +86,8 @@ class Launcher:
         return self._spawn("actor", name, ["--connect", self.endpoint, "--name", name, "--seed", str(seed)],
                            slot=slot, incarnation=incarnation)
 
-    def _signal(self, child: Child, sig: int) -> None:
-        if child.process.poll() is None:
-            try:
-                os.killpg(child.process.pid, sig)
-            except ProcessLookupError:
-                pass
-
     def _stop(self, children: list[Child], timeout_s: float = 60.0) -> None:
-        for child in children:
-            self._signal(child, signal.SIGINT)
-        deadline = time.monotonic() + timeout_s
-        for child in children:
-            try:
-                child.process.wait(max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                log.error("%s did not stop in %.0f s: killing it", child.name, timeout_s)
-                self._signal(child, signal.SIGKILL)
-                child.process.wait()
+        stop_processes({child.name: child.process for child in children}, timeout_s)
 
     # ---------------------------------------------------------------------------- bus
     def _watch(self) -> None:

@@ -1,0 +1,49 @@
+"""Child processes of ``zforce launch`` and ``zforce collect``: one role each, in its own
+process group (so a terminal's Ctrl-C reaches only the parent, which stops them in order),
+with its output in ``<run>/logs/<name>.log``."""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+
+def spawn_role(role: str, name: str, run_dir: Path, extra: list[str]) -> subprocess.Popen:
+    """Start ``zforce <role> <run_dir>/config.toml --run-dir <run_dir> <extra...>``."""
+    logs = run_dir / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    argv = [sys.executable, "-m", "deploy.cli", role, str(run_dir / "config.toml"), "--run-dir", str(run_dir), *extra]
+    with open(logs / f"{name}.log", "ab") as out:
+        process = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, start_new_session=True,
+                                   env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    log.info("started %s (pid %d)", name, process.pid)
+    return process
+
+
+def signal_group(process: subprocess.Popen, sig: int) -> None:
+    if process.poll() is None:
+        try:
+            os.killpg(process.pid, sig)
+        except ProcessLookupError:
+            pass
+
+
+def stop_processes(processes: dict[str, subprocess.Popen], timeout_s: float = 60.0) -> None:
+    """SIGINT them all, wait up to ``timeout_s`` together, then SIGKILL what is left."""
+    for process in processes.values():
+        signal_group(process, signal.SIGINT)
+    deadline = time.monotonic() + timeout_s
+    for name, process in processes.items():
+        try:
+            process.wait(max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            log.error("%s did not stop in %.0f s: killing it", name, timeout_s)
+            signal_group(process, signal.SIGKILL)
+            process.wait()
