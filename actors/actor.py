@@ -122,10 +122,10 @@ class ChunkBuilder:
         return len(self.rewards)
 
 
-def fetch_weights(bus: Bus, timeout_s: float) -> Weights:
+def fetch_weights(bus: Bus, timeout_s: float, name: str = "policy") -> Weights:
     """Ask the learner's queryable for the newest weights, retrying until ``timeout_s``."""
     deadline = time.monotonic() + timeout_s
-    key = bus.key("weights", "policy", "latest")
+    key = bus.key("weights", name, "latest")
     while time.monotonic() < deadline:
         for reply in bus.query(key, timeout_s=1.0):
             try:
@@ -150,6 +150,12 @@ class Actor:
         if config.actor.behaviour == "random":
             self.behaviour = RandomBehaviour(self.spec, seed)
             self.weights_sub = None
+        elif config.actor.behaviour == "imitate":
+            from actors.imitation import ImitationBehaviour
+
+            self.behaviour = ImitationBehaviour(fetch_weights(bus, config.actor.weights_timeout_s, "model"),
+                                                config.actor.device, seed)
+            self.weights_sub = bus.subscribe(bus.key("weights", "model"), capacity=1, ring=True)
         elif config.actor.behaviour == "expert":
             self.behaviour = ExpertBehaviour(config.actor.expert, config.actor.device, seed,
                                              config.actor.deterministic)
@@ -184,8 +190,8 @@ class Actor:
             return
         try:
             message = decode(received.payload)
-            if not isinstance(message, Weights) or message.name != "policy":
-                raise ProtocolError("wrong_kind", "expected policy weights")
+            if not isinstance(message, Weights):
+                raise ProtocolError("wrong_kind", "expected weights")
             if self.behaviour.adopt(message):
                 self.weight_updates += 1
                 self.steps_this_version = 0
@@ -217,6 +223,8 @@ class Actor:
         obs = self.pool.obs
         actions, logp = self.behaviour.act(obs)
         next_obs, rewards, terminated, truncated, final_obs = self.pool.step(actions)
+        if hasattr(self.behaviour, "observe"):  # recurrent behaviours update their state
+            self.behaviour.observe(next_obs, terminated | truncated)
         version = self.behaviour.version
         for i, b in enumerate(self.builders):
             b.actions.append(actions[i])

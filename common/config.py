@@ -52,7 +52,7 @@ class EnvConfig:
 class ActorConfig:
     """An actor process: environments, a behaviour, publishing."""
 
-    behaviour: str = choice("ppo", "random", "expert", doc="how actions are chosen")
+    behaviour: str = choice("ppo", "random", "expert", "imitate", doc="how actions are chosen")
     expert: str = ""                # behaviour "expert": a PPO checkpoint (its .json, or a checkpoints folder)
     deterministic: bool = True      # behaviour "expert": act with the policy's mean
     chunk_length: int = 64          # steps per trajectory chunk (a chunk never spans an episode end)
@@ -94,9 +94,39 @@ class PPOConfig:
 
 
 @dataclass
+class ImitationConfig:
+    """Imitation learning from a dataset (learner.method = latent | recurrent-*); paper appendix."""
+
+    dataset: str = ""               # an .mcap file from `zforce collect`, a folder, or several joined by ','
+    max_episodes: int = 0           # use at most this many episodes (0: all)
+    test_fraction: float = 0.1      # held-out episodes for the test NLL
+    batch_size: int = 16            # episodes per iteration
+    iterations: int = 2000          # the training budget
+    publish_every: int = 20         # iterations between weight broadcasts (evaluation actors adopt them)
+    test_every: int = 100           # iterations between test-set evaluations
+    embed: int = 256
+    hidden: int = 256               # forward/backward LSTM size (authors: 512)
+    latent: int = 64                # z size (authors: 256)
+    mlp: int = 256
+    lr: float = 1e-3                # paper: tuned in [1e-3, 5e-4, 1e-4, 5e-5]
+    kl_start: float = 0.2           # paper: tuned in [0.15, 0.2, 0.25]
+    kl_step: float = 0.0005         # KL weight increase per iteration (HalfCheetah README: 1e-6)
+    aux_weight: float = 0.0005      # beta (HalfCheetah README: 1e-4)
+    grad_clip: float = 100.0
+    chunk_length: int = 250         # training chunk: 1000-step episodes train as 4 x 250
+    # Training starts when the recorder and an evaluation actor are up (or after this long),
+    # so the whole curve is recorded; the run ends once an episode of the final weights came
+    # back (or after eval_timeout_s).
+    wait_for_eval_s: float = 120.0
+    eval_timeout_s: float = 120.0
+
+
+@dataclass
 class LearnerConfig:
     """The learner process: intake, training, weights, checkpoints."""
 
+    method: str = choice("ppo", "latent", "recurrent-policy", "recurrent-decoder",
+                         doc="ppo: RL on env reward; the others: imitation from imitate.dataset")
     device: str = "cpu"
     torch_threads: int = 1
     max_policy_lag: int = 2          # chunks more than this many versions old are dropped and counted
@@ -143,6 +173,7 @@ class RunConfig:
     actor: ActorConfig = field(default_factory=ActorConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
     learner: LearnerConfig = field(default_factory=LearnerConfig)
+    imitate: ImitationConfig = field(default_factory=ImitationConfig)
     recorder: RecorderConfig = field(default_factory=RecorderConfig)
     launch: LaunchConfig = field(default_factory=LaunchConfig)
 
@@ -162,6 +193,11 @@ class RunConfig:
              "a non-empty list of positive layer sizes"),
             (self.actor.behaviour != "expert" or bool(self.actor.expert), "actor.expert",
              "behaviour 'expert' needs actor.expert = a checkpoint path"),
+            (self.learner.method == "ppo" or bool(self.imitate.dataset), "imitate.dataset",
+             f"learner.method {self.learner.method!r} trains from a dataset: set imitate.dataset"),
+            (self.imitate.batch_size >= 1 and self.imitate.iterations >= 1 and self.imitate.publish_every >= 1,
+             "imitate.batch_size", "batch_size, iterations and publish_every must be >= 1"),
+            (0 <= self.imitate.test_fraction < 1, "imitate.test_fraction", "in [0, 1)"),
             (self.learner.max_policy_lag >= 0, "learner.max_policy_lag", "must be >= 0"),
             (self.learner.queue_chunks >= 1, "learner.queue_chunks", "must be >= 1"),
             (self.launch.actors >= 1, "launch.actors", "must be >= 1"),

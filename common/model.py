@@ -27,6 +27,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from common.recurrence import posterior_recurrence
+
 LOG_VAR_CLAMP = 8.0  # as in the authors' code: log-variances clamped to [-8, 8]
 LOG_2PI = math.log(2 * math.pi)
 
@@ -109,14 +111,14 @@ class LatentModel(nn.Module):
         """The backward network g: the auxiliary cost must not train these."""
         return [*self.backward_embed.parameters(), *self.backward_lstm.parameters()]
 
-    def initial_state(self, batch: int, device=None) -> tuple[torch.Tensor, torch.Tensor]:
-        zeros = torch.zeros(batch, self.config.hidden, device=device)
+    def initial_state(self, batch: int, device=None, dtype=None) -> tuple[torch.Tensor, torch.Tensor]:
+        zeros = torch.zeros(batch, self.config.hidden, device=device, dtype=dtype)
         return zeros, zeros.clone()
 
     def start(self, obs0: torch.Tensor, state=None) -> tuple[torch.Tensor, torch.Tensor]:
         """h_0 = f(o_0, h_init, z_0 = 0): the state after seeing the first observation."""
         if state is None:
-            state = self.initial_state(obs0.shape[0], obs0.device)
+            state = self.initial_state(obs0.shape[0], obs0.device, obs0.dtype)
         z0 = obs0.new_zeros(obs0.shape[0], self.config.latent)
         return self.cell(torch.cat([self.embed(obs0), z0], -1), state)
 
@@ -127,28 +129,57 @@ class LatentModel(nn.Module):
         return out.flip(1)                                                 # (B, T, H)
 
     def forward(self, obs: torch.Tensor, actions: torch.Tensor, state=None,
-                generator: torch.Generator | None = None) -> ModelOutput:
+                generator: torch.Generator | None = None, fused: bool = True) -> ModelOutput:
         """obs (B, T+1, obs_dim), actions (B, T, act_dim); ``state`` carries the forward LSTM
-        across consecutive chunks of one episode (pass it detached)."""
+        across consecutive chunks of one episode (pass it detached). ``fused``: the time loop
+        as one autograd node with a hand-written backward (common/recurrence.py); False runs
+        the same maths as a plain autograd loop (the reference it is tested against)."""
         batch, steps = actions.shape[:2]
         c = self.config
         # A chunk that continues an episode starts from the previous chunk's final state, which
         # has already seen o_0 (that chunk's last observation).
         h, cell_state = self.start(obs[:, 0]) if state is None else state
         b = self.backward_states(obs)                                      # (B, T, H)
-        post_b = self.post_b(b)                                            # (B, T, mlp)
         # The o_t part of the LSTM input projection, for every step at once.
         w_embed, w_latent = self.cell.weight_ih.split([c.embed, c.latent], dim=1)
         embedded = self.embed(obs[:, 1:])                                  # (B, T, E)
         gates_in = F.linear(embedded, w_embed, self.cell.bias_ih + self.cell.bias_hh)  # (B, T, 4H)
         # Both per-step products with h_{t-1} (posterior layer, LSTM recurrence) as one matmul.
         w_h = torch.cat([self.post_h.weight, self.cell.weight_hh], 0)      # (mlp + 4H, H)
-        post_b = post_b + self.post_h.bias
         noise = torch.randn(batch, steps, c.latent, generator=generator, device=obs.device)
+        if fused:
+            # z_aux: the same sample, as its own output, so that the auxiliary head's gradient
+            # reaches the node apart from the ELBO's (the cut in learner/elbo.py: backpropagate).
+            h_prev, z, z_aux, post_mean, post_log_var, h, cell_state = posterior_recurrence(
+                h, cell_state, b, self.post_b.weight, self.post_h.bias, w_h, self.post_out.weight,
+                self.post_out.bias, w_latent, gates_in, noise)
+        else:
+            h_prev, z, post_mean, post_log_var, h, cell_state = self._reference_recurrence(
+                h, cell_state, b, w_h, w_latent, gates_in, noise)
+            z_aux = z
+        prior_mean, prior_log_var = self.prior(h_prev)
+        hz = torch.cat([h_prev, z], -1)
+        act_mean, act_log_var = self.action_decoder(hz)
+        obs_mean, obs_log_var = self.obs_decoder(torch.cat([actions, hz], -1))
+        # Auxiliary cost p(b_t | z_t). The target is detached; the path through z_t's
+        # posterior is cut in learner/elbo.py: backpropagate().
+        aux_mean, aux_log_var = self.aux(z_aux)
+        return ModelOutput(
+            obs_nll=gaussian_nll(obs[:, 1:], obs_mean, obs_log_var),
+            act_nll=gaussian_nll(actions, act_mean, act_log_var),
+            kl=gaussian_kl(post_mean, post_log_var, prior_mean, prior_log_var),
+            aux_nll=gaussian_nll(b.detach(), aux_mean, aux_log_var),
+            state=(h, cell_state),
+        )
+
+    def _reference_recurrence(self, h, cell_state, b, w_h, w_latent, gates_in, noise):
+        """The time loop in plain autograd: (h_prev, z, post_mean, post_log_var, h_T, c_T)."""
+        c = self.config
+        post_b = self.post_b(b) + self.post_h.bias                         # (B, T, mlp)
         # unbind, not [:, t]: the backward of T slices would write T full-size gradients.
         post_b_steps, gates_in_steps, noise_steps = post_b.unbind(1), gates_in.unbind(1), noise.unbind(1)
         hs, zs, post_means, post_log_vars = [], [], [], []
-        for t in range(steps):
+        for t in range(noise.shape[1]):
             hs.append(h)
             from_h = F.linear(h, w_h)
             hidden = F.leaky_relu(from_h[:, : c.mlp] + post_b_steps[t])
@@ -162,23 +193,8 @@ class LatentModel(nn.Module):
             zs.append(z)
             post_means.append(mean)
             post_log_vars.append(log_var)
-        h_prev = torch.stack(hs, 1)                                        # h_{t-1}: (B, T, H)
-        z = torch.stack(zs, 1)                                             # z_t: (B, T, Z)
-        post_mean, post_log_var = torch.stack(post_means, 1), torch.stack(post_log_vars, 1)
-        prior_mean, prior_log_var = self.prior(h_prev)
-        hz = torch.cat([h_prev, z], -1)
-        act_mean, act_log_var = self.action_decoder(hz)
-        obs_mean, obs_log_var = self.obs_decoder(torch.cat([actions, hz], -1))
-        # Auxiliary cost p(b_t | z_t). The target is detached; the path through z_t's
-        # posterior is cut in learner/elbo.py: backpropagate().
-        aux_mean, aux_log_var = self.aux(z)
-        return ModelOutput(
-            obs_nll=gaussian_nll(obs[:, 1:], obs_mean, obs_log_var),
-            act_nll=gaussian_nll(actions, act_mean, act_log_var),
-            kl=gaussian_kl(post_mean, post_log_var, prior_mean, prior_log_var),
-            aux_nll=gaussian_nll(b.detach(), aux_mean, aux_log_var),
-            state=(h, cell_state),
-        )
+        return (torch.stack(hs, 1), torch.stack(zs, 1), torch.stack(post_means, 1),
+                torch.stack(post_log_vars, 1), h, cell_state)
 
     # ----------------------------------------------------------------- acting (imitation policy)
     @torch.no_grad()

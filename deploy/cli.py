@@ -74,10 +74,16 @@ def cmd_launch(args) -> int:
 
 
 def cmd_learner(args) -> int:
-    from learner.learner import run_learner
-
     config = _resolve(args)
     _check_env(config)
+    if config.learner.method != "ppo":
+        from learner.imitation import run_imitation_learner
+
+        if args.resume:
+            raise SystemExit("--resume is not supported for imitation learners yet")
+        return run_imitation_learner(config, _run_dir(config))
+    from learner.learner import run_learner
+
     return run_learner(config, _run_dir(config), resume=args.resume)
 
 

@@ -9,9 +9,10 @@ appendix: start 0.15-0.25, step 0.0005; beta 0.0005).
 
 "We don't account for the gradients of the auxiliary cost with respect to the backward
 network" (section 2.4). Detaching the target b_t is not enough: the cost also reaches b_t
-through z_t ~ q(z_t | h_{t-1}, b_t). So :func:`backpropagate` takes the auxiliary cost's
-gradient separately, for every parameter except the backward network's, and adds it to the
-ELBO's (one extra backward pass; the baselines, which have no auxiliary cost, skip it). The baselines have no KL or auxiliary term; the same
+through z_t ~ q(z_t | h_{t-1}, b_t). So :func:`backpropagate` gives the auxiliary cost's
+gradient to every parameter except the backward network's and adds it to the ELBO's: in the
+same backward pass when the latent model's fused recurrence carries the cut (the default), else
+in one extra pass (the reference; the baselines, which have no auxiliary cost, skip it). The baselines have no KL or auxiliary term; the same
 function trains them. Long episodes train as consecutive chunks with the forward state
 carried across and detached (truncated backpropagation; one optimiser step per chunk).
 """
@@ -23,6 +24,7 @@ import dataclasses
 import torch
 
 from common.model import ModelOutput
+from common.recurrence import aux_cut_nodes
 
 
 @dataclasses.dataclass
@@ -67,10 +69,27 @@ def objective(out: ModelOutput, config: ElboConfig, iteration: int,
     return elbo_loss, aux_loss, metrics
 
 
-def backpropagate(model: torch.nn.Module, elbo_loss: torch.Tensor, aux_loss: torch.Tensor) -> None:
-    """Accumulate d(elbo)/d(all) + d(aux)/d(all but the backward network) into ``.grad``."""
+def backpropagate(model: torch.nn.Module, elbo_loss: torch.Tensor, aux_loss: torch.Tensor,
+                  two_pass: bool = False) -> None:
+    """Accumulate d(elbo)/d(all) + d(aux)/d(all but the backward network) into ``.grad``.
+
+    One backward pass where the graph allows it: the latent model's fused recurrence
+    (common/recurrence.py) gives the auxiliary cost's gradient to its z_aux output only and,
+    told to cut, keeps it from the backward states b_t while passing it to everything else.
+    Otherwise (the reference loop, or ``two_pass``), the auxiliary gradient is taken in a
+    separate pass over every parameter but the backward network's."""
     backward_net = set(model.backward_parameters()) if hasattr(model, "backward_parameters") else set()
     if aux_loss.requires_grad and backward_net:
+        cut = None if two_pass else aux_cut_nodes(elbo_loss, aux_loss, backward_net)
+        if cut is not None:
+            for node in cut:
+                node.cut_aux = True
+            try:
+                (elbo_loss + aux_loss).backward()
+            finally:
+                for node in cut:
+                    node.cut_aux = False
+            return
         others = [p for p in model.parameters() if p.requires_grad and p not in backward_net]
         aux_grads = torch.autograd.grad(aux_loss, others, retain_graph=True, allow_unused=True)
         elbo_loss.backward()

@@ -1,0 +1,74 @@
+"""The imitation policy as an actor behaviour (evaluation actors of the imitation presets).
+
+It runs the learner's current sequence model in the real environment: for the latent model,
+z_t from the prior p(z_t | h_{t-1}), the action decoder's mean for (h_{t-1}, z_t), then
+h_t = f(o_t, h_{t-1}, z_t) with the real observation (paper, section 3.1); for the baselines,
+their LSTM on the real observations. Each environment has its own recurrent state. New weights
+are adopted only when every environment is at the start of an episode (MuJoCo episodes have a
+fixed length, so the actor's envs stay in step), so that each episode is played by one model
+version and its return is that version's test return.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import torch
+
+from common.imitation import ImitationModel
+from common.protocol import Weights
+from common.weights import bytes_to_state
+
+log = logging.getLogger(__name__)
+
+
+class ImitationBehaviour:
+    name = "imitate"
+
+    def __init__(self, weights: Weights, device: str, seed: int):
+        self.device = torch.device(device)
+        self.model = ImitationModel.from_config(weights.config).to(self.device).eval()
+        self.generator = torch.Generator(device=self.device).manual_seed(seed)
+        self.version, self.sha = -1, ""
+        self.pending: Weights | None = None
+        self._load(weights)
+        self.state = None
+        self.z = None
+        self.at_start: np.ndarray | None = None  # per env: at the first step of an episode
+
+    def _load(self, weights: Weights) -> None:
+        self.model.load_state_dict(bytes_to_state(weights.data))
+        self.version, self.sha = weights.version, weights.sha256
+
+    def adopt(self, weights: Weights) -> bool:
+        """Hold the weights until every environment starts a new episode."""
+        if weights.sha256 == self.sha and weights.version == self.version:
+            return False
+        self.pending = weights
+        return False  # counted as adopted when it is loaded, in act()
+
+    def act(self, obs: np.ndarray):
+        obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
+        if self.state is None:
+            self.at_start = np.ones(obs.shape[0], bool)
+        if self.pending is not None and self.at_start.all():
+            self._load(self.pending)
+            self.pending = None
+            self.state = None
+        if self.state is None:
+            self.state = self.model.start(obs_t)
+        action, self.z = self.model.act(self.state, generator=self.generator)
+        return action.cpu().numpy().astype(np.float32), None
+
+    def observe(self, next_obs: np.ndarray, done: np.ndarray) -> None:
+        """After the env step: h_t from the real o_t; a fresh state where an episode restarted."""
+        obs_t = torch.as_tensor(next_obs, dtype=torch.float32, device=self.device)
+        h, c = self.model.observe(self.state, obs_t, self.z)
+        if done.any():
+            index = torch.as_tensor(np.flatnonzero(done), device=self.device)
+            h0, c0 = self.model.start(obs_t[index])
+            h, c = h.clone(), c.clone()
+            h[index], c[index] = h0, c0
+        self.state = (h, c)
+        self.at_start = done.copy()

@@ -1,0 +1,175 @@
+"""Imitation learning pieces shared by the learner (training) and actors (evaluation).
+
+- :class:`Dataset`: expert episodes read back from an MCAP log (``zforce collect``), chunks
+  re-joined by ``(actor, env_index, episode)`` in ``t0`` order; only finished episodes are kept.
+- :class:`ImitationModel`: a sequence model of ``common/model.py`` behind a fixed observation
+  and action normalisation (the dataset's mean and std, stored as buffers so they travel with
+  the weights), with the batched policy interface the evaluation actors run:
+  ``start(obs)`` -> state, ``act(state)`` -> (action, z), ``observe(state, obs, z)`` -> state.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from common.model import ModelConfig, ModelOutput, build_model
+from common.protocol import ProtocolError, TrajectoryChunk, decode
+from common.recording import read_log
+
+log = logging.getLogger(__name__)
+
+
+class DatasetError(ValueError):
+    pass
+
+
+@dataclasses.dataclass
+class Episode:
+    obs: np.ndarray       # (T+1, obs_dim)
+    actions: np.ndarray   # (T, act_dim)
+    rewards: np.ndarray   # (T,)
+
+    @property
+    def episode_return(self) -> float:
+        return float(self.rewards.sum())
+
+
+class Dataset:
+    """Finished expert episodes of one environment, from MCAP files."""
+
+    def __init__(self, episodes: list[Episode], env_id: str):
+        if not episodes:
+            raise DatasetError("the dataset holds no finished episode")
+        self.episodes = episodes
+        self.env_id = env_id
+
+    @classmethod
+    def from_log(cls, paths, max_episodes: int = 0) -> "Dataset":
+        streams: dict[tuple, list[TrajectoryChunk]] = {}
+        env_ids = set()
+        rejected = 0
+        reader = read_log(paths, topics=["zforce/*/traj/**"])
+        for message in reader:
+            try:
+                chunk = decode(message.payload)
+            except ProtocolError:
+                rejected += 1
+                continue
+            if isinstance(chunk, TrajectoryChunk):
+                env_ids.add(chunk.env_id)
+                streams.setdefault((chunk.actor, chunk.env_index, chunk.episode), []).append(chunk)
+        if len(env_ids) > 1:
+            raise DatasetError(f"the dataset mixes environments: {sorted(env_ids)}")
+        episodes, cut = [], 0
+        for key in sorted(streams):
+            chunks = sorted(streams[key], key=lambda c: c.t0)
+            contiguous = chunks[0].t0 == 0 and all(b.t0 == a.t0 + a.steps for a, b in zip(chunks, chunks[1:]))
+            finished = chunks[-1].terminated[-1] or chunks[-1].truncated[-1]
+            if not (contiguous and finished):
+                cut += 1
+                continue
+            episodes.append(Episode(
+                obs=np.concatenate([chunks[0].obs[:1]] + [c.obs[1:] for c in chunks]).astype(np.float32),
+                actions=np.concatenate([c.actions for c in chunks]).astype(np.float32),
+                rewards=np.concatenate([c.rewards for c in chunks]).astype(np.float32)))
+        if max_episodes:
+            episodes = episodes[:max_episodes]
+        log.info("dataset: %d finished episodes (%d cut or incomplete skipped, %d undecodable)%s",
+                 len(episodes), cut, rejected, "; the log was cut short" if reader.truncated else "")
+        if not env_ids:
+            raise DatasetError(f"no trajectory chunks in {paths}")
+        return cls(episodes, env_ids.pop())
+
+    def split(self, test_fraction: float, seed: int) -> tuple["Dataset", "Dataset"]:
+        order = np.random.default_rng(seed).permutation(len(self.episodes))
+        n_test = max(1, int(round(len(order) * test_fraction))) if len(order) > 1 else 0
+        test = [self.episodes[i] for i in order[:n_test]]
+        train = [self.episodes[i] for i in order[n_test:]]
+        return Dataset(train, self.env_id), (Dataset(test, self.env_id) if test else None)
+
+    def statistics(self) -> dict[str, np.ndarray]:
+        obs = np.concatenate([e.obs for e in self.episodes])
+        actions = np.concatenate([e.actions for e in self.episodes])
+        return {"obs_mean": obs.mean(0), "obs_std": obs.std(0) + 1e-3,
+                "act_mean": actions.mean(0), "act_std": actions.std(0) + 1e-3}
+
+    def batch(self, size: int, rng: np.random.Generator, length: int | None = None):
+        """``size`` episodes (all of one length: MuJoCo episodes are fixed-length; shorter
+        ones are padded and masked). Returns obs (B, T+1, .), actions (B, T, .), mask (B, T)."""
+        chosen = [self.episodes[i] for i in rng.integers(0, len(self.episodes), size)]
+        steps = length or max(e.actions.shape[0] for e in chosen)
+        obs = np.zeros((size, steps + 1, chosen[0].obs.shape[1]), np.float32)
+        actions = np.zeros((size, steps, chosen[0].actions.shape[1]), np.float32)
+        mask = np.zeros((size, steps), np.float32)
+        for i, episode in enumerate(chosen):
+            n = min(steps, episode.actions.shape[0])
+            obs[i, : n + 1] = episode.obs[: n + 1]
+            obs[i, n + 1:] = episode.obs[n]  # padding repeats the last observation
+            actions[i, :n] = episode.actions[:n]
+            mask[i, :n] = 1.0
+        return torch.from_numpy(obs), torch.from_numpy(actions), torch.from_numpy(mask)
+
+    @property
+    def steps(self) -> int:
+        return sum(e.actions.shape[0] for e in self.episodes)
+
+
+class ImitationModel(nn.Module):
+    """A sequence model on normalised observations and actions (statistics as buffers)."""
+
+    def __init__(self, config: ModelConfig):
+        super().__init__()
+        self.model_config = {"kind": "imitation", "model": config.to_dict()}
+        self.model = build_model(config)
+        for name, dim in (("obs", config.obs_dim), ("act", config.act_dim)):
+            self.register_buffer(f"{name}_mean", torch.zeros(dim))
+            self.register_buffer(f"{name}_std", torch.ones(dim))
+
+    @classmethod
+    def from_config(cls, config: dict) -> "ImitationModel":
+        if config.get("kind") != "imitation":
+            raise ValueError(f"weights are for model kind {config.get('kind')!r}, not imitation")
+        return cls(ModelConfig(**config["model"]))
+
+    def set_statistics(self, stats: dict[str, np.ndarray]) -> None:
+        for name, value in stats.items():
+            getattr(self, name).copy_(torch.as_tensor(value))
+
+    def backward_parameters(self):
+        inner = getattr(self.model, "backward_parameters", None)
+        return inner() if inner else []
+
+    def _obs(self, obs: torch.Tensor) -> torch.Tensor:
+        return (obs - self.obs_mean) / self.obs_std
+
+    def forward(self, obs, actions, state=None, generator=None) -> ModelOutput:
+        return self.model(self._obs(obs), (actions - self.act_mean) / self.act_std, state=state, generator=generator)
+
+    @torch.no_grad()
+    def start(self, obs: torch.Tensor):
+        return self.model.start(self._obs(obs))
+
+    @torch.no_grad()
+    def act(self, state, generator=None):
+        action, z = self.model.act(state, generator=generator)
+        return action * self.act_std + self.act_mean, z
+
+    @torch.no_grad()
+    def observe(self, state, obs: torch.Tensor, z):
+        return self.model.observe(state, self._obs(obs), z)
+
+
+def load_dataset_paths(spec: str) -> list[Path]:
+    """A dataset argument: one .mcap file, a folder of them, or several joined by commas."""
+    paths = [Path(p) for p in spec.split(",") if p]
+    missing = [str(p) for p in paths if not p.exists()]
+    if missing or not paths:
+        raise DatasetError(f"dataset {spec!r}: {', '.join(missing) or 'no path'} does not exist")
+    return paths
+

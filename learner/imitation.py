@@ -1,0 +1,178 @@
+"""The learner role for imitation learning (paper, section 3.1 and appendix).
+
+Loop::
+
+    load the dataset (MCAP from `zforce collect`), hold out test episodes, fix normalisation
+    publish model weights v0 (and serve them on weights/model/latest)
+    for iteration in budget:
+        a batch of whole episodes -> consecutive chunks, forward state carried (learner/elbo.py)
+        every publish_every iterations: v += 1, publish weights (evaluation actors play them)
+        every test_every iterations: negative ELBO per step on the held-out episodes
+        stats every stats_interval_s: losses, KL weight, iteration, version
+    then learner/done = true in the stats; the launcher stops the run
+
+``learner.method`` picks the model: ``latent`` (the z-forcing model), ``recurrent-policy``,
+``recurrent-decoder`` (the paper's baselines, same sizes and data).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from common.bus import Bus
+from common.config import RunConfig, to_dict
+from common.imitation import Dataset, DatasetError, ImitationModel, load_dataset_paths
+from common.model import ModelConfig
+from common.process import StopFlag
+from common.protocol import ProtocolError, Stats, decode, encode
+from common.weights import save_checkpoint, to_message
+from learner.elbo import ElboConfig, objective, train_on_sequences
+
+log = logging.getLogger(__name__)
+
+
+def elbo_config(config: RunConfig) -> ElboConfig:
+    c = config.imitate
+    return ElboConfig(kl_start=c.kl_start, kl_step=c.kl_step, aux_weight=c.aux_weight, lr=c.lr,
+                      grad_clip=c.grad_clip, chunk_length=c.chunk_length)
+
+
+@torch.no_grad()
+def test_metrics(model: ImitationModel, dataset: Dataset | None, config: ElboConfig, iteration: int,
+                 generator: torch.Generator, batch: int = 64) -> dict[str, float]:
+    """Per-step test losses on held-out episodes (one posterior sample, full KL weight)."""
+    if dataset is None:
+        return {}
+    model.eval()
+    totals: dict[str, float] = {}
+    count = 0
+    for start in range(0, len(dataset.episodes), batch):
+        part = Dataset(dataset.episodes[start: start + batch], dataset.env_id)
+        obs, actions, mask = _ordered(part)
+        state = None
+        for s in range(0, actions.shape[1], config.chunk_length):
+            e = min(s + config.chunk_length, actions.shape[1])
+            out = model(obs[:, s: e + 1], actions[:, s:e], state=state, generator=generator)
+            _, _, metrics = objective(out, config, 10**9, mask[:, s:e])
+            weight = float(mask[:, s:e].sum())
+            for key in ("loss/neg_elbo_per_step", "loss/obs_nll", "loss/act_nll", "loss/kl", "loss/aux_nll"):
+                totals[key] = totals.get(key, 0.0) + metrics[key] * weight
+            count += weight
+            state = out.state
+    model.train()
+    return {key.replace("loss/", "test/"): value / max(count, 1) for key, value in totals.items()}
+
+
+def _ordered(dataset: Dataset):
+    steps = max(e.actions.shape[0] for e in dataset.episodes)
+    n = len(dataset.episodes)
+    first = dataset.episodes[0]
+    obs = np.zeros((n, steps + 1, first.obs.shape[1]), np.float32)
+    actions = np.zeros((n, steps, first.actions.shape[1]), np.float32)
+    mask = np.zeros((n, steps), np.float32)
+    for i, episode in enumerate(dataset.episodes):
+        t = episode.actions.shape[0]
+        obs[i, : t + 1], obs[i, t + 1:] = episode.obs, episode.obs[-1]
+        actions[i, :t], mask[i, :t] = episode.actions, 1.0
+    return torch.from_numpy(obs), torch.from_numpy(actions), torch.from_numpy(mask)
+
+
+def run_imitation_learner(config: RunConfig, run_dir: Path, learner_id: str = "0") -> int:
+    torch.set_num_threads(config.learner.torch_threads)
+    torch.manual_seed(config.seed)
+    stop = StopFlag()
+    cfg = config.imitate
+    try:
+        dataset = Dataset.from_log(load_dataset_paths(cfg.dataset), cfg.max_episodes)
+    except DatasetError as exc:
+        raise SystemExit(f"imitate.dataset: {exc}") from None
+    if dataset.env_id != config.env.id:
+        raise SystemExit(f"imitate.dataset holds {dataset.env_id} episodes, but env.id is {config.env.id}")
+    train, test = dataset.split(cfg.test_fraction, config.seed)
+    device = torch.device(config.learner.device)
+    first = train.episodes[0]
+    model_config = ModelConfig(obs_dim=first.obs.shape[1], act_dim=first.actions.shape[1], embed=cfg.embed,
+                               hidden=cfg.hidden, latent=cfg.latent, mlp=cfg.mlp, kind=config.learner.method)
+    model = ImitationModel(model_config).to(device)
+    model.set_statistics(train.statistics())
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, fused=True)
+    elbo = elbo_config(config)
+    rng = np.random.default_rng(config.seed)
+    generator = torch.Generator(device=device).manual_seed(config.seed)
+    log.info("imitation learner: %s on %d train / %d test episodes (%d steps) of %s",
+             config.learner.method, len(train.episodes), len(test.episodes) if test else 0, train.steps,
+             dataset.env_id)
+
+    bus = Bus(config.bus, config.name)
+    version, iteration = 0, 0
+
+    def weights_payload() -> bytes:
+        return encode(to_message("model", version, model, {**model.model_config, "iteration": iteration}))
+
+    latest = {"payload": weights_payload()}
+    weights_pub = bus.publisher(bus.key("weights", "model"))
+    bus.serve(bus.key("weights", "model", "latest"), lambda: latest["payload"])
+    stats_pub = bus.publisher(bus.key("stats", "learner", learner_id), reliable=False)
+    bus.token(bus.key("alive", "learner", learner_id))
+    episodes_sub = bus.subscribe(bus.key("episodes", "**"), capacity=4096)
+    wait_until = time.monotonic() + cfg.wait_for_eval_s
+    while not stop and time.monotonic() < wait_until and not (
+            bus.alive(bus.key("alive", "recorder", "**"), 0.2) and bus.alive(bus.key("alive", "actor", "**"), 0.2)):
+        time.sleep(0.2)
+    weights_pub.put(latest["payload"])  # v0, now that the recorder can log it
+    metrics: dict = {}
+    last_stats = 0.0
+    started = time.monotonic()
+
+    def publish_stats(done: bool = False) -> None:
+        stats_pub.put(encode(Stats(role="learner", id=learner_id, metrics={
+            "learner/method": config.learner.method, "learner/iteration": iteration, "learner/version": version,
+            "learner/updates": iteration, "learner/done": done, "learner/uptime_s": time.monotonic() - started,
+            "dataset/episodes": len(train.episodes), "dataset/steps": train.steps, **metrics})))
+
+    def checkpoint() -> None:
+        save_checkpoint(run_dir / "checkpoints", "model", version, {"model": model.state_dict()},
+                        {"model_config": model.model_config, "iteration": iteration,
+                         "run_config": to_dict(config)}, keep=config.learner.keep_checkpoints)
+
+    try:
+        while not stop and iteration < cfg.iterations:
+            obs, actions, mask = (t.to(device) for t in train.batch(cfg.batch_size, rng))
+            before = iteration
+            iteration, history = train_on_sequences(model, optimizer, obs, actions, elbo, iteration, mask, generator)
+            metrics.update({k: float(np.mean([h[k] for h in history])) for k in history[0]})
+            if iteration // cfg.publish_every != before // cfg.publish_every or iteration >= cfg.iterations:
+                version += 1
+                latest["payload"] = weights_payload()
+                weights_pub.put(latest["payload"])
+            if iteration // cfg.test_every != before // cfg.test_every or iteration >= cfg.iterations:
+                metrics.update(test_metrics(model, test, elbo, iteration, generator))
+                checkpoint()
+            if time.monotonic() - last_stats >= config.learner.stats_interval_s:
+                publish_stats()
+                last_stats = time.monotonic()
+        checkpoint()
+        log.info("imitation learner done: %d iterations, version %d; waiting for its evaluation", iteration, version)
+        # Keep serving the final weights until an evaluation episode of them came back (or the
+        # timeout, or no evaluation actor is left), then say "done" until the launcher stops us.
+        deadline = time.monotonic() + cfg.eval_timeout_s
+        evaluated = False
+        while not stop:
+            for received in episodes_sub.drain():
+                try:
+                    summary = decode(received.payload)
+                except ProtocolError:
+                    continue
+                evaluated |= getattr(summary, "policy_version", -1) >= version
+            finished = iteration >= cfg.iterations and (
+                evaluated or time.monotonic() > deadline or not bus.alive(bus.key("alive", "actor", "**"), 0.2))
+            publish_stats(done=finished)
+            time.sleep(0.2)
+    finally:
+        bus.close()
+    return 0

@@ -1,0 +1,75 @@
+"""Imitation learning end to end: collect a dataset, train each method on the learner,
+evaluation actors play the published weights and their returns come over the bus into the log."""
+
+from __future__ import annotations
+
+import msgpack
+import numpy as np
+import pytest
+import torch
+
+from common.envs import EnvConfig, env_spec
+from common.imitation import Dataset, ImitationModel
+from common.model import ModelConfig
+from common.policy import GaussianPolicy
+from common.recording import read_log
+from common.weights import save_checkpoint
+from tests.helpers import run_zforce
+
+pytestmark = pytest.mark.timeout(300)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("imitation")
+    spec = env_spec(EnvConfig(id="Reacher-v5"))
+    torch.manual_seed(0)
+    policy = GaussianPolicy(spec.obs_shape[0], spec.act_shape[0], [16])
+    save_checkpoint(root / "expert", "policy", 3, {"policy": policy.state_dict()}, {"model_config": policy.model_config})
+    out = root / "reacher.mcap"
+    result = run_zforce("collect", str(root / "expert"), "--env", "Reacher-v5", "--episodes", "16",
+                        "--out", str(out), "--actors", "2", "--envs-per-actor", "4")
+    assert result.returncode == 0, result.stdout + result.stderr
+    return out
+
+
+def test_dataset_rejoins_episodes_from_chunks(dataset):
+    data = Dataset.from_log(dataset)
+    assert len(data.episodes) >= 16 and data.env_id == "Reacher-v5"
+    for episode in data.episodes:
+        assert episode.obs.shape == (51, 10) and episode.actions.shape == (50, 2)
+    train, test = data.split(0.25, seed=0)
+    assert len(test.episodes) == round(len(data.episodes) * 0.25)
+    obs, actions, mask = train.batch(4, np.random.default_rng(0))
+    assert obs.shape == (4, 51, 10) and mask.sum() == 200
+
+
+@pytest.mark.parametrize("method", ["latent", "recurrent-policy", "recurrent-decoder"])
+def test_imitation_run_trains_and_evaluates_over_the_bus(dataset, tmp_path, method):
+    run_dir = tmp_path / "run"
+    result = run_zforce(
+        "launch", "reacher-imitate", "--run-dir", str(run_dir), "--set", f"learner.method={method}",
+        "--set", f"imitate.dataset={dataset}", "--set", "imitate.iterations=60", "--set", "imitate.publish_every=10",
+        "--set", "imitate.test_every=30", "--set", "imitate.batch_size=4", "--set", "imitate.hidden=32",
+        "--set", "imitate.embed=32", "--set", "imitate.mlp=32", "--set", "imitate.latent=8",
+        "--set", "env.num_envs=2", "--set", "launch.max_wall_s=240")
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "the learner finished its training budget" in result.stdout
+    weights = [msgpack.unpackb(m.payload) for m in read_log(run_dir, topics=["zforce/*/weights/model"])]
+    assert [w["version"] for w in weights] == list(range(len(weights))) and weights[-1]["version"] == 6
+    assert weights[-1]["config"]["iteration"] == 60 and weights[-1]["config"]["kind"] == "imitation"
+    episodes = [msgpack.unpackb(m.payload) for m in read_log(run_dir, topics=["zforce/*/episodes/*"])]
+    assert episodes and {e["behaviour"] for e in episodes} == {"imitate"}
+    assert max(e["policy_version"] for e in episodes) >= 1  # evaluation followed the learner
+    stats = [msgpack.unpackb(m.payload)["metrics"] for m in read_log(run_dir, topics=["zforce/*/stats/learner/*"])]
+    final = stats[-1]
+    assert final["learner/done"] is True and np.isfinite(final["test/neg_elbo_per_step"])
+    if method == "latent":
+        assert final["loss/kl"] > 0 and final["schedule/kl_weight"] == pytest.approx(0.2 + 0.0005 * 59)
+    # The checkpoint names its model config and loads with no extra flags.
+    from common.weights import load_checkpoint
+
+    meta, states = load_checkpoint(run_dir / "checkpoints", "model")
+    model = ImitationModel.from_config(meta["model_config"])
+    model.load_state_dict(states["model"])
+    assert model.model.config.kind == method and meta["iteration"] == 60
