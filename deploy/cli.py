@@ -124,6 +124,22 @@ def cmd_collect(args) -> int:
                    envs_per_actor=args.envs_per_actor, seed=args.seed, stochastic=args.stochastic)
 
 
+def cmd_plot(args) -> int:
+    from deploy.plot import plot
+
+    out = plot(args.runs, Path(args.out), args.label or None)
+    print(f"zforce plot: {out}")
+    return 0
+
+
+def cmd_trace(args) -> int:
+    from deploy.plot import trace
+
+    result = trace(args.checkpoint, args.data, args.episode, Path(args.out))
+    print(f"zforce trace: {result['steps']} steps to {args.out}")
+    return 0
+
+
 def cmd_replay(args) -> int:
     from deploy.replay import replay
 
@@ -179,6 +195,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--stochastic", action="store_true", help="sample actions instead of the policy's mean")
     p.set_defaults(func=cmd_collect)
+
+    p = sub.add_parser("plot", help="test return and loss curves of runs (MCAP logs) to PNG")
+    p.add_argument("runs", nargs="+", help="run folders or .mcap files (several are overlaid)")
+    p.add_argument("--out", default="curves.png", help="the PNG to write (default curves.png)")
+    p.add_argument("--label", action="append", default=[], help="a label per run (default: learner.method)")
+    p.set_defaults(func=cmd_plot)
+
+    p = sub.add_parser("trace", help="the auxiliary cost per step of an episode (subgoal signal) to PNG")
+    p.add_argument("checkpoint", help="a latent-model checkpoint (.json) or a run's checkpoints folder")
+    p.add_argument("data", help="a dataset or run log (.mcap or folder) holding the episode")
+    p.add_argument("--episode", type=int, default=0, help="which finished episode (default 0)")
+    p.add_argument("--out", default="trace.png")
+    p.set_defaults(func=cmd_trace)
 
     p = sub.add_parser("replay", help="republish an MCAP log onto the bus")
     p.add_argument("file", help="an .mcap file or a run folder")

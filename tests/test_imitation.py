@@ -73,3 +73,14 @@ def test_imitation_run_trains_and_evaluates_over_the_bus(dataset, tmp_path, meth
     model = ImitationModel.from_config(meta["model_config"])
     model.load_state_dict(states["model"])
     assert model.model.config.kind == method and meta["iteration"] == 60
+
+    plotted = run_zforce("plot", str(run_dir), "--out", str(tmp_path / "curves.png"))
+    assert plotted.returncode == 0, plotted.stderr
+    assert (tmp_path / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    traced = run_zforce("trace", str(run_dir / "checkpoints"), str(dataset), "--episode", "1",
+                        "--out", str(tmp_path / "trace.png"))
+    if method == "latent":
+        assert traced.returncode == 0, traced.stderr
+        assert "50 steps" in traced.stdout and (tmp_path / "trace.png").stat().st_size > 1000
+    else:  # only the latent model has an auxiliary cost: refused with a reason
+        assert traced.returncode != 0 and "only the latent model" in traced.stderr
