@@ -117,6 +117,7 @@ class ImitationConfig:
     # Training starts when the recorder and an evaluation actor are up (or after this long),
     # so the whole curve is recorded; the run ends once an episode of the final weights came
     # back (or after eval_timeout_s).
+    prediction_prefix: int = 20     # open-loop prediction test: steps read before rolling out
     wait_for_eval_s: float = 120.0
     eval_timeout_s: float = 120.0
 

@@ -32,6 +32,7 @@ from common.process import StopFlag
 from common.protocol import ProtocolError, Stats, decode, encode
 from common.weights import save_checkpoint, to_message
 from learner.elbo import ElboConfig, objective, train_on_sequences
+from learner.evaluation import open_loop_errors
 
 log = logging.getLogger(__name__)
 
@@ -156,6 +157,10 @@ def run_imitation_learner(config: RunConfig, run_dir: Path, learner_id: str = "0
             if time.monotonic() - last_stats >= config.learner.stats_interval_s:
                 publish_stats()
                 last_stats = time.monotonic()
+        if test is not None and config.learner.method != "recurrent-policy":
+            errors = open_loop_errors(model, test, cfg.prediction_prefix, [1, 10, 50, 100])
+            metrics.update({f"test/pred_mse_h{k}": v for k, v in errors.items() if v is not None})
+            log.info("open-loop prediction error on the test episodes: %s", errors)
         checkpoint()
         log.info("imitation learner done: %d iterations, version %d; waiting for its evaluation", iteration, version)
         # Keep serving the final weights until an evaluation episode of them came back (or the

@@ -64,6 +64,9 @@ def test_imitation_run_trains_and_evaluates_over_the_bus(dataset, tmp_path, meth
     stats = [msgpack.unpackb(m.payload)["metrics"] for m in read_log(run_dir, topics=["zforce/*/stats/learner/*"])]
     final = stats[-1]
     assert final["learner/done"] is True and np.isfinite(final["test/neg_elbo_per_step"])
+    if method != "recurrent-policy":  # the open-loop prediction test ran on the held-out episodes
+        assert np.isfinite(final["test/pred_mse_h1"]) and np.isfinite(final["test/pred_mse_h10"])
+        assert "test/pred_mse_h50" not in final  # 50-step Reacher episodes: no 50-step horizon after the prefix
     if method == "latent":
         assert final["loss/kl"] > 0 and final["schedule/kl_weight"] == pytest.approx(0.2 + 0.0005 * 59)
     # The checkpoint names its model config and loads with no extra flags.
