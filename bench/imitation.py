@@ -1,0 +1,118 @@
+"""Imitation learning results: the latent model against the paper's two baselines.
+
+For each task: collect an expert dataset with ``zforce collect`` (the shipped experts), then for
+each method (latent, recurrent-policy, recurrent-decoder) and seed, a real
+``zforce launch <task>-imitate`` run (learner + recorder + evaluation actors over Zenoh) with
+the same sizes, data and budget. Test return at the fixed budget = the mean return of the
+evaluation episodes played by the final weights, read back from each run's MCAP log; the test
+negative ELBO per step and the open-loop prediction errors come from the learner's final
+stats. Baseline in the same script: the expert's own return on the same environment (from the
+dataset's episode summaries).
+
+    python bench/imitation.py                 # Reacher-v5 and HalfCheetah-v5, seeds 0 1 2
+    python bench/imitation.py --quick         # Reacher-v5, tiny budget, seed 0 (about a minute)
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import msgpack
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+from common.recording import read_log  # noqa: E402
+
+METHODS = ["latent", "recurrent-policy", "recurrent-decoder"]
+TASKS = {  # env id: (preset, expert, dataset episodes, imitation overrides)
+    "Reacher-v5": ("reacher-imitate", "experts/reacher-v5", 1000, []),
+    "HalfCheetah-v5": ("halfcheetah-imitate", "experts/halfcheetah-v5", 100, []),
+}
+QUICK = ["--set", "imitate.iterations=60", "--set", "imitate.publish_every=20", "--set", "imitate.test_every=60",
+         "--set", "imitate.batch_size=8", "--set", "imitate.hidden=64", "--set", "imitate.embed=64",
+         "--set", "imitate.mlp=64", "--set", "imitate.latent=16"]
+
+
+def zforce(*args: str, log_path: Path) -> None:
+    with open(log_path, "w") as log:
+        result = subprocess.run([sys.executable, "-m", "deploy.cli", *args], cwd=REPO, stdout=log,
+                                stderr=subprocess.STDOUT, timeout=6 * 3600)
+    if result.returncode != 0:
+        raise SystemExit(f"zforce {' '.join(args[:2])} failed ({result.returncode}); see {log_path}")
+
+
+def final_figures(run_dir: Path) -> dict:
+    weights = [msgpack.unpackb(m.payload) for m in read_log(run_dir, topics=["zforce/*/weights/model"])]
+    final_version = max(w["version"] for w in weights)
+    returns = [msgpack.unpackb(m.payload) for m in read_log(run_dir, topics=["zforce/*/episodes/*"])]
+    final_returns = [e["episode_return"] for e in returns if e["policy_version"] == final_version]
+    stats = [msgpack.unpackb(m.payload)["metrics"] for m in read_log(run_dir, topics=["zforce/*/stats/learner/*"])]
+    last = stats[-1]
+    return {"test_return": statistics.mean(final_returns) if final_returns else None,
+            "test_episodes": len(final_returns), "final_version": final_version,
+            "iterations": last.get("learner/iteration"),
+            **{k: last[k] for k in last if k.startswith("test/")}}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=list(TASKS))
+    parser.add_argument("--out", default=str(REPO / "bench" / "out" / "imitation"))
+    args = parser.parse_args()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    tasks = ["Reacher-v5"] if args.quick else args.tasks
+    seeds = [0] if args.quick else args.seeds
+    results = {}
+    for env_id in tasks:
+        preset, expert, episodes, overrides = TASKS[env_id]
+        episodes = 40 if args.quick else episodes
+        dataset = out / f"{preset}-data.mcap"
+        if not dataset.exists():
+            print(f"[imitation] collecting {episodes} expert episodes of {env_id}", file=sys.stderr, flush=True)
+            zforce("collect", expert, "--env", env_id, "--episodes", str(episodes), "--out", str(dataset),
+                   log_path=out / f"{preset}-collect.log")
+        expert_returns = [msgpack.unpackb(m.payload)["episode_return"]
+                          for m in read_log(dataset, topics=["zforce/*/episodes/*"])]
+        table = {}
+        for method in METHODS:
+            runs = []
+            for seed in seeds:
+                run_dir = out / f"{preset}-{method}-s{seed}"
+                print(f"[imitation] {env_id} {method} seed {seed}", file=sys.stderr, flush=True)
+                start = time.monotonic()
+                zforce("launch", preset, "--run-dir", str(run_dir), "--set", f"learner.method={method}",
+                       "--set", f"imitate.dataset={dataset}", "--set", f"seed={seed}", *overrides,
+                       *(QUICK if args.quick else []), log_path=out / f"{preset}-{method}-s{seed}.log")
+                figures = final_figures(run_dir)
+                figures.update(seed=seed, wall_s=round(time.monotonic() - start, 1))
+                print(f"[imitation]   test return {figures['test_return']}", file=sys.stderr, flush=True)
+                runs.append(figures)
+            finals = [r["test_return"] for r in runs if r["test_return"] is not None]
+            table[method] = {"runs": runs, "test_return_mean": statistics.mean(finals) if finals else None,
+                             "test_return_std": statistics.stdev(finals) if len(finals) > 1 else 0.0}
+        results[env_id] = {"methods": table, "dataset_episodes": len(expert_returns),
+                           "expert_return": statistics.mean(expert_returns)}
+    print(json.dumps({
+        "bench": "imitation", "quick": args.quick, "seeds": seeds, "results": results,
+        "baseline": "the expert's own mean return on the dataset episodes",
+        "command": "python bench/imitation.py" + (" --quick" if args.quick else ""),
+        "machine": {"platform": platform.platform(), "processor": platform.processor(), "cores": os.cpu_count()},
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+    }))
+
+
+if __name__ == "__main__":
+    main()
