@@ -16,6 +16,9 @@ Only the posterior sample and the LSTM cell depend on the recurrence, so only th
 time loop: the backward LSTM is one fused ``nn.LSTM`` call, the input projections of the
 posterior (b_t part) and of the LSTM cell (o_t part) are computed for all steps at once before
 the loop, and the prior, both decoders and the auxiliary model run on all steps at once after.
+The loop itself is one autograd node with a hand-written backward through time
+(common/recurrence.py), which also carries the auxiliary cost's gradient cut; ``fused=False``
+runs it as a plain autograd loop instead, the reference the node is tested against.
 """
 
 from __future__ import annotations
@@ -144,21 +147,19 @@ class LatentModel(nn.Module):
         w_embed, w_latent = self.cell.weight_ih.split([c.embed, c.latent], dim=1)
         embedded = self.embed(obs[:, 1:])                                  # (B, T, E)
         gates_in = F.linear(embedded, w_embed, self.cell.bias_ih + self.cell.bias_hh)  # (B, T, 4H)
-        # Both per-step products with h_{t-1} (posterior layer, LSTM recurrence) as one matmul.
-        w_h = torch.cat([self.post_h.weight, self.cell.weight_hh], 0)      # (mlp + 4H, H)
         noise = torch.randn(batch, steps, c.latent, generator=generator, device=obs.device)
         if fused:
-            # z_aux: the same sample, as its own output, so that the auxiliary head's gradient
-            # reaches the node apart from the ELBO's (the cut in learner/elbo.py: backpropagate).
-            h_prev, z, z_aux, post_mean, post_log_var, h, cell_state = posterior_recurrence(
-                h, cell_state, b, self.post_b.weight, self.post_h.bias, w_h, self.post_out.weight,
-                self.post_out.bias, w_latent, gates_in, noise)
+            # hz = [h_prev, z]: the decoders' input. z_aux: z again, as its own output, so that
+            # the auxiliary head's gradient reaches the node apart from the ELBO's (the cut in
+            # learner/elbo.py: backpropagate).
+            h_prev, hz, z_aux, post_mean, post_log_var, h, cell_state = posterior_recurrence(
+                h, cell_state, b, self.post_b.weight, self.post_h.weight, self.post_h.bias,
+                self.cell.weight_hh, w_latent, self.post_out.weight, self.post_out.bias, gates_in, noise)
         else:
             h_prev, z, post_mean, post_log_var, h, cell_state = self._reference_recurrence(
-                h, cell_state, b, w_h, w_latent, gates_in, noise)
-            z_aux = z
+                h, cell_state, b, w_latent, gates_in, noise)
+            hz, z_aux = torch.cat([h_prev, z], -1), z
         prior_mean, prior_log_var = self.prior(h_prev)
-        hz = torch.cat([h_prev, z], -1)
         act_mean, act_log_var = self.action_decoder(hz)
         obs_mean, obs_log_var = self.obs_decoder(torch.cat([actions, hz], -1))
         # Auxiliary cost p(b_t | z_t). The target is detached; the path through z_t's
@@ -172,9 +173,11 @@ class LatentModel(nn.Module):
             state=(h, cell_state),
         )
 
-    def _reference_recurrence(self, h, cell_state, b, w_h, w_latent, gates_in, noise):
+    def _reference_recurrence(self, h, cell_state, b, w_latent, gates_in, noise):
         """The time loop in plain autograd: (h_prev, z, post_mean, post_log_var, h_T, c_T)."""
         c = self.config
+        # Both per-step products with h_{t-1} (posterior layer, LSTM recurrence) as one matmul.
+        w_h = torch.cat([self.post_h.weight, self.cell.weight_hh], 0)      # (mlp + 4H, H)
         post_b = self.post_b(b) + self.post_h.bias                         # (B, T, mlp)
         # unbind, not [:, t]: the backward of T slices would write T full-size gradients.
         post_b_steps, gates_in_steps, noise_steps = post_b.unbind(1), gates_in.unbind(1), noise.unbind(1)

@@ -1,29 +1,31 @@
 """The latent model's forward recurrence as one autograd node, with a hand-written backward.
 
-For t = 1..T, with h, c = h_{t-1}, c_{t-1} (``common/model.py``: LatentModel.forward has the
-same maths as a plain autograd loop, the reference this is tested against)::
+For t = 1..T, with h, c = h_{t-1}, c_{t-1} (``common/model.py``: LatentModel.forward(fused=False)
+runs the same maths as a plain autograd loop, the reference this is tested against)::
 
-    from_h = h @ W_h^T                      W_h = [post_h.weight; cell.weight_hh]  (mlp + 4H, H)
-    hidden = leaky_relu(from_h[:, :mlp] + b_t @ W_pb^T + bias_post)        posterior layer 1
+    hidden = leaky_relu(h @ W_post^T + b_t @ W_pb^T + bias_post)      posterior, first layer
     mean, lv = (hidden @ W_out^T + b_out).chunk(2); lv = clamp(lv, -8, 8)
-    z      = mean + exp(lv / 2) * eps_t                                     reparameterised sample
-    gates  = G_t + from_h[:, mlp:] + z @ W_lat^T     G = embed(o_t) @ W_embed^T + b_ih + b_hh
+    z      = mean + exp(lv / 2) * eps_t                               reparameterised sample
+    gates  = G_t + [h, z] @ [W_hh, W_lat]^T        G = embed(o_t) @ W_embed^T + b_ih + b_hh
     c' = sigmoid(f) c + sigmoid(i) tanh(g);  h' = sigmoid(o) tanh(c')
 
-Outputs: h_{t-1} for every step, z (twice: ``z`` for the ELBO, ``z_aux`` for the auxiliary
-head), the posterior's mean and clamped log-variance, and the final (h_T, c_T).
+Outputs: h_{t-1} and [h_{t-1}, z_t] for every step (the prior's and the decoders' inputs), z_t
+again as ``z_aux`` (the auxiliary head's input), the posterior's mean and clamped log-variance,
+and the final (h_T, c_T).
 
-The forward runs without autograd into preallocated time-major buffers; the backward is one
-reverse loop of small matrix products (the per-step work), and every weight gradient is one
-matrix product over all B*T rows after the loop, as cuDNN does.
+The forward runs without autograd into preallocated time-major buffers (h_{t-1} and z_t side
+by side, so that the gates are one product) and also writes the LSTM cell's derivative
+factors while a step is in cache; the backward is one reverse loop of three small products per
+step, and every weight gradient is one product over all B*T rows after the loop, as cuDNN does.
 
 The auxiliary-gradient cut (Ke et al. 2019, section 2.4: the auxiliary cost must not train the
 backward network). As an autograd function the node is exact: every input gets the gradient of
-everything. :func:`aux_cut_nodes` finds, for a backward pass, the nodes whose ``z_aux`` output
-carries all of the auxiliary cost's way to the backward network; set ``cut_aux`` on them and
-their backward runs two channels stacked along the batch -- A: the gradients of all outputs but
-``z_aux``, B: ``z_aux``'s -- gives every input A + B except the backward states ``b``, which get
-A only. One backward pass then equals the two passes of ``learner/elbo.py``'s reference.
+all its outputs. Set ``cut_aux`` on the node (learner/elbo.py: backpropagate, after
+:func:`aux_cut_nodes` has checked that the auxiliary cost reaches the backward network only
+through ``z_aux``, and the ELBO never through it) and the backward runs a second channel
+stacked along the batch that carries ``z_aux``'s gradient alone: every input gets the total,
+the backward states ``b`` get the total less that channel, i.e. the ELBO's gradient only. One
+backward pass then equals the reference's two (the auxiliary cost's gradient taken apart).
 """
 
 from __future__ import annotations
@@ -36,175 +38,193 @@ from torch.autograd.function import once_differentiable
 LOG_VAR_CLAMP = 8.0
 LEAKY_SLOPE = 0.01  # nn.LeakyReLU / F.leaky_relu default
 
-# Output positions (see PosteriorRecurrence.forward).
-OUT_H_PREV, OUT_Z, OUT_Z_AUX, OUT_MEAN, OUT_LOG_VAR, OUT_H_LAST, OUT_C_LAST = range(7)
+# Output positions, and the position of the backward states among the inputs.
+OUT_H_PREV, OUT_HZ, OUT_Z_AUX, OUT_MEAN, OUT_LOG_VAR, OUT_H_LAST, OUT_C_LAST = range(7)
+IN_B = 2
 
 
 class PosteriorRecurrence(torch.autograd.Function):
-    """(h0, c0, b, W_pb, bias_post, W_h, W_out, b_out, W_lat, G, eps) ->
-    (h_prev, z, z_aux, mean, log_var, h_T, c_T); shapes in :func:`posterior_recurrence`."""
+    """(h0, c0, b, W_pb, W_post, bias_post, W_hh, W_lat, W_out, b_out, G, eps) ->
+    (h_prev, hz, z_aux, mean, log_var, h_T, c_T); shapes in :func:`posterior_recurrence`."""
 
     @staticmethod
-    def forward(ctx, h0, c0, b, w_pb, bias_post, w_h, w_out, b_out, w_lat, gates_in, eps):
+    def forward(ctx, h0, c0, b, w_pb, w_post, bias_post, w_hh, w_lat, w_out, b_out, gates_in, eps):
         batch, steps, hidden = b.shape
-        mlp = w_pb.shape[0]
-        latent = w_lat.shape[1]
-        four_h = 4 * hidden
-        dtype, device = h0.dtype, h0.device
-        new = dict(dtype=dtype, device=device)
-        # Per-step input parts, time-major: [posterior layer-1 b_t part | LSTM gates' o_t part].
-        # The per-step product with h_{t-1} is then added in place: fh[t] += h_{t-1} @ W_h^T.
-        fh = torch.empty(steps, batch, mlp + four_h, **new)
-        fh_batch_first = fh.transpose(0, 1)
-        fh_batch_first[:, :, :mlp] = torch.nn.functional.linear(b, w_pb, bias_post)
-        fh_batch_first[:, :, mlp:] = gates_in
-        hs = torch.empty(steps + 1, batch, hidden, **new)   # h_0 .. h_T
-        cs = torch.empty(steps + 1, batch, hidden, **new)   # c_0 .. c_T
-        tanh_c = torch.empty(steps, batch, hidden, **new)   # tanh(c_t), t = 1..T
-        post = torch.empty(steps, batch, 2 * latent, **new)  # posterior [mean | raw log-variance]
-        log_var = torch.empty(steps, batch, latent, **new)
+        mlp, latent = w_pb.shape[0], w_lat.shape[1]
+        new = dict(dtype=h0.dtype, device=h0.device)
+        training = any(ctx.needs_input_grad)
+        post_in = torch.nn.functional.linear(b, w_pb, bias_post)   # b_t part, (B, T, mlp)
+        hzs = torch.empty(steps + 1, batch, hidden + latent, **new)  # [h_{t-1}, z_t]; h_T last
+        hid = torch.empty(steps, batch, mlp, **new)           # posterior hidden layer
+        act = torch.empty(steps, batch, 4 * hidden, **new)    # gate activations i, f, g, o
+        post = torch.empty(steps, batch, 2 * latent, **new)   # [mean | raw log-variance]
+        log_var = torch.empty(steps, batch, latent, **new)    # clamped
         std = torch.empty(steps, batch, latent, **new)
-        zs = torch.empty(steps, batch, latent, **new)
-        eps_t = eps.transpose(0, 1)
-        hs[0] = h0
-        cs[0] = c0
-        w_h_t, w_out_t, w_lat_t = w_h.t(), w_out.t(), w_lat.t()
-        h2 = 2 * hidden
-        h3 = 3 * hidden
+        c = c0.clone()
+        tanh_c = torch.empty(batch, hidden, **new)
+        hzs[0, :, :hidden] = h0
+        hs, zs = hzs[:, :, :hidden], hzs[:, :, hidden:]
+        w_post_t, w_out_t = w_post.t(), w_out.t()
+        w_hz_t = torch.cat([w_hh, w_lat], 1).t()
+        gate_i, gate_f, gate_g, gate_o = act.unflatten(-1, (4, hidden)).unbind(2)
+        step_lists = [post_in.unbind(1), gates_in.unbind(1), eps.unbind(1), hid.unbind(0), act.unbind(0),
+                      act[:, :, :2 * hidden].unbind(0), post.unbind(0), post[:, :, :latent].unbind(0),
+                      post[:, :, latent:].unbind(0), log_var.unbind(0), std.unbind(0), hzs.unbind(0),
+                      hs.unbind(0), zs.unbind(0), hs[1:].unbind(0),
+                      gate_i.unbind(0), gate_f.unbind(0), gate_g.unbind(0), gate_o.unbind(0)]
+        if training:
+            # Backward factors: d gate pre-activation = dc_total * d_act[:, :3] (i, f, g) and
+            # dh * d_act[:, 3] (o), where dc_total = dc + dh * dc_dh.
+            d_act = torch.empty(steps, batch, 4, hidden, **new)
+            dc_dh = torch.empty(steps, batch, hidden, **new)
+            tmp = torch.empty(batch, hidden, **new)
+            step_lists += [d_act.view(steps, batch, 4 * hidden).unbind(0), d_act[:, :, 0].unbind(0),
+                           d_act[:, :, 1].unbind(0), d_act[:, :, 2].unbind(0), d_act[:, :, 3].unbind(0),
+                           dc_dh.unbind(0)]
         leaky = torch.nn.functional.leaky_relu_
-        for t, (fh_t, post_t, lv_t, std_t, z_t, eps_s, h_prev, c_prev, h_next, c_next, tc_t) in enumerate(zip(
-                fh.unbind(0), post.unbind(0), log_var.unbind(0), std.unbind(0), zs.unbind(0), eps_t.unbind(0),
-                hs[:-1].unbind(0), cs[:-1].unbind(0), hs[1:].unbind(0), cs[1:].unbind(0), tanh_c.unbind(0))):
-            fh_t.addmm_(h_prev, w_h_t)
-            hid = fh_t[:, :mlp]
-            leaky(hid, LEAKY_SLOPE)
-            torch.addmm(b_out, hid, w_out_t, out=post_t)
-            torch.clamp(post_t[:, latent:], -LOG_VAR_CLAMP, LOG_VAR_CLAMP, out=lv_t)
-            torch.mul(lv_t, 0.5, out=std_t).exp_()
-            torch.addcmul(post_t[:, :latent], std_t, eps_s, out=z_t)
-            gates = fh_t[:, mlp:]
-            gates.addmm_(z_t, w_lat_t)
-            gates[:, :h2].sigmoid_()
-            gates[:, h2:h3].tanh_()
-            gates[:, h3:].sigmoid_()
-            torch.mul(gates[:, hidden:h2], c_prev, out=c_next).addcmul_(gates[:, :hidden], gates[:, h2:h3])
-            torch.mul(gates[:, h3:], torch.tanh(c_next, out=tc_t), out=h_next)
-        ctx.save_for_backward(b, w_pb, w_h, w_out, w_lat, eps, fh, hs, cs, tanh_c, post, std, zs)
-        ctx.cut_aux = False  # set by aux_cut_nodes' caller for one backward pass
-        z_out = zs.transpose(0, 1)
-        return (hs[:-1].transpose(0, 1), z_out, z_out.clone(), post[:, :, :latent].transpose(0, 1),
-                log_var.transpose(0, 1), hs[-1].clone(), cs[-1].clone())
+        addmm, mul, addcmul = torch.addmm, torch.mul, torch.addcmul
+        for (p_t, g_in_t, eps_t, hid_t, act_t, if_t, post_t, mean_t, raw_lv_t, lv_t, std_t, hz_t, h, z_t,
+             h_next, i, f, g, o, *factors) in zip(*step_lists):
+            addmm(p_t, h, w_post_t, out=hid_t)
+            leaky(hid_t, LEAKY_SLOPE)
+            addmm(b_out, hid_t, w_out_t, out=post_t)
+            torch.clamp(raw_lv_t, -LOG_VAR_CLAMP, LOG_VAR_CLAMP, out=lv_t)
+            mul(lv_t, 0.5, out=std_t).exp_()
+            addcmul(mean_t, std_t, eps_t, out=z_t)
+            addmm(g_in_t, hz_t, w_hz_t, out=act_t)
+            if_t.sigmoid_()
+            g.tanh_()
+            o.sigmoid_()
+            if training:
+                d_t, d_i, d_f, d_g, d_o, dc_dh_t = factors
+                addcmul(act_t, act_t, act_t, value=-1, out=d_t)          # a (1 - a)
+                d_i.mul_(g)                                              # g i (1 - i)
+                d_f.mul_(c)                                              # c_{t-1} f (1 - f)
+                addcmul(i, mul(i, g, out=tmp), g, value=-1, out=d_g)     # i (1 - g^2)
+            c.mul_(f).addcmul_(i, g)
+            mul(o, torch.tanh(c, out=tanh_c), out=h_next)
+            if training:
+                d_o.mul_(tanh_c)                                         # tanh(c_t) o (1 - o)
+                addcmul(o, mul(o, tanh_c, out=tmp), tanh_c, value=-1, out=dc_dh_t)  # o (1 - tanh^2 c_t)
+        if training:
+            ctx.save_for_backward(b, w_pb, w_post, w_hh, w_lat, w_out, eps, hid, act, hzs, post, std, d_act, dc_dh)
+        ctx.cut_aux = False  # set by backpropagate (learner/elbo.py) for one backward pass
+        return (hs[:-1].transpose(0, 1), hzs[:-1].transpose(0, 1), zs[:-1].transpose(0, 1).clone(),
+                post[:, :, :latent].transpose(0, 1), log_var.transpose(0, 1), hs[-1].clone(), c)
 
     @staticmethod
     @once_differentiable
-    def backward(ctx, g_h_prev, g_z, g_z_aux, g_mean, g_log_var, g_h_last, g_c_last):
-        b, w_pb, w_h, w_out, w_lat, eps, fh, hs, cs, tanh_c, post, std, zs = ctx.saved_tensors
-        steps, batch, width = fh.shape
-        hidden = hs.shape[-1]
-        latent = zs.shape[-1]
-        mlp = width - 4 * hidden
+    def backward(ctx, g_h_prev, g_hz, g_z_aux, g_mean, g_log_var, g_h_last, g_c_last):
+        b, w_pb, w_post, w_hh, w_lat, w_out, eps, hid, act, hzs, post, std, d_act, dc_dh = ctx.saved_tensors
+        steps, batch, mlp = hid.shape
+        hidden, latent = w_hh.shape[1], w_lat.shape[1]
+        # Channels, stacked along the batch: with the cut, [aux, total] -- aux: z_aux's gradient
+        # alone; total: every output's -- without it, [total] alone. Everything but b takes the
+        # total; b takes total - aux: the gradient of every output but z_aux.
         channels = 2 if ctx.cut_aux else 1
+        total = channels - 1
         rows = channels * batch
-        new = dict(dtype=fh.dtype, device=fh.device)
+        new = dict(dtype=hid.dtype, device=hid.device)
 
-        # Every per-step derivative factor at once, before the loop.
-        acts = fh[:, :, mlp:].unflatten(-1, (4, hidden))          # (T, B, 4, H): sigmoid i, f, tanh g, sigmoid o
-        i, f, g, o = acts.unbind(2)
-        d_act = torch.empty_like(acts)                             # d gate pre-activation per unit dc (i, f, g) / dh (o)
-        torch.mul(g, i * (1 - i), out=d_act[:, :, 0])
-        torch.mul(cs[:-1], f * (1 - f), out=d_act[:, :, 1])
-        torch.mul(i, 1 - g * g, out=d_act[:, :, 2])
-        torch.mul(tanh_c, o * (1 - o), out=d_act[:, :, 3])
-        dc_from_dh = o * (1 - tanh_c * tanh_c)                     # (T, B, H)
-        hid = fh[:, :, :mlp]
-        leaky_grad = torch.where(hid > 0, 1.0, LEAKY_SLOPE).to(fh.dtype)  # (T, B, mlp)
         raw_lv = post[:, :, latent:]
-        clamp_pass = ((raw_lv >= -LOG_VAR_CLAMP) & (raw_lv <= LOG_VAR_CLAMP)).to(fh.dtype)
-        dlv_from_dz = eps.transpose(0, 1) * std * 0.5 * clamp_pass  # (T, B, Z)
+        clamp_pass = ((raw_lv >= -LOG_VAR_CLAMP) & (raw_lv <= LOG_VAR_CLAMP)).to(hid.dtype)
+        dlv_dz = eps.transpose(0, 1) * std * 0.5 * clamp_pass        # d raw log-variance / d z
+        # Incoming gradients, time-major, per channel: of [h_{t-1}, z_t] (T, C, B, H + Z), and of
+        # the posterior's [mean, raw log-variance] (T, C, B, 2Z).
+        g_in = torch.empty(steps, channels, batch, hidden + latent, **new)
+        torch.add(g_hz[:, :, :hidden], g_h_prev, out=g_in[:, total, :, :hidden].transpose(0, 1))
+        torch.add(g_hz[:, :, hidden:], g_z_aux, out=g_in[:, total, :, hidden:].transpose(0, 1))
+        if channels == 2:
+            g_in[:, 0, :, :hidden] = 0
+            g_in[:, 0, :, hidden:] = g_z_aux.transpose(0, 1)
+        g_post = torch.zeros(steps, channels, batch, 2 * latent, **new)
+        g_post[:, total, :, :latent] = g_mean.transpose(0, 1)
+        torch.mul(g_log_var.transpose(0, 1), clamp_pass, out=g_post[:, total, :, latent:])
 
-        # Incoming gradients, time-major, channel-stacked: (T, C, B, .). Channel B (the
-        # auxiliary cost) gets only z_aux's gradient.
-        def stacked(a_part, b_part, size):
-            out = torch.zeros(steps, channels, batch, size, **new)
-            if a_part is not None:
-                out[:, 0] = a_part.transpose(0, 1)
-            if b_part is not None:
-                out[:, channels - 1] += b_part.transpose(0, 1)
-            return out
-
-        g_z_st = stacked(g_z, g_z_aux, latent)
-        g_post_st = torch.zeros(steps, channels, batch, 2 * latent, **new)
-        g_post_st[:, 0, :, :latent] = g_mean.transpose(0, 1)
-        g_post_st[:, 0, :, latent:] = g_log_var.transpose(0, 1) * clamp_pass
-        g_h_st = stacked(g_h_prev, None, hidden)
-
-        d_fh = torch.empty(steps, channels, batch, width, **new)   # d [pre-activation of hidden | gates]
+        # Gradients of the posterior pre-activation and of the gates for step t, both channels,
+        # as rows t B .. (t + C) B: step t's aux rows are step t - 1's total rows, written after
+        # them, so the total rows of all steps end up in order from row (C - 1) B on.
+        d_pre_rows = torch.empty((steps + channels - 1) * batch, mlp, **new)
+        d_gate_rows = torch.empty((steps + channels - 1) * batch, 4 * hidden, **new)
+        d_pre = d_pre_rows[total * batch:].view(steps, batch, mlp)             # total channel
+        d_gates = d_gate_rows[total * batch:].view(steps, batch, 4 * hidden)
+        d_pre_aux = torch.empty(steps, batch, mlp, **new) if channels == 2 else None
         d_post = torch.empty(steps, channels, batch, 2 * latent, **new)
         dh = torch.zeros(channels, batch, hidden, **new)
         dc = torch.zeros(channels, batch, hidden, **new)
-        dh[0] = g_h_last
-        dc[0] = g_c_last
-        d_hid = torch.empty(rows, mlp, **new)
-        d_z = torch.empty(rows, latent, **new)
+        dh[total] = g_h_last
+        dc[total] = g_c_last
         dct = torch.empty(channels, batch, hidden, **new)
-        d_fh_4 = d_fh[:, :, :, mlp:].unflatten(-1, (4, hidden))    # (T, C, B, 4, H)
+        dct_wide = dct.unsqueeze(2)
+        d_hz = torch.empty(rows, hidden + latent, **new)
+        d_hid = torch.empty(rows, mlp, **new)
+        d_hid_3 = d_hid.view(channels, batch, mlp)
+        d_z_3 = d_hz[:, hidden:].view(channels, batch, latent)
+        dh_from_gates, dh_2d = d_hz[:, :hidden], dh.view(rows, hidden)
+        w_hz = torch.cat([w_hh, w_lat], 1)                            # (4H, H + Z)
+        pre_steps = [d_pre_rows[t * batch:(t + channels) * batch] for t in range(steps)]
+        gate_steps = [d_gate_rows[t * batch:(t + channels) * batch] for t in range(steps)]
+        step_lists = [pre_steps, gate_steps, d_act[:, :, :3].unbind(0), d_act[:, :, 3].unbind(0),
+                      dc_dh.unbind(0), act.unflatten(-1, (4, hidden))[:, :, 1].unbind(0), g_in.unbind(0),
+                      d_post.unbind(0), g_post.unbind(0), dlv_dz.unbind(0), hid.unbind(0)]
+        leaky_backward = torch.ops.aten.leaky_relu_backward.grad_input
+        addmm, mm, mul, addcmul = torch.addmm, torch.mm, torch.mul, torch.addcmul
         for t in range(steps - 1, -1, -1):
-            dfh_t = d_fh[t]
-            dgates = d_fh_4[t]
-            dact_t = d_act[t]
-            torch.addcmul(dc, dh, dc_from_dh[t], out=dct)
-            torch.mul(dct.unsqueeze(2), dact_t[:, :3], out=dgates[:, :, :3])
-            torch.mul(dh, dact_t[:, 3], out=dgates[:, :, 3])
-            torch.mul(dct, f[t], out=dc)
-            dg2 = dfh_t[:, :, mlp:].reshape(rows, 4 * hidden)
-            torch.addmm(g_z_st[t].view(rows, latent), dg2, w_lat, out=d_z)
-            dpost_t = d_post[t]
-            dz3 = d_z.view(channels, batch, latent)
-            torch.add(g_post_st[t, :, :, :latent], dz3, out=dpost_t[:, :, :latent])
-            torch.addcmul(g_post_st[t, :, :, latent:], dz3, dlv_from_dz[t], out=dpost_t[:, :, latent:])
-            torch.mm(dpost_t.view(rows, 2 * latent), w_out, out=d_hid)
-            torch.mul(d_hid.view(channels, batch, mlp), leaky_grad[t], out=dfh_t[:, :, :mlp])
-            torch.addmm(g_h_st[t].view(rows, hidden), dfh_t.view(rows, width), w_h, out=dh.view(rows, hidden))
+            pre_t, gates_t, d_ifg, d_o, dc_dh_t, f, g_in_t, post_t, g_post_t, dlv_dz_t, hid_t = (
+                lst[t] for lst in step_lists)
+            gates4 = gates_t.view(channels, batch, 4, hidden)
+            addcmul(dc, dh, dc_dh_t, out=dct)
+            mul(dct_wide, d_ifg, out=gates4[:, :, :3])
+            mul(dh, d_o, out=gates4[:, :, 3])
+            mul(dct, f, out=dc)
+            addmm(g_in_t.view(rows, hidden + latent), gates_t, w_hz, out=d_hz)   # [dh, dz]
+            torch.add(g_post_t[:, :, :latent], d_z_3, out=post_t[:, :, :latent])
+            addcmul(g_post_t[:, :, latent:], d_z_3, dlv_dz_t, out=post_t[:, :, latent:])
+            mm(post_t.view(rows, 2 * latent), w_out, out=d_hid)
+            leaky_backward(d_hid_3, hid_t, LEAKY_SLOPE, True, grad_input=pre_t.view(channels, batch, mlp))
+            addmm(dh_from_gates, pre_t, w_post, out=dh_2d)
+            if d_pre_aux is not None:
+                d_pre_aux[t] = pre_t[:batch]   # before step t - 1 overwrites it
+        d_pre_elbo = d_pre if d_pre_aux is None else d_pre - d_pre_aux
 
-        # Sum the channels for everything but the backward states, then the weight gradients
-        # as products over all B*T rows.
-        d_fh_all = d_fh.sum(1) if channels == 2 else d_fh[:, 0]    # (T, B, width)
-        d_post_all = d_post.sum(1) if channels == 2 else d_post[:, 0]
+        # Every weight gradient as one product over all B*T rows.
         flat = steps * batch
-        d_fh_flat = d_fh_all.reshape(flat, width)
-        d_pre_a = d_fh[:, 0, :, :mlp]                               # channel A: the ELBO only
-        grad = [None] * 11
+        d_pre_flat, d_gates_flat = d_pre.view(flat, mlp), d_gates.view(flat, 4 * hidden)
+        d_post_flat = d_post[:, total].reshape(flat, 2 * latent)
         needs = ctx.needs_input_grad
+        grad = [None] * 12
         if needs[0]:
-            grad[0] = dh.sum(0) if channels == 2 else dh[0]
+            grad[0] = dh[total]
         if needs[1]:
-            grad[1] = dc.sum(0) if channels == 2 else dc[0]
+            grad[1] = dc[total]
         if needs[2]:
-            grad[2] = torch.matmul(d_pre_a, w_pb).transpose(0, 1)
+            grad[2] = torch.matmul(d_pre_elbo, w_pb).transpose(0, 1)
         if needs[3]:
-            grad[3] = d_fh_flat[:, :mlp].t().mm(b.transpose(0, 1).reshape(flat, hidden))
+            grad[3] = d_pre_flat.t().mm(b.transpose(0, 1).reshape(flat, hidden))
         if needs[4]:
-            grad[4] = d_fh_flat[:, :mlp].sum(0)
+            grad[4] = d_pre_flat.t().mm(hzs[:-1, :, :hidden].reshape(flat, hidden))
         if needs[5]:
-            grad[5] = d_fh_flat.t().mm(hs[:-1].reshape(flat, hidden))
-        d_post_flat = d_post_all.reshape(flat, 2 * latent)
-        if needs[6]:
-            grad[6] = d_post_flat.t().mm(fh[:, :, :mlp].reshape(flat, mlp))
-        if needs[7]:
-            grad[7] = d_post_flat.sum(0)
+            grad[5] = d_pre_flat.sum(0)
+        if needs[6] or needs[7]:
+            d_w_hz = d_gates_flat.t().mm(hzs[:-1].reshape(flat, hidden + latent))
+            grad[6], grad[7] = d_w_hz[:, :hidden], d_w_hz[:, hidden:]
         if needs[8]:
-            grad[8] = d_fh_flat[:, mlp:].t().mm(zs.reshape(flat, latent))
+            grad[8] = d_post_flat.t().mm(hid.view(flat, mlp))
         if needs[9]:
-            grad[9] = d_fh_all[:, :, mlp:].transpose(0, 1)
+            grad[9] = d_post_flat.sum(0)
+        if needs[10]:
+            grad[10] = d_gates.transpose(0, 1)
         return tuple(grad)
 
 
-def posterior_recurrence(h0, c0, b, w_pb, bias_post, w_h, w_out, b_out, w_lat, gates_in, eps):
-    """h0, c0 (B, H); b (B, T, H) backward states; w_pb (mlp, H), bias_post (mlp); w_h
-    (mlp + 4H, H); w_out (2Z, mlp), b_out (2Z); w_lat (4H, Z); gates_in (B, T, 4H); eps (B, T, Z).
-    Returns h_prev (B, T, H), z (B, T, Z), z_aux (B, T, Z: the same values, for the auxiliary
-    head), mean (B, T, Z), log_var (B, T, Z), h_T (B, H), c_T (B, H)."""
-    return PosteriorRecurrence.apply(h0, c0, b, w_pb, bias_post, w_h, w_out, b_out, w_lat, gates_in, eps)
+def posterior_recurrence(h0, c0, b, w_pb, w_post, bias_post, w_hh, w_lat, w_out, b_out, gates_in, eps):
+    """h0, c0 (B, H); b (B, T, H) backward states; w_pb, w_post (mlp, H), bias_post (mlp): the
+    posterior's first layer on [h, b]; w_hh (4H, H), w_lat (4H, Z): the LSTM cell's weights on
+    h and z; w_out (2Z, mlp), b_out (2Z): the posterior's output layer; gates_in (B, T, 4H): the
+    gates' o_t part with both biases; eps (B, T, Z) standard normal noise. Returns h_prev (B, T, H),
+    hz = [h_prev, z] (B, T, H + Z), z_aux (B, T, Z: z again, for the auxiliary head), mean and
+    log_var (B, T, Z), h_T and c_T (B, H)."""
+    return PosteriorRecurrence.apply(h0, c0, b, w_pb, w_post, bias_post, w_hh, w_lat, w_out, b_out, gates_in, eps)
 
 
 def _is_recurrence(node) -> bool:
@@ -213,37 +233,36 @@ def _is_recurrence(node) -> bool:
 
 def aux_cut_nodes(elbo_loss: torch.Tensor, aux_loss: torch.Tensor, backward_net: Iterable[torch.Tensor]):
     """The recurrence nodes to cut so that one backward pass of ``elbo_loss + aux_loss`` gives the
-    backward network only the ELBO's gradient, or None when the graph does not allow it.
+    backward network the ELBO's gradient only (and everything else both), or None when the graph
+    does not allow it: then the auxiliary gradient needs a pass of its own.
 
-    It allows it when every way from ``aux_loss`` to a backward-network parameter enters a
-    recurrence node through its ``z_aux`` output, and no way from ``elbo_loss`` enters one
-    through ``z_aux``. (The walks stop at recurrence nodes: what lies above them is theirs.)"""
+    It allows it when the auxiliary cost enters recurrence nodes through their ``z_aux`` output
+    only and, following it on through their inputs but ``b`` (where a cut node sends it),
+    reaches no backward-network parameter; and the ELBO enters no recurrence node through
+    ``z_aux`` (that channel is the auxiliary cost's alone)."""
     backward_ids = {id(p) for p in backward_net}
     cut = []
 
-    def walk(root, from_aux: bool) -> bool:
-        if root.grad_fn is None:
-            return True
+    def walk(root: torch.Tensor, from_aux: bool) -> bool:
         stack, seen = [root.grad_fn], set()
         while stack:
             node = stack.pop()
-            if node in seen:
+            if node is None or node in seen:
                 continue
             seen.add(node)
-            for nxt, index in node.next_functions:
+            edges = node.next_functions
+            if from_aux and _is_recurrence(node):
+                edges = [edge for position, edge in enumerate(edges) if position != IN_B]
+            for nxt, output in edges:
                 if nxt is None:
                     continue
                 if _is_recurrence(nxt):
-                    if from_aux:
-                        if index != OUT_Z_AUX:
-                            return False
-                        if nxt not in cut:
-                            cut.append(nxt)
-                    elif index == OUT_Z_AUX:
+                    if (output == OUT_Z_AUX) != from_aux:
                         return False
-                    continue
+                    if from_aux and nxt not in cut:
+                        cut.append(nxt)
                 variable = getattr(nxt, "variable", None)
-                if variable is not None:
+                if variable is not None:   # a leaf
                     if from_aux and id(variable) in backward_ids:
                         return False
                     continue

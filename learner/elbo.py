@@ -12,7 +12,7 @@ network" (section 2.4). Detaching the target b_t is not enough: the cost also re
 through z_t ~ q(z_t | h_{t-1}, b_t). So :func:`backpropagate` gives the auxiliary cost's
 gradient to every parameter except the backward network's and adds it to the ELBO's: in the
 same backward pass when the latent model's fused recurrence carries the cut (the default), else
-in one extra pass (the reference; the baselines, which have no auxiliary cost, skip it). The baselines have no KL or auxiliary term; the same
+in one extra pass (the reference). The baselines have no KL or auxiliary term; the same
 function trains them. Long episodes train as consecutive chunks with the forward state
 carried across and detached (truncated backpropagation; one optimiser step per chunk).
 """

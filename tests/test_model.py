@@ -145,3 +145,132 @@ def test_objective_masks_padding():
     expected = ((out.obs_nll + out.act_nll + w * out.kl + 0.0005 * out.aux_nll) * mask).sum() / 3
     torch.testing.assert_close(elbo_loss + aux_loss, expected)
     assert metrics["schedule/kl_weight"] == pytest.approx(0.2)
+
+
+# ------------------------------------------------------------ the fused recurrence (common/recurrence.py)
+def _clamping(model: LatentModel) -> LatentModel:
+    """Push two posterior log-variances past the clamp (one above, one below), so that both
+    sides of the clamp's gradient are exercised."""
+    with torch.no_grad():
+        model.post_out.bias[SMALL["latent"]:SMALL["latent"] + 2] += torch.tensor([9.0, -9.0])
+    return model
+
+
+def test_fused_recurrence_outputs_equal_the_reference_loop():
+    torch.manual_seed(0)
+    model = _clamping(LatentModel(ModelConfig(**SMALL)))
+    obs, actions = _batch(steps=9)
+    state = (0.5 * torch.randn(3, SMALL["hidden"]), torch.randn(3, SMALL["hidden"]))
+    for carried in (None, state):
+        fused = model(obs, actions, state=carried, generator=torch.Generator().manual_seed(4))
+        reference = model(obs, actions, state=carried, generator=torch.Generator().manual_seed(4), fused=False)
+        for field in ("obs_nll", "act_nll", "kl", "aux_nll"):
+            torch.testing.assert_close(getattr(fused, field), getattr(reference, field), rtol=1e-5, atol=1e-5)
+        for a, b in zip(fused.state, reference.state):
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    with torch.no_grad():  # acting-time evaluation: the same numbers without a graph
+        quiet = model(obs, actions, generator=torch.Generator().manual_seed(4))
+    torch.testing.assert_close(quiet.obs_nll, model(obs, actions, generator=torch.Generator().manual_seed(4)).obs_nll)
+
+
+def _all_grads(model, obs, actions, fused: bool, config: ElboConfig, state=None) -> dict[str, torch.Tensor]:
+    out = model(obs, actions, state=state, generator=torch.Generator().manual_seed(3), fused=fused)
+    elbo_loss, aux_loss, _ = objective(out, config, 5)
+    model.zero_grad(set_to_none=True)
+    backpropagate(model, elbo_loss, aux_loss)
+    return {name: p.grad.clone() if p.grad is not None else torch.zeros_like(p) for name, p in model.named_parameters()}
+
+
+def test_fused_single_pass_gradients_equal_the_reference_two_passes():
+    """One backward pass through the fused node (the auxiliary cut inside it) gives every
+    parameter the same gradient as the reference: the autograd loop, with the auxiliary cost's
+    gradient taken in a second pass over all but the backward network."""
+    torch.manual_seed(0)
+    model = _clamping(LatentModel(ModelConfig(**SMALL))).double()
+    obs, actions = (x.double() for x in _batch(steps=9))
+    config = ElboConfig(aux_weight=0.3)  # large enough for the auxiliary part to matter
+    state = tuple(torch.randn(3, SMALL["hidden"], dtype=torch.float64) for _ in range(2))
+    for carried in (state, None):
+        fused = _all_grads(model, obs, actions, True, config, carried)
+        reference = _all_grads(model, obs, actions, False, config, carried)
+        assert fused.keys() == reference.keys()
+        for name in reference:
+            torch.testing.assert_close(fused[name], reference[name], rtol=1e-9, atol=1e-11, msg=name)
+    # The backward network's gradient is the ELBO's alone; the rest does get the auxiliary one.
+    no_aux = _all_grads(model, obs, actions, True, ElboConfig(aux_weight=0.0))  # no state, as the last
+    backward_names = {name for name, p in model.named_parameters() if any(p is q for q in model.backward_parameters())}
+    assert backward_names and all(n.startswith("backward_") for n in backward_names)
+    for name in reference:
+        if name in backward_names:
+            torch.testing.assert_close(reference[name], no_aux[name], rtol=1e-9, atol=1e-11, msg=name)
+    assert not torch.allclose(reference["post_out.weight"], no_aux["post_out.weight"])
+
+
+def test_backpropagate_takes_one_pass_only_where_the_cut_holds(monkeypatch):
+    from common.recurrence import aux_cut_nodes
+
+    torch.manual_seed(0)
+    model = LatentModel(ModelConfig(**SMALL))
+    obs, actions = _batch()
+    backward_net = model.backward_parameters()
+    out = model(obs, actions, generator=torch.Generator().manual_seed(0))
+    elbo_loss, aux_loss, _ = objective(out, ElboConfig(), 0)
+    assert len(aux_cut_nodes(elbo_loss, aux_loss, backward_net)) == 1
+    # The ELBO reaching z through z_aux, or the auxiliary cost reaching the node any other
+    # way, would put one cost's gradient in the other's channel: no cut, two passes.
+    assert aux_cut_nodes(elbo_loss + out.aux_nll.sum(), aux_loss, backward_net) is None
+    assert aux_cut_nodes(elbo_loss, aux_loss + out.kl.sum(), backward_net) is None
+    reference = model(obs, actions, generator=torch.Generator().manual_seed(0), fused=False)
+    ref_elbo, ref_aux, _ = objective(reference, ElboConfig(), 0)
+    assert aux_cut_nodes(ref_elbo, ref_aux, backward_net) is None
+    # A state carried without detaching: the auxiliary cost reaches the earlier chunk's node
+    # through its final state, where no cut applies.
+    later = model(obs, actions, state=out.state, generator=torch.Generator().manual_seed(1))
+    later_elbo, later_aux, _ = objective(later, ElboConfig(), 0)
+    assert aux_cut_nodes(later_elbo, later_aux, backward_net) is None
+    # The default path runs no separate auxiliary pass.
+    def no_second_pass(*args, **kwargs):
+        raise AssertionError("backpropagate took the two-pass path")
+    monkeypatch.setattr(torch.autograd, "grad", no_second_pass)
+    model.zero_grad(set_to_none=True)
+    backpropagate(model, elbo_loss, aux_loss)
+    assert out.aux_nll.grad_fn is not None and model.post_out.weight.grad is not None
+
+
+def _recurrence_inputs(seed=0, batch=2, steps=3, hidden=3, mlp=4, latent=2):
+    g = torch.Generator().manual_seed(seed)
+    shapes = [(batch, hidden), (batch, hidden), (batch, steps, hidden), (mlp, hidden), (mlp, hidden), (mlp,),
+              (4 * hidden, hidden), (4 * hidden, latent), (2 * latent, mlp), (2 * latent,),
+              (batch, steps, 4 * hidden), (batch, steps, latent)]
+    inputs = [torch.randn(*shape, generator=g, dtype=torch.float64) for shape in shapes]
+    inputs[9][latent:] += torch.tensor([9.0, -9.0], dtype=torch.float64)  # both sides of the clamp
+    for x in inputs[:-1]:  # not the noise
+        x.requires_grad_()
+    return inputs
+
+
+def test_recurrence_backward_passes_gradcheck():
+    from common.recurrence import PosteriorRecurrence
+
+    assert torch.autograd.gradcheck(PosteriorRecurrence.apply, _recurrence_inputs())
+
+
+def test_recurrence_cut_gives_b_the_gradient_of_all_but_z_aux():
+    from common.recurrence import OUT_Z_AUX, PosteriorRecurrence
+
+    inputs = _recurrence_inputs(seed=1)
+    g = torch.Generator().manual_seed(2)
+
+    def grads(cut: bool, zero_aux: bool):
+        outputs = PosteriorRecurrence.apply(*inputs)
+        outputs[0].grad_fn.cut_aux = cut
+        g.manual_seed(2)
+        seeds = [torch.randn(o.shape, generator=g, dtype=o.dtype) for o in outputs]
+        if zero_aux:
+            seeds[OUT_Z_AUX].zero_()
+        return torch.autograd.grad(outputs, inputs[:-1], seeds)
+
+    cut, full, without_aux = grads(True, False), grads(False, False), grads(False, True)
+    for index, (a, b, c) in enumerate(zip(cut, full, without_aux)):
+        torch.testing.assert_close(a, c if index == 2 else b, rtol=1e-10, atol=1e-12, msg=str(index))
+    assert not torch.allclose(full[2], without_aux[2])
