@@ -16,10 +16,6 @@ dataset's episode summaries).
 from __future__ import annotations
 
 import argparse
-import datetime
-import json
-import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -30,7 +26,9 @@ import msgpack
 
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "bench"))
 
+from _common import command, emit, machine, now_iso  # noqa: E402
 from common.recording import read_log  # noqa: E402
 
 METHODS = ["latent", "recurrent-policy", "recurrent-decoder"]
@@ -105,13 +103,11 @@ def main() -> None:
                              "test_return_std": statistics.stdev(finals) if len(finals) > 1 else 0.0}
         results[env_id] = {"methods": table, "dataset_episodes": len(expert_returns),
                            "expert_return": statistics.mean(expert_returns)}
-    print(json.dumps({
+    emit({
         "bench": "imitation", "quick": args.quick, "seeds": seeds, "results": results,
         "baseline": "the expert's own mean return on the dataset episodes",
-        "command": "python bench/imitation.py" + (" --quick" if args.quick else ""),
-        "machine": {"platform": platform.platform(), "processor": platform.processor(), "cores": os.cpu_count()},
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-    }))
+        "command": command(), "machine": machine(), "date": now_iso(),
+    })
 
 
 if __name__ == "__main__":

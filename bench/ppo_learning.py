@@ -12,10 +12,7 @@ over 100 episodes of the same environment.
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
-import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -27,7 +24,9 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "bench"))
 
+from _common import command, emit, machine, now_iso  # noqa: E402
 from common.recording import read_log  # noqa: E402
 
 TASKS = {"Reacher-v5": ("reacher-ppo", 500_000), "HalfCheetah-v5": ("halfcheetah-ppo", 1_000_000)}
@@ -106,13 +105,11 @@ def main() -> None:
             "baseline_random_return": baseline,
             "wall_s_mean": statistics.mean(r["wall_s"] for r in runs),
         }
-    print(json.dumps({
+    emit({
         "bench": "ppo_learning", "quick": args.quick, "seeds": seeds, "results": results,
         "baseline": "uniform-random policy, mean return over 100 episodes, same env",
-        "command": "python bench/ppo_learning.py" + (" --quick" if args.quick else ""),
-        "machine": {"platform": platform.platform(), "processor": platform.processor(), "cores": os.cpu_count()},
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-    }))
+        "command": command(), "machine": machine(), "date": now_iso(),
+    })
 
 
 if __name__ == "__main__":

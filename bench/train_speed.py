@@ -13,10 +13,6 @@ on h_{t-1}), so the ratio measures what the recurrence costs. Target: latent at 
 from __future__ import annotations
 
 import argparse
-import datetime
-import json
-import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -24,7 +20,9 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from _common import command, emit, machine, now_iso  # noqa: E402
 from common.model import ModelConfig, build_model  # noqa: E402
 from learner.elbo import ElboConfig, backpropagate, objective  # noqa: E402
 
@@ -68,15 +66,13 @@ def main() -> None:
         results[kind] = rate
         print(f"[train_speed] {kind}: {rate:,.0f} timesteps/s", file=sys.stderr, flush=True)
     ratio = results["recurrent-decoder"] / results["latent"]
-    print(json.dumps({
+    emit({
         "bench": "train_speed", "quick": args.quick, "seed": seed,
         "timesteps_per_s": results, "baseline": "recurrent-decoder (fused nn.LSTM), same sizes and batch",
         "slowdown_latent_vs_baseline": ratio, "target_slowdown": 2.0,
         "sizes": config.to_dict(), "batch": batch, "steps": steps, "repeats": repeats, "threads": args.threads,
-        "command": "python bench/train_speed.py" + (" --quick" if args.quick else ""),
-        "machine": {"platform": platform.platform(), "processor": platform.processor(), "cores": os.cpu_count()},
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-    }))
+        "command": command(), "machine": machine(), "date": now_iso(),
+    })
 
 
 if __name__ == "__main__":
