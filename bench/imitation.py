@@ -68,6 +68,9 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=list(TASKS))
     parser.add_argument("--out", default=str(REPO / "bench" / "out" / "imitation"))
+    parser.add_argument("--episodes", type=int, help="dataset size (default: per task)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="passed to every training run, e.g. --set imitate.iterations=500")
     args = parser.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -76,7 +79,7 @@ def main() -> None:
     results = {}
     for env_id in tasks:
         preset, expert, episodes, overrides = TASKS[env_id]
-        episodes = 40 if args.quick else episodes
+        episodes = 40 if args.quick else (args.episodes or episodes)
         dataset = out / f"{preset}-data.mcap"
         if not dataset.exists():
             print(f"[imitation] collecting {episodes} expert episodes of {env_id}", file=sys.stderr, flush=True)
@@ -93,7 +96,8 @@ def main() -> None:
                 start = time.monotonic()
                 zforce("launch", preset, "--run-dir", str(run_dir), "--set", f"learner.method={method}",
                        "--set", f"imitate.dataset={dataset}", "--set", f"seed={seed}", *overrides,
-                       *(QUICK if args.quick else []), log_path=out / f"{preset}-{method}-s{seed}.log")
+                       *(QUICK if args.quick else []), *[a for o in args.overrides for a in ("--set", o)],
+                       log_path=out / f"{preset}-{method}-s{seed}.log")
                 figures = final_figures(run_dir)
                 figures.update(seed=seed, wall_s=round(time.monotonic() - start, 1))
                 print(f"[imitation]   test return {figures['test_return']}", file=sys.stderr, flush=True)
@@ -104,7 +108,7 @@ def main() -> None:
         results[env_id] = {"methods": table, "dataset_episodes": len(expert_returns),
                            "expert_return": statistics.mean(expert_returns)}
     emit({
-        "bench": "imitation", "quick": args.quick, "seeds": seeds, "results": results,
+        "bench": "imitation", "quick": args.quick, "seeds": seeds, "overrides": args.overrides, "results": results,
         "baseline": "the expert's own mean return on the dataset episodes",
         "command": command(), "machine": machine(), "date": now_iso(),
     })
