@@ -185,6 +185,10 @@ class Actor:
     def poll_weights(self) -> None:
         if self.weights_sub is None:
             return
+        apply_pending = getattr(self.behaviour, "apply_pending", None)
+        if apply_pending is not None and apply_pending():  # weights held until an episode start
+            self.weight_updates += 1
+            self.steps_this_version = 0
         received = self.weights_sub.try_recv()
         if received is None:
             return
@@ -273,7 +277,10 @@ class Actor:
         """On-policy pacing: cut the open chunks, then wait for a newer policy version."""
         self.cut_chunks()
         version, deadline = self.behaviour.version, time.monotonic() + self.config.actor.max_wait_s
-        while not stop and self.behaviour.version == version and time.monotonic() < deadline:
+        # Held (not yet loaded) weights end the wait too: the behaviour loads them at the next
+        # episode start, which only comes by playing on.
+        while (not stop and self.behaviour.version == version and time.monotonic() < deadline
+               and getattr(self.behaviour, "pending", None) is None):
             self.poll_weights()
             time.sleep(0.0005)
         self.steps_this_version = 0

@@ -35,27 +35,31 @@ class ImitationBehaviour:
         self._load(weights)
         self.state = None
         self.z = None
-        self.at_start: np.ndarray | None = None  # per env: at the first step of an episode
+        self.at_start: np.ndarray | None = None  # per env: at the first step of an episode (None: all)
 
     def _load(self, weights: Weights) -> None:
         self.model.load_state_dict(bytes_to_state(weights.data))
         self.version, self.sha = weights.version, weights.sha256
 
     def adopt(self, weights: Weights) -> bool:
-        """Hold the weights until every environment starts a new episode."""
+        """Load the weights now if every environment is at an episode start, else hold them
+        until that happens (``apply_pending``). Returns whether they were loaded now."""
         if weights.sha256 == self.sha and weights.version == self.version:
             return False
         self.pending = weights
-        return False  # counted as adopted when it is loaded, in act()
+        return self.apply_pending()
+
+    def apply_pending(self) -> bool:
+        """Load held weights if every environment is at an episode start; the actor calls
+        this before each step (and while it waits for weights)."""
+        if self.pending is None or not (self.at_start is None or self.at_start.all()):
+            return False
+        self._load(self.pending)
+        self.pending, self.state = None, None
+        return True
 
     def act(self, obs: np.ndarray):
         obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
-        if self.state is None:
-            self.at_start = np.ones(obs.shape[0], bool)
-        if self.pending is not None and self.at_start.all():
-            self._load(self.pending)
-            self.pending = None
-            self.state = None
         if self.state is None:
             self.state = self.model.start(obs_t)
         action, self.z = self.model.act(self.state, generator=self.generator)

@@ -87,3 +87,25 @@ def test_imitation_run_trains_and_evaluates_over_the_bus(dataset, tmp_path, meth
         assert "50 steps" in traced.stdout and (tmp_path / "trace.png").stat().st_size > 1000
     else:  # only the latent model has an auxiliary cost: refused with a reason
         assert traced.returncode != 0 and "only the latent model" in traced.stderr
+
+
+def test_evaluation_policy_switches_weights_only_at_episode_starts():
+    from actors.imitation import ImitationBehaviour
+    from common.weights import to_message
+
+    config = ModelConfig(obs_dim=3, act_dim=2, embed=8, hidden=8, latent=2, mlp=8, kind="latent")
+    torch.manual_seed(0)
+    first, second = ImitationModel(config), ImitationModel(config)
+    behaviour = ImitationBehaviour(to_message("model", 0, first, first.model_config), "cpu", seed=0)
+    obs = np.zeros((2, 3), np.float32)
+    actions, _ = behaviour.act(obs)
+    assert actions.shape == (2, 2)
+    behaviour.observe(obs, np.array([False, False]))  # mid-episode in both envs
+    assert behaviour.adopt(to_message("model", 1, second, second.model_config)) is False
+    assert behaviour.version == 0 and behaviour.pending is not None
+    behaviour.act(obs)
+    behaviour.observe(obs, np.array([True, False]))  # only one env restarted: still held
+    assert behaviour.apply_pending() is False and behaviour.version == 0
+    behaviour.act(obs)
+    behaviour.observe(obs, np.array([True, True]))  # both at an episode start: loaded
+    assert behaviour.apply_pending() is True and behaviour.version == 1 and behaviour.pending is None
