@@ -24,7 +24,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _common import command, emit, machine, now_iso  # noqa: E402
 from common.model import ModelConfig, build_model  # noqa: E402
-from learner.elbo import ElboConfig, backpropagate, objective  # noqa: E402
+from common.config import ElboConfig
+from learner.elbo import backpropagate, objective  # noqa: E402
 
 
 def steps_per_second(kind: str, config: ModelConfig, batch: int, steps: int, repeats: int, seed: int) -> float:

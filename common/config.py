@@ -94,6 +94,18 @@ class PPOConfig:
 
 
 @dataclass
+class ElboConfig:
+    """The latent model's objective and its optimisation (learner/elbo.py); paper appendix."""
+
+    kl_start: float = 0.2           # paper: tuned in [0.15, 0.2, 0.25]
+    kl_step: float = 0.0005         # KL weight increase per iteration, up to 1 (HalfCheetah README: 1e-6)
+    aux_weight: float = 0.0005      # beta (HalfCheetah README: 1e-4)
+    lr: float = 1e-3                # paper: tuned in [1e-3, 5e-4, 1e-4, 5e-5]
+    grad_clip: float = 100.0        # gradient-norm clipping (authors: 100 for HalfCheetah)
+    chunk_length: int = 250         # training chunk: 1000-step episodes train as 4 x 250
+
+
+@dataclass
 class ImitationConfig:
     """Imitation learning from a dataset (learner.method = latent | recurrent-*); paper appendix."""
 
@@ -108,16 +120,10 @@ class ImitationConfig:
     hidden: int = 256               # forward/backward LSTM size (authors: 512)
     latent: int = 64                # z size (authors: 256)
     mlp: int = 256
-    lr: float = 1e-3                # paper: tuned in [1e-3, 5e-4, 1e-4, 5e-5]
-    kl_start: float = 0.2           # paper: tuned in [0.15, 0.2, 0.25]
-    kl_step: float = 0.0005         # KL weight increase per iteration (HalfCheetah README: 1e-6)
-    aux_weight: float = 0.0005      # beta (HalfCheetah README: 1e-4)
-    grad_clip: float = 100.0
-    chunk_length: int = 250         # training chunk: 1000-step episodes train as 4 x 250
+    prediction_prefix: int = 20     # open-loop prediction test: steps read before rolling out
     # Training starts when the recorder and an evaluation actor are up (or after this long),
     # so the whole curve is recorded; the run ends once an episode of the final weights came
     # back (or after eval_timeout_s).
-    prediction_prefix: int = 20     # open-loop prediction test: steps read before rolling out
     wait_for_eval_s: float = 120.0
     eval_timeout_s: float = 120.0
 
@@ -175,6 +181,7 @@ class RunConfig:
     ppo: PPOConfig = field(default_factory=PPOConfig)
     learner: LearnerConfig = field(default_factory=LearnerConfig)
     imitate: ImitationConfig = field(default_factory=ImitationConfig)
+    elbo: ElboConfig = field(default_factory=ElboConfig)
     recorder: RecorderConfig = field(default_factory=RecorderConfig)
     launch: LaunchConfig = field(default_factory=LaunchConfig)
 

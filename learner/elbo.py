@@ -19,24 +19,11 @@ carried across and detached (truncated backpropagation; one optimiser step per c
 
 from __future__ import annotations
 
-import dataclasses
-
 import torch
 
+from common.config import ElboConfig
 from common.model import ModelOutput
 from common.recurrence import aux_cut_nodes
-
-
-@dataclasses.dataclass
-class ElboConfig:
-    """Weights and optimisation of the latent-model objective."""
-
-    kl_start: float = 0.2       # paper: tuned in [0.15, 0.2, 0.25]
-    kl_step: float = 0.0005     # added per iteration, up to 1
-    aux_weight: float = 0.0005  # beta
-    lr: float = 1e-3            # paper: tuned in [1e-3, 5e-4, 1e-4, 5e-5]
-    grad_clip: float = 100.0    # gradient-norm clipping (authors: 100 for HalfCheetah)
-    chunk_length: int = 250     # training chunk; the paper cuts 1000 steps into 4 x 250
 
 
 def kl_weight(config: ElboConfig, iteration: int) -> float:

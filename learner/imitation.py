@@ -31,16 +31,11 @@ from common.model import ModelConfig
 from common.process import StopFlag
 from common.protocol import ProtocolError, Stats, decode, encode
 from common.weights import save_checkpoint, to_message
-from learner.elbo import ElboConfig, objective, train_on_sequences
+from common.config import ElboConfig
+from learner.elbo import objective, train_on_sequences
 from learner.evaluation import open_loop_errors
 
 log = logging.getLogger(__name__)
-
-
-def elbo_config(config: RunConfig) -> ElboConfig:
-    c = config.imitate
-    return ElboConfig(kl_start=c.kl_start, kl_step=c.kl_step, aux_weight=c.aux_weight, lr=c.lr,
-                      grad_clip=c.grad_clip, chunk_length=c.chunk_length)
 
 
 @torch.no_grad()
@@ -101,8 +96,8 @@ def run_imitation_learner(config: RunConfig, run_dir: Path, learner_id: str = "0
                                hidden=cfg.hidden, latent=cfg.latent, mlp=cfg.mlp, kind=config.learner.method)
     model = ImitationModel(model_config).to(device)
     model.set_statistics(train.statistics())
-    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, fused=True)
-    elbo = elbo_config(config)
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.elbo.lr, fused=True)
+    elbo = config.elbo
     rng = np.random.default_rng(config.seed)
     generator = torch.Generator(device=device).manual_seed(config.seed)
     log.info("imitation learner: %s on %d train / %d test episodes (%d steps) of %s",

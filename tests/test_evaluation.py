@@ -8,7 +8,8 @@ import torch
 
 from common.imitation import Dataset, Episode, ImitationModel
 from common.model import ModelConfig
-from learner.elbo import ElboConfig, train_on_sequences
+from common.config import ElboConfig
+from learner.elbo import train_on_sequences
 from learner.evaluation import open_loop_errors
 
 

@@ -7,7 +7,8 @@ import torch
 
 from common.model import LatentModel, ModelConfig, build_model, gaussian_kl, gaussian_nll
 from common.weights import bytes_to_state, state_to_bytes
-from learner.elbo import ElboConfig, backpropagate, kl_weight, objective, train_on_sequences
+from common.config import ElboConfig
+from learner.elbo import backpropagate, kl_weight, objective, train_on_sequences
 
 SMALL = dict(obs_dim=5, act_dim=2, embed=16, hidden=24, latent=4, mlp=32)
 
