@@ -39,6 +39,14 @@ HIDDEN = [64, 64]
 TARGET = 0.8
 
 
+def stats_sample(received, message, cpu: dict) -> dict:
+    """One point of the actor's progress, from one of its stats messages."""
+    return {"t_ns": received.publish_time_ns or message.time_ns,
+            "steps": int(message.metrics["actor/env_steps"]),
+            "final": bool(message.metrics.get("actor/final")),
+            "rate": message.metrics.get("rate/env_steps_per_s"), "cpu": cpu}
+
+
 def bare_loop(seed: int, duration_s: float, warmup_s: float, segments: int) -> dict:
     """The baseline: plain gymnasium + batched policy, nothing else."""
     import gymnasium as gym
@@ -159,14 +167,9 @@ def main() -> int:
                             continue
                         if isinstance(message, Stats) and message.id == actor_name:
                             got = True
-                            samples.append({"t_ns": received.publish_time_ns or message.time_ns,
-                                            "steps": int(message.metrics["actor/env_steps"]),
-                                            "final": bool(message.metrics.get("actor/final")),
-                                            "rate": message.metrics.get("rate/env_steps_per_s"),
-                                            "cpu": {**{n: cpu_seconds(p) for n, p in pids.items()},
-                                                    "bench": cpu_seconds(os.getpid()),
-                                                    "machine": machine_busy_seconds(),
-                                                    "steal": steal_seconds()}})
+                            samples.append(stats_sample(received, message, {
+                                **{n: cpu_seconds(p) for n, p in pids.items()}, "bench": cpu_seconds(os.getpid()),
+                                "machine": machine_busy_seconds(), "steal": steal_seconds()}))
                     if got and time.monotonic() - last_report > 5.0:
                         last_report = time.monotonic()
                         s = samples[-1]
@@ -182,10 +185,7 @@ def main() -> int:
                     except ProtocolError:
                         continue
                     if isinstance(message, Stats) and message.id == actor_name:
-                        samples.append({"t_ns": received.publish_time_ns or message.time_ns,
-                                        "steps": int(message.metrics["actor/env_steps"]),
-                                        "final": bool(message.metrics.get("actor/final")),
-                                        "rate": message.metrics.get("rate/env_steps_per_s"), "cpu": {}})
+                        samples.append(stats_sample(received, message, {}))
             finally:
                 bus.close()
             learner_code = procs.stop("learner", timeout_s=60.0)

@@ -103,11 +103,18 @@ class Dataset:
         """``size`` episodes (all of one length: MuJoCo episodes are fixed-length; shorter
         ones are padded and masked). Returns obs (B, T+1, .), actions (B, T, .), mask (B, T)."""
         chosen = [self.episodes[i] for i in rng.integers(0, len(self.episodes), size)]
-        steps = length or max(e.actions.shape[0] for e in chosen)
-        obs = np.zeros((size, steps + 1, chosen[0].obs.shape[1]), np.float32)
-        actions = np.zeros((size, steps, chosen[0].actions.shape[1]), np.float32)
+        return self.pad(chosen, length)
+
+    @staticmethod
+    def pad(episodes: list[Episode], length: int | None = None):
+        """Stack episodes in order, padded (repeating the last observation) and masked to
+        ``length`` steps (default: the longest)."""
+        steps = length or max(e.actions.shape[0] for e in episodes)
+        size = len(episodes)
+        obs = np.zeros((size, steps + 1, episodes[0].obs.shape[1]), np.float32)
+        actions = np.zeros((size, steps, episodes[0].actions.shape[1]), np.float32)
         mask = np.zeros((size, steps), np.float32)
-        for i, episode in enumerate(chosen):
+        for i, episode in enumerate(episodes):
             n = min(steps, episode.actions.shape[0])
             obs[i, : n + 1] = episode.obs[: n + 1]
             obs[i, n + 1:] = episode.obs[n]  # padding repeats the last observation

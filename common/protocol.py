@@ -18,6 +18,7 @@ Kinds:
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
 import time
 from typing import Any
@@ -304,8 +305,6 @@ def _decode_episode(body: dict) -> EpisodeSummary:
 
 
 def _decode_weights(body: dict) -> Weights:
-    import hashlib
-
     data = _field(body, "data", bytes)
     sha = _field(body, "sha256", str)
     if hashlib.sha256(data).hexdigest() != sha:

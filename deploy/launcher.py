@@ -203,7 +203,7 @@ class Launcher:
                     self.stopping, self.stop_reason = True, f"{child.name} exited with {code}"
                     print(f"zforce: {child.name} exited with {code}; stopping the run", flush=True)
                     return 1
-                if child.name in self.children and code != 0 and child.process.returncode is not None:
+                if code != 0:
                     self.events.append({"t": time.time(), "event": "exit", "name": child.name, "code": code})
                     del self.children[child.name]
                     used = self.restarts.get(child.slot, 0)

@@ -48,8 +48,7 @@ def test_metrics(model: ImitationModel, dataset: Dataset | None, config: ElboCon
     totals: dict[str, float] = {}
     count = 0
     for start in range(0, len(dataset.episodes), batch):
-        part = Dataset(dataset.episodes[start: start + batch], dataset.env_id)
-        obs, actions, mask = _ordered(part)
+        obs, actions, mask = Dataset.pad(dataset.episodes[start: start + batch])
         state = None
         for s in range(0, actions.shape[1], config.chunk_length):
             e = min(s + config.chunk_length, actions.shape[1])
@@ -62,20 +61,6 @@ def test_metrics(model: ImitationModel, dataset: Dataset | None, config: ElboCon
             state = out.state
     model.train()
     return {key.replace("loss/", "test/"): value / max(count, 1) for key, value in totals.items()}
-
-
-def _ordered(dataset: Dataset):
-    steps = max(e.actions.shape[0] for e in dataset.episodes)
-    n = len(dataset.episodes)
-    first = dataset.episodes[0]
-    obs = np.zeros((n, steps + 1, first.obs.shape[1]), np.float32)
-    actions = np.zeros((n, steps, first.actions.shape[1]), np.float32)
-    mask = np.zeros((n, steps), np.float32)
-    for i, episode in enumerate(dataset.episodes):
-        t = episode.actions.shape[0]
-        obs[i, : t + 1], obs[i, t + 1:] = episode.obs, episode.obs[-1]
-        actions[i, :t], mask[i, :t] = episode.actions, 1.0
-    return torch.from_numpy(obs), torch.from_numpy(actions), torch.from_numpy(mask)
 
 
 def run_imitation_learner(config: RunConfig, run_dir: Path, learner_id: str = "0") -> int:

@@ -91,7 +91,7 @@ def build_batch(chunks: list[TrajectoryChunk], policy: GaussianPolicy, scaler: R
     for t in reversed(range(horizon)):
         valid = mask[:, t]
         is_last = lengths - 1 == t
-        next_value = np.where(is_last, last_value, values[:, t + 1] if t + 1 <= horizon else 0.0)
+        next_value = np.where(is_last, last_value, values[:, t + 1])  # values holds T+1 columns
         delta = rewards[:, t] + config.gamma * next_value - values[:, t]
         # At a chunk's last step the recursion restarts: nothing after it is in this chunk.
         running = np.where(is_last, 0.0, running)

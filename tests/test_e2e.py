@@ -41,6 +41,12 @@ def check_every_chunk_accounted(run_dir, ledgers: list[dict]) -> dict:
     return summary
 
 
+def start_unbounded_debug(run_dir, log_path, *extra: str):
+    """A debug run with no budget: it goes on until the test stops or breaks it."""
+    return start_zforce("launch", "debug", "--run-dir", str(run_dir), "--env-steps", "1000000",
+                        "--set", "launch.max_wall_s=0", *extra, log_path=log_path)
+
+
 def test_debug_run_records_and_accounts_for_every_chunk(tmp_path):
     run_dir = tmp_path / "run"
     result = run_zforce("launch", "debug", "--run-dir", str(run_dir))
@@ -164,8 +170,7 @@ def test_truncated_log_reads_up_to_the_cut(tmp_path):
 def test_learner_killed_and_resumed_continues_from_its_checkpoint(tmp_path):
     run_dir = tmp_path / "run"
     log_path = tmp_path / "launch.log"
-    launcher = start_zforce("launch", "debug", "--run-dir", str(run_dir), "--env-steps", "1000000",
-                            "--set", "launch.max_wall_s=0", log_path=log_path)
+    launcher = start_unbounded_debug(run_dir, log_path)
     try:
         pid = wait_for(lambda: pid_of(log_path.read_text(), "learner"), 60, "the learner to start")
         checkpoints = run_dir / "checkpoints"
@@ -197,9 +202,7 @@ def test_learner_killed_and_resumed_continues_from_its_checkpoint(tmp_path):
 def test_recorder_killed_mid_run_leaves_a_log_readable_up_to_the_cut(tmp_path):
     run_dir = tmp_path / "run"
     log_path = tmp_path / "launch.log"
-    launcher = start_zforce("launch", "debug", "--run-dir", str(run_dir), "--env-steps", "1000000",
-                            "--set", "launch.max_wall_s=0", "--set", "recorder.flush_interval_s=0.2",
-                            log_path=log_path)
+    launcher = start_unbounded_debug(run_dir, log_path, "--set", "recorder.flush_interval_s=0.2")
     try:
         pid = wait_for(lambda: pid_of(log_path.read_text(), "recorder"), 60, "the recorder to start")
         wait_for(lambda: (run_dir / "log-000.mcap").exists()
@@ -220,8 +223,7 @@ def test_recorder_killed_mid_run_leaves_a_log_readable_up_to_the_cut(tmp_path):
 def test_ctrl_c_stops_in_order_and_loses_nothing(tmp_path):
     run_dir = tmp_path / "run"
     log_path = tmp_path / "launch.log"
-    launcher = start_zforce("launch", "debug", "--run-dir", str(run_dir), "--env-steps", "1000000",
-                            "--set", "launch.max_wall_s=0", log_path=log_path)
+    launcher = start_unbounded_debug(run_dir, log_path)
     try:
         wait_for(lambda: re.search(r"weights v([1-9]\d*)", log_path.read_text()), 90, "a few updates")
         os.kill(launcher.pid, signal.SIGINT)  # what a terminal's Ctrl-C sends to the launcher
