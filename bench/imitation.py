@@ -51,15 +51,32 @@ def zforce(*args: str, log_path: Path) -> None:
 
 def final_figures(run_dir: Path) -> dict:
     weights = [msgpack.unpackb(m.payload) for m in read_log(run_dir, topics=["zforce/*/weights/model"])]
-    final_version = max(w["version"] for w in weights)
+    iteration_of = {w["version"]: w["config"].get("iteration") for w in weights}
+    final_version = max(iteration_of)
     returns = [msgpack.unpackb(m.payload) for m in read_log(run_dir, topics=["zforce/*/episodes/*"])]
-    final_returns = [e["episode_return"] for e in returns if e["policy_version"] == final_version]
+    by_version: dict[int, list[float]] = {}
+    for e in returns:
+        by_version.setdefault(e["policy_version"], []).append(e["episode_return"])
+    final_returns = by_version.get(final_version, [])
     stats = [msgpack.unpackb(m.payload)["metrics"] for m in read_log(run_dir, topics=["zforce/*/stats/learner/*"])]
     last = stats[-1]
+    # Test return of every published version, keyed by the training iteration it was taken at.
+    curve = {str(iteration_of[v]): statistics.mean(r) for v, r in sorted(by_version.items())
+             if v in iteration_of and iteration_of[v] is not None}
     return {"test_return": statistics.mean(final_returns) if final_returns else None,
             "test_episodes": len(final_returns), "final_version": final_version,
-            "iterations": last.get("learner/iteration"),
+            "iterations": last.get("learner/iteration"), "return_at_iteration": curve,
             **{k: last[k] for k in last if k.startswith("test/")}}
+
+
+def budget_table(runs: list[dict]) -> dict:
+    """Mean and std over seeds of the test return at each iteration every seed reached."""
+    common = set.intersection(*(set(r["return_at_iteration"]) for r in runs)) if runs else set()
+    table = {}
+    for key in sorted(common, key=int):
+        values = [r["return_at_iteration"][key] for r in runs]
+        table[key] = {"mean": statistics.mean(values), "std": statistics.stdev(values) if len(values) > 1 else 0.0}
+    return table
 
 
 def main() -> None:
@@ -104,7 +121,8 @@ def main() -> None:
                 runs.append(figures)
             finals = [r["test_return"] for r in runs if r["test_return"] is not None]
             table[method] = {"runs": runs, "test_return_mean": statistics.mean(finals) if finals else None,
-                             "test_return_std": statistics.stdev(finals) if len(finals) > 1 else 0.0}
+                             "test_return_std": statistics.stdev(finals) if len(finals) > 1 else 0.0,
+                             "return_at_iteration": budget_table(runs)}
         results[env_id] = {"methods": table, "dataset_episodes": len(expert_returns),
                            "expert_return": statistics.mean(expert_returns)}
     emit({
