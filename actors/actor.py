@@ -38,6 +38,7 @@ log = logging.getLogger(__name__)
 class RandomBehaviour:
     name = "random"
     version = 0
+    acts_on = "state"   # the pool's state vectors (also when chunks record pixels)
 
     def __init__(self, spec, seed: int):
         self.low, self.high = spec.act_low, spec.act_high
@@ -52,6 +53,7 @@ class PPOBehaviour:
     """Gaussian MLP policy; its weights come from the learner."""
 
     name = "ppo"
+    acts_on = "state"
 
     def __init__(self, weights: Weights, device: str, seed: int):
         self.device = torch.device(device)
@@ -155,6 +157,10 @@ class Actor:
 
             self.behaviour = ImitationBehaviour(fetch_weights(bus, config.actor.weights_timeout_s, "model"),
                                                 config.actor.device, seed)
+            trained_on = tuple(self.behaviour.model.model.config.obs_shape)
+            if trained_on != tuple(self.spec.obs_shape):
+                raise SystemExit(f"the learner's model takes observations of shape {trained_on}, but this "
+                                 f"actor's env gives {tuple(self.spec.obs_shape)} (env.obs / env.image_size)")
             self.weights_sub = bus.subscribe(bus.key("weights", "model"), capacity=1, ring=True)
         elif config.actor.behaviour == "expert":
             self.behaviour = ExpertBehaviour(config.actor.expert, config.actor.device, seed,
@@ -214,7 +220,7 @@ class Actor:
         chunk = TrajectoryChunk(
             actor=self.name, seq=self.seq, env_index=index, episode=b.episode, t0=b.t0,
             policy_version=min(b.versions), behaviour=self.behaviour.name, env_id=self.spec.env_id,
-            obs=np.stack(b.obs).astype(np.float32), actions=np.stack(b.actions),
+            obs=np.stack(b.obs), actions=np.stack(b.actions),  # float32 states or uint8 frames
             rewards=np.asarray(b.rewards, np.float32), terminated=term, truncated=trunc,
             logp=np.asarray(b.logp, np.float32) if b.logp else None,
             qpos=np.stack(b.qpos) if has_state else None, qvel=np.stack(b.qvel) if has_state else None,
@@ -224,7 +230,7 @@ class Actor:
 
     def step(self) -> None:
         self.poll_weights()
-        obs = self.pool.obs
+        obs = self.pool.obs if self.behaviour.acts_on == "obs" else self.pool.state_obs
         actions, logp = self.behaviour.act(obs)
         next_obs, rewards, terminated, truncated, final_obs = self.pool.step(actions)
         if hasattr(self.behaviour, "observe"):  # recurrent behaviours update their state

@@ -25,6 +25,7 @@ log = logging.getLogger(__name__)
 
 class ImitationBehaviour:
     name = "imitate"
+    acts_on = "obs"   # what the chunks record: state vectors or frames, as the model was trained
 
     def __init__(self, weights: Weights, device: str, seed: int):
         self.device = torch.device(device)

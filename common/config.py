@@ -46,6 +46,11 @@ class EnvConfig:
     id: str = "Reacher-v5"         # any gymnasium id with Box observation and action spaces
     num_envs: int = 8              # environments per actor process, stepped with one batched policy call
     max_episode_steps: int = 0     # 0: the environment's own limit
+    # What the chunks record as obs: the state vector, or RGB frames rendered offscreen
+    # (image_size x image_size x 3 uint8; the paper's 64x64; MuJoCo needs MUJOCO_GL=egl
+    # or osmesa without a display). Experts, PPO and random actors act on the state either way.
+    obs: str = choice("state", "pixels", doc="recorded observation")
+    image_size: int = 64
 
 
 @dataclass
@@ -120,6 +125,9 @@ class ImitationConfig:
     hidden: int = 256               # forward/backward LSTM size (authors: 512)
     latent: int = 64                # z size (authors: 256)
     mlp: int = 256
+    # Pixel datasets: the conv encoder's channels (kernel 4, stride 2, batch norm, leaky ReLU;
+    # the authors' 32-64-128-256 at 64x64); the decoder mirrors them with transposed convs.
+    conv_channels: list[int] = field(default_factory=lambda: [32, 64, 128, 256])
     prediction_prefix: int = 20     # open-loop prediction test: steps read before rolling out
     # Training starts when the recorder and an evaluation actor are up (or after this long),
     # so the whole curve is recorded; the run ends once an episode of the final weights came
@@ -206,6 +214,12 @@ class RunConfig:
             (self.imitate.batch_size >= 1 and self.imitate.iterations >= 1 and self.imitate.publish_every >= 1,
              "imitate.batch_size", "batch_size, iterations and publish_every must be >= 1"),
             (0 <= self.imitate.test_fraction < 1, "imitate.test_fraction", "in [0, 1)"),
+            (self.env.image_size >= 8, "env.image_size", "must be >= 8"),
+            (self.env.obs == "state" or self.learner.method != "ppo" or self.actor.behaviour != "ppo",
+             "env.obs", "the PPO learner trains on state vectors: pixels need learner.method = latent | "
+             "recurrent-policy | recurrent-decoder"),
+            (bool(self.imitate.conv_channels) and all(c >= 1 for c in self.imitate.conv_channels),
+             "imitate.conv_channels", "one or more positive channel counts"),
             (self.learner.max_policy_lag >= 0, "learner.max_policy_lag", "must be >= 0"),
             (self.learner.queue_chunks >= 1, "learner.queue_chunks", "must be >= 1"),
             (self.launch.actors >= 1, "launch.actors", "must be >= 1"),

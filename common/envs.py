@@ -3,14 +3,19 @@
 :class:`EnvPool` steps several environments in one process and hands back batched arrays, so an
 actor makes one policy call per step for all of them. It resets an environment itself when its
 episode ends and reports the true final observation, which a chunk needs as its ``obs[T]``.
+
+With ``env.obs = "pixels"`` the pool also renders every observation offscreen as an
+``image_size`` x ``image_size`` RGB frame (uint8): ``obs`` is then the frames (what chunks
+record and the imitation model sees) and ``state_obs`` the state vectors (what experts, PPO
+and random behaviours act on). With ``"state"`` the two are the same array.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-
 import logging
+import os
 
 import gymnasium as gym
 import numpy as np
@@ -40,40 +45,75 @@ class EnvError(ValueError):
 @dataclasses.dataclass(frozen=True)
 class EnvSpec:
     env_id: str
-    obs_shape: tuple
+    obs_shape: tuple          # what chunks record: the state shape, or (size, size, 3) frames
     act_shape: tuple
     act_low: np.ndarray
     act_high: np.ndarray
     max_episode_steps: int | None
+    state_shape: tuple = ()   # the environment's own observation (the state vector)
+    pixels: bool = False
 
 
 def make_env(config: EnvConfig) -> gym.Env:
     try:
         kwargs = {"max_episode_steps": config.max_episode_steps} if config.max_episode_steps else {}
+        if config.obs == "pixels":
+            kwargs.update(render_mode="rgb_array", width=config.image_size, height=config.image_size)
+            if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
+                # Without a display gymnasium finds no OpenGL context by itself: render headless.
+                os.environ["MUJOCO_GL"] = "egl"
         env = gym.make(config.id, **kwargs)
-    except gym.error.Error as exc:
-        raise EnvError(f"env.id {config.id!r}: {exc}") from None
+    except (gym.error.Error, TypeError) as exc:  # TypeError: an env without width/height
+        raise EnvError(f"env.id {config.id!r}{' with obs = pixels' if config.obs == 'pixels' else ''}: {exc}") from None
     if not isinstance(env.observation_space, gym.spaces.Box) or not isinstance(env.action_space, gym.spaces.Box):
         env.close()
         raise EnvError(f"env.id {config.id!r}: observation and action spaces must be Box "
                        f"(got {env.observation_space} and {env.action_space})")
+    if config.obs == "pixels":
+        _place_camera(env)
     return env
 
 
+def _place_camera(env: gym.Env) -> None:
+    """gymnasium's MuJoCo renderer aims its free camera at the median of the geoms' positions
+    in the first frame it renders, so envs whose first episodes start apart would film from
+    different viewpoints: render a first frame from the model's reference pose instead, the
+    same for every env (the next reset sets the real state)."""
+    unwrapped = env.unwrapped
+    if not hasattr(unwrapped, "mujoco_renderer"):
+        return
+    import mujoco
+
+    mujoco.mj_resetData(unwrapped.model, unwrapped.data)
+    mujoco.mj_forward(unwrapped.model, unwrapped.data)
+    unwrapped.render()
+
+
 @functools.lru_cache(maxsize=32)
-def _spec_for(env_id: str, max_episode_steps: int) -> EnvSpec:
+def _spec_for(env_id: str, max_episode_steps: int, obs: str, image_size: int) -> EnvSpec:
     env = make_env(EnvConfig(id=env_id, num_envs=1, max_episode_steps=max_episode_steps))
     try:
         limit = env.spec.max_episode_steps if env.spec is not None else None
-        return EnvSpec(env_id, tuple(env.observation_space.shape), tuple(env.action_space.shape),
-                       env.action_space.low.astype(np.float32), env.action_space.high.astype(np.float32),
-                       limit)
+        state_shape = tuple(env.observation_space.shape)
+        pixels = obs == "pixels"
+        return EnvSpec(env_id, (image_size, image_size, 3) if pixels else state_shape,
+                       tuple(env.action_space.shape), env.action_space.low.astype(np.float32),
+                       env.action_space.high.astype(np.float32), limit, state_shape, pixels)
     finally:
         env.close()
 
 
 def env_spec(config: EnvConfig) -> EnvSpec:
-    return _spec_for(config.id, config.max_episode_steps)
+    return _spec_for(config.id, config.max_episode_steps, config.obs, config.image_size)
+
+
+def render(env: gym.Env, size: int) -> np.ndarray:
+    """The current frame, (size, size, 3) uint8."""
+    frame = env.render()
+    if frame is None or frame.shape != (size, size, 3):
+        raise EnvError(f"{env.spec.id if env.spec else env}: render gave "
+                       f"{None if frame is None else frame.shape}, expected {(size, size, 3)}")
+    return np.asarray(frame, np.uint8)
 
 
 def mujoco_state(env: gym.Env) -> tuple[np.ndarray, np.ndarray] | None:
@@ -93,13 +133,19 @@ class EnvPool:
         self.spec = env_spec(config)
         self.num_envs = len(self.envs)
         self._seed = seed
-        self.obs = np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(self.envs)]).astype(np.float32)
+        self.pixels = self.spec.pixels
+        self.state_obs = np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(self.envs)]).astype(np.float32)
+        self.obs = self._frames() if self.pixels else self.state_obs
         # MuJoCo (qpos, qvel) matching self.obs, and matching final_obs after a step.
         self.states = [mujoco_state(env) for env in self.envs] if record_state else None
         self.final_states = list(self.states) if record_state else None
 
+    def _frames(self) -> np.ndarray:
+        return np.stack([render(env, self.config.image_size) for env in self.envs])
+
     def step(self, actions: np.ndarray):
-        """Step every env. Returns (next_obs, rewards, terminated, truncated, final_obs).
+        """Step every env. Returns (next_obs, rewards, terminated, truncated, final_obs), the
+        observations in the recorded form (``obs``; ``state_obs`` is updated alongside).
 
         ``next_obs[i]`` is the first observation of a new episode where env i ended, and
         ``final_obs[i]`` its true last observation (equal to ``next_obs[i]`` otherwise).
@@ -112,7 +158,7 @@ class EnvPool:
         clipped = np.clip(actions, self.spec.act_low, self.spec.act_high)
         for i, env in enumerate(self.envs):
             obs, reward, term, trunc, _ = env.step(clipped[i])
-            final_obs[i] = obs
+            final_obs[i] = render(env, self.config.image_size) if self.pixels else obs
             rewards[i], terminated[i], truncated[i] = reward, term, trunc
             if self.record_state:
                 self.final_states[i] = mujoco_state(env)
@@ -122,7 +168,9 @@ class EnvPool:
                     self.states[i] = mujoco_state(env)
             elif self.record_state:
                 self.states[i] = self.final_states[i]
-            self.obs[i] = obs
+            self.state_obs[i] = obs
+            if self.pixels:
+                self.obs[i] = render(env, self.config.image_size) if term or trunc else final_obs[i]
         return self.obs, rewards, terminated, truncated, final_obs
 
     def close(self) -> None:

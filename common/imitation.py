@@ -31,7 +31,7 @@ class DatasetError(ValueError):
 
 @dataclasses.dataclass
 class Episode:
-    obs: np.ndarray       # (T+1, obs_dim)
+    obs: np.ndarray       # (T+1, obs_dim) float32, or (T+1, S, S, 3) uint8 frames
     actions: np.ndarray   # (T, act_dim)
     rewards: np.ndarray   # (T,)
 
@@ -66,6 +66,9 @@ class Dataset:
                 streams.setdefault((chunk.actor, chunk.env_index, chunk.episode), []).append(chunk)
         if len(env_ids) > 1:
             raise DatasetError(f"the dataset mixes environments: {sorted(env_ids)}")
+        shapes = {(c.obs.shape[1:], c.obs.dtype.name) for chunks in streams.values() for c in chunks}
+        if len(shapes) > 1:
+            raise DatasetError(f"the dataset mixes observation shapes: {sorted(map(str, shapes))}")
         episodes, cut = [], 0
         for key in sorted(streams):
             chunks = sorted(streams[key], key=lambda c: c.t0)
@@ -74,8 +77,9 @@ class Dataset:
             if not (contiguous and finished):
                 cut += 1
                 continue
+            obs = np.concatenate([chunks[0].obs[:1]] + [c.obs[1:] for c in chunks])
             episodes.append(Episode(
-                obs=np.concatenate([chunks[0].obs[:1]] + [c.obs[1:] for c in chunks]).astype(np.float32),
+                obs=obs if obs.dtype == np.uint8 else obs.astype(np.float32),
                 actions=np.concatenate([c.actions for c in chunks]).astype(np.float32),
                 rewards=np.concatenate([c.rewards for c in chunks]).astype(np.float32)))
         if max_episodes:
@@ -93,11 +97,30 @@ class Dataset:
         train = [self.episodes[i] for i in order[n_test:]]
         return Dataset(train, self.env_id), (Dataset(test, self.env_id) if test else None)
 
+    @property
+    def pixels(self) -> bool:
+        return self.episodes[0].obs.dtype == np.uint8
+
+    def model_obs(self) -> dict:
+        """The ModelConfig fields that describe these observations."""
+        shape = self.episodes[0].obs.shape[1:]
+        if self.pixels:
+            if len(shape) != 3 or shape[0] != shape[1] or shape[2] != 3:
+                raise DatasetError(f"frames of shape {shape}: expected (size, size, 3)")
+            return {"obs": "pixels", "image_size": shape[0], "obs_dim": 3 * shape[0] ** 2}
+        if len(shape) != 1:
+            raise DatasetError(f"state observations of shape {shape}: expected a vector")
+        return {"obs": "state", "obs_dim": shape[0]}
+
     def statistics(self) -> dict[str, np.ndarray]:
-        obs = np.concatenate([e.obs for e in self.episodes])
+        """Per-dimension mean and std of states and actions; frames map [0, 255] to [-0.5, 0.5]."""
         actions = np.concatenate([e.actions for e in self.episodes])
-        return {"obs_mean": obs.mean(0), "obs_std": obs.std(0) + 1e-3,
-                "act_mean": actions.mean(0), "act_std": actions.std(0) + 1e-3}
+        if self.pixels:
+            obs_stats = {"obs_mean": np.array([127.5], np.float32), "obs_std": np.array([255.0], np.float32)}
+        else:
+            obs = np.concatenate([e.obs for e in self.episodes])
+            obs_stats = {"obs_mean": obs.mean(0), "obs_std": obs.std(0) + 1e-3}
+        return {**obs_stats, "act_mean": actions.mean(0), "act_std": actions.std(0) + 1e-3}
 
     def batch(self, size: int, rng: np.random.Generator, length: int | None = None):
         """``size`` episodes (all of one length: MuJoCo episodes are fixed-length; shorter
@@ -111,7 +134,7 @@ class Dataset:
         ``length`` steps (default: the longest)."""
         steps = length or max(e.actions.shape[0] for e in episodes)
         size = len(episodes)
-        obs = np.zeros((size, steps + 1, episodes[0].obs.shape[1]), np.float32)
+        obs = np.zeros((size, steps + 1, *episodes[0].obs.shape[1:]), episodes[0].obs.dtype)
         actions = np.zeros((size, steps, episodes[0].actions.shape[1]), np.float32)
         mask = np.zeros((size, steps), np.float32)
         for i, episode in enumerate(episodes):
@@ -134,7 +157,9 @@ class ImitationModel(nn.Module):
         super().__init__()
         self.model_config = {"kind": "imitation", "model": config.to_dict()}
         self.model = build_model(config)
-        for name, dim in (("obs", config.obs_dim), ("act", config.act_dim)):
+        # Frames are normalised by one scalar (Dataset.statistics), states per dimension.
+        obs_dim = 1 if config.obs == "pixels" else config.obs_dim
+        for name, dim in (("obs", obs_dim), ("act", config.act_dim)):
             self.register_buffer(f"{name}_mean", torch.zeros(dim))
             self.register_buffer(f"{name}_std", torch.ones(dim))
 

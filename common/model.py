@@ -40,16 +40,29 @@ LOG_2PI = math.log(2 * math.pi)
 class ModelConfig:
     """Sizes of the latent model (the authors' HalfCheetah sizes are 512/512/256/256)."""
 
-    obs_dim: int
+    obs_dim: int               # state size; for pixels, the frame's size x size x 3
     act_dim: int
     embed: int = 256
     hidden: int = 256          # forward and backward LSTM size
     latent: int = 64           # z size
     mlp: int = 256             # hidden width of every MLP head
     kind: str = "latent"       # "latent" | "recurrent-policy" | "recurrent-decoder"
+    obs: str = "state"         # "state" | "pixels": (size, size, 3) frames, normalised
+    image_size: int = 0
+    conv_channels: list = dataclasses.field(default_factory=lambda: [32, 64, 128, 256])
+
+    def __post_init__(self):
+        if self.obs not in ("state", "pixels"):
+            raise ValueError(f"ModelConfig.obs {self.obs!r}: expected 'state' or 'pixels'")
+        if self.obs == "pixels" and self.obs_dim != 3 * self.image_size ** 2:
+            raise ValueError(f"pixel model: obs_dim {self.obs_dim} != 3 x image_size^2 ({self.image_size})")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+    @property
+    def obs_shape(self) -> tuple:
+        return (self.image_size, self.image_size, 3) if self.obs == "pixels" else (self.obs_dim,)
 
 
 def gaussian_nll(x: torch.Tensor, mean: torch.Tensor, log_var: torch.Tensor) -> torch.Tensor:
@@ -75,6 +88,86 @@ class GaussianHead(nn.Module):
         return mean, log_var.clamp(-LOG_VAR_CLAMP, LOG_VAR_CLAMP)
 
 
+def _conv_sizes(size: int, layers: int) -> list[int]:
+    """Spatial sizes through ``layers`` convolutions of kernel 4, stride 2, no padding."""
+    sizes = [size]
+    for _ in range(layers):
+        sizes.append((sizes[-1] - 4) // 2 + 1)
+    return sizes
+
+
+class ConvEncoder(nn.Module):
+    """Frames (..., S, S, 3), normalised, -> (..., embed): convolutions of kernel 4 and stride 2
+    with batch norm and leaky ReLU, flattened, then a linear layer (the authors' image encoder:
+    3-32-64-128-256 at 64x64, flattened to 1024)."""
+
+    def __init__(self, size: int, channels: list[int], embed: int):
+        super().__init__()
+        sizes = _conv_sizes(size, len(channels))
+        if sizes[-1] < 1:
+            raise ValueError(f"{len(channels)} stride-2 convolutions do not fit a {size}x{size} frame "
+                             f"(sizes {sizes}): use fewer imitate.conv_channels or a larger env.image_size")
+        layers, inputs = [], 3
+        for width in channels:
+            layers += [nn.Conv2d(inputs, width, 4, 2), nn.BatchNorm2d(width), nn.LeakyReLU()]
+            inputs = width
+        self.size = size
+        self.convs = nn.Sequential(*layers, nn.Flatten())
+        self.out = nn.Sequential(nn.Linear(inputs * sizes[-1] ** 2, embed), nn.LeakyReLU())
+
+    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        lead = frames.shape[:-3]
+        x = frames.reshape(-1, self.size, self.size, 3).permute(0, 3, 1, 2)
+        return self.out(self.convs(x)).reshape(*lead, -1)
+
+
+class ConvDecoder(nn.Module):
+    """(..., inputs) -> the mean of the frame, (..., S, S, 3), and a log-variance of 0: the
+    squared error to the frame (the authors' decoder: linear, then transposed convolutions
+    mirroring the encoder back to 3 x S x S)."""
+
+    def __init__(self, inputs: int, size: int, channels: list[int]):
+        super().__init__()
+        sizes = _conv_sizes(size, len(channels))
+        self.size, self.first = size, (channels[-1], sizes[-1])
+        self.linear = nn.Sequential(nn.Linear(inputs, channels[-1] * sizes[-1] ** 2), nn.LeakyReLU())
+        layers = []
+        widths = [3, *channels]
+        for i in range(len(channels), 0, -1):
+            # output_padding recovers the size that the encoder's floor division dropped.
+            extra = sizes[i - 1] - ((sizes[i] - 1) * 2 + 4)
+            layers.append(nn.ConvTranspose2d(widths[i], widths[i - 1], 4, 2, output_padding=extra))
+            if i > 1:
+                layers += [nn.BatchNorm2d(widths[i - 1]), nn.LeakyReLU()]
+        self.deconvs = nn.Sequential(*layers)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        lead = x.shape[:-1]
+        width, side = self.first
+        y = self.deconvs(self.linear(x).reshape(-1, width, side, side))
+        mean = y.permute(0, 2, 3, 1).reshape(*lead, self.size, self.size, 3)
+        return mean, torch.zeros_like(mean)
+
+
+def obs_encoder(c: ModelConfig) -> nn.Module:
+    """o_t -> its embedding: a linear layer for state vectors, a conv net for frames."""
+    if c.obs == "pixels":
+        return ConvEncoder(c.image_size, c.conv_channels, c.embed)
+    return nn.Sequential(nn.Linear(c.obs_dim, c.embed), nn.LeakyReLU())
+
+
+def obs_decoder(c: ModelConfig, inputs: int) -> nn.Module:
+    """(inputs) -> (mean, log_var) of o_t, shaped like o_t."""
+    if c.obs == "pixels":
+        return ConvDecoder(inputs, c.image_size, c.conv_channels)
+    return GaussianHead(inputs, c.mlp, c.obs_dim)
+
+
+def observation_nll(obs: torch.Tensor, mean: torch.Tensor, log_var: torch.Tensor) -> torch.Tensor:
+    """gaussian_nll over every dimension of o_t (B, T, *obs_shape) -> (B, T)."""
+    return gaussian_nll(obs.flatten(2), mean.flatten(2), log_var.flatten(2))
+
+
 @dataclasses.dataclass
 class ModelOutput:
     """Per-step terms, each (B, T); the loss weighs and sums them."""
@@ -94,8 +187,8 @@ class LatentModel(nn.Module):
         super().__init__()
         self.config = config
         c = config
-        self.embed = nn.Sequential(nn.Linear(c.obs_dim, c.embed), nn.LeakyReLU())
-        self.backward_embed = nn.Sequential(nn.Linear(c.obs_dim, c.embed), nn.LeakyReLU())
+        self.embed = obs_encoder(c)
+        self.backward_embed = obs_encoder(c)   # separate from the forward net's, as the authors'
         self.backward_lstm = nn.LSTM(c.embed, c.hidden, batch_first=True)
         self.cell = nn.LSTMCell(c.embed + c.latent, c.hidden)
         # Posterior MLP on [h_{t-1}, b_t], first layer split so the b_t part is batched.
@@ -104,7 +197,7 @@ class LatentModel(nn.Module):
         self.post_out = nn.Linear(c.mlp, 2 * c.latent)
         self.prior = GaussianHead(c.hidden, c.mlp, c.latent)
         self.action_decoder = GaussianHead(c.hidden + c.latent, c.mlp, c.act_dim)
-        self.obs_decoder = GaussianHead(c.act_dim + c.hidden + c.latent, c.mlp, c.obs_dim)
+        self.obs_decoder = obs_decoder(c, c.act_dim + c.hidden + c.latent)
         self.aux = GaussianHead(c.latent, c.mlp, c.hidden)
         for name, param in self.backward_lstm.named_parameters():
             if "weight_hh" in name:
@@ -127,7 +220,7 @@ class LatentModel(nn.Module):
 
     def backward_states(self, obs: torch.Tensor) -> torch.Tensor:
         """b_t for t = 1..T from o_1..o_T: one fused LSTM over the time-reversed sequence."""
-        reversed_obs = obs[:, 1:].flip(1)                                  # (B, T, obs)
+        reversed_obs = obs[:, 1:].flip(1)                                  # (B, T, *obs)
         out, _ = self.backward_lstm(self.backward_embed(reversed_obs))
         return out.flip(1)                                                 # (B, T, H)
 
@@ -166,7 +259,7 @@ class LatentModel(nn.Module):
         # posterior is cut in learner/elbo.py: backpropagate().
         aux_mean, aux_log_var = self.aux(z_aux)
         return ModelOutput(
-            obs_nll=gaussian_nll(obs[:, 1:], obs_mean, obs_log_var),
+            obs_nll=observation_nll(obs[:, 1:], obs_mean, obs_log_var),
             act_nll=gaussian_nll(actions, act_mean, act_log_var),
             kl=gaussian_kl(post_mean, post_log_var, prior_mean, prior_log_var),
             aux_nll=gaussian_nll(b.detach(), aux_mean, aux_log_var),
@@ -227,10 +320,10 @@ class RecurrentBaseline(nn.Module):
             raise ValueError(f"RecurrentBaseline kind {config.kind!r}")
         self.config = config
         c = config
-        self.embed = nn.Sequential(nn.Linear(c.obs_dim, c.embed), nn.LeakyReLU())
+        self.embed = obs_encoder(c)
         self.lstm = nn.LSTM(c.embed, c.hidden, batch_first=True)
         self.action_decoder = GaussianHead(c.hidden, c.mlp, c.act_dim)
-        self.obs_decoder = GaussianHead(c.hidden + c.act_dim, c.mlp, c.obs_dim) if c.kind == "recurrent-decoder" else None
+        self.obs_decoder = obs_decoder(c, c.hidden + c.act_dim) if c.kind == "recurrent-decoder" else None
 
     def forward(self, obs: torch.Tensor, actions: torch.Tensor, state=None,
                 generator: torch.Generator | None = None) -> ModelOutput:
@@ -240,7 +333,7 @@ class RecurrentBaseline(nn.Module):
         zeros = actions.new_zeros(actions.shape[:2])
         if self.obs_decoder is not None:
             obs_mean, obs_log_var = self.obs_decoder(torch.cat([h, actions], -1))
-            obs_nll = gaussian_nll(obs[:, 1:], obs_mean, obs_log_var)
+            obs_nll = observation_nll(obs[:, 1:], obs_mean, obs_log_var)
         else:
             obs_nll = zeros
         # The state after the chunk must have seen o_T too, as the latent model's does.

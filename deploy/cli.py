@@ -121,7 +121,8 @@ def cmd_collect(args) -> int:
     from deploy.collect import collect
 
     return collect(args.expert, args.env, args.episodes, Path(args.out), actors=args.actors,
-                   envs_per_actor=args.envs_per_actor, seed=args.seed, stochastic=args.stochastic)
+                   envs_per_actor=args.envs_per_actor, seed=args.seed, stochastic=args.stochastic,
+                   obs=args.obs, image_size=args.image_size)
 
 
 def cmd_plot(args) -> int:
@@ -194,6 +195,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--envs-per-actor", type=int, default=4, help="environments per actor (default 4)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--stochastic", action="store_true", help="sample actions instead of the policy's mean")
+    p.add_argument("--obs", choices=["state", "pixels"], default="state",
+                   help="what to record as observations: state vectors, or rendered RGB frames (the expert "
+                        "acts on the state either way; pixels need MUJOCO_GL=egl or osmesa without a display)")
+    p.add_argument("--image-size", type=int, default=64, help="frame size for --obs pixels (default 64)")
     p.set_defaults(func=cmd_collect)
 
     p = sub.add_parser("plot", help="test return and loss curves of runs (MCAP logs) to PNG")

@@ -6,6 +6,7 @@ run, so the dataset is read with the same tools (``zforce inspect``, ``read_log`
 episodes are shared among the actors; each actor stops after its share of finished episodes,
 and the episodes still running in its other environments at that moment are recorded as cut
 (their last chunk is neither terminated nor truncated), so a reader can tell them apart.
+With ``--obs pixels`` the chunks record rendered frames while the expert acts on the state.
 """
 
 from __future__ import annotations
@@ -28,7 +29,8 @@ log = logging.getLogger(__name__)
 
 
 def collect(expert: str, env_id: str, episodes: int, out: Path, *, actors: int = 2, envs_per_actor: int = 4,
-            seed: int = 0, stochastic: bool = False, timeout_s: float = 3600.0) -> int:
+            seed: int = 0, stochastic: bool = False, timeout_s: float = 3600.0, obs: str = "state",
+            image_size: int = 64) -> int:
     if episodes < 1 or actors < 1 or envs_per_actor < 1:
         raise SystemExit("--episodes, --actors and --envs-per-actor must be >= 1")
     if not Path(expert).exists():
@@ -42,7 +44,7 @@ def collect(expert: str, env_id: str, episodes: int, out: Path, *, actors: int =
     endpoint = f"tcp/127.0.0.1:{port}"
     config = from_dict(RunConfig, {
         "name": "collect", "seed": seed, "run_dir": str(work),
-        "env": {"id": env_id, "num_envs": envs_per_actor},
+        "env": {"id": env_id, "num_envs": envs_per_actor, "obs": obs, "image_size": image_size},
         "actor": {"behaviour": "expert", "expert": str(Path(expert).resolve()), "deterministic": not stochastic,
                   "record_state": True},
     })

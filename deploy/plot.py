@@ -114,6 +114,7 @@ def trace(checkpoint: str, data: str, episode: int, out: Path) -> dict:
     meta, states = load_checkpoint(Path(checkpoint), "model")
     model = ImitationModel.from_config(meta["model_config"])
     model.load_state_dict(states["model"])
+    model.eval()  # batch norm (pixel models) from its running statistics
     if model.model.config.kind != "latent":
         raise SystemExit(f"{checkpoint} is a {model.model.config.kind} model: only the latent model has an auxiliary cost")
     dataset = Dataset.from_log(data)

@@ -37,6 +37,15 @@ def _imagine(model, state, action: torch.Tensor, generator: torch.Generator):
 def open_loop_errors(wrapper: ImitationModel, dataset: Dataset, prefix: int, horizons: list[int],
                      samples: int = 4, seed: int = 0) -> dict[int, float | None]:
     """Mean squared prediction error at each horizon; None where episodes are too short."""
+    training = wrapper.training
+    wrapper.eval()  # batch norm (pixel models) must not learn from the rollouts
+    try:
+        return _open_loop_errors(wrapper, dataset, prefix, horizons, samples, seed)
+    finally:
+        wrapper.train(training)
+
+
+def _open_loop_errors(wrapper, dataset, prefix, horizons, samples, seed):
     model = wrapper.model
     generator = torch.Generator().manual_seed(seed)
     longest = max(horizons)

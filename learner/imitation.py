@@ -76,10 +76,25 @@ def run_imitation_learner(config: RunConfig, run_dir: Path, learner_id: str = "0
         raise SystemExit(f"imitate.dataset holds {dataset.env_id} episodes, but env.id is {config.env.id}")
     train, test = dataset.split(cfg.test_fraction, config.seed)
     device = torch.device(config.learner.device)
-    first = train.episodes[0]
-    model_config = ModelConfig(obs_dim=first.obs.shape[1], act_dim=first.actions.shape[1], embed=cfg.embed,
-                               hidden=cfg.hidden, latent=cfg.latent, mlp=cfg.mlp, kind=config.learner.method)
-    model = ImitationModel(model_config).to(device)
+    try:
+        obs_fields = dataset.model_obs()
+    except DatasetError as exc:
+        raise SystemExit(f"imitate.dataset: {exc}") from None
+    # The evaluation actors must see what the model was trained on.
+    def described(obs: str, size) -> str:
+        return f"{size}x{size} frames" if obs == "pixels" else "state vectors"
+
+    have = described(obs_fields["obs"], obs_fields.get("image_size"))
+    if have != described(config.env.obs, config.env.image_size):
+        raise SystemExit(f"imitate.dataset holds {have}, but the run's env.obs / env.image_size give "
+                         f"{described(config.env.obs, config.env.image_size)}")
+    model_config = ModelConfig(**obs_fields, act_dim=train.episodes[0].actions.shape[1], embed=cfg.embed,
+                               hidden=cfg.hidden, latent=cfg.latent, mlp=cfg.mlp, kind=config.learner.method,
+                               conv_channels=list(cfg.conv_channels))
+    try:
+        model = ImitationModel(model_config).to(device)
+    except ValueError as exc:  # e.g. conv layers that do not fit the frame
+        raise SystemExit(f"imitate: {exc}") from None
     model.set_statistics(train.statistics())
     optimizer = torch.optim.Adam(model.parameters(), lr=config.elbo.lr, fused=True)
     elbo = config.elbo

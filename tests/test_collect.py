@@ -53,3 +53,30 @@ def test_collect_refuses_a_missing_expert(tmp_path):
     result = run_zforce("collect", str(tmp_path / "nope"), "--env", "Reacher-v5", "--episodes", "1",
                         "--out", str(tmp_path / "x.mcap"))
     assert result.returncode != 0 and "does not exist" in result.stderr + result.stdout
+
+
+def test_pixel_pool_renders_frames_and_keeps_states_for_acting():
+    """obs = pixels: ``obs`` is frames, ``state_obs`` the state vectors; at an episode end the
+    final frame shows the last state and ``obs`` the reset one."""
+    from common.envs import EnvPool
+
+    pool = EnvPool(EnvConfig(id="Reacher-v5", num_envs=2, obs="pixels", image_size=16, max_episode_steps=3), seed=0,
+                   record_state=True)
+    assert pool.spec.obs_shape == (16, 16, 3) and pool.spec.state_shape == (10,)
+    assert pool.obs.shape == (2, 16, 16, 3) and pool.obs.dtype == np.uint8 and pool.state_obs.shape == (2, 10)
+    frames, states = [pool.obs.copy()], [pool.state_obs.copy()]
+    for step in range(3):
+        obs, _, terminated, truncated, final = pool.step(np.ones((2, 2), np.float32))
+        frames.append(final.copy())
+        states.append(pool.state_obs.copy())
+    assert truncated.all()
+    assert not np.array_equal(frames[0], frames[3])  # the arm moved
+    assert not np.array_equal(obs, final)            # reset frame vs final frame
+    # Rendering the restored final state gives the final frame again.
+    env = make_env(EnvConfig(id="Reacher-v5", num_envs=1, obs="pixels", image_size=16))
+    env.reset(seed=0)
+    qpos, qvel = pool.final_states[0]
+    env.unwrapped.set_state(qpos, qvel)
+    np.testing.assert_array_equal(env.render(), final[0])
+    env.close()
+    pool.close()

@@ -146,6 +146,9 @@ def test_value_outside_choices_names_the_allowed_values():
     (["name=has/slash"], "name"),
     (["actor.device=gpu"], "actor.device"),
     (["learner.device=cuda0"], "learner.device"),
+    (["env.obs=pixels"], "env.obs"),                         # the debug preset is PPO: it trains on states
+    (["env.image_size=4"], "env.image_size"),
+    (["imitate.conv_channels=[]"], "imitate.conv_channels"),
 ])
 def test_cross_field_checks(overrides, key):
     message = refused(*overrides)

@@ -109,3 +109,63 @@ def test_evaluation_policy_switches_weights_only_at_episode_starts():
     behaviour.act(obs)
     behaviour.observe(obs, np.array([True, True]))  # both at an episode start: loaded
     assert behaviour.apply_pending() is True and behaviour.version == 1 and behaviour.pending is None
+
+
+# ------------------------------------------------------------------------------ pixels
+PIXEL_SETTINGS = ["--set", "env.obs=pixels", "--set", "env.image_size=16", "--set", "imitate.conv_channels=[4, 8]",
+                  "--set", "imitate.iterations=20", "--set", "imitate.publish_every=10", "--set", "imitate.test_every=20",
+                  "--set", "imitate.batch_size=2", "--set", "imitate.hidden=16", "--set", "imitate.embed=16",
+                  "--set", "imitate.mlp=16", "--set", "imitate.latent=4", "--set", "env.num_envs=2",
+                  "--set", "launch.max_wall_s=240"]
+
+
+@pytest.fixture(scope="module")
+def pixel_dataset(tmp_path_factory):
+    """Expert episodes recorded as 16x16 frames while the expert acts on the state."""
+    root = tmp_path_factory.mktemp("pixels")
+    out = root / "reacher-pixels.mcap"
+    result = run_zforce("collect", "experts/reacher-v5", "--env", "Reacher-v5", "--episodes", "6", "--out", str(out),
+                        "--actors", "1", "--envs-per-actor", "3", "--obs", "pixels", "--image-size", "16")
+    assert result.returncode == 0, result.stdout + result.stderr
+    return out
+
+
+def test_pixel_dataset_holds_frames_of_expert_episodes(pixel_dataset):
+    data = Dataset.from_log(pixel_dataset)
+    assert len(data.episodes) >= 6 and data.pixels
+    for episode in data.episodes:
+        assert episode.obs.shape == (51, 16, 16, 3) and episode.obs.dtype == np.uint8
+        assert episode.actions.shape == (50, 2)
+        assert episode.obs.std(0).max() > 10  # the arm moves: frames differ over the episode
+    # The expert acted on the state, so its return is its usual one (about -4.5), not a random policy's (-43).
+    returns = [msgpack.unpackb(m.payload)["episode_return"] for m in read_log(pixel_dataset, topics=["zforce/*/episodes/*"])]
+    assert np.mean(returns) > -10
+    assert data.model_obs() == {"obs": "pixels", "image_size": 16, "obs_dim": 768}
+    obs, _, _ = data.batch(2, np.random.default_rng(0))
+    assert obs.dtype == torch.uint8 and obs.shape == (2, 51, 16, 16, 3)
+
+
+def test_pixel_imitation_run_trains_and_evaluates_on_frames(pixel_dataset, tmp_path):
+    run_dir = tmp_path / "run"
+    result = run_zforce("launch", "reacher-imitate", "--run-dir", str(run_dir), "--set", "learner.method=latent",
+                        "--set", f"imitate.dataset={pixel_dataset}", *PIXEL_SETTINGS)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "the learner finished its training budget" in result.stdout
+    weights = [msgpack.unpackb(m.payload) for m in read_log(run_dir, topics=["zforce/*/weights/model"])]
+    assert weights[-1]["version"] == 2 and weights[-1]["config"]["model"]["obs"] == "pixels"
+    episodes = [msgpack.unpackb(m.payload) for m in read_log(run_dir, topics=["zforce/*/episodes/*"])]
+    assert episodes and max(e["policy_version"] for e in episodes) == 2  # the evaluation actor played on frames
+    final = [msgpack.unpackb(m.payload)["metrics"] for m in read_log(run_dir, topics=["zforce/*/stats/learner/*"])][-1]
+    assert final["learner/done"] is True
+    for key in ("test/neg_elbo_per_step", "test/obs_nll", "test/pred_mse_h1", "test/pred_mse_h10"):
+        assert np.isfinite(final[key]), key
+
+
+def test_pixel_dataset_with_a_state_run_config_is_refused(pixel_dataset, tmp_path):
+    result = run_zforce("learner", "reacher-imitate", "--run-dir", str(tmp_path / "run"),
+                        "--set", f"imitate.dataset={pixel_dataset}")
+    assert result.returncode != 0
+    assert "holds 16x16 frames, but the run's env.obs / env.image_size give state vectors" in result.stderr
+    result = run_zforce("learner", "reacher-imitate", "--run-dir", str(tmp_path / "run"), *PIXEL_SETTINGS,
+                        "--set", f"imitate.dataset={pixel_dataset}", "--set", "imitate.conv_channels=[4, 8, 16]")
+    assert result.returncode != 0 and "do not fit a 16x16 frame" in result.stderr

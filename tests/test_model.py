@@ -275,3 +275,88 @@ def test_recurrence_cut_gives_b_the_gradient_of_all_but_z_aux():
     for index, (a, b, c) in enumerate(zip(cut, full, without_aux)):
         torch.testing.assert_close(a, c if index == 2 else b, rtol=1e-10, atol=1e-12, msg=str(index))
     assert not torch.allclose(full[2], without_aux[2])
+
+
+# ------------------------------------------------------------------------------ pixels
+PIXELS = dict(SMALL, obs="pixels", image_size=16, obs_dim=3 * 16 * 16, conv_channels=[4, 8])
+
+
+def _frames(seed=0, batch=2, steps=5, size=16):
+    """Normalised frames (B, T+1, S, S, 3) of a moving bright square, and actions."""
+    g = torch.Generator().manual_seed(seed)
+    frames = torch.full((batch, steps + 1, size, size, 3), -0.5)
+    for b in range(batch):
+        for t in range(steps + 1):
+            x = (b * 3 + t) % (size - 4)
+            frames[b, t, 4:8, x: x + 4] = 0.5
+    return frames, torch.randn(batch, steps, SMALL["act_dim"], generator=g)
+
+
+def test_conv_encoder_and_decoder_shapes_mirror_each_other():
+    from common.model import ConvDecoder, ConvEncoder
+
+    for size, channels in ((64, [32, 64, 128, 256]), (16, [4, 8]), (33, [4, 8, 16])):
+        encoder = ConvEncoder(size, channels, embed=7)
+        assert encoder(torch.zeros(2, 3, size, size, 3)).shape == (2, 3, 7)
+        mean, log_var = ConvDecoder(5, size, channels)(torch.zeros(2, 3, 5))
+        assert mean.shape == log_var.shape == (2, 3, size, size, 3)
+    # The authors' encoder: 64x64 through four layers flattens to 1024.
+    assert ConvEncoder(64, [32, 64, 128, 256], 512).out[0].in_features == 1024
+    with pytest.raises(ValueError, match="do not fit"):
+        ConvEncoder(16, [4, 8, 16], 7)
+
+
+@pytest.mark.parametrize("kind", ["latent", "recurrent-policy", "recurrent-decoder"])
+def test_pixel_path_trains_a_step(kind):
+    """One training step on 16x16 frames: finite loss, every parameter of the conv encoder and
+    decoder gets a gradient and moves, and the observation loss falls over a few steps."""
+    torch.manual_seed(0)
+    model = build_model(ModelConfig(**PIXELS, kind=kind))
+    frames, actions = _frames()
+    optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
+    config = ElboConfig(chunk_length=5)
+    before = {name: p.detach().clone() for name, p in model.named_parameters()}
+    _, history = train_on_sequences(model, optimizer, frames, actions, config, 0,
+                                    generator=torch.Generator().manual_seed(0))
+    assert all(torch.isfinite(torch.tensor(m["loss/total"])) for m in history)
+    conv = [n for n in before if ("embed" in n or "obs_decoder" in n) and ("convs" in n or "deconvs" in n)]
+    assert conv
+    for name in conv:
+        if kind == "recurrent-policy" and "obs_decoder" in name:
+            continue
+        assert not torch.equal(before[name], dict(model.named_parameters())[name]), name
+    first = history[0]["loss/obs_nll"]
+    for _ in range(15):
+        _, history = train_on_sequences(model, optimizer, frames, actions, config, 0,
+                                        generator=torch.Generator().manual_seed(0))
+    if kind != "recurrent-policy":
+        assert history[0]["loss/obs_nll"] < first
+
+
+def test_pixel_auxiliary_cost_sends_no_gradient_to_the_backward_encoder():
+    torch.manual_seed(0)
+    model = LatentModel(ModelConfig(**PIXELS))
+    frames, actions = _frames()
+    out = model(frames, actions, generator=torch.Generator().manual_seed(0))
+    model.zero_grad(set_to_none=True)
+    backpropagate(model, out.kl.sum() * 0, out.aux_nll.sum())
+    backward_net = {id(p) for p in model.backward_parameters()}
+    assert any("convs" in n for n, p in model.named_parameters() if id(p) in backward_net)
+    for name, param in model.named_parameters():
+        if id(param) in backward_net:
+            assert param.grad is None or torch.count_nonzero(param.grad) == 0, name
+    assert torch.count_nonzero(model.embed.convs[0].weight.grad) > 0  # the forward encoder learns from it
+
+
+def test_pixel_model_saved_and_loaded_gives_identical_outputs():
+    torch.manual_seed(0)
+    model = LatentModel(ModelConfig(**PIXELS))
+    frames, actions = _frames()
+    model(frames, actions)  # move the batch-norm running statistics off their initial values
+    model.eval()
+    restored = LatentModel(ModelConfig(**PIXELS)).eval()
+    restored.load_state_dict(bytes_to_state(state_to_bytes(model.state_dict())))
+    a = model(frames, actions, generator=torch.Generator().manual_seed(5))
+    b = restored(frames, actions, generator=torch.Generator().manual_seed(5))
+    for field in ("obs_nll", "act_nll", "kl", "aux_nll"):
+        torch.testing.assert_close(getattr(a, field), getattr(b, field), rtol=0, atol=0)
