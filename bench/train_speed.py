@@ -6,6 +6,13 @@ models use the same ``ModelConfig`` sizes; the baseline's LSTM is one fused call
 model's forward LSTM is a per-step loop (its input z_t is sampled from a posterior that depends
 on h_{t-1}), so the ratio measures what the recurrence costs. Target: latent at most 2x slower.
 
+Beside the measured ratio the script reports the ratio of the two models' multiply-adds per
+timestep: every weight matrix of either model is applied once per timestep (forward, and twice
+in the backward pass), so that ratio is the ratio of their weight-matrix sizes. It is the
+slowdown that perfectly efficient code for both would show at these sizes, where the step is
+compute-bound (on CPU); ``time_per_flop_vs_baseline`` = measured ratio / FLOP ratio says how
+far the latent model's step is from the fused LSTM's efficiency.
+
     python bench/train_speed.py            # B=32, T=250 (the paper's chunk), HalfCheetah sizes
     python bench/train_speed.py --quick
 """
@@ -26,6 +33,12 @@ from _common import command, emit, machine, now_iso  # noqa: E402
 from common.model import ModelConfig, build_model  # noqa: E402
 from common.config import ElboConfig
 from learner.elbo import backpropagate, objective  # noqa: E402
+
+
+def matmul_weights(kind: str, config: ModelConfig) -> int:
+    """Entries of the weight matrices one timestep multiplies with (all of them, once)."""
+    model = build_model(ModelConfig(**{**config.to_dict(), "kind": kind}))
+    return sum(p.numel() for p in model.parameters() if p.dim() == 2)
 
 
 def steps_per_second(kind: str, config: ModelConfig, batch: int, steps: int, repeats: int, seed: int) -> float:
@@ -67,10 +80,16 @@ def main() -> None:
         results[kind] = rate
         print(f"[train_speed] {kind}: {rate:,.0f} timesteps/s", file=sys.stderr, flush=True)
     ratio = results["recurrent-decoder"] / results["latent"]
+    flops = {kind: matmul_weights(kind, config) for kind in results}
+    flop_ratio = flops["latent"] / flops["recurrent-decoder"]
+    print(f"[train_speed] latent / recurrent-decoder: {ratio:.2f}x slower; {flop_ratio:.2f}x the multiply-adds "
+          f"per timestep", file=sys.stderr, flush=True)
     emit({
         "bench": "train_speed", "quick": args.quick, "seed": seed,
         "timesteps_per_s": results, "baseline": "recurrent-decoder (fused nn.LSTM), same sizes and batch",
         "slowdown_latent_vs_baseline": ratio, "target_slowdown": 2.0,
+        "matmul_weights_per_timestep": flops, "flop_ratio_latent_vs_baseline": flop_ratio,
+        "time_per_flop_vs_baseline": ratio / flop_ratio,
         "sizes": config.to_dict(), "batch": batch, "steps": steps, "repeats": repeats, "threads": args.threads,
         "command": command(), "machine": machine(), "date": now_iso(),
     })
