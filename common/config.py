@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from common.protocol import MAX_TRAJ_BYTES
+
 PRESET_DIR = Path(__file__).resolve().parent.parent / "deploy" / "configs"
 
 
@@ -215,6 +217,9 @@ class RunConfig:
              "imitate.batch_size", "batch_size, iterations and publish_every must be >= 1"),
             (0 <= self.imitate.test_fraction < 1, "imitate.test_fraction", "in [0, 1)"),
             (self.env.image_size >= 8, "env.image_size", "must be >= 8"),
+            (self.env.obs == "state" or (self.actor.chunk_length + 1) * 3 * self.env.image_size ** 2 <= MAX_TRAJ_BYTES // 2,
+             "actor.chunk_length", f"a chunk of frames must stay under {MAX_TRAJ_BYTES // 2 // 2**20} MiB "
+             "(the wire protocol's trajectory cap, with room for the rest): lower actor.chunk_length"),
             (self.env.obs == "state" or self.learner.method != "ppo" or self.actor.behaviour != "ppo",
              "env.obs", "the PPO learner trains on state vectors: pixels need learner.method = latent | "
              "recurrent-policy | recurrent-decoder"),
