@@ -2,6 +2,8 @@
 
 A checkpoint is the same thing on disk: ``<name>-v<version>.safetensors`` beside a JSON file with
 the version, digest, model config, run config and whatever training state the learner keeps.
+``published-<name>.json`` beside them holds the highest version a learner has put on the bus,
+so that a learner resumed from an older checkpoint never reuses a version.
 """
 
 from __future__ import annotations
@@ -64,6 +66,36 @@ def save_checkpoint(directory: Path, name: str, version: int, states: dict[str, 
         old.unlink(missing_ok=True)
         old.with_suffix(".safetensors").unlink(missing_ok=True)
     return directory / f"{stem}.json"
+
+
+def optimizer_tensors(optimizer: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], list]:
+    """An optimizer's state as tensors keyed ``<param index>.<name>`` (a checkpoint's
+    ``optimizer`` state) and its param groups (JSON: they go in the checkpoint's metadata)."""
+    state = optimizer.state_dict()
+    tensors = {f"{index}.{name}": torch.as_tensor(value)
+               for index, entries in state["state"].items() for name, value in entries.items()}
+    return tensors, state["param_groups"]
+
+
+def load_optimizer(optimizer: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], groups: list) -> None:
+    """The inverse of :func:`optimizer_tensors`."""
+    state: dict[int, dict] = {}
+    for key, value in tensors.items():
+        index, name = key.split(".", 1)
+        state.setdefault(int(index), {})[name] = value
+    optimizer.load_state_dict({"state": state, "param_groups": groups})
+
+
+def note_published(directory: Path, name: str, version: int) -> None:
+    """Record, before it goes on the bus, that ``version`` is about to be published."""
+    directory.mkdir(parents=True, exist_ok=True)
+    _atomic_write(directory / f"published-{name}.json", json.dumps({"version": version}).encode())
+
+
+def last_published(directory: Path, name: str) -> int:
+    """The highest version :func:`note_published` recorded, -1 if none."""
+    path = Path(directory) / f"published-{name}.json"
+    return json.loads(path.read_text())["version"] if path.exists() else -1
 
 
 class CheckpointError(RuntimeError):

@@ -31,26 +31,12 @@ from common.policy import GaussianPolicy
 from common.process import StopFlag, drain_until_quiet
 from common.protocol import Stats, encode
 from common.recording import read_log
-from common.weights import CheckpointError, load_checkpoint, save_checkpoint, to_message
+from common.weights import (CheckpointError, load_checkpoint, load_optimizer, optimizer_tensors, save_checkpoint,
+                            to_message)
 from learner import ppo
 from learner.intake import Intake
 
 log = logging.getLogger(__name__)
-
-
-def _optimizer_tensors(optimizer: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], list]:
-    state = optimizer.state_dict()
-    tensors = {f"{index}.{name}": torch.as_tensor(value)
-               for index, entries in state["state"].items() for name, value in entries.items()}
-    return tensors, state["param_groups"]
-
-
-def _load_optimizer(optimizer: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], groups: list) -> None:
-    state: dict[int, dict] = {}
-    for key, value in tensors.items():
-        index, name = key.split(".", 1)
-        state.setdefault(int(index), {})[name] = value
-    optimizer.load_state_dict({"state": state, "param_groups": groups})
 
 
 class Learner:
@@ -85,7 +71,7 @@ class Learner:
         except (CheckpointError, FileNotFoundError) as exc:
             raise SystemExit(f"--resume: {exc}") from None
         self.policy.load_state_dict(states["policy"])
-        _load_optimizer(self.optimizer, states.get("optimizer", {}), meta["optimizer_groups"])
+        load_optimizer(self.optimizer, states.get("optimizer", {}), meta["optimizer_groups"])
         if self.scaler is not None and meta.get("reward_scaler"):
             self.scaler.load(meta["reward_scaler"])
         self.version = meta["version"]
@@ -123,7 +109,7 @@ class Learner:
         return recovered
 
     def checkpoint(self) -> Path:
-        tensors, groups = _optimizer_tensors(self.optimizer)
+        tensors, groups = optimizer_tensors(self.optimizer)
         meta = {
             "updates": self.updates, "received_steps": self.intake.received_steps,
             "model_config": self.policy.model_config, "run_config": to_dict(self.config),
