@@ -79,9 +79,7 @@ def cmd_learner(args) -> int:
     if config.learner.method != "ppo":
         from learner.imitation import run_imitation_learner
 
-        if args.resume:
-            raise SystemExit("--resume is not supported for imitation learners yet")
-        return run_imitation_learner(config, _run_dir(config))
+        return run_imitation_learner(config, _run_dir(config), resume=args.resume)
     from learner.learner import run_learner
 
     return run_learner(config, _run_dir(config), resume=args.resume)

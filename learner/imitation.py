@@ -13,10 +13,18 @@ Loop::
 
 ``learner.method`` picks the model: ``latent`` (the z-forcing model), ``recurrent-policy``,
 ``recurrent-decoder`` (the paper's baselines, same sizes and data).
+
+A checkpoint (every test_every iterations and at the end) holds the model, the Adam state, the
+iteration, the version and the state of both random streams (numpy's for the batches, the torch
+generator for z and the test pass), so ``--resume`` continues the run where its checkpoint left
+it: the same batches and samples an uninterrupted run would have drawn from there. Its first
+weights go out as a version above every one published before (``published-model.json``).
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
 import time
 from pathlib import Path
@@ -30,7 +38,8 @@ from common.imitation import Dataset, DatasetError, ImitationModel, load_dataset
 from common.model import ModelConfig
 from common.process import StopFlag
 from common.protocol import ProtocolError, Stats, decode, encode
-from common.weights import save_checkpoint, to_message
+from common.weights import (CheckpointError, last_published, load_checkpoint, load_optimizer, note_published,
+                            optimizer_tensors, save_checkpoint, to_message)
 from common.config import ElboConfig
 from learner.elbo import objective, train_on_sequences
 from learner.evaluation import open_loop_errors
@@ -63,7 +72,60 @@ def test_metrics(model: ImitationModel, dataset: Dataset | None, config: ElboCon
     return {key.replace("loss/", "test/"): value / max(count, 1) for key, value in totals.items()}
 
 
-def run_imitation_learner(config: RunConfig, run_dir: Path, learner_id: str = "0") -> int:
+def split_digest(train: Dataset, test: Dataset | None) -> str:
+    """Names which episodes went to training and which to test, in order (their actions)."""
+    digest = hashlib.sha256()
+    for part in (train, test):
+        for episode in part.episodes if part is not None else []:
+            digest.update(episode.actions.tobytes())
+        digest.update(b"/")
+    return digest.hexdigest()
+
+
+def save_training(directory: Path, version: int, iteration: int, model: ImitationModel,
+                  optimizer: torch.optim.Optimizer, rng: np.random.Generator, generator: torch.Generator,
+                  metadata: dict, keep: int = 3) -> Path:
+    """A checkpoint ``resume_training`` continues from; ``metadata`` adds to its JSON."""
+    tensors, groups = optimizer_tensors(optimizer)
+    return save_checkpoint(directory, "model", version,
+                           {"model": model.state_dict(), "optimizer": tensors, "rng": {"torch": generator.get_state()}},
+                           {**metadata, "model_config": model.model_config, "iteration": iteration,
+                            "optimizer_groups": groups, "numpy_rng": rng.bit_generator.state}, keep=keep)
+
+
+def resume_training(directory: Path, model: ImitationModel, optimizer: torch.optim.Optimizer,
+                    rng: np.random.Generator, generator: torch.Generator, split: str) -> dict:
+    """Load the latest checkpoint in ``directory`` into the model, optimizer and both random
+    streams; return its metadata (``iteration``, ``version``, ...). Exits with the reason when
+    there is none, or when it is for another model (method, sizes) or another dataset split."""
+    if not directory.is_dir():
+        raise SystemExit(f"--resume: no checkpoint in {directory} (the folder does not exist)")
+    try:
+        meta, states = load_checkpoint(directory, "model")
+    except (CheckpointError, FileNotFoundError) as exc:
+        raise SystemExit(f"--resume: {exc}") from None
+    name = Path(meta["file"]).with_suffix(".json").name
+    saved = meta.get("model_config", {}).get("model", {})
+    wanted = json.loads(json.dumps(model.model_config["model"]))  # as JSON holds it
+    if saved != wanted:
+        differ = sorted(k for k in set(saved) | set(wanted) if saved.get(k) != wanted.get(k))
+        was = ", ".join(f"{k}={saved.get(k)!r}" for k in differ)
+        now = ", ".join(f"{k}={wanted.get(k)!r}" for k in differ)
+        raise SystemExit(f"--resume: {name} holds a model with {was}, but this run's config makes one with {now} "
+                         f"(learner.method and imitate.embed/hidden/latent/mlp must be as before)")
+    if "optimizer_groups" not in meta or "numpy_rng" not in meta:
+        raise SystemExit(f"--resume: {name} holds no optimizer or random state (written before resume was supported)")
+    if meta.get("split") != split:
+        raise SystemExit(f"--resume: {name} was trained on another train/test split of the dataset "
+                         f"(imitate.dataset, imitate.max_episodes, imitate.test_fraction and seed must be as before)")
+    model.load_state_dict(states["model"])
+    load_optimizer(optimizer, states.get("optimizer", {}), meta["optimizer_groups"])
+    rng.bit_generator.state = meta["numpy_rng"]
+    generator.set_state(states["rng"]["torch"])
+    return meta
+
+
+def run_imitation_learner(config: RunConfig, run_dir: Path, learner_id: str = "0", resume: bool = False) -> int:
     torch.set_num_threads(config.learner.torch_threads)
     torch.manual_seed(config.seed)
     stop = StopFlag()
@@ -88,9 +150,20 @@ def run_imitation_learner(config: RunConfig, run_dir: Path, learner_id: str = "0
     log.info("imitation learner: %s on %d train / %d test episodes (%d steps) of %s",
              config.learner.method, len(train.episodes), len(test.episodes) if test else 0, train.steps,
              dataset.env_id)
+    checkpoints = Path(run_dir) / "checkpoints"
+    split = split_digest(train, test)
+    version, iteration, resumed_from = 0, 0, -1
+    metrics: dict = {}
+    if resume:
+        meta = resume_training(checkpoints, model, optimizer, rng, generator, split)
+        iteration, resumed_from, metrics = meta["iteration"], meta["version"], meta.get("metrics", {})
+        # The killed learner may have published versions after its checkpoint: go past them all.
+        version = max(meta["version"], last_published(checkpoints, "model")) + 1
+        log.info("resumed from checkpoint version %d at iteration %d; publishing as version %d",
+                 resumed_from, iteration, version)
+    note_published(checkpoints, "model", version)  # before it is served
 
     bus = Bus(config.bus, config.name)
-    version, iteration = 0, 0
 
     def weights_payload() -> bytes:
         return encode(to_message("model", version, model, {**model.model_config, "iteration": iteration}))
@@ -105,8 +178,7 @@ def run_imitation_learner(config: RunConfig, run_dir: Path, learner_id: str = "0
     while not stop and time.monotonic() < wait_until and not (
             bus.alive(bus.key("alive", "recorder", "**"), 0.2) and bus.alive(bus.key("alive", "actor", "**"), 0.2)):
         time.sleep(0.2)
-    weights_pub.put(latest["payload"])  # v0, now that the recorder can log it
-    metrics: dict = {}
+    weights_pub.put(latest["payload"])  # the first version, now that the recorder can log it
     last_stats = 0.0
     started = time.monotonic()
 
@@ -114,12 +186,13 @@ def run_imitation_learner(config: RunConfig, run_dir: Path, learner_id: str = "0
         stats_pub.put(encode(Stats(role="learner", id=learner_id, metrics={
             "learner/method": config.learner.method, "learner/iteration": iteration, "learner/version": version,
             "learner/updates": iteration, "learner/done": done, "learner/uptime_s": time.monotonic() - started,
+            "learner/resumed_from": resumed_from,
             "dataset/episodes": len(train.episodes), "dataset/steps": train.steps, **metrics})))
 
     def checkpoint() -> None:
-        save_checkpoint(run_dir / "checkpoints", "model", version, {"model": model.state_dict()},
-                        {"model_config": model.model_config, "iteration": iteration,
-                         "run_config": to_dict(config)}, keep=config.learner.keep_checkpoints)
+        save_training(checkpoints, version, iteration, model, optimizer, rng, generator,
+                      {"run_config": to_dict(config), "split": split, "metrics": metrics},
+                      keep=config.learner.keep_checkpoints)
 
     try:
         while not stop and iteration < cfg.iterations:
@@ -129,6 +202,7 @@ def run_imitation_learner(config: RunConfig, run_dir: Path, learner_id: str = "0
             metrics.update({k: float(np.mean([h[k] for h in history])) for k in history[0]})
             if iteration // cfg.publish_every != before // cfg.publish_every or iteration >= cfg.iterations:
                 version += 1
+                note_published(checkpoints, "model", version)
                 latest["payload"] = weights_payload()
                 weights_pub.put(latest["payload"])
             if iteration // cfg.test_every != before // cfg.test_every or iteration >= cfg.iterations:

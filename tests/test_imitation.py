@@ -3,18 +3,26 @@ evaluation actors play the published weights and their returns come over the bus
 
 from __future__ import annotations
 
+import copy
+import json
+import os
+import signal
+
 import msgpack
 import numpy as np
 import pytest
 import torch
 
+from common.config import ElboConfig
 from common.envs import EnvConfig, env_spec
-from common.imitation import Dataset, ImitationModel
+from common.imitation import Dataset, Episode, ImitationModel
 from common.model import ModelConfig
 from common.policy import GaussianPolicy
 from common.recording import read_log
-from common.weights import save_checkpoint
-from tests.helpers import run_zforce
+from common.weights import bytes_to_state, last_published, load_checkpoint, save_checkpoint
+from learner.elbo import train_on_sequences
+from learner.imitation import resume_training, save_training, split_digest
+from tests.helpers import kill_group, pid_of, run_zforce, start_zforce, wait_for
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -109,3 +117,156 @@ def test_evaluation_policy_switches_weights_only_at_episode_starts():
     behaviour.act(obs)
     behaviour.observe(obs, np.array([True, True]))  # both at an episode start: loaded
     assert behaviour.apply_pending() is True and behaviour.version == 1 and behaviour.pending is None
+
+
+# ------------------------------------------------------------------------------------- resume
+def _learner_parts(method: str, seed: int, hidden: int = 16):
+    """Model, Adam and both random streams, made as run_imitation_learner makes them."""
+    torch.manual_seed(seed)
+    model = ImitationModel(ModelConfig(obs_dim=3, act_dim=2, embed=8, hidden=hidden, latent=4, mlp=8, kind=method))
+    return (model, torch.optim.Adam(model.parameters(), lr=1e-3, fused=True), np.random.default_rng(0),
+            torch.Generator().manual_seed(0))
+
+
+def _train(parts, data: Dataset, iteration: int, until: int, elbo: ElboConfig) -> int:
+    model, optimizer, rng, generator = parts
+    while iteration < until:
+        obs, actions, mask = data.batch(3, rng)
+        iteration, _ = train_on_sequences(model, optimizer, obs, actions, elbo, iteration, mask, generator)
+    return iteration
+
+
+def _snapshot(parts) -> dict:
+    model, optimizer, rng, generator = parts
+    return {"model": copy.deepcopy(model.state_dict()), "optimizer": copy.deepcopy(optimizer.state_dict()),
+            "numpy": copy.deepcopy(rng.bit_generator.state), "torch": generator.get_state()}
+
+
+def _assert_same(a: dict, b: dict) -> None:
+    assert a["model"].keys() == b["model"].keys()
+    assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
+    assert a["optimizer"]["state"].keys() == b["optimizer"]["state"].keys()
+    for index, entries in a["optimizer"]["state"].items():
+        assert entries.keys() == b["optimizer"]["state"][index].keys()
+        assert all(torch.equal(value, b["optimizer"]["state"][index][name]) for name, value in entries.items())
+    as_json = lambda groups: json.loads(json.dumps(groups))  # noqa: E731 (betas: a tuple, a list once loaded)
+    assert as_json(a["optimizer"]["param_groups"]) == as_json(b["optimizer"]["param_groups"])
+    assert a["numpy"] == b["numpy"] and torch.equal(a["torch"], b["torch"])
+
+
+@pytest.mark.parametrize("method", ["latent", "recurrent-policy", "recurrent-decoder"])
+def test_resume_restores_model_optimizer_random_streams_iteration_and_version(tmp_path, method):
+    data_rng = np.random.default_rng(1)
+    episodes = [Episode(obs=data_rng.normal(size=(steps + 1, 3)).astype(np.float32),
+                        actions=data_rng.normal(size=(steps, 2)).astype(np.float32), rewards=np.zeros(steps, np.float32))
+                for steps in (12, 12, 10, 12, 12, 9, 12, 12)]
+    train, test = Dataset(episodes, "Toy-v0").split(0.25, seed=0)
+    split = split_digest(train, test)
+    elbo = ElboConfig(chunk_length=5)  # 12-step episodes: 3 chunks, the forward state carried
+    first = _learner_parts(method, seed=0)
+    first[0].set_statistics(train.statistics())
+    iteration = _train(first, train, 0, 6, elbo)
+    save_training(tmp_path, 4, iteration, *first, {"split": split})
+    at_checkpoint = _snapshot(first)
+    _train(first, train, iteration, 12, elbo)  # the uninterrupted run goes on
+
+    second = _learner_parts(method, seed=1)  # other initial weights, fresh Adam, fresh streams
+    second[0].set_statistics(train.statistics())
+    meta = resume_training(tmp_path, *second, split=split)
+    assert (meta["iteration"], meta["version"]) == (iteration, 4)
+    _assert_same(_snapshot(second), at_checkpoint)
+    # From there it draws the same batches and samples: it ends where the uninterrupted run did.
+    _train(second, train, iteration, 12, elbo)
+    _assert_same(_snapshot(second), _snapshot(first))
+
+    other_size = _learner_parts(method, seed=0, hidden=32)
+    with pytest.raises(SystemExit, match="hidden=16.*hidden=32"):
+        resume_training(tmp_path, *other_size, split=split)
+    other_method = _learner_parts("latent" if method != "latent" else "recurrent-policy", seed=0)
+    with pytest.raises(SystemExit, match="kind="):
+        resume_training(tmp_path, *other_method, split=split)
+    with pytest.raises(SystemExit, match="another train/test split"):
+        resume_training(tmp_path, *_learner_parts(method, seed=0), split=split_digest(*train.split(0.25, seed=1)))
+    with pytest.raises(SystemExit, match="--resume: no checkpoint"):
+        resume_training(tmp_path / "elsewhere", *_learner_parts(method, seed=0), split=split)
+
+
+def test_imitation_resume_without_a_checkpoint_is_refused(dataset, tmp_path):
+    result = run_zforce("learner", "reacher-imitate", "--run-dir", str(tmp_path / "run"), "--resume",
+                        "--set", f"imitate.dataset={dataset}")
+    assert result.returncode == 1
+    assert "--resume: no checkpoint in" in result.stderr
+
+
+def _latest_checkpoint(checkpoints) -> dict | None:
+    pointer = checkpoints / "latest-model.json"
+    if not pointer.exists():
+        return None
+    return json.loads((checkpoints / json.loads(pointer.read_text())["checkpoint"]).read_text())
+
+
+def _weights(path) -> list[dict]:
+    return [msgpack.unpackb(m.payload) for m in read_log(path, topics=["zforce/*/weights/model"])]
+
+
+def test_imitation_learner_killed_and_resumed_finishes_with_versions_rising(dataset, tmp_path):
+    run_dir, log_path = tmp_path / "run", tmp_path / "launch.log"
+    checkpoints = run_dir / "checkpoints"
+    settings = ["--run-dir", str(run_dir), "--set", f"imitate.dataset={dataset}", "--set", "imitate.publish_every=2",
+                "--set", "imitate.test_every=10", "--set", "imitate.batch_size=4", "--set", "imitate.hidden=32",
+                "--set", "imitate.embed=32", "--set", "imitate.mlp=32", "--set", "imitate.latent=8",
+                "--set", "env.num_envs=2", "--set", "launch.max_wall_s=200"]
+    # A budget it will not reach: the learner is killed once it published past a checkpoint.
+    launcher = start_zforce("launch", "reacher-imitate", *settings, "--set", "imitate.iterations=1000000",
+                            log_path=log_path)
+    try:
+        pid = wait_for(lambda: pid_of(log_path.read_text(), "learner"), 60, "the learner to start")
+        wait_for(lambda: (saved := _latest_checkpoint(checkpoints)) is not None
+                 and last_published(checkpoints, "model") > saved["version"], 120,
+                 "weights published after a checkpoint")
+        os.kill(pid, signal.SIGKILL)
+        assert launcher.wait(120) == 1  # the run stops when its learner dies
+    finally:
+        kill_group(launcher) if launcher.poll() is None else None
+    assert "learner exited with -9" in log_path.read_text()
+    saved = _latest_checkpoint(checkpoints)
+    _, saved_states = load_checkpoint(checkpoints, "model")
+    published_before = last_published(checkpoints, "model")
+    assert max(w["version"] for w in _weights(run_dir / "log-000.mcap")) <= published_before
+
+    budget = saved["iteration"] + 10
+    result = run_zforce("launch", "reacher-imitate", *settings, "--resume", "--set", f"imitate.iterations={budget}",
+                        timeout=240)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "the learner finished its training budget" in result.stdout
+    resumed = _weights(run_dir / "log-001.mcap")
+    # It published the checkpoint's weights first, as a version above any the killed learner used.
+    assert resumed[0]["version"] == published_before + 1 and resumed[0]["config"]["iteration"] == saved["iteration"]
+    first_weights = bytes_to_state(resumed[0]["data"])
+    assert all(torch.equal(first_weights[k], saved_states["model"][k]) for k in saved_states["model"])
+    assert resumed[-1]["config"]["iteration"] == budget
+    # Restored random streams: an iteration published before the kill and again after it has the same weights.
+    before = {w["config"]["iteration"]: w["sha256"] for w in _weights(run_dir / "log-000.mcap")}
+    assert before.get(saved["iteration"]) == resumed[0]["sha256"]
+    assert all(before.get(w["config"]["iteration"], w["sha256"]) == w["sha256"] for w in resumed)
+    stats = [msgpack.unpackb(m.payload)["metrics"] for m in read_log(run_dir / "log-001.mcap",
+                                                                     topics=["zforce/*/stats/learner/*"])]
+    assert stats[-1]["learner/done"] is True and stats[-1]["learner/iteration"] == budget
+    assert stats[-1]["learner/resumed_from"] == saved["version"]
+    assert _latest_checkpoint(checkpoints)["iteration"] == budget
+
+    # Already at its budget: it publishes once more (a new version) and finishes as usual.
+    again = run_zforce("launch", "reacher-imitate", *settings, "--resume", "--set", f"imitate.iterations={budget}",
+                       timeout=240)
+    assert again.returncode == 0, again.stdout + again.stderr
+    assert "the learner finished its training budget" in again.stdout
+    last = _weights(run_dir / "log-002.mcap")
+    assert [w["config"]["iteration"] for w in last] == [budget] and last[0]["version"] == resumed[-1]["version"] + 1
+    # Over the three launches no version was published twice: they rise strictly.
+    versions = [w["version"] for w in _weights(run_dir)]
+    assert versions == sorted(set(versions)) and len(versions) > 1
+
+    refused = run_zforce("learner", str(run_dir / "config.toml"), "--run-dir", str(run_dir), "--resume",
+                         "--set", "learner.method=recurrent-policy")
+    assert refused.returncode == 1
+    assert "kind='latent'" in refused.stderr and "kind='recurrent-policy'" in refused.stderr
