@@ -16,6 +16,7 @@ dataset's episode summaries).
 from __future__ import annotations
 
 import argparse
+import shutil
 import statistics
 import subprocess
 import sys
@@ -109,6 +110,7 @@ def main() -> None:
             runs = []
             for seed in seeds:
                 run_dir = out / f"{preset}-{method}-s{seed}"
+                shutil.rmtree(run_dir, ignore_errors=True)  # a fresh run (zforce launch refuses a used folder)
                 print(f"[imitation] {env_id} {method} seed {seed}", file=sys.stderr, flush=True)
                 start = time.monotonic()
                 zforce("launch", preset, "--run-dir", str(run_dir), "--set", f"learner.method={method}",

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import statistics
 import subprocess
 import sys
@@ -62,6 +63,7 @@ def episode_returns(run_dir: Path) -> list[tuple[int, float]]:
 
 def run_one(preset: str, env_steps: int, seed: int, out_dir: Path, extra: list[str]) -> dict:
     run_dir = out_dir / f"{preset}-s{seed}"
+    shutil.rmtree(run_dir, ignore_errors=True)  # a fresh run (zforce launch refuses a used folder)
     argv = [sys.executable, "-m", "deploy.cli", "launch", preset, "--run-dir", str(run_dir),
             "--env-steps", str(env_steps), "--set", f"seed={seed}", *extra]
     print(f"[ppo_learning] {' '.join(argv[2:])}", file=sys.stderr, flush=True)

@@ -68,6 +68,11 @@ def cmd_launch(args) -> int:
     config = _resolve(args, extra)
     _check_env(config)
     run_dir = _run_dir(config)
+    used = sorted(p.name for p in [*run_dir.glob("log-*.mcap"), run_dir / "checkpoints"] if p.exists())
+    if used and not args.resume:
+        # A second run here would append its log to the first one's: two runs in one record.
+        raise SystemExit(f"zforce: run folder {run_dir} already holds a run ({', '.join(used)}): pass --resume "
+                         f"to continue it, or choose another --run-dir")
     config = load(args.config, list(args.overrides) + extra + [f"run_dir={json.dumps(str(run_dir))}"])
     print("zforce: resolved config\n" + dumps_toml(config), flush=True)
     return Launcher(config, run_dir, resume=args.resume).run()
@@ -79,9 +84,7 @@ def cmd_learner(args) -> int:
     if config.learner.method != "ppo":
         from learner.imitation import run_imitation_learner
 
-        if args.resume:
-            raise SystemExit("--resume is not supported for imitation learners yet")
-        return run_imitation_learner(config, _run_dir(config))
+        return run_imitation_learner(config, _run_dir(config), resume=args.resume)
     from learner.learner import run_learner
 
     return run_learner(config, _run_dir(config), resume=args.resume)

@@ -256,6 +256,16 @@ def test_launch_refuses_a_bad_config_before_anything_starts(override, needle, tm
     assert "started" not in result.stdout + result.stderr
 
 
+def test_launch_refuses_a_run_folder_that_holds_a_run(tmp_path):
+    """Without --resume a second run would append its log to the first one's."""
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "log-000.mcap").write_bytes(b"")
+    result = run_zforce("launch", "debug", "--run-dir", str(run_dir), timeout=120)
+    assert result.returncode == 1 and "already holds a run (log-000.mcap): pass --resume" in result.stderr
+    assert sorted(p.name for p in run_dir.iterdir()) == ["log-000.mcap"]  # nothing started, nothing written
+
+
 def test_behaviour_refusal_lists_allowed_values_on_the_command_line(tmp_path):
     result = run_zforce("launch", "debug", "--set", "actor.behaviour=fly", "--run-dir", str(tmp_path / "r"))
     assert result.returncode == 2
