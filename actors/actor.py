@@ -321,7 +321,8 @@ def run_actor(config: RunConfig, name: str, seed: int) -> int:
             if config.actor.max_episodes and actor.episodes >= config.actor.max_episodes:
                 break
             pace = config.actor.steps_per_version
-            if pace and actor.weights_sub is not None and actor.steps_this_version >= pace:
+            if (pace and actor.weights_sub is not None and actor.steps_this_version >= pace
+                    and getattr(actor.behaviour, "paced", True)):
                 actor.wait_for_weights(stop)
             now = time.monotonic()
             if now - last_stats >= config.actor.stats_interval_s:

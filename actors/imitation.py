@@ -6,7 +6,8 @@ h_t = f(o_t, h_{t-1}, z_t) with the real observation (paper, section 3.1); for t
 their LSTM on the real observations. Each environment has its own recurrent state. New weights
 are adopted only when every environment is at the start of an episode (MuJoCo episodes have a
 fixed length, so the actor's envs stay in step), so that each episode is played by one model
-version and its return is that version's test return.
+version and its return is that version's test return. The learner's final weights (marked
+``final``) are played continuously, not paced, until the learner has its final test episodes.
 """
 
 from __future__ import annotations
@@ -41,6 +42,8 @@ class ImitationBehaviour:
     def _load(self, weights: Weights) -> None:
         self.model.load_state_dict(bytes_to_state(weights.data))
         self.version, self.sha = weights.version, weights.sha256
+        # The learner's last weights: play them on without waiting (no newer version will come).
+        self.paced = not weights.config.get("final", False)
 
     def adopt(self, weights: Weights) -> bool:
         """Load the weights now if every environment is at an episode start, else hold them

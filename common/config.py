@@ -132,10 +132,12 @@ class ImitationConfig:
     conv_channels: list[int] = field(default_factory=lambda: [32, 64, 128, 256])
     prediction_prefix: int = 20     # open-loop prediction test: steps read before rolling out
     # Training starts when the recorder and an evaluation actor are up (or after this long),
-    # so the whole curve is recorded; the run ends once an episode of the final weights came
-    # back (or after eval_timeout_s).
+    # so the whole curve is recorded; the run ends once final_episodes evaluation episodes of
+    # the final weights came back (or after eval_timeout_s). Every earlier version is played
+    # for one episode per evaluation env (actor.steps_per_version).
+    final_episodes: int = 20
     wait_for_eval_s: float = 120.0
-    eval_timeout_s: float = 120.0
+    eval_timeout_s: float = 300.0
 
 
 @dataclass
@@ -216,6 +218,7 @@ class RunConfig:
             (self.imitate.batch_size >= 1 and self.imitate.iterations >= 1 and self.imitate.publish_every >= 1,
              "imitate.batch_size", "batch_size, iterations and publish_every must be >= 1"),
             (0 <= self.imitate.test_fraction < 1, "imitate.test_fraction", "in [0, 1)"),
+            (self.imitate.final_episodes >= 1, "imitate.final_episodes", "must be >= 1"),
             (self.env.image_size >= 8, "env.image_size", "must be >= 8"),
             (self.env.obs == "state" or (self.actor.chunk_length + 1) * 3 * self.env.image_size ** 2 <= MAX_TRAJ_BYTES // 2,
              "actor.chunk_length", f"a chunk of frames must stay under {MAX_TRAJ_BYTES // 2 // 2**20} MiB "

@@ -183,7 +183,9 @@ def run_imitation_learner(config: RunConfig, run_dir: Path, learner_id: str = "0
     bus = Bus(config.bus, config.name)
 
     def weights_payload() -> bytes:
-        return encode(to_message("model", version, model, {**model.model_config, "iteration": iteration}))
+        # "final": the evaluation actors play these weights without pacing, for the final test return.
+        return encode(to_message("model", version, model, {**model.model_config, "iteration": iteration,
+                                                            "final": iteration >= cfg.iterations}))
 
     latest = {"payload": weights_payload()}
     weights_pub = bus.publisher(bus.key("weights", "model"))
@@ -234,19 +236,24 @@ def run_imitation_learner(config: RunConfig, run_dir: Path, learner_id: str = "0
             log.info("open-loop prediction error on the test episodes: %s", errors)
         checkpoint()
         log.info("imitation learner done: %d iterations, version %d; waiting for its evaluation", iteration, version)
-        # Keep serving the final weights until an evaluation episode of them came back (or the
-        # timeout, or no evaluation actor is left), then say "done" until the launcher stops us.
+        # Keep serving the final weights until imitate.final_episodes evaluation episodes of them
+        # came back (or the timeout, or no evaluation actor is left), then say "done" until the
+        # launcher stops us.
         deadline = time.monotonic() + cfg.eval_timeout_s
-        evaluated = False
+        evaluated = 0
         while not stop:
             for received in episodes_sub.drain():
                 try:
                     summary = decode(received.payload)
                 except ProtocolError:
                     continue
-                evaluated |= getattr(summary, "policy_version", -1) >= version
+                evaluated += getattr(summary, "policy_version", -1) >= version
             finished = iteration >= cfg.iterations and (
-                evaluated or time.monotonic() > deadline or not bus.alive(bus.key("alive", "actor", "**"), 0.2))
+                evaluated >= cfg.final_episodes or time.monotonic() > deadline
+                or not bus.alive(bus.key("alive", "actor", "**"), 0.2))
+            if finished and evaluated < cfg.final_episodes:
+                log.warning("%d of imitate.final_episodes = %d evaluation episodes of the final weights came back",
+                            evaluated, cfg.final_episodes)
             publish_stats(done=finished)
             time.sleep(0.2)
     finally:

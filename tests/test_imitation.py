@@ -60,7 +60,7 @@ def test_imitation_run_trains_and_evaluates_over_the_bus(dataset, tmp_path, meth
         "--set", f"imitate.dataset={dataset}", "--set", "imitate.iterations=60", "--set", "imitate.publish_every=10",
         "--set", "imitate.test_every=30", "--set", "imitate.batch_size=4", "--set", "imitate.hidden=32",
         "--set", "imitate.embed=32", "--set", "imitate.mlp=32", "--set", "imitate.latent=8",
-        "--set", "env.num_envs=2", "--set", "launch.max_wall_s=240")
+        "--set", "env.num_envs=2", "--set", "imitate.final_episodes=25", "--set", "launch.max_wall_s=240")
     assert result.returncode == 0, result.stdout + result.stderr
     assert "the learner finished its training budget" in result.stdout
     weights = [msgpack.unpackb(m.payload) for m in read_log(run_dir, topics=["zforce/*/weights/model"])]
@@ -69,6 +69,12 @@ def test_imitation_run_trains_and_evaluates_over_the_bus(dataset, tmp_path, meth
     episodes = [msgpack.unpackb(m.payload) for m in read_log(run_dir, topics=["zforce/*/episodes/*"])]
     assert episodes and {e["behaviour"] for e in episodes} == {"imitate"}
     assert max(e["policy_version"] for e in episodes) >= 1  # evaluation followed the learner
+    # Earlier versions: paced, at most steps_per_version = 500 steps (10 episodes) each, fewer when
+    # the next version came mid-round; the final weights are played on until final_episodes of
+    # them came back.
+    per_version = np.bincount([e["policy_version"] for e in episodes], minlength=7)
+    assert weights[-1]["config"]["final"] and not weights[-2]["config"]["final"]
+    assert max(per_version[:6]) <= 10 and per_version[6] >= 25, per_version  # > one paced round
     stats = [msgpack.unpackb(m.payload)["metrics"] for m in read_log(run_dir, topics=["zforce/*/stats/learner/*"])]
     final = stats[-1]
     assert final["learner/done"] is True and np.isfinite(final["test/neg_elbo_per_step"])
@@ -124,7 +130,7 @@ PIXEL_SETTINGS = ["--set", "env.obs=pixels", "--set", "env.image_size=16", "--se
                   "--set", "imitate.iterations=20", "--set", "imitate.publish_every=10", "--set", "imitate.test_every=20",
                   "--set", "imitate.batch_size=2", "--set", "imitate.hidden=16", "--set", "imitate.embed=16",
                   "--set", "imitate.mlp=16", "--set", "imitate.latent=4", "--set", "env.num_envs=2",
-                  "--set", "launch.max_wall_s=240"]
+                  "--set", "imitate.final_episodes=2", "--set", "launch.max_wall_s=240"]
 
 
 @pytest.fixture(scope="module")
