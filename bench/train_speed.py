@@ -11,7 +11,9 @@ timestep: every weight matrix of either model is applied once per timestep (forw
 in the backward pass), so that ratio is the ratio of their weight-matrix sizes. It is the
 slowdown that perfectly efficient code for both would show at these sizes, where the step is
 compute-bound (on CPU); ``time_per_flop_vs_baseline`` = measured ratio / FLOP ratio says how
-far the latent model's step is from the fused LSTM's efficiency.
+far the latent model's step is from the fused LSTM's efficiency. The exact auxiliary cut adds
+one more product per step with each weight of the time loop (its backward carries a second
+gradient channel): ``flop_ratio_with_cut``.
 
     python bench/train_speed.py            # B=32, T=250 (the paper's chunk), HalfCheetah sizes
     python bench/train_speed.py --quick
@@ -39,6 +41,13 @@ def matmul_weights(kind: str, config: ModelConfig) -> int:
     """Entries of the weight matrices one timestep multiplies with (all of them, once)."""
     model = build_model(ModelConfig(**{**config.to_dict(), "kind": kind}))
     return sum(p.numel() for p in model.parameters() if p.dim() == 2)
+
+
+def loop_weights(config: ModelConfig) -> int:
+    """Entries of the weights the latent model's time loop multiplies with each step (the
+    posterior's h part and output layer, the LSTM cell's recurrent and z parts)."""
+    c = config
+    return c.mlp * c.hidden + 2 * c.latent * c.mlp + 4 * c.hidden * c.hidden + 4 * c.hidden * c.latent
 
 
 def steps_per_second(kind: str, config: ModelConfig, batch: int, steps: int, repeats: int, seed: int) -> float:
@@ -82,14 +91,18 @@ def main() -> None:
     ratio = results["recurrent-decoder"] / results["latent"]
     flops = {kind: matmul_weights(kind, config) for kind in results}
     flop_ratio = flops["latent"] / flops["recurrent-decoder"]
+    # Forward: one product per weight; backward: two (input and weight gradients); the cut's
+    # second channel: one more with each loop weight.
+    flop_ratio_cut = (3 * flops["latent"] + loop_weights(config)) / (3 * flops["recurrent-decoder"])
     print(f"[train_speed] latent / recurrent-decoder: {ratio:.2f}x slower; {flop_ratio:.2f}x the multiply-adds "
-          f"per timestep", file=sys.stderr, flush=True)
+          f"per timestep ({flop_ratio_cut:.2f}x with the cut's second channel)", file=sys.stderr, flush=True)
     emit({
         "bench": "train_speed", "quick": args.quick, "seed": seed,
         "timesteps_per_s": results, "baseline": "recurrent-decoder (fused nn.LSTM), same sizes and batch",
         "slowdown_latent_vs_baseline": ratio, "target_slowdown": 2.0,
         "matmul_weights_per_timestep": flops, "flop_ratio_latent_vs_baseline": flop_ratio,
-        "time_per_flop_vs_baseline": ratio / flop_ratio,
+        "time_per_flop_vs_baseline": ratio / flop_ratio, "flop_ratio_with_cut": flop_ratio_cut,
+        "time_per_flop_with_cut_vs_baseline": ratio / flop_ratio_cut,
         "sizes": config.to_dict(), "batch": batch, "steps": steps, "repeats": repeats, "threads": args.threads,
         "command": command(), "machine": machine(), "date": now_iso(),
     })

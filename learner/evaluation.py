@@ -24,7 +24,7 @@ def _imagine(model, state, action: torch.Tensor, generator: torch.Generator):
     if isinstance(model, LatentModel):
         h, _ = state
         mean, log_var = model.prior(h)
-        z = mean + torch.exp(0.5 * log_var) * torch.randn(mean.shape, generator=generator)
+        z = mean + torch.exp(0.5 * log_var) * torch.randn(mean.shape, generator=generator, device=h.device)
         predicted, _ = model.obs_decoder(torch.cat([action, h, z], -1))
         return predicted, model.cell(torch.cat([model.embed(predicted), z], -1), state)
     if isinstance(model, RecurrentBaseline) and model.obs_decoder is not None:
@@ -47,14 +47,15 @@ def open_loop_errors(wrapper: ImitationModel, dataset: Dataset, prefix: int, hor
 
 def _open_loop_errors(wrapper, dataset, prefix, horizons, samples, seed):
     model = wrapper.model
-    generator = torch.Generator().manual_seed(seed)
+    device = wrapper.obs_mean.device
+    generator = torch.Generator(device=device).manual_seed(seed)
     longest = max(horizons)
     episodes = [e for e in dataset.episodes if e.actions.shape[0] >= prefix + 1]
     if not episodes:
         return {k: None for k in horizons}
     steps = min(min(e.actions.shape[0] for e in episodes) - prefix, longest)
-    obs = torch.from_numpy(np.stack([e.obs[: prefix + steps + 1] for e in episodes]))
-    actions = torch.from_numpy(np.stack([e.actions[: prefix + steps] for e in episodes]))
+    obs = torch.from_numpy(np.stack([e.obs[: prefix + steps + 1] for e in episodes])).to(device)
+    actions = torch.from_numpy(np.stack([e.actions[: prefix + steps] for e in episodes])).to(device)
     obs = wrapper._obs(obs)
     actions = (actions - wrapper.act_mean) / wrapper.act_std
     errors = np.zeros((samples, steps))

@@ -57,7 +57,8 @@ def test_metrics(model: ImitationModel, dataset: Dataset | None, config: ElboCon
     totals: dict[str, float] = {}
     count = 0
     for start in range(0, len(dataset.episodes), batch):
-        obs, actions, mask = Dataset.pad(dataset.episodes[start: start + batch])
+        device = model.obs_mean.device
+        obs, actions, mask = (t.to(device) for t in Dataset.pad(dataset.episodes[start: start + batch]))
         state = None
         for s in range(0, actions.shape[1], config.chunk_length):
             e = min(s + config.chunk_length, actions.shape[1])
