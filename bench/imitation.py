@@ -11,11 +11,13 @@ dataset's episode summaries).
 
     python bench/imitation.py                 # Reacher-v5 and HalfCheetah-v5, seeds 0 1 2
     python bench/imitation.py --quick         # Reacher-v5, tiny budget, seed 0 (about a minute)
+    python bench/imitation.py --table bench/results/imitation-*.json   # the README's table
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import shutil
 import statistics
 import subprocess
@@ -80,6 +82,43 @@ def budget_table(runs: list[dict]) -> dict:
     return table
 
 
+def _mean_std(values: list[float], digits: int) -> str:
+    if not values:
+        return "–"
+    std = statistics.stdev(values) if len(values) > 1 else 0.0
+    return f"{statistics.mean(values):.{digits}f} ± {std:.{digits}f}"
+
+
+def markdown_table(results: list[dict]) -> str:
+    """Test return (mean ± std over seeds) at a quarter, half and all of the budget, the final
+    return over the final-weights episodes, test -ELBO per step and open-loop errors."""
+    lines = ["| task (dataset) | method | return at 1/4 budget | at 1/2 | at the budget (final weights) "
+             "| test -ELBO (NLL) per step | open-loop MSE h=1 / 10 / 50 / 100 | seeds | wall per run |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for result in results:
+        for env_id, task in result["results"].items():
+            for method, entry in task["methods"].items():
+                runs = entry["runs"]
+                budget = max(r["iterations"] for r in runs)
+                digits = 0 if abs(task["expert_return"]) > 100 else 2
+                at = []
+                for fraction in (4, 2):
+                    key = str(min((int(k) for k in entry["return_at_iteration"]), key=lambda k: abs(k - budget / fraction)))
+                    at.append(f"{_mean_std([r['return_at_iteration'][key] for r in runs], digits)} (it. {key})")
+                final = [r["test_return"] for r in runs if r["test_return"] is not None]
+                episodes = min(r["test_episodes"] for r in runs)
+                mse = " / ".join(_mean_std([r[f"test/pred_mse_h{k}"] for r in runs], 4) if all(f"test/pred_mse_h{k}" in r for r in runs)
+                                 else "–" for k in (1, 10, 50, 100))
+                walls = [r["wall_s"] for r in runs]
+                lines.append(f"| {env_id} ({task['dataset_episodes']} episodes) | {method} | {at[0]} | {at[1]} | "
+                             f"**{_mean_std(final, digits)}** (it. {budget}, >= {episodes} episodes per seed) | "
+                             f"{_mean_std([r['test/neg_elbo_per_step'] for r in runs], 2)} | "
+                             f"{mse if method != 'recurrent-policy' else '–'} | {len(runs)} | "
+                             f"{min(walls):.0f}–{max(walls):.0f} s |")
+            lines.append(f"| {env_id} | expert (the dataset's episodes) | | | {task['expert_return']:.{2 if abs(task['expert_return']) < 100 else 0}f} | | | | |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true")
@@ -89,7 +128,12 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, help="dataset size (default: per task)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="passed to every training run, e.g. --set imitate.iterations=500")
+    parser.add_argument("--table", nargs="+", metavar="RESULT.json",
+                        help="print the README's markdown table from result files (this script's JSON lines) and exit")
     args = parser.parse_args()
+    if args.table:
+        print(markdown_table([json.loads(Path(f).read_text().strip().splitlines()[-1]) for f in args.table]))
+        return
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     tasks = ["Reacher-v5"] if args.quick else args.tasks
