@@ -90,11 +90,13 @@ def _mean_std(values: list[float], digits: int) -> str:
 
 
 def markdown_table(results: list[dict]) -> str:
-    """Test return (mean ± std over seeds) at a quarter, half and all of the budget, the final
-    return over the final-weights episodes, test -ELBO per step and open-loop errors."""
+    """Test return (mean ± std over seeds) at a quarter, half and all of the budget (the final
+    weights' episodes), the mean over the second half's versions, test -ELBO per step and
+    open-loop errors."""
     lines = ["| task (dataset) | method | return at 1/4 budget | at 1/2 | at the budget (final weights) "
-             "| test -ELBO (NLL) per step | open-loop MSE h=1 / 10 / 50 / 100 | seeds | wall per run |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "| mean over the versions of the second half | test -ELBO (NLL) per step "
+             "| open-loop MSE h=1 / 10 / 50 / 100 | seeds | wall per run |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for result in results:
         for env_id, task in result["results"].items():
             for method, entry in task["methods"].items():
@@ -106,16 +108,21 @@ def markdown_table(results: list[dict]) -> str:
                     key = str(min((int(k) for k in entry["return_at_iteration"]), key=lambda k: abs(k - budget / fraction)))
                     at.append(f"{_mean_std([r['return_at_iteration'][key] for r in runs], digits)} (it. {key})")
                 final = [r["test_return"] for r in runs if r["test_return"] is not None]
+                # Per seed, the mean test return of every version published in the second half of
+                # the budget (single versions can collapse: a flipped cheetah), then over seeds.
+                late = [statistics.mean(x for k, x in r["return_at_iteration"].items() if int(k) >= budget // 2)
+                        for r in runs]
                 episodes = min(r["test_episodes"] for r in runs)
                 mse = " / ".join(_mean_std([r[f"test/pred_mse_h{k}"] for r in runs], 4) if all(f"test/pred_mse_h{k}" in r for r in runs)
                                  else "–" for k in (1, 10, 50, 100))
                 walls = [r["wall_s"] for r in runs]
                 lines.append(f"| {env_id} ({task['dataset_episodes']} episodes) | {method} | {at[0]} | {at[1]} | "
                              f"**{_mean_std(final, digits)}** (it. {budget}, >= {episodes} episodes per seed) | "
+                             f"{_mean_std(late, digits)} | "
                              f"{_mean_std([r['test/neg_elbo_per_step'] for r in runs], 2)} | "
                              f"{mse if method != 'recurrent-policy' else '–'} | {len(runs)} | "
                              f"{min(walls):.0f}–{max(walls):.0f} s |")
-            lines.append(f"| {env_id} | expert (the dataset's episodes) | | | {task['expert_return']:.{2 if abs(task['expert_return']) < 100 else 0}f} | | | | |")
+            lines.append(f"| {env_id} | expert (the dataset's episodes) | | | {task['expert_return']:.{2 if abs(task['expert_return']) < 100 else 0}f} | | | | | |")
     return "\n".join(lines)
 
 
