@@ -56,8 +56,8 @@ def test_metrics(model: ImitationModel, dataset: Dataset | None, config: ElboCon
     model.eval()
     totals: dict[str, float] = {}
     count = 0
+    device = model.obs_mean.device
     for start in range(0, len(dataset.episodes), batch):
-        device = model.obs_mean.device
         obs, actions, mask = (t.to(device) for t in Dataset.pad(dataset.episodes[start: start + batch]))
         state = None
         for s in range(0, actions.shape[1], config.chunk_length):
