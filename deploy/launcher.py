@@ -21,7 +21,7 @@ from pathlib import Path
 from common.bus import Bus
 from common.config import BusConfig, RunConfig, dumps_toml, to_dict
 from common.protocol import EpisodeSummary, ProtocolError, Stats, decode
-from deploy.processes import spawn_role, stop_processes
+from deploy.processes import log_tail, spawn_role, stop_processes
 
 log = logging.getLogger(__name__)
 
@@ -86,6 +86,9 @@ class Launcher:
         return self._spawn("actor", name, ["--connect", self.endpoint, "--name", name, "--seed", str(seed)],
                            slot=slot, incarnation=incarnation)
 
+    def _log_path(self, child: Child) -> Path:
+        return self.run_dir / "logs" / f"{child.name}.log"
+
     def _stop(self, children: list[Child], timeout_s: float = 60.0) -> None:
         stop_processes({child.name: child.process for child in children}, timeout_s)
 
@@ -121,7 +124,7 @@ class Launcher:
             for child in self.children.values():
                 if child.process.poll() is not None:
                     raise SystemExit(f"{child.name} exited with {child.process.returncode} during start-up; "
-                                     f"see {self.run_dir / 'logs' / (child.name + '.log')}")
+                                     f"see {self._log_path(child)}\n{log_tail(self._log_path(child))}")
             time.sleep(0.1)
         raise SystemExit(f"{what} did not come up within {timeout_s:.0f} s")
 
@@ -201,7 +204,8 @@ class Launcher:
                     continue
                 if child.role != "actor":
                     self.stopping, self.stop_reason = True, f"{child.name} exited with {code}"
-                    print(f"zforce: {child.name} exited with {code}; stopping the run", flush=True)
+                    print(f"zforce: {child.name} exited with {code}; stopping the run "
+                          f"(its log, {self._log_path(child)}, ends:)\n{log_tail(self._log_path(child))}", flush=True)
                     return 1
                 if code != 0:
                     self.events.append({"t": time.time(), "event": "exit", "name": child.name, "code": code})

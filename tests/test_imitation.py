@@ -264,6 +264,14 @@ def test_imitation_resume_without_a_checkpoint_is_refused(dataset, tmp_path):
     assert "--resume: no checkpoint in" in result.stderr
 
 
+def test_a_refused_launch_resume_shows_the_learners_reason_on_the_terminal(dataset, tmp_path):
+    result = run_zforce("launch", "reacher-imitate", "--run-dir", str(tmp_path / "run"), "--resume",
+                        "--set", f"imitate.dataset={dataset}", timeout=120)
+    assert result.returncode == 1
+    assert "learner exited with 1 during start-up" in result.stderr
+    assert "| --resume: no checkpoint in" in result.stderr  # the tail of logs/learner.log
+
+
 def _latest_checkpoint(checkpoints) -> dict | None:
     pointer = checkpoints / "latest-model.json"
     if not pointer.exists():
