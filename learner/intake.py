@@ -2,7 +2,7 @@
 
 Every chunk that reaches the learner ends in exactly one ledger entry:
   ``consumed``  used in an update
-  ``stale``     dropped because its policy version was more than ``max_policy_lag`` behind
+  ``stale``     dropped because its policy was more than ``max_policy_lag`` updates behind
   ``overflow``  dropped because the queue was full (oldest first)
   ``pending``   still queued when the learner stopped
 and every payload that fails decoding or validation is counted under ``rejected`` by reason.
@@ -38,9 +38,43 @@ class Ledger:
         return {actor: {k: sorted(v) for k, v in outcomes.items()} for actor, outcomes in self.actors.items()}
 
 
+class VersionMap:
+    """The PPO update each policy version stands for, so that staleness counts updates.
+
+    Versions rise by one per update and never repeat, across restarts too: a resumed learner
+    publishes its checkpoint's weights as the version after the highest any learner of the run
+    published (learner/learner.py), so the versions a killed learner published after its last
+    checkpoint are skipped. ``segments`` lists, per learner incarnation, the versions it
+    published: [first, last (None while it publishes), the update count at first]. A skipped
+    version stands for the update the next segment starts from: its weights were trained on from
+    the same checkpoint, by updates that were lost with the killed learner."""
+
+    def __init__(self, segments: list | None = None):
+        self.segments = [list(segment) for segment in segments] if segments else [[0, None, 0]]
+
+    def update_of(self, version: int) -> int:
+        for first, last, update in self.segments:
+            if version < first:
+                return update
+            if last is None or version <= last:
+                return update + version - first
+        return self.segments[-1][2]  # unreachable while the last segment is open
+
+    def skipped(self, version: int) -> bool:
+        """A version published by a learner that died before checkpointing past it."""
+        return any(a[1] is not None and a[1] < version < b[0] for a, b in zip(self.segments, self.segments[1:]))
+
+    def resume(self, checkpoint_version: int, next_version: int) -> None:
+        """Close the open segment at the checkpoint's version; open one at ``next_version``."""
+        first, _, update = self.segments[-1]
+        self.segments[-1][1] = checkpoint_version
+        self.segments.append([next_version, None, update + checkpoint_version - first])
+
+
 class Intake:
     def __init__(self, spec: EnvSpec, max_policy_lag: int, capacity_steps: int, need_logp: bool = True):
         self.spec = spec
+        self.versions = VersionMap()
         self.max_policy_lag = max_policy_lag
         self.capacity_steps = capacity_steps
         self.need_logp = need_logp
@@ -75,14 +109,16 @@ class Intake:
                 log.warning("rejected trajectory payload: %s", exc)
             return None
         seen.add(message.seq)
-        if message.policy_version > current_version:
-            # Made by weights a crashed learner published after its last checkpoint: the PPO
+        if self.versions.skipped(message.policy_version):
+            # Made by weights a killed learner published after its last checkpoint: the PPO
             # ratio is taken against the chunk's own log-probs, so the data is still usable.
-            self.counts["future_version_chunks"] += 1
+            self.counts["skipped_version_chunks"] += 1
+        elif message.policy_version > current_version:
+            self.counts["future_version_chunks"] += 1  # no learner of this run made it yet
         self.received_steps += message.steps
         self.received_chunks += 1
         self.queued_steps += message.steps
-        if current_version - message.policy_version > self.max_policy_lag:
+        if self.behind(current_version, message.policy_version) > self.max_policy_lag:
             self._drop(message, "stale")  # stale on arrival: drop_stale only rescans per version
             return message
         self.queue.append(message)
@@ -96,6 +132,10 @@ class Intake:
         self.counts[f"dropped_{outcome}"] += 1
         self.counts[f"dropped_{outcome}_steps"] += chunk.steps
 
+    def behind(self, current_version: int, policy_version: int) -> int:
+        """How many updates a chunk's policy is behind the current one (negative: ahead)."""
+        return self.versions.update_of(current_version) - self.versions.update_of(policy_version)
+
     def drop_stale(self, current_version: int) -> None:
         # Nothing can turn stale until the version moves: scan once per version, not per loop.
         if current_version == self._stale_checked_version:
@@ -103,7 +143,7 @@ class Intake:
         self._stale_checked_version = current_version
         fresh = collections.deque()
         for chunk in self.queue:
-            if current_version - chunk.policy_version > self.max_policy_lag:
+            if self.behind(current_version, chunk.policy_version) > self.max_policy_lag:
                 self._drop(chunk, "stale")
             else:
                 fresh.append(chunk)

@@ -5,7 +5,7 @@ Loop::
     publish weights v (and serve them on weights/policy/latest)
     while running:
         drain traj/** into the intake (validate, ledger, bounded queue)
-        drop chunks more than max_policy_lag versions old
+        drop chunks more than max_policy_lag updates old
         if a batch is ready: PPO update, v += 1, publish weights, maybe checkpoint
         publish stats every stats_interval_s
 
@@ -31,10 +31,10 @@ from common.policy import GaussianPolicy
 from common.process import StopFlag, drain_until_quiet
 from common.protocol import Stats, encode
 from common.recording import read_log
-from common.weights import (CheckpointError, load_checkpoint, load_optimizer, optimizer_tensors, save_checkpoint,
-                            to_message)
+from common.weights import (CheckpointError, last_published, load_checkpoint, load_optimizer, note_published,
+                            optimizer_tensors, save_checkpoint, to_message)
 from learner import ppo
-from learner.intake import Intake
+from learner.intake import Intake, VersionMap
 
 log = logging.getLogger(__name__)
 
@@ -74,11 +74,17 @@ class Learner:
         load_optimizer(self.optimizer, states.get("optimizer", {}), meta["optimizer_groups"])
         if self.scaler is not None and meta.get("reward_scaler"):
             self.scaler.load(meta["reward_scaler"])
-        self.version = meta["version"]
         self.updates = meta["updates"]
         self.intake.received_steps = meta.get("received_steps", 0)
-        self.resumed_from = self.version
-        log.info("resumed from checkpoint version %d (%d updates)", self.version, self.updates)
+        self.resumed_from = meta["version"]
+        # Versions never repeat: the killed learner may have published versions after its
+        # checkpoint (from updates lost with it), so the checkpoint's weights go out as the
+        # version after the highest ever published.
+        self.version = max(meta["version"], last_published(self.checkpoint_dir, "policy")) + 1
+        self.intake.versions = VersionMap(meta.get("version_segments"))
+        self.intake.versions.resume(meta["version"], self.version)
+        log.info("resumed from checkpoint version %d (%d updates); publishing as version %d",
+                 self.resumed_from, self.updates, self.version)
         self.recover_from_log(meta.get("last_seq", {}))
 
     def recover_from_log(self, last_seq: dict[str, int]) -> int:
@@ -115,6 +121,7 @@ class Learner:
             "model_config": self.policy.model_config, "run_config": to_dict(self.config),
             "optimizer_groups": groups, "last_seq": self.intake.resolved_through(),
             "reward_scaler": self.scaler.state() if self.scaler else None,
+            "version_segments": self.intake.versions.segments,
         }
         path = save_checkpoint(self.checkpoint_dir, "policy", self.version,
                                {"policy": self.policy.state_dict(), "optimizer": tensors}, meta,
@@ -124,6 +131,9 @@ class Learner:
 
     # -------------------------------------------------------------------------- training
     def weights_payload(self) -> bytes:
+        """The current weights as a message; their version is written down first (before the
+        caller serves or publishes them), so that a resumed learner can skip past it."""
+        note_published(self.checkpoint_dir, "policy", self.version)
         return encode(to_message("policy", self.version, self.policy, self.policy.model_config))
 
     def train_step(self, idle_s: float = 0.0) -> dict[str, float] | None:
@@ -145,7 +155,7 @@ class Learner:
         batch = ppo.build_batch(chunks, self.policy, self.scaler, cfg, self.device)
         metrics = ppo.update(self.policy, self.optimizer, batch, cfg, self.generator)
         self.intake.consumed(chunks)
-        lags = [self.version - c.policy_version for c in chunks]
+        lags = [self.intake.behind(self.version, c.policy_version) for c in chunks]
         self.updates += 1
         self.version += 1
         metrics.update({"time/update_s": time.perf_counter() - start,

@@ -190,9 +190,13 @@ def test_learner_killed_and_resumed_continues_from_its_checkpoint(tmp_path):
     book = ledger(run_dir, f"learner-ledger-resumed-{saved_version}.json")
     assert book["resumed_from"] == saved_version
     assert book["version"] > saved_version
-    versions = [msgpack.unpackb(m.payload)["version"] for m in read_log(run_dir / "log-001.mcap",
-                                                                      topics=["zforce/*/weights/policy"])]
-    assert versions[0] >= saved_version and versions[-1] == book["version"]
+    def versions(path):
+        return [msgpack.unpackb(m.payload)["version"] for m in read_log(path, topics=["zforce/*/weights/policy"])]
+    before, after = versions(run_dir / "log-000.mcap"), versions(run_dir / "log-001.mcap")
+    assert after[-1] == book["version"]
+    # No version published twice: the resumed learner went on above every version the killed one used.
+    assert after[0] > max(before) >= saved_version
+    assert before + after == sorted(set(before + after))
     # The second launch's actors are new incarnations: (actor, seq) stays unique in the run.
     summary = summarize(run_dir)
     assert {"a0.0", "a1.0", "a0.1", "a1.1"} <= set(summary["actors"])

@@ -10,7 +10,7 @@ from common.config import PPOConfig, RunConfig, from_dict
 from common.envs import EnvSpec
 from common.policy import GaussianPolicy
 from common.protocol import TrajectoryChunk, encode
-from common.weights import CheckpointError, load_checkpoint, save_checkpoint
+from common.weights import CheckpointError, load_checkpoint, note_published, save_checkpoint
 from learner import ppo
 from learner.intake import Intake
 
@@ -157,16 +157,44 @@ def test_learner_resumes_optimizer_and_version(tmp_path):
                                                                         "epochs": 1}})
     learner = Learner(config, tmp_path)
     obs_dim, act_dim = learner.spec.obs_shape[0], learner.spec.act_shape[0]
-    for seq in range(4):
-        chunk = make_chunk(seq, steps=25)
-        chunk.env_id = "Reacher-v5"
-        chunk.obs = np.random.default_rng(seq).normal(size=(26, obs_dim)).astype(np.float32)
-        chunk.actions = np.zeros((25, act_dim), np.float32)
-        learner.intake.offer(encode(chunk), learner.version)
-    assert learner.train_step() is not None and learner.version == 1
+
+    def train_once(learner, first_seq):  # a batch of 4 chunks of 25 steps, then one update
+        for seq in range(first_seq, first_seq + 4):
+            chunk = make_chunk(seq, steps=25, version=learner.version)
+            chunk.env_id = "Reacher-v5"
+            chunk.obs = np.random.default_rng(seq).normal(size=(26, obs_dim)).astype(np.float32)
+            chunk.actions = np.zeros((25, act_dim), np.float32)
+            learner.intake.offer(encode(chunk), learner.version)
+        return learner.train_step()
+
+    learner.weights_payload()  # published: version 0
+    assert train_once(learner, 0) is not None and learner.version == 1
+    learner.weights_payload()
     learner.checkpoint()
+    # The killed learner went on to publish versions 2 and 3 after its checkpoint.
+    note_published(tmp_path / "checkpoints", "policy", 3)
     resumed = Learner(config, tmp_path, resume=True)
-    assert resumed.version == 1 and resumed.updates == 1
+    # The checkpoint's weights go out as a version none was published as: 4, not 1 again.
+    assert resumed.version == 4 and resumed.updates == 1 and resumed.resumed_from == 1
     for key, value in learner.policy.state_dict().items():
         torch.testing.assert_close(resumed.policy.state_dict()[key], value)
     assert resumed.optimizer.state_dict()["state"][0]["exp_avg"].abs().sum() > 0
+    # Staleness counts updates, not version numbers: version 1's chunks are as fresh as 4's,
+    # the skipped versions 2-3 too (their weights were trained on from the same checkpoint).
+    intake = resumed.intake
+    assert [intake.behind(4, v) for v in (0, 1, 2, 3, 4)] == [1, 0, 0, 0, 0]
+    assert [intake.versions.skipped(v) for v in (1, 2, 3, 4)] == [False, True, True, False]
+    assert intake.versions.update_of(7) == 4
+    lost = make_chunk(100, steps=25, version=2)
+    lost.env_id, lost.obs, lost.actions = "Reacher-v5", np.zeros((26, obs_dim), np.float32), np.zeros((25, act_dim), np.float32)
+    assert intake.offer(encode(lost), resumed.version) is not None
+    assert intake.counts["skipped_version_chunks"] == 1 and intake.queued_steps == 25  # kept, not stale
+    # The map travels in the checkpoint, so a second resume keeps the first one's history.
+    for first_seq in (4, 8):
+        assert train_once(resumed, first_seq) is not None
+        resumed.weights_payload()
+    assert resumed.version == 6 and resumed.updates == 3
+    resumed.checkpoint()
+    again = Learner(config, tmp_path, resume=True)
+    assert again.version == 7 and again.updates == 3
+    assert [again.intake.behind(7, v) for v in (0, 1, 3, 4, 6, 7)] == [3, 2, 2, 2, 0, 0]
