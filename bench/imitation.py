@@ -99,10 +99,10 @@ def markdown_table(results: list[dict]) -> str:
              "|---|---|---|---|---|---|---|---|---|---|"]
     for result in results:
         for env_id, task in result["results"].items():
+            digits = 0 if abs(task["expert_return"]) > 100 else 2
             for method, entry in task["methods"].items():
                 runs = entry["runs"]
                 budget = max(r["iterations"] for r in runs)
-                digits = 0 if abs(task["expert_return"]) > 100 else 2
                 at = []
                 for fraction in (4, 2):
                     key = str(min((int(k) for k in entry["return_at_iteration"]), key=lambda k: abs(k - budget / fraction)))
@@ -122,7 +122,7 @@ def markdown_table(results: list[dict]) -> str:
                              f"{_mean_std([r['test/neg_elbo_per_step'] for r in runs], 2)} | "
                              f"{mse if method != 'recurrent-policy' else '–'} | {len(runs)} | "
                              f"{min(walls):.0f}–{max(walls):.0f} s |")
-            lines.append(f"| {env_id} | expert (the dataset's episodes) | | | {task['expert_return']:.{2 if abs(task['expert_return']) < 100 else 0}f} | | | | | |")
+            lines.append(f"| {env_id} | expert (the dataset's episodes) | | | {task['expert_return']:.{digits}f} | | | | | |")
     return "\n".join(lines)
 
 

@@ -42,13 +42,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _common import command, emit, machine, now_iso  # noqa: E402
 from common.model import ModelConfig, build_model  # noqa: E402
-from common.config import ElboConfig
+from common.config import ElboConfig  # noqa: E402
 from learner.elbo import backpropagate, objective  # noqa: E402
 
 
-def matmul_weights(kind: str, config: ModelConfig) -> int:
+def matmul_weights(model: torch.nn.Module) -> int:
     """Entries of the weight matrices one timestep multiplies with (all of them, once)."""
-    model = build_model(ModelConfig(**{**config.to_dict(), "kind": kind}))
     return sum(p.numel() for p in model.parameters() if p.dim() == 2)
 
 
@@ -135,7 +134,7 @@ def main() -> None:
         print(f"[train_speed] {name}: {rate:,.0f} timesteps/s", file=sys.stderr, flush=True)
     slowdown = {name: results["recurrent-decoder"] / rate for name, rate in results.items()}
     ratio = slowdown["latent"]
-    flops = {kind: matmul_weights(kind, config) for kind in ("recurrent-decoder", "latent", "recurrent-policy")}
+    flops = {kind: matmul_weights(trainers[kind].model) for kind in ("recurrent-decoder", "latent", "recurrent-policy")}
     flop_ratio = flops["latent"] / flops["recurrent-decoder"]
     # Forward: one product per weight; backward: two (input and weight gradients); the cut's
     # second channel: one more with each loop weight.

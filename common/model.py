@@ -30,9 +30,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from common.recurrence import posterior_recurrence
-
-LOG_VAR_CLAMP = 8.0  # as in the authors' code: log-variances clamped to [-8, 8]
+from common.recurrence import LOG_VAR_CLAMP, posterior_recurrence
 LOG_2PI = math.log(2 * math.pi)
 
 

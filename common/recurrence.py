@@ -35,7 +35,7 @@ from collections.abc import Iterable
 import torch
 from torch.autograd.function import once_differentiable
 
-LOG_VAR_CLAMP = 8.0
+LOG_VAR_CLAMP = 8.0  # as in the authors' code: log-variances clamped to [-8, 8]
 LEAKY_SLOPE = 0.01  # nn.LeakyReLU / F.leaky_relu default
 
 # Output positions, and the position of the backward states among the inputs.

@@ -98,6 +98,12 @@ def last_published(directory: Path, name: str) -> int:
     return json.loads(path.read_text())["version"] if path.exists() else -1
 
 
+def version_after(directory: Path, name: str, checkpoint_version: int) -> int:
+    """The version a learner resumed from a checkpoint publishes first: above the checkpoint's
+    and above every version published since (by the learner that was killed after it)."""
+    return max(checkpoint_version, last_published(directory, name)) + 1
+
+
 class CheckpointError(RuntimeError):
     pass
 

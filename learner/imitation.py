@@ -38,8 +38,8 @@ from common.imitation import Dataset, DatasetError, ImitationModel, load_dataset
 from common.model import ModelConfig
 from common.process import StopFlag
 from common.protocol import ProtocolError, Stats, decode, encode
-from common.weights import (CheckpointError, last_published, load_checkpoint, load_optimizer, note_published,
-                            optimizer_tensors, save_checkpoint, to_message)
+from common.weights import (CheckpointError, load_checkpoint, load_optimizer, note_published, optimizer_tensors,
+                            save_checkpoint, to_message, version_after)
 from common.config import ElboConfig
 from learner.elbo import objective, train_on_sequences
 from learner.evaluation import open_loop_errors
@@ -176,14 +176,15 @@ def run_imitation_learner(config: RunConfig, run_dir: Path, learner_id: str = "0
             group["lr"] = config.elbo.lr
         iteration, resumed_from, metrics = meta["iteration"], meta["version"], meta.get("metrics", {})
         # The killed learner may have published versions after its checkpoint: go past them all.
-        version = max(meta["version"], last_published(checkpoints, "model")) + 1
+        version = version_after(checkpoints, "model", meta["version"])
         log.info("resumed from checkpoint version %d at iteration %d; publishing as version %d",
                  resumed_from, iteration, version)
-    note_published(checkpoints, "model", version)  # before it is served
 
     bus = Bus(config.bus, config.name)
 
     def weights_payload() -> bytes:
+        # Written down before it is served or published, so that a resumed learner skips past it.
+        note_published(checkpoints, "model", version)
         # "final": the evaluation actors play these weights without pacing, for the final test return.
         return encode(to_message("model", version, model, {**model.model_config, "iteration": iteration,
                                                             "final": iteration >= cfg.iterations}))
@@ -222,7 +223,6 @@ def run_imitation_learner(config: RunConfig, run_dir: Path, learner_id: str = "0
             metrics.update({k: float(np.mean([h[k] for h in history])) for k in history[0]})
             if iteration // cfg.publish_every != before // cfg.publish_every or iteration >= cfg.iterations:
                 version += 1
-                note_published(checkpoints, "model", version)
                 latest["payload"] = weights_payload()
                 weights_pub.put(latest["payload"])
             if iteration // cfg.test_every != before // cfg.test_every or iteration >= cfg.iterations:

@@ -31,8 +31,8 @@ from common.policy import GaussianPolicy
 from common.process import StopFlag, drain_until_quiet
 from common.protocol import Stats, encode
 from common.recording import read_log
-from common.weights import (CheckpointError, last_published, load_checkpoint, load_optimizer, note_published,
-                            optimizer_tensors, save_checkpoint, to_message)
+from common.weights import (CheckpointError, load_checkpoint, load_optimizer, note_published, optimizer_tensors,
+                            save_checkpoint, to_message, version_after)
 from learner import ppo
 from learner.intake import Intake, VersionMap
 
@@ -80,7 +80,7 @@ class Learner:
         # Versions never repeat: the killed learner may have published versions after its
         # checkpoint (from updates lost with it), so the checkpoint's weights go out as the
         # version after the highest ever published.
-        self.version = max(meta["version"], last_published(self.checkpoint_dir, "policy")) + 1
+        self.version = version_after(self.checkpoint_dir, "policy", meta["version"])
         self.intake.versions = VersionMap(meta.get("version_segments"))
         self.intake.versions.resume(meta["version"], self.version)
         log.info("resumed from checkpoint version %d (%d updates); publishing as version %d",
