@@ -24,13 +24,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from common.bus import Bus
-from common.config import RunConfig
-from common.envs import EnvPool
-from common.policy import GaussianPolicy
-from common.process import StopFlag
-from common.protocol import EpisodeSummary, ProtocolError, Stats, TrajectoryChunk, Weights, decode, encode
-from common.weights import bytes_to_state
+from zforce.common.bus import Bus
+from zforce.common.config import RunConfig
+from zforce.common.envs import EnvPool
+from zforce.common.policy import GaussianPolicy
+from zforce.common.process import StopFlag
+from zforce.common.protocol import EpisodeSummary, ProtocolError, Stats, TrajectoryChunk, Weights, decode, encode
+from zforce.common.weights import bytes_to_state
 
 log = logging.getLogger(__name__)
 
@@ -84,7 +84,7 @@ class ExpertBehaviour(PPOBehaviour):
     name = "expert"
 
     def __init__(self, checkpoint: str, device: str, seed: int, deterministic: bool):
-        from common.weights import load_checkpoint
+        from zforce.common.weights import load_checkpoint
 
         meta, states = load_checkpoint(Path(checkpoint), "policy")
         self.device = torch.device(device)
@@ -127,7 +127,7 @@ class ChunkBuilder:
 def fetch_weights(bus: Bus, timeout_s: float, name: str = "policy") -> Weights:
     """Ask the learner's queryable for the newest weights, retrying until ``timeout_s``."""
     deadline = time.monotonic() + timeout_s
-    key = bus.key("weights", name, "latest")
+    key = bus.topics.latest(name)
     while time.monotonic() < deadline:
         for reply in bus.query(key, timeout_s=1.0):
             try:
@@ -153,7 +153,7 @@ class Actor:
             self.behaviour = RandomBehaviour(self.spec, seed)
             self.weights_sub = None
         elif config.actor.behaviour == "imitate":
-            from actors.imitation import ImitationBehaviour
+            from zforce.actors.imitation import ImitationBehaviour
 
             self.behaviour = ImitationBehaviour(fetch_weights(bus, config.actor.weights_timeout_s, "model"),
                                                 config.actor.device, seed)
@@ -161,7 +161,7 @@ class Actor:
             if trained_on != tuple(self.spec.obs_shape):
                 raise SystemExit(f"the learner's model takes observations of shape {trained_on}, but this "
                                  f"actor's env gives {tuple(self.spec.obs_shape)} (env.obs / env.image_size)")
-            self.weights_sub = bus.subscribe(bus.key("weights", "model"), capacity=1, ring=True)
+            self.weights_sub = bus.subscribe(bus.topics.weights("model"), capacity=1, ring=True)
         elif config.actor.behaviour == "expert":
             self.behaviour = ExpertBehaviour(config.actor.expert, config.actor.device, seed,
                                              config.actor.deterministic)
@@ -169,10 +169,10 @@ class Actor:
         else:
             self.behaviour = PPOBehaviour(fetch_weights(bus, config.actor.weights_timeout_s),
                                           config.actor.device, seed)
-            self.weights_sub = bus.subscribe(bus.key("weights", "policy"), capacity=1, ring=True)
-        self.traj_pub = bus.publisher(bus.key("traj", name))
-        self.episode_pub = bus.publisher(bus.key("episodes", name))
-        self.stats_pub = bus.publisher(bus.key("stats", "actor", name), reliable=False)
+            self.weights_sub = bus.subscribe(bus.topics.weights("policy"), capacity=1, ring=True)
+        self.traj_pub = bus.publisher(bus.topics.traj(name))
+        self.episode_pub = bus.publisher(bus.topics.episodes(name))
+        self.stats_pub = bus.publisher(bus.topics.stats("actor", name), reliable=False)
         self.builders = [ChunkBuilder(self.pool.obs[i], self._state(self.pool.states, i))
                          for i in range(self.pool.num_envs)]
         self.seq = 0
@@ -309,7 +309,7 @@ def run_actor(config: RunConfig, name: str, seed: int) -> int:
     stop = StopFlag()
     bus = Bus(config.bus, config.name)
     try:
-        bus.token(bus.key("alive", "actor", name))
+        bus.token(bus.topics.alive("actor", name))
         actor = Actor(config, name, seed, bus)
         log.info("actor %s up: %d x %s, behaviour %s, policy version %d", name, actor.pool.num_envs,
                  config.env.id, actor.behaviour.name, actor.behaviour.version)

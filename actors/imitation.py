@@ -17,9 +17,9 @@ import logging
 import numpy as np
 import torch
 
-from common.imitation import ImitationModel
-from common.protocol import Weights
-from common.weights import bytes_to_state
+from zforce.common.imitation import ImitationModel
+from zforce.common.protocol import Weights
+from zforce.common.weights import bytes_to_state
 
 log = logging.getLogger(__name__)
 

@@ -1,6 +1,6 @@
 """Shared plumbing for the benchmark scripts in ``bench/`` (not a benchmark itself).
 
-- :class:`Procs` starts real ``zforce`` processes (``python -m deploy.cli ...``) in their own
+- :class:`Procs` starts real ``zforce`` processes (``python -m zforce.deploy.cli ...``) in their own
   process groups, logs their output to files, and stops every one of them (SIGINT, then SIGKILL
   after a timeout) when the ``with`` block ends, also on an exception or a signal.
 - :func:`machine`, :func:`emit` and :func:`progress` implement the benchmark convention
@@ -171,7 +171,7 @@ class Procs:
                 signal.signal(sig, handler)
 
     def start(self, name: str, *args: str, torch_threads: int = 1) -> subprocess.Popen:
-        argv = [sys.executable, "-m", "deploy.cli", *args]
+        argv = [sys.executable, "-m", "zforce.deploy.cli", *args]
         out = open(self.log_dir / f"{name}.log", "wb")
         env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS=str(torch_threads),
                    MKL_NUM_THREADS=str(torch_threads))

@@ -39,10 +39,10 @@ def main() -> int:
     import torch
 
     torch.set_num_threads(1)
-    from actors.actor import PPOBehaviour
-    from common.bus import Bus
-    from common.config import BusConfig
-    from common.protocol import ProtocolError, Stats, Weights, decode
+    from zforce.actors.actor import PPOBehaviour
+    from zforce.common.bus import Bus
+    from zforce.common.config import BusConfig
+    from zforce.common.protocol import ProtocolError, Stats, Weights, decode
 
     bus = Bus(BusConfig(mode="peer", connect=[args.connect]), args.run)
     behaviour: PPOBehaviour | None = None

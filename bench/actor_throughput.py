@@ -53,7 +53,7 @@ def bare_loop(seed: int, duration_s: float, warmup_s: float, segments: int) -> d
     import numpy as np
     import torch
 
-    from common.policy import GaussianPolicy
+    from zforce.common.policy import GaussianPolicy
 
     torch.set_num_threads(1)
     torch.manual_seed(seed)
@@ -131,10 +131,10 @@ def main() -> int:
     preset = "halfcheetah-ppo"
     actor_name = "a0.0"
 
-    from common.bus import Bus
-    from common.config import BusConfig
-    from common.protocol import ProtocolError, Stats, decode
-    from common.recording import read_log, summarize
+    from zforce.common.bus import Bus
+    from zforce.common.config import BusConfig
+    from zforce.common.protocol import ProtocolError, Stats, decode
+    from zforce.common.recording import read_log, summarize
 
     samples: list[dict] = []
     result: dict = {}

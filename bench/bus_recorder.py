@@ -1,6 +1,6 @@
 """Sustained trajectory throughput through the bus into the recorder's MCAP log, with zero loss.
 
-Processes (all real, ``python -m deploy.cli ...``, Zenoh peer mode on 127.0.0.1): one learner
+Processes (all real, ``python -m zforce.deploy.cli ...``, Zenoh peer mode on 127.0.0.1): one learner
 (the trajectories' real consumer: it decodes, validates and queues every chunk; updates are off,
 see the note in the JSON), one recorder, and two actor processes with the random behaviour
 (no weights needed), HalfCheetah-v5, 8 envs each, ``actor.record_state = true`` (qpos/qvel per
@@ -86,7 +86,7 @@ class StatsWatch:
     """Actor stats from the bus: (publish time, chunks_published, env_steps, final) per actor."""
 
     def __init__(self, bus):
-        from common.protocol import ProtocolError, Stats, decode
+        from zforce.common.protocol import ProtocolError, Stats, decode
 
         self._decode, self._error, self._stats = decode, ProtocolError, Stats
         self.sub = bus.subscribe(bus.key("stats", "actor", "**"), capacity=8192)
@@ -148,8 +148,8 @@ def run_actors(procs: Procs, watch: StatsWatch, names: list[str], seeds: list[in
 def run_phase(procs: Procs, label: str, actors: list[str], seeds: list[int], sets: list[str],
               max_env_steps: int, run_dir: Path, with_recorder: bool, skip: int) -> dict:
     """A fresh learner (and recorder), two actors to the end, then learner and recorder stopped."""
-    from common.bus import Bus
-    from common.config import BusConfig
+    from zforce.common.bus import Bus
+    from zforce.common.config import BusConfig
 
     run_dir.mkdir(parents=True, exist_ok=True)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -197,7 +197,7 @@ def main() -> int:
     ]
     sets = [a for s in common_sets for a in ("--set", s)]
 
-    from common.recording import read_log, summarize
+    from zforce.common.recording import read_log, summarize
 
     load_at_start = os.getloadavg()
     progress(f"2 actors x {NUM_ENVS} x {ENV_ID}, random, record_state, {max_env_steps:,} env steps each; "

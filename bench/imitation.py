@@ -32,7 +32,7 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
 
 from _common import command, emit, machine, now_iso  # noqa: E402
-from common.recording import read_log  # noqa: E402
+from zforce.common.recording import read_log  # noqa: E402
 
 METHODS = ["latent", "recurrent-policy", "recurrent-decoder"]
 TASKS = {  # env id: (preset, expert, dataset episodes, imitation overrides)
@@ -46,7 +46,7 @@ QUICK = ["--set", "imitate.iterations=60", "--set", "imitate.publish_every=20", 
 
 def zforce(*args: str, log_path: Path) -> None:
     with open(log_path, "w") as log:
-        result = subprocess.run([sys.executable, "-m", "deploy.cli", *args], cwd=REPO, stdout=log,
+        result = subprocess.run([sys.executable, "-m", "zforce.deploy.cli", *args], cwd=REPO, stdout=log,
                                 stderr=subprocess.STDOUT, timeout=6 * 3600)
     if result.returncode != 0:
         raise SystemExit(f"zforce {' '.join(args[:2])} failed ({result.returncode}); see {log_path}")

@@ -28,7 +28,7 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
 
 from _common import command, emit, machine, now_iso  # noqa: E402
-from common.recording import read_log  # noqa: E402
+from zforce.common.recording import read_log  # noqa: E402
 
 TASKS = {"Reacher-v5": ("reacher-ppo", 500_000), "HalfCheetah-v5": ("halfcheetah-ppo", 1_000_000)}
 
@@ -64,7 +64,7 @@ def episode_returns(run_dir: Path) -> list[tuple[int, float]]:
 def run_one(preset: str, env_steps: int, seed: int, out_dir: Path, extra: list[str]) -> dict:
     run_dir = out_dir / f"{preset}-s{seed}"
     shutil.rmtree(run_dir, ignore_errors=True)  # a fresh run (zforce launch refuses a used folder)
-    argv = [sys.executable, "-m", "deploy.cli", "launch", preset, "--run-dir", str(run_dir),
+    argv = [sys.executable, "-m", "zforce.deploy.cli", "launch", preset, "--run-dir", str(run_dir),
             "--env-steps", str(env_steps), "--set", f"seed={seed}", *extra]
     print(f"[ppo_learning] {' '.join(argv[2:])}", file=sys.stderr, flush=True)
     start = time.monotonic()

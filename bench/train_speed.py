@@ -41,9 +41,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _common import command, emit, machine, now_iso  # noqa: E402
-from common.model import ModelConfig, build_model  # noqa: E402
-from common.config import ElboConfig  # noqa: E402
-from learner.elbo import backpropagate, objective  # noqa: E402
+from zforce.common.model import ModelConfig, build_model  # noqa: E402
+from zforce.common.config import ElboConfig  # noqa: E402
+from zforce.learner.elbo import backpropagate, objective  # noqa: E402
 
 
 def matmul_weights(model: torch.nn.Module) -> int:

@@ -73,11 +73,11 @@ def main() -> int:
 
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
-    from common.bus import Bus
-    from common.config import BusConfig
-    from common.policy import GaussianPolicy
-    from common.protocol import Stats, Weights, encode
-    from common.weights import to_message
+    from zforce.common.bus import Bus
+    from zforce.common.config import BusConfig
+    from zforce.common.policy import GaussianPolicy
+    from zforce.common.protocol import Stats, Weights, encode
+    from zforce.common.weights import to_message
 
     work = Path(tempfile.mkdtemp(prefix="zforce-bench-weights-"))
     endpoint = f"tcp/127.0.0.1:{free_port()}"

@@ -8,7 +8,7 @@
 - Every put carries an 8-byte attachment: the sender's wall-clock time in ns, which becomes the
   MCAP ``publish_time``.
 
-Key expressions: ``zforce/<run>/<topic>/...`` (see :func:`run_key`).
+Key expressions: ``zforce/<run>/<topic>/...``, built by :mod:`zforce.common.topics`.
 """
 
 from __future__ import annotations
@@ -22,16 +22,10 @@ from typing import Callable, Iterator
 
 import zenoh
 
-from common.config import BusConfig
+from zforce.common.config import BusConfig
+from zforce.common.topics import Topics
 
 log = logging.getLogger(__name__)
-ROOT = "zforce"
-
-
-def run_key(run: str, *parts: str) -> str:
-    return "/".join((ROOT, run, *parts))
-
-
 @dataclasses.dataclass
 class Received:
     key: str
@@ -122,11 +116,9 @@ class Bus:
     def __init__(self, config: BusConfig, run: str):
         self.config = config
         self.run = run
+        self.topics = Topics(run)
         self.session = zenoh.open(zenoh_config(config))
         self._keep: list = []
-
-    def key(self, *parts: str) -> str:
-        return run_key(self.run, *parts)
 
     def publisher(self, key: str, *, reliable: bool = True) -> Publisher:
         return Publisher(self.session, key, reliable)

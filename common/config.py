@@ -17,10 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from common.protocol import MAX_TRAJ_BYTES
-
-PRESET_DIR = Path(__file__).resolve().parent.parent / "deploy" / "configs"
-
+from zforce.common.protocol import MAX_TRAJ_BYTES
 
 class ConfigError(ValueError):
     """A config a user wrote wrong; the message says which key and what is allowed."""
@@ -341,25 +338,21 @@ def apply_override(data: dict, assignment: str) -> None:
     node[parts[-1]] = value
 
 
-def preset_names() -> list[str]:
-    return sorted(p.stem for p in PRESET_DIR.glob("*.toml"))
-
-
-def load_dict(preset_or_path: str) -> dict:
-    path = Path(preset_or_path)
-    if not path.suffix == ".toml" or not path.exists():
-        candidate = PRESET_DIR / f"{preset_or_path}.toml"
-        if not candidate.exists():
-            raise ConfigError(f"no preset or TOML file {preset_or_path!r} (presets: {', '.join(preset_names())})")
-        path = candidate
+def load_file(path: str | Path) -> dict:
+    """A TOML config file as a dict (not yet checked; :func:`resolve` checks it)."""
+    path = Path(path)
     try:
         return tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"no such config file {str(path)!r}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
 
 
-def load(preset_or_path: str | None = None, overrides: list[str] | tuple = ()) -> RunConfig:
-    data = load_dict(preset_or_path) if preset_or_path else {}
+def resolve(data: dict, overrides: list[str] | tuple = ()) -> RunConfig:
+    """A checked RunConfig from a config dict and ``--set`` overrides. Presets are found by
+    ``zforce.deploy.configs.load``, which ends here."""
+    data = json.loads(json.dumps(data))  # overrides must not change the caller's dict
     for assignment in overrides:
         apply_override(data, assignment)
     return from_dict(RunConfig, data)

@@ -20,7 +20,7 @@ import os
 import gymnasium as gym
 import numpy as np
 
-from common.config import EnvConfig
+from zforce.common.config import EnvConfig
 
 log = logging.getLogger(__name__)
 

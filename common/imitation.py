@@ -18,9 +18,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from common.model import ModelConfig, ModelOutput, build_model
-from common.protocol import ProtocolError, TrajectoryChunk, decode
-from common.recording import read_log
+from zforce.common.model import ModelConfig, ModelOutput, build_model
+from zforce.common.protocol import ProtocolError, TrajectoryChunk, decode
+from zforce.common.recording import read_log
+from zforce.common.topics import ANY_RUN
 
 log = logging.getLogger(__name__)
 
@@ -54,7 +55,7 @@ class Dataset:
         streams: dict[tuple, list[TrajectoryChunk]] = {}
         env_ids = set()
         rejected = 0
-        reader = read_log(paths, topics=["zforce/*/traj/**"])
+        reader = read_log(paths, topics=[ANY_RUN.traj()])
         for message in reader:
             try:
                 chunk = decode(message.payload)

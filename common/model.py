@@ -30,7 +30,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from common.recurrence import LOG_VAR_CLAMP, posterior_recurrence
+from zforce.common.recurrence import LOG_VAR_CLAMP, posterior_recurrence
 LOG_2PI = math.log(2 * math.pi)
 
 

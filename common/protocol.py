@@ -332,6 +332,41 @@ _DECODERS = {"traj": _decode_traj, "episode": _decode_episode, "weights": _decod
              "stats": _decode_stats}
 
 
+@dataclasses.dataclass
+class Header:
+    """What :func:`peek` reads of a payload without validating the rest."""
+
+    kind: str
+    actor: str | None = None   # traj: the sender's name
+    seq: int | None = None     # traj: the sender's sequence number
+    steps: int | None = None   # traj: its env steps
+
+
+def peek(payload: bytes) -> Header | None:
+    """The kind (and, for a trajectory chunk, actor, seq and steps) of a payload, or None.
+
+    Deliberately lenient and cheap: for a log's bookkeeping (``zforce inspect``, which must
+    describe even payloads the learner would refuse, and the learner's re-read from the log,
+    which skips what a checkpoint already consumed before the full :func:`decode`)."""
+    try:
+        body = msgpack.unpackb(bytes(payload), raw=False, max_bin_len=MAX_PAYLOAD_BYTES)
+    except Exception:  # msgpack raises several unrelated types for bad bytes
+        return None
+    if not isinstance(body, dict) or not isinstance(body.get("kind"), str):
+        return None
+    header = Header(kind=body["kind"][:MAX_STR])
+    if header.kind == "traj":
+        actor, seq, rewards = body.get("actor"), body.get("seq"), body.get("rewards")
+        steps = rewards.get("shape", [None])[0] if isinstance(rewards, dict) and rewards.get("shape") else None
+        if isinstance(actor, str) and len(actor) <= MAX_STR:
+            header.actor = actor
+        if type(seq) is int and seq >= 0:
+            header.seq = seq
+        if type(steps) is int and steps >= 0:
+            header.steps = steps
+    return header
+
+
 def check_chunk_against_space(chunk: TrajectoryChunk, obs_shape: tuple, act_shape: tuple) -> None:
     """Reject a chunk whose arrays do not fit the environment the receiver expects."""
     if tuple(chunk.obs.shape[1:]) != tuple(obs_shape):

@@ -25,28 +25,18 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Iterator
 
-import msgpack
 from mcap.exceptions import EndOfFile
 from mcap.records import Channel, Chunk, Message, Metadata
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
-from common import protocol
+from zforce.common import protocol
+from zforce.common.topics import kind_of
 
 log = logging.getLogger(__name__)
 
 CONFIG_METADATA = "zforce.config"
-KIND_BY_SEGMENT = {"traj": "traj", "episodes": "episode", "weights": "weights", "stats": "stats",
-                   "alive": "alive"}
-
-
-def kind_for_key(key: str) -> str:
-    """``zforce/<run>/traj/a0.1`` -> ``traj``: the third segment names the kind."""
-    parts = key.split("/")
-    return KIND_BY_SEGMENT.get(parts[2], "unknown") if len(parts) > 2 else "unknown"
-
-
 def key_matches(pattern: str, key: str) -> bool:
     """Zenoh key-expression matching: ``*`` is exactly one segment, ``**`` zero or more."""
     return _match(tuple(pattern.split("/")), tuple(key.split("/")))
@@ -178,7 +168,7 @@ class RunLog:
     def _channel(self, key: str) -> int:
         channel = self._channels.get(key)
         if channel is None:
-            kind = kind_for_key(key)
+            kind = kind_of(key)
             schema = self._schemas.get(kind)
             if schema is None:
                 schema = self._writer.register_schema(
@@ -373,17 +363,12 @@ def read_log(paths, *, topics: list[str] | None = None, start_ns: int | None = N
 
 # ----------------------------------------------------------------------------------- inspect
 def _traj_fields(payload: bytes) -> tuple[str, int, int] | None:
-    """(actor, seq, steps) of a traj payload, or None. Deliberately lenient: inspect must
-    describe what was recorded, even payloads the learner would reject for other reasons."""
-    try:
-        body = msgpack.unpackb(payload, raw=False)
-        actor, seq, steps = body["actor"], body["seq"], body["rewards"]["shape"][0]
-    except Exception:
+    """(actor, seq, steps) of a traj payload, or None (:func:`protocol.peek`: inspect must
+    describe what was recorded, even payloads the learner would reject for other reasons)."""
+    header = protocol.peek(payload)
+    if header is None or header.kind != "traj" or None in (header.actor, header.seq, header.steps):
         return None
-    if (not isinstance(actor, str) or not isinstance(seq, int) or isinstance(seq, bool) or seq < 0
-            or not isinstance(steps, int) or isinstance(steps, bool) or steps < 0):
-        return None
-    return actor, seq, steps
+    return header.actor, header.seq, header.steps
 
 
 MAX_MISSING_LISTED = 1_000_000
@@ -421,7 +406,7 @@ def summarize(paths) -> dict:
     for msg in reader:
         messages += 1
         channels[msg.key] += 1
-        kind = kind_for_key(msg.key)
+        kind = kind_of(msg.key)
         kinds[kind] += 1
         start_ns = msg.log_time_ns if start_ns is None else min(start_ns, msg.log_time_ns)
         end_ns = msg.log_time_ns if end_ns is None else max(end_ns, msg.log_time_ns)

@@ -18,7 +18,7 @@ import torch
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
-from common.protocol import Weights
+from zforce.common.protocol import Weights
 
 log = logging.getLogger(__name__)
 

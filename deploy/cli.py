@@ -9,7 +9,8 @@ import os
 import sys
 from pathlib import Path
 
-from common.config import ConfigError, RunConfig, dumps_toml, load
+from zforce.common.config import ConfigError, RunConfig, dumps_toml
+from zforce.deploy.configs import load
 
 log = logging.getLogger("zforce")
 
@@ -42,7 +43,7 @@ def _resolve(args, extra: list[str] = ()) -> RunConfig:
 
 def _check_env(config: RunConfig) -> None:
     """Refuse an environment id that cannot run here before any process or folder is made."""
-    from common.envs import EnvError, env_spec
+    from zforce.common.envs import EnvError, env_spec
 
     try:
         env_spec(config.env)
@@ -52,13 +53,13 @@ def _check_env(config: RunConfig) -> None:
 
 
 def _run_dir(config: RunConfig) -> Path:
-    from deploy.launcher import default_run_dir
+    from zforce.deploy.launcher import default_run_dir
 
     return default_run_dir(config)
 
 
 def cmd_launch(args) -> int:
-    from deploy.launcher import Launcher
+    from zforce.deploy.launcher import Launcher
 
     extra = []
     if args.env_steps is not None:
@@ -82,16 +83,16 @@ def cmd_learner(args) -> int:
     config = _resolve(args)
     _check_env(config)
     if config.learner.method != "ppo":
-        from learner.imitation import run_imitation_learner
+        from zforce.learner.imitation import run_imitation_learner
 
         return run_imitation_learner(config, _run_dir(config), resume=args.resume)
-    from learner.learner import run_learner
+    from zforce.learner.learner import run_learner
 
     return run_learner(config, _run_dir(config), resume=args.resume)
 
 
 def cmd_actor(args) -> int:
-    from actors.actor import run_actor
+    from zforce.actors.actor import run_actor
 
     config = _resolve(args)
     _check_env(config)
@@ -100,20 +101,20 @@ def cmd_actor(args) -> int:
 
 
 def cmd_record(args) -> int:
-    from deploy.recorder import run_recorder
+    from zforce.deploy.recorder import run_recorder
 
     config = _resolve(args)
     return run_recorder(config, _run_dir(config))
 
 
 def cmd_router(args) -> int:
-    from deploy.router import run_router
+    from zforce.deploy.router import run_router
 
     return run_router(args.listen or ["tcp/0.0.0.0:7447"], args.connect)
 
 
 def cmd_inspect(args) -> int:
-    from common.recording import format_summary, summarize
+    from zforce.common.recording import format_summary, summarize
 
     summary = summarize(args.file)
     print(json.dumps(summary, default=str) if args.json else format_summary(summary))
@@ -121,7 +122,7 @@ def cmd_inspect(args) -> int:
 
 
 def cmd_collect(args) -> int:
-    from deploy.collect import collect
+    from zforce.deploy.collect import collect
 
     return collect(args.expert, args.env, args.episodes, Path(args.out), actors=args.actors,
                    envs_per_actor=args.envs_per_actor, seed=args.seed, stochastic=args.stochastic,
@@ -129,7 +130,7 @@ def cmd_collect(args) -> int:
 
 
 def cmd_plot(args) -> int:
-    from deploy.plot import plot
+    from zforce.deploy.plot import plot
 
     out = plot(args.runs, Path(args.out), args.label or None)
     print(f"zforce plot: {out}")
@@ -137,7 +138,7 @@ def cmd_plot(args) -> int:
 
 
 def cmd_trace(args) -> int:
-    from deploy.plot import trace
+    from zforce.deploy.plot import trace
 
     result = trace(args.checkpoint, args.data, args.episode, Path(args.out))
     print(f"zforce trace: {result['steps']} steps to {args.out}")
@@ -145,7 +146,7 @@ def cmd_trace(args) -> int:
 
 
 def cmd_replay(args) -> int:
-    from deploy.replay import replay
+    from zforce.deploy.replay import replay
 
     return replay(args)
 

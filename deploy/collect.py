@@ -18,12 +18,13 @@ from pathlib import Path
 
 import msgpack
 
-from common.bus import Bus
-from common.config import BusConfig, RunConfig, dumps_toml, from_dict
-from common.envs import env_spec
-from common.recording import read_log, summarize
-from deploy.launcher import free_port
-from deploy.processes import spawn_role, stop_processes
+from zforce.common.bus import Bus
+from zforce.common.config import BusConfig, RunConfig, dumps_toml, from_dict
+from zforce.common.envs import env_spec
+from zforce.common.recording import read_log, summarize
+from zforce.common.topics import ANY_RUN
+from zforce.deploy.launcher import free_port
+from zforce.deploy.processes import spawn_role, stop_processes
 
 log = logging.getLogger(__name__)
 
@@ -55,7 +56,7 @@ def collect(expert: str, env_id: str, episodes: int, out: Path, *, actors: int =
     bus = Bus(BusConfig(connect=[endpoint]), config.name)
     try:
         deadline = time.monotonic() + 60
-        while not bus.alive(bus.key("alive", "recorder", "**"), timeout_s=0.5):
+        while not bus.alive(bus.topics.alive("recorder"), timeout_s=0.5):
             if time.monotonic() > deadline or processes["recorder"].poll() is not None:
                 raise SystemExit(f"the recorder did not start; see {work / 'logs' / 'recorder.log'}")
         actor_names = []
@@ -81,7 +82,7 @@ def collect(expert: str, env_id: str, episodes: int, out: Path, *, actors: int =
     for source, target in zip(files, targets):
         source.replace(target)
     shutil.rmtree(work, ignore_errors=True)
-    returns = [msgpack.unpackb(m.payload)["episode_return"] for m in read_log(targets, topics=["zforce/*/episodes/*"])]
+    returns = [msgpack.unpackb(m.payload)["episode_return"] for m in read_log(targets, topics=[ANY_RUN.episodes()])]
     summary = summarize(targets)
     steps = sum(a["steps"] for a in summary["actors"].values())
     gaps = {a: i["missing_seq"] for a, i in summary["actors"].items() if i["missing_seq"]}

@@ -18,10 +18,10 @@ import subprocess
 import time
 from pathlib import Path
 
-from common.bus import Bus
-from common.config import BusConfig, RunConfig, dumps_toml, to_dict
-from common.protocol import EpisodeSummary, ProtocolError, Stats, decode
-from deploy.processes import log_tail, spawn_role, stop_processes
+from zforce.common.bus import Bus
+from zforce.common.config import BusConfig, RunConfig, dumps_toml, to_dict
+from zforce.common.protocol import EpisodeSummary, ProtocolError, Stats, decode
+from zforce.deploy.processes import log_tail, spawn_role, stop_processes
 
 log = logging.getLogger(__name__)
 
@@ -151,8 +151,8 @@ class Launcher:
         self.endpoint = f"tcp/127.0.0.1:{port}"
         print(f"zforce: run {cfg.name} in {self.run_dir} (bus {self.endpoint})", flush=True)
         self.bus = Bus(BusConfig(mode="peer", connect=[self.endpoint]), cfg.name)
-        self.stats_sub = self.bus.subscribe(self.bus.key("stats", "**"), capacity=4096, ring=True)
-        self.episode_sub = self.bus.subscribe(self.bus.key("episodes", "**"), capacity=65536)
+        self.stats_sub = self.bus.subscribe(self.bus.topics.stats(), capacity=4096, ring=True)
+        self.episode_sub = self.bus.subscribe(self.bus.topics.episodes(), capacity=65536)
 
         def on_signal(signum, frame):
             if not self.stopping:
@@ -164,9 +164,9 @@ class Launcher:
         code = 0
         try:
             self._spawn("learner", "learner", ["--listen", self.endpoint] + (["--resume"] if self.resume else []))
-            self._wait_for(self.bus.key("alive", "learner", "**"), "the learner")
+            self._wait_for(self.bus.topics.alive("learner"), "the learner")
             self._spawn("record", "recorder", ["--connect", self.endpoint])
-            self._wait_for(self.bus.key("alive", "recorder", "**"), "the recorder")
+            self._wait_for(self.bus.topics.alive("recorder"), "the recorder")
             for slot in range(cfg.launch.actors):
                 self._spawn_actor(slot)
             code = self._supervise()

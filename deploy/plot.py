@@ -17,7 +17,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
-from common.recording import read_log
+from zforce.common.recording import read_log
 
 LOSS_KEYS = {
     "imitation": ["loss/obs_nll", "loss/act_nll", "loss/kl", "loss/aux_nll", "test/neg_elbo_per_step"],
@@ -108,8 +108,8 @@ def trace(checkpoint: str, data: str, episode: int, out: Path) -> dict:
     import matplotlib.pyplot as plt
     import torch
 
-    from common.imitation import Dataset, ImitationModel
-    from common.weights import load_checkpoint
+    from zforce.common.imitation import Dataset, ImitationModel
+    from zforce.common.weights import load_checkpoint
 
     meta, states = load_checkpoint(Path(checkpoint), "model")
     model = ImitationModel.from_config(meta["model_config"])

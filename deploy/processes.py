@@ -19,7 +19,7 @@ def spawn_role(role: str, name: str, run_dir: Path, extra: list[str]) -> subproc
     """Start ``zforce <role> <run_dir>/config.toml --run-dir <run_dir> <extra...>``."""
     logs = run_dir / "logs"
     logs.mkdir(parents=True, exist_ok=True)
-    argv = [sys.executable, "-m", "deploy.cli", role, str(run_dir / "config.toml"), "--run-dir", str(run_dir), *extra]
+    argv = [sys.executable, "-m", "zforce.deploy.cli", role, str(run_dir / "config.toml"), "--run-dir", str(run_dir), *extra]
     with open(logs / f"{name}.log", "ab") as out:
         process = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, start_new_session=True,
                                    env=dict(os.environ, PYTHONUNBUFFERED="1"))

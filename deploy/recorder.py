@@ -15,11 +15,11 @@ from pathlib import Path
 import msgpack
 import zenoh
 
-from common.bus import Bus
-from common.config import RunConfig, to_dict
-from common.process import StopFlag, drain_until_quiet
-from common.protocol import Stats, encode
-from common.recording import RunLog
+from zforce.common.bus import Bus
+from zforce.common.config import RunConfig, to_dict
+from zforce.common.process import StopFlag, drain_until_quiet
+from zforce.common.protocol import Stats, encode
+from zforce.common.recording import RunLog
 
 log = logging.getLogger(__name__)
 
@@ -30,10 +30,10 @@ def run_recorder(config: RunConfig, run_dir: Path, recorder_id: str = "0") -> in
     run_log = RunLog(Path(run_dir), stem="log", config=to_dict(config), chunk_size=cfg.chunk_kib * 1024,
                      flush_interval_s=cfg.flush_interval_s, max_file_bytes=cfg.max_file_mib << 20)
     bus = Bus(config.bus, config.name)
-    subscription = bus.subscribe(bus.key("**"), capacity=cfg.queue_samples)
-    liveliness = bus.watch_liveliness(bus.key("alive", "**"))
-    stats_pub = bus.publisher(bus.key("stats", "recorder", recorder_id), reliable=False)
-    bus.token(bus.key("alive", "recorder", recorder_id))
+    subscription = bus.subscribe(bus.topics.all(), capacity=cfg.queue_samples)
+    liveliness = bus.watch_liveliness(bus.topics.alive())
+    stats_pub = bus.publisher(bus.topics.stats("recorder", recorder_id), reliable=False)
+    bus.token(bus.topics.alive("recorder", recorder_id))
     log.info("recorder up: writing %s", run_log.paths[-1] if run_log.paths else run_dir)
     started = time.monotonic()
     last_stats = 0.0

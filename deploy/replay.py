@@ -13,9 +13,10 @@ import sys
 import time
 from pathlib import Path
 
-from common.bus import ROOT, Bus
-from common.config import BusConfig
-from common.recording import kind_for_key, read_log
+from zforce.common.bus import Bus
+from zforce.common.config import BusConfig
+from zforce.common.recording import read_log
+from zforce.common.topics import ROOT, kind_of
 
 log = logging.getLogger(__name__)
 
@@ -88,7 +89,7 @@ def replay(args) -> int:
         t_wall0 = time.monotonic()
         t_log0 = None
         for message in reader:
-            if kind_for_key(message.key) == "alive":
+            if kind_of(message.key) == "alive":
                 continue  # liveliness is a token, not a sample: it cannot be replayed as a put
             if not args.fast:
                 t_log0 = message.log_time_ns if t_log0 is None else t_log0
@@ -98,7 +99,7 @@ def replay(args) -> int:
                     time.sleep(delay)
             key = _rename(message.key, args.run)
             if key not in publishers:
-                publishers[key] = bus.publisher(key, reliable=kind_for_key(key) != "stats")
+                publishers[key] = bus.publisher(key, reliable=kind_of(key) != "stats")
             publishers[key].put(message.payload)
             sent += 1
         elapsed = time.monotonic() - t_wall0

@@ -9,9 +9,9 @@ from __future__ import annotations
 import logging
 import time
 
-from common.bus import Bus
-from common.config import BusConfig
-from common.process import StopFlag
+from zforce.common.bus import Bus
+from zforce.common.config import BusConfig
+from zforce.common.process import StopFlag
 
 log = logging.getLogger(__name__)
 

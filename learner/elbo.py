@@ -21,9 +21,9 @@ from __future__ import annotations
 
 import torch
 
-from common.config import ElboConfig
-from common.model import ModelOutput
-from common.recurrence import aux_cut_nodes
+from zforce.common.config import ElboConfig
+from zforce.common.model import ModelOutput
+from zforce.common.recurrence import aux_cut_nodes
 
 
 def kl_weight(config: ElboConfig, iteration: int) -> float:

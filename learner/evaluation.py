@@ -14,8 +14,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from common.imitation import Dataset, ImitationModel
-from common.model import LatentModel, RecurrentBaseline
+from zforce.common.imitation import Dataset, ImitationModel
+from zforce.common.model import LatentModel, RecurrentBaseline
 
 
 @torch.no_grad()

@@ -32,17 +32,17 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from common.bus import Bus
-from common.config import RunConfig, to_dict
-from common.imitation import Dataset, DatasetError, ImitationModel, load_dataset_paths
-from common.model import ModelConfig
-from common.process import StopFlag
-from common.protocol import ProtocolError, Stats, decode, encode
-from common.weights import (CheckpointError, load_checkpoint, load_optimizer, note_published, optimizer_tensors,
+from zforce.common.bus import Bus
+from zforce.common.config import RunConfig, to_dict
+from zforce.common.imitation import Dataset, DatasetError, ImitationModel, load_dataset_paths
+from zforce.common.model import ModelConfig
+from zforce.common.process import StopFlag
+from zforce.common.protocol import ProtocolError, Stats, decode, encode
+from zforce.common.weights import (CheckpointError, load_checkpoint, load_optimizer, note_published, optimizer_tensors,
                             save_checkpoint, to_message, version_after)
-from common.config import ElboConfig
-from learner.elbo import objective, train_on_sequences
-from learner.evaluation import open_loop_errors
+from zforce.common.config import ElboConfig
+from zforce.learner.elbo import objective, train_on_sequences
+from zforce.learner.evaluation import open_loop_errors
 
 log = logging.getLogger(__name__)
 
@@ -190,14 +190,14 @@ def run_imitation_learner(config: RunConfig, run_dir: Path, learner_id: str = "0
                                                             "final": iteration >= cfg.iterations}))
 
     latest = {"payload": weights_payload()}
-    weights_pub = bus.publisher(bus.key("weights", "model"))
-    bus.serve(bus.key("weights", "model", "latest"), lambda: latest["payload"])
-    stats_pub = bus.publisher(bus.key("stats", "learner", learner_id), reliable=False)
-    bus.token(bus.key("alive", "learner", learner_id))
-    episodes_sub = bus.subscribe(bus.key("episodes", "**"), capacity=4096)
+    weights_pub = bus.publisher(bus.topics.weights("model"))
+    bus.serve(bus.topics.latest("model"), lambda: latest["payload"])
+    stats_pub = bus.publisher(bus.topics.stats("learner", learner_id), reliable=False)
+    bus.token(bus.topics.alive("learner", learner_id))
+    episodes_sub = bus.subscribe(bus.topics.episodes(), capacity=4096)
     wait_until = time.monotonic() + cfg.wait_for_eval_s
     while not stop and time.monotonic() < wait_until and not (
-            bus.alive(bus.key("alive", "recorder", "**"), 0.2) and bus.alive(bus.key("alive", "actor", "**"), 0.2)):
+            bus.alive(bus.topics.alive("recorder"), 0.2) and bus.alive(bus.topics.alive("actor"), 0.2)):
         time.sleep(0.2)
     weights_pub.put(latest["payload"])  # the first version, now that the recorder can log it
     last_stats = 0.0
@@ -251,7 +251,7 @@ def run_imitation_learner(config: RunConfig, run_dir: Path, learner_id: str = "0
                 evaluated += getattr(summary, "policy_version", -1) >= version
             finished = iteration >= cfg.iterations and (
                 evaluated >= cfg.final_episodes or time.monotonic() > deadline
-                or not bus.alive(bus.key("alive", "actor", "**"), 0.2))
+                or not bus.alive(bus.topics.alive("actor"), 0.2))
             if finished and evaluated < cfg.final_episodes:
                 log.warning("%d of imitate.final_episodes = %d evaluation episodes of the final weights came back",
                             evaluated, cfg.final_episodes)

@@ -13,8 +13,8 @@ from __future__ import annotations
 import collections
 import logging
 
-from common.envs import EnvSpec
-from common.protocol import MAX_TRAJ_BYTES, ProtocolError, TrajectoryChunk, check_chunk_against_space, decode
+from zforce.common.envs import EnvSpec
+from zforce.common.protocol import MAX_TRAJ_BYTES, ProtocolError, TrajectoryChunk, check_chunk_against_space, decode
 
 log = logging.getLogger(__name__)
 

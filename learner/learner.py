@@ -20,21 +20,21 @@ import logging
 import time
 from pathlib import Path
 
-import msgpack
 import numpy as np
 import torch
 
-from common.bus import Bus
-from common.config import RunConfig, to_dict
-from common.envs import env_spec
-from common.policy import GaussianPolicy
-from common.process import StopFlag, drain_until_quiet
-from common.protocol import Stats, encode
-from common.recording import read_log
-from common.weights import (CheckpointError, load_checkpoint, load_optimizer, note_published, optimizer_tensors,
+from zforce.common.bus import Bus
+from zforce.common.config import RunConfig, to_dict
+from zforce.common.envs import env_spec
+from zforce.common.policy import GaussianPolicy
+from zforce.common.process import StopFlag, drain_until_quiet
+from zforce.common.protocol import Stats, encode, peek
+from zforce.common.recording import read_log
+from zforce.common.topics import Topics
+from zforce.common.weights import (CheckpointError, load_checkpoint, load_optimizer, note_published, optimizer_tensors,
                             save_checkpoint, to_message, version_after)
-from learner import ppo
-from learner.intake import Intake, VersionMap
+from zforce.learner import ppo
+from zforce.learner.intake import Intake, VersionMap
 
 log = logging.getLogger(__name__)
 
@@ -98,14 +98,12 @@ class Learner:
         if not files:
             return 0
         recovered = 0
-        reader = read_log(files, topics=[f"zforce/{self.config.name}/traj/**"])
+        reader = read_log(files, topics=[Topics(self.config.name).traj()])
         for message in reader:
-            try:
-                header = msgpack.unpackb(message.payload, raw=False)
-                actor, seq = header["actor"], header["seq"]
-                if seq <= last_seq.get(actor, -1):
-                    continue
-            except Exception:  # the intake below counts a bad payload; here it is only skipped
+            header = peek(message.payload)
+            if header is None or header.actor is None or header.seq is None:
+                continue  # the live intake counted this payload when it first came
+            if header.seq <= last_seq.get(header.actor, -1):
                 continue
             if self.intake.offer(message.payload, self.version) is not None:
                 recovered += 1
@@ -170,11 +168,11 @@ def run_learner(config: RunConfig, run_dir: Path, learner_id: str = "0", resume:
     bus = Bus(config.bus, config.name)
     stop = StopFlag()
     latest = {"payload": learner.weights_payload()}
-    weights_pub = bus.publisher(bus.key("weights", "policy"))
-    bus.serve(bus.key("weights", "policy", "latest"), lambda: latest["payload"])
-    stats_pub = bus.publisher(bus.key("stats", "learner", learner_id), reliable=False)
-    subscription = bus.subscribe(bus.key("traj", "**"), capacity=config.learner.queue_chunks)
-    bus.token(bus.key("alive", "learner", learner_id))
+    weights_pub = bus.publisher(bus.topics.weights("policy"))
+    bus.serve(bus.topics.latest("policy"), lambda: latest["payload"])
+    stats_pub = bus.publisher(bus.topics.stats("learner", learner_id), reliable=False)
+    subscription = bus.subscribe(bus.topics.traj(), capacity=config.learner.queue_chunks)
+    bus.token(bus.topics.alive("learner", learner_id))
     weights_pub.put(latest["payload"])
     log.info("learner up: version %d, env %s, obs %s, act %s", learner.version, config.env.id,
              learner.spec.obs_shape, learner.spec.act_shape)

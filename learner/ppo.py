@@ -16,9 +16,9 @@ import dataclasses
 import numpy as np
 import torch
 
-from common.config import PPOConfig
-from common.policy import GaussianPolicy
-from common.protocol import TrajectoryChunk
+from zforce.common.config import PPOConfig
+from zforce.common.policy import GaussianPolicy
+from zforce.common.protocol import TrajectoryChunk
 
 
 class RewardScaler:

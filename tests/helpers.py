@@ -14,13 +14,13 @@ from pathlib import Path
 
 import msgpack
 
-from common.recording import read_log
+from zforce.common.recording import read_log
 
 REPO = Path(__file__).resolve().parent.parent
 
 
 def zforce_cmd(*args: str) -> list[str]:
-    return [sys.executable, "-m", "deploy.cli", *args]
+    return [sys.executable, "-m", "zforce.deploy.cli", *args]
 
 
 def run_zforce(*args: str, timeout: float = 180) -> subprocess.CompletedProcess:

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-from common.envs import EnvConfig, env_spec, make_env
-from common.policy import GaussianPolicy
-from common.recording import read_log, summarize
-from common.weights import save_checkpoint
+from zforce.common.envs import EnvConfig, env_spec, make_env
+from zforce.common.policy import GaussianPolicy
+from zforce.common.recording import read_log, summarize
+from zforce.common.weights import save_checkpoint
 from tests.helpers import run_zforce
 
 pytestmark = pytest.mark.timeout(180)
@@ -58,7 +58,7 @@ def test_collect_refuses_a_missing_expert(tmp_path):
 def test_pixel_pool_renders_frames_and_keeps_states_for_acting():
     """obs = pixels: ``obs`` is frames, ``state_obs`` the state vectors; at an episode end the
     final frame shows the last state and ``obs`` the reset one."""
-    from common.envs import EnvPool
+    from zforce.common.envs import EnvPool
 
     pool = EnvPool(EnvConfig(id="Reacher-v5", num_envs=2, obs="pixels", image_size=16, max_episode_steps=3), seed=0,
                    record_state=True)

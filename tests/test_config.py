@@ -1,6 +1,6 @@
 """Config: presets, round trips, every way a user can write a config wrong, and the CLI's refusals.
 
-The only processes started here are short ``python -m deploy.cli`` calls that must refuse their
+The only processes started here are short ``python -m zforce.deploy.cli`` calls that must refuse their
 config (or print help) and exit before anything else starts.
 """
 
@@ -10,8 +10,8 @@ import dataclasses
 
 import pytest
 
-from common.config import (ConfigError, RunConfig, apply_override, dumps_toml, load, loads_toml,
-                           preset_names, to_dict)
+from zforce.common.config import ConfigError, RunConfig, apply_override, dumps_toml, loads_toml, to_dict
+from zforce.deploy.configs import load, preset_names
 from tests.helpers import run_zforce
 
 pytestmark = pytest.mark.timeout(120)

@@ -14,9 +14,9 @@ import time
 import msgpack
 import pytest
 
-from common.bus import Bus
-from common.config import BusConfig
-from common.recording import read_log, summarize
+from zforce.common.bus import Bus
+from zforce.common.config import BusConfig
+from zforce.common.recording import read_log, summarize
 from tests.helpers import (final_actor_stats, free_port, kill_group, ledger, pid_of, run_zforce, start_zforce,
                            stop, traj_chunks, wait_for)
 

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from common.imitation import Dataset, Episode, ImitationModel
-from common.model import ModelConfig
-from common.config import ElboConfig
-from learner.elbo import train_on_sequences
-from learner.evaluation import open_loop_errors
+from zforce.common.imitation import Dataset, Episode, ImitationModel
+from zforce.common.model import ModelConfig
+from zforce.common.config import ElboConfig
+from zforce.learner.elbo import train_on_sequences
+from zforce.learner.evaluation import open_loop_errors
 
 
 def synthetic(n=12, steps=30, seed=0) -> Dataset:

@@ -13,15 +13,15 @@ import numpy as np
 import pytest
 import torch
 
-from common.config import ElboConfig
-from common.envs import EnvConfig, env_spec
-from common.imitation import Dataset, Episode, ImitationModel
-from common.model import ModelConfig
-from common.policy import GaussianPolicy
-from common.recording import read_log
-from common.weights import bytes_to_state, last_published, load_checkpoint, save_checkpoint
-from learner.elbo import train_on_sequences
-from learner.imitation import resume_training, save_training, split_digest
+from zforce.common.config import ElboConfig
+from zforce.common.envs import EnvConfig, env_spec
+from zforce.common.imitation import Dataset, Episode, ImitationModel
+from zforce.common.model import ModelConfig
+from zforce.common.policy import GaussianPolicy
+from zforce.common.recording import read_log
+from zforce.common.weights import bytes_to_state, last_published, load_checkpoint, save_checkpoint
+from zforce.learner.elbo import train_on_sequences
+from zforce.learner.imitation import resume_training, save_training, split_digest
 from tests.helpers import kill_group, pid_of, run_zforce, start_zforce, wait_for
 
 pytestmark = pytest.mark.timeout(300)
@@ -84,7 +84,7 @@ def test_imitation_run_trains_and_evaluates_over_the_bus(dataset, tmp_path, meth
     if method == "latent":
         assert final["loss/kl"] > 0 and final["schedule/kl_weight"] == pytest.approx(0.2 + 0.0005 * 59)
     # The checkpoint names its model config and loads with no extra flags.
-    from common.weights import load_checkpoint
+    from zforce.common.weights import load_checkpoint
 
     meta, states = load_checkpoint(run_dir / "checkpoints", "model")
     model = ImitationModel.from_config(meta["model_config"])
@@ -104,8 +104,8 @@ def test_imitation_run_trains_and_evaluates_over_the_bus(dataset, tmp_path, meth
 
 
 def test_evaluation_policy_switches_weights_only_at_episode_starts():
-    from actors.imitation import ImitationBehaviour
-    from common.weights import to_message
+    from zforce.actors.imitation import ImitationBehaviour
+    from zforce.common.weights import to_message
 
     config = ModelConfig(obs_dim=3, act_dim=2, embed=8, hidden=8, latent=2, mlp=8, kind="latent")
     torch.manual_seed(0)

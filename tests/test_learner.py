@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 import torch
 
-from common.config import PPOConfig, RunConfig, from_dict
-from common.envs import EnvSpec
-from common.policy import GaussianPolicy
-from common.protocol import TrajectoryChunk, encode
-from common.weights import CheckpointError, load_checkpoint, note_published, save_checkpoint
-from learner import ppo
-from learner.intake import Intake
+from zforce.common.config import PPOConfig, RunConfig, from_dict
+from zforce.common.envs import EnvSpec
+from zforce.common.policy import GaussianPolicy
+from zforce.common.protocol import TrajectoryChunk, encode
+from zforce.common.weights import CheckpointError, load_checkpoint, note_published, save_checkpoint
+from zforce.learner import ppo
+from zforce.learner.intake import Intake
 
 OBS, ACT = 3, 2
 SPEC = EnvSpec("Fake-v0", (OBS,), (ACT,), -np.ones(ACT, np.float32), np.ones(ACT, np.float32), 50)
@@ -151,7 +151,7 @@ def test_checkpoint_round_trip_and_digest_check(tmp_path):
 
 
 def test_learner_resumes_optimizer_and_version(tmp_path):
-    from learner.learner import Learner
+    from zforce.learner.learner import Learner
 
     config = from_dict(RunConfig, {"env": {"id": "Reacher-v5"}, "ppo": {"batch_steps": 100, "minibatch_size": 50,
                                                                         "epochs": 1}})

@@ -5,10 +5,10 @@ from __future__ import annotations
 import pytest
 import torch
 
-from common.model import LatentModel, ModelConfig, build_model, gaussian_kl, gaussian_nll
-from common.weights import bytes_to_state, state_to_bytes
-from common.config import ElboConfig
-from learner.elbo import backpropagate, kl_weight, objective, train_on_sequences
+from zforce.common.model import LatentModel, ModelConfig, build_model, gaussian_kl, gaussian_nll
+from zforce.common.weights import bytes_to_state, state_to_bytes
+from zforce.common.config import ElboConfig
+from zforce.learner.elbo import backpropagate, kl_weight, objective, train_on_sequences
 
 SMALL = dict(obs_dim=5, act_dim=2, embed=16, hidden=24, latent=4, mlp=32)
 
@@ -208,7 +208,7 @@ def test_fused_single_pass_gradients_equal_the_reference_two_passes():
 
 
 def test_backpropagate_takes_one_pass_only_where_the_cut_holds(monkeypatch):
-    from common.recurrence import aux_cut_nodes
+    from zforce.common.recurrence import aux_cut_nodes
 
     torch.manual_seed(0)
     model = LatentModel(ModelConfig(**SMALL))
@@ -251,13 +251,13 @@ def _recurrence_inputs(seed=0, batch=2, steps=3, hidden=3, mlp=4, latent=2):
 
 
 def test_recurrence_backward_passes_gradcheck():
-    from common.recurrence import PosteriorRecurrence
+    from zforce.common.recurrence import PosteriorRecurrence
 
     assert torch.autograd.gradcheck(PosteriorRecurrence.apply, _recurrence_inputs())
 
 
 def test_recurrence_cut_gives_b_the_gradient_of_all_but_z_aux():
-    from common.recurrence import OUT_Z_AUX, PosteriorRecurrence
+    from zforce.common.recurrence import OUT_Z_AUX, PosteriorRecurrence
 
     inputs = _recurrence_inputs(seed=1)
     g = torch.Generator().manual_seed(2)
@@ -293,7 +293,7 @@ def _frames(seed=0, batch=2, steps=5, size=16):
 
 
 def test_conv_encoder_and_decoder_shapes_mirror_each_other():
-    from common.model import ConvDecoder, ConvEncoder
+    from zforce.common.model import ConvDecoder, ConvEncoder
 
     for size, channels in ((64, [32, 64, 128, 256]), (16, [4, 8]), (33, [4, 8, 16])):
         encoder = ConvEncoder(size, channels, embed=7)

@@ -27,7 +27,7 @@ from pathlib import Path
 import msgpack
 import pytest
 
-from common.recording import read_log, summarize
+from zforce.common.recording import read_log, summarize
 from tests.helpers import REPO, final_actor_stats, ledger, wait_for
 
 pytestmark = pytest.mark.timeout(240)
@@ -88,7 +88,7 @@ class Processes:
         with open(log_path, "w") as out:
             # `ip netns exec` execs the command: the pid (and process group) is python's own.
             process = subprocess.Popen(
-                ["ip", "netns", "exec", self.hosts.ns[host], sys.executable, "-m", "deploy.cli", *args],
+                ["ip", "netns", "exec", self.hosts.ns[host], sys.executable, "-m", "zforce.deploy.cli", *args],
                 cwd=REPO, stdout=out, stderr=subprocess.STDOUT, start_new_session=True,
                 env=dict(os.environ, PYTHONUNBUFFERED="1"))
         self.started[name] = (process, log_path)

@@ -11,8 +11,8 @@ import msgpack
 import numpy as np
 import pytest
 
-from common import protocol
-from common.protocol import (
+from zforce.common import protocol
+from zforce.common.protocol import (
     EpisodeSummary,
     ProtocolError,
     Stats,

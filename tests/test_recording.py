@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from common import protocol
-from common.recording import (SCHEMAS, RunLog, format_summary, key_matches, kind_for_key,
+from zforce.common import protocol
+from zforce.common.topics import kind_of
+from zforce.common.recording import (SCHEMAS, RunLog, format_summary, key_matches,
                               read_log, summarize)
 
 RUN = "zforce/r1"
@@ -71,16 +72,16 @@ def as_tuples(reader) -> list[tuple]:
 
 
 # ------------------------------------------------------------------------------- key helpers
-def test_kind_for_key():
-    assert kind_for_key("zforce/r/traj/a0.1") == "traj"
-    assert kind_for_key("zforce/r/episodes/a0.1") == "episode"
-    assert kind_for_key("zforce/r/weights/model") == "weights"
-    assert kind_for_key("zforce/r/weights/model/latest") == "weights"
-    assert kind_for_key("zforce/r/stats/learner/0") == "stats"
-    assert kind_for_key("zforce/r/alive/actor/3") == "alive"
-    assert kind_for_key("zforce/r/other/x") == "unknown"
-    assert kind_for_key("zforce/r") == "unknown"
-    assert kind_for_key("") == "unknown"
+def test_kind_of():
+    assert kind_of("zforce/r/traj/a0.1") == "traj"
+    assert kind_of("zforce/r/episodes/a0.1") == "episode"
+    assert kind_of("zforce/r/weights/model") == "weights"
+    assert kind_of("zforce/r/weights/model/latest") == "weights"
+    assert kind_of("zforce/r/stats/learner/0") == "stats"
+    assert kind_of("zforce/r/alive/actor/3") == "alive"
+    assert kind_of("zforce/r/other/x") == "unknown"
+    assert kind_of("zforce/r") == "unknown"
+    assert kind_of("") == "unknown"
 
 
 @pytest.mark.parametrize("pattern,key,expected", [
@@ -141,7 +142,7 @@ def test_round_trip(tmp_path):
             assert channel.message_encoding == "msgpack"
             schema = summary.schemas[channel.schema_id]
             assert schema.encoding == "jsonschema"
-            assert json.loads(schema.data) == SCHEMAS[kind_for_key(topic)]
+            assert json.loads(schema.data) == SCHEMAS[kind_of(topic)]
         assert len(summary.schemas) == 4  # traj, stats, episode, unknown: one per kind
         assert summary.statistics.message_count == len(messages)
         assert all(c.compression == "zstd" for c in summary.chunk_indexes)
@@ -158,7 +159,7 @@ def test_payloads_decode_after_round_trip(tmp_path):
     write_all(tmp_path, sample_messages(8)).close()
     for msg in read_log(tmp_path):
         decoded = protocol.decode(msg.payload)
-        assert decoded.kind == kind_for_key(msg.key)
+        assert decoded.kind == kind_of(msg.key)
 
 
 def test_topic_and_time_filters(tmp_path):
@@ -339,7 +340,7 @@ def test_summarize_empty_log(tmp_path):
 
 
 def test_summarize_huge_seq_is_bounded(tmp_path, monkeypatch):
-    import common.recording as recording
+    import zforce.common.recording as recording
     monkeypatch.setattr(recording, "MAX_MISSING_LISTED", 1000)
     with RunLog(tmp_path) as runlog:
         for seq in (0, 2, 1 << 40):

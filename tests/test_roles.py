@@ -14,7 +14,7 @@ import time
 import msgpack
 import pytest
 
-from common.recording import RunLog, read_log, summarize
+from zforce.common.recording import RunLog, read_log, summarize
 from tests.helpers import final_actor_stats, free_port, kill_group, ledger, run_zforce, start_zforce, stop, wait_for
 
 pytestmark = pytest.mark.timeout(240)
