@@ -32,6 +32,10 @@ class Received:
     payload: bytes
     publish_time_ns: int
     receive_time_ns: int
+    # Why the put's attachment (the sender's 8-byte time stamp) is unusable, "" when it is fine:
+    # "missing_attachment", "bad_attachment" (wrong size) or "bad_publish_time" (negative).
+    # Receivers count it as a rejection (data) or take the receive time (the recorder).
+    attachment_error: str = ""
 
 
 def zenoh_config(bus: BusConfig) -> zenoh.Config:
@@ -55,12 +59,18 @@ def _stamp() -> bytes:
 
 def _sample_to_received(sample) -> Received:
     attachment = sample.attachment
-    publish = 0
-    if attachment is not None:
+    publish, error = 0, ""
+    if attachment is None:
+        error = "missing_attachment"
+    else:
         raw = attachment.to_bytes()
-        if len(raw) == 8:
+        if len(raw) != 8:
+            error = "bad_attachment"
+        else:
             publish = struct.unpack("<q", raw)[0]
-    return Received(str(sample.key_expr), sample.payload.to_bytes(), publish, time.time_ns())
+            if publish < 0:
+                publish, error = 0, "bad_publish_time"
+    return Received(str(sample.key_expr), sample.payload.to_bytes(), publish, time.time_ns(), error)
 
 
 class Subscription:
