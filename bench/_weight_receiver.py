@@ -50,8 +50,8 @@ def main() -> int:
     poll_s = args.poll_ms / 1e3
     deadline = time.monotonic() + args.max_s
     try:
-        sub = bus.subscribe(bus.key("weights", "policy"), capacity=1, ring=True)
-        bus.token(bus.key("alive", "weightreceiver", args.id))
+        sub = bus.subscribe(bus.topics.weights("policy"), capacity=1, ring=True)
+        bus.token(bus.topics.alive("weightreceiver", args.id))
         with open(args.out, "w", buffering=1) as out:
             while time.monotonic() < deadline:
                 received = sub.try_recv()

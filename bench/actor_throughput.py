@@ -143,10 +143,10 @@ def main() -> int:
             procs.start("learner", "learner", preset, "--run-dir", str(run_dir), "--listen", endpoint, *sets)
             bus = Bus(BusConfig(mode="peer", connect=[endpoint]), run_name)
             try:
-                stats_sub = bus.subscribe(bus.key("stats", "actor", "**"), capacity=4096)
-                wait_alive(bus, bus.key("alive", "learner", "**"), "the learner", procs)
+                stats_sub = bus.subscribe(bus.topics.stats("actor"), capacity=4096)
+                wait_alive(bus, bus.topics.alive("learner"), "the learner", procs)
                 procs.start("recorder", "record", preset, "--run-dir", str(run_dir), "--connect", endpoint, *sets)
-                wait_alive(bus, bus.key("alive", "recorder", "**"), "the recorder", procs)
+                wait_alive(bus, bus.topics.alive("recorder"), "the recorder", procs)
                 procs.start("actor", "actor", preset, "--run-dir", str(run_dir), "--connect", endpoint,
                             "--name", actor_name, "--seed", str(args.seed),
                             "--set", f"actor.max_env_steps={max_env_steps}", *sets)

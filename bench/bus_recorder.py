@@ -89,7 +89,7 @@ class StatsWatch:
         from zforce.common.protocol import ProtocolError, Stats, decode
 
         self._decode, self._error, self._stats = decode, ProtocolError, Stats
-        self.sub = bus.subscribe(bus.key("stats", "actor", "**"), capacity=8192)
+        self.sub = bus.subscribe(bus.topics.stats("actor"), capacity=8192)
         self.samples: dict[str, list[dict]] = collections.defaultdict(list)
 
     def poll(self) -> None:
@@ -159,10 +159,10 @@ def run_phase(procs: Procs, label: str, actors: list[str], seeds: list[int], set
     bus = Bus(BusConfig(mode="peer", connect=[endpoint]), RUN)
     try:
         watch = StatsWatch(bus)
-        wait_alive(bus, bus.key("alive", "learner", "**"), learner, procs, watch=(learner,))
+        wait_alive(bus, bus.topics.alive("learner"), learner, procs, watch=(learner,))
         if with_recorder:
             procs.start(recorder, "record", "halfcheetah-ppo", "--run-dir", str(run_dir), "--connect", endpoint, *sets)
-            wait_alive(bus, bus.key("alive", "recorder", "**"), recorder, procs, watch=tuple(services))
+            wait_alive(bus, bus.topics.alive("recorder"), recorder, procs, watch=tuple(services))
         cpu = CpuMeter({n: procs.children[n].pid for n in services})
         codes = run_actors(procs, watch, actors, seeds, sets, max_env_steps, endpoint, run_dir,
                            60.0 + max_env_steps / 500.0, services, cpu)

@@ -90,7 +90,7 @@ def main() -> int:
         with Procs(work / "logs") as procs:
             bus = Bus(BusConfig(mode="peer", listen=[endpoint]), RUN)
             try:
-                publisher = bus.publisher(bus.key("weights", "policy"))  # RELIABLE + BLOCK, as the learner
+                publisher = bus.publisher(bus.topics.weights("policy"))  # RELIABLE + BLOCK, as the learner
                 names = [f"receiver{i}" for i in range(args.receivers)]
                 for i, name in enumerate(names):
                     procs.start_python(name, [str(Path(__file__).resolve().parent / "_weight_receiver.py"),
@@ -98,7 +98,7 @@ def main() -> int:
                                               "--out", str(work / f"{name}.jsonl"), "--poll-ms", str(args.poll_ms),
                                               "--max-s", str(120 if args.quick else 400)])
                 for i, name in enumerate(names):
-                    wait_alive(bus, bus.key("alive", "weightreceiver", str(i)), name, procs)
+                    wait_alive(bus, bus.topics.alive("weightreceiver", str(i)), name, procs)
                 time.sleep(0.5)  # let the subscriber declarations settle
 
                 for index, (label, hidden) in enumerate(PHASES):

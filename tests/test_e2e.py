@@ -129,7 +129,7 @@ def test_garbage_on_trajectory_topic_is_rejected_and_training_goes_on(tmp_path):
         wait_for(lambda: "weights v" in log_path.read_text(), 60, "the run to start")
         bus = Bus(BusConfig(connect=[f"tcp/127.0.0.1:{port}"]), "debug")
         time.sleep(1.0)
-        evil = bus.publisher(bus.key("traj", "evil"))
+        evil = bus.publisher(bus.topics.traj("evil"))
         payloads = [b"", b"\x00garbage", os.urandom(300),
                     msgpack.packb({"v": 1, "kind": "traj", "actor": "evil", "seq": 0}),
                     msgpack.packb({"v": 1, "kind": "stats", "role": "x", "id": "y", "metrics": {}, "time_ns": 1})]
