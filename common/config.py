@@ -143,6 +143,10 @@ class LearnerConfig:
 
     method: str = choice("ppo", "latent", "recurrent-policy", "recurrent-decoder",
                          doc="ppo: RL on env reward; the others: imitation from imitate.dataset")
+    # The learner's stop condition: a method that learns from actors' data (ppo) says
+    # learner/done once it has received this many env steps; imitation ends after
+    # imitate.iterations. The launcher stops the run when the learner is done.
+    env_steps: int = 100_000
     device: str = "cpu"
     torch_threads: int = 1
     max_policy_lag: int = 2          # chunks more than this many versions old are dropped and counted
@@ -170,7 +174,6 @@ class LaunchConfig:
     """What ``zforce launch`` starts and when it stops."""
 
     actors: int = 2
-    env_steps: int = 100_000         # stop when the learner has received this many env steps
     max_restarts: int = 3            # per actor slot
     progress_interval_s: float = 2.0
     port: int = 0                    # learner's listen port on 127.0.0.1 (0: pick a free one)
@@ -228,7 +231,7 @@ class RunConfig:
             (self.learner.max_policy_lag >= 0, "learner.max_policy_lag", "must be >= 0"),
             (self.learner.queue_chunks >= 1, "learner.queue_chunks", "must be >= 1"),
             (self.launch.actors >= 1, "launch.actors", "must be >= 1"),
-            (self.launch.env_steps >= 1, "launch.env_steps", "must be >= 1"),
+            (self.learner.env_steps >= 1, "learner.env_steps", "must be >= 1"),
             (0 <= self.launch.port < 65536, "launch.port", "0..65535"),
             (self.recorder.chunk_kib >= 1 and self.recorder.max_file_mib >= 1, "recorder.chunk_kib",
              "chunk_kib and max_file_mib must be >= 1"),

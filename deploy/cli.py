@@ -63,7 +63,7 @@ def cmd_launch(args) -> int:
 
     extra = []
     if args.env_steps is not None:
-        extra.append(f"launch.env_steps={args.env_steps}")
+        extra.append(f"learner.env_steps={args.env_steps}")
     if args.actors is not None:
         extra.append(f"launch.actors={args.actors}")
     config = _resolve(args, extra)

@@ -219,10 +219,10 @@ class Launcher:
                     print(f"zforce: {child.name} died (exit {code}); restarting slot {child.slot} "
                           f"({used + 1}/{cfg.launch.max_restarts})", flush=True)
                     self._spawn_actor(child.slot)
-            if self.learner_stats.get("learner/done"):
-                self.stopping, self.stop_reason = True, "the learner finished its training budget"
-            elif int(self.learner_stats.get("learner/received_steps", 0)) >= cfg.launch.env_steps:
-                self.stopping, self.stop_reason = True, f"budget of {cfg.launch.env_steps:,} env steps reached"
+            if self.learner_stats.get("learner/done"):  # the learner owns the stop condition
+                budget = self.learner_stats.get("learner/budget")
+                self.stopping, self.stop_reason = True, "the learner finished its training budget" + (
+                    f" ({budget})" if isinstance(budget, str) else "")
             elif cfg.launch.max_wall_s and elapsed >= cfg.launch.max_wall_s:
                 self.stopping, self.stop_reason = True, f"wall-clock limit {cfg.launch.max_wall_s:.0f} s"
             elif not any(c.role == "actor" and c.process.poll() is None for c in self.children.values()):

@@ -206,7 +206,7 @@ def run_imitation_learner(config: RunConfig, run_dir: Path, learner_id: str = "0
     def publish_stats(done: bool = False) -> None:
         stats_pub.put(encode(Stats(role="learner", id=learner_id, metrics={
             "learner/method": config.learner.method, "learner/iteration": iteration, "learner/version": version,
-            "learner/updates": iteration, "learner/done": done, "learner/uptime_s": time.monotonic() - started,
+            "learner/updates": iteration, "learner/done": done, "learner/budget": f"{cfg.iterations:,} iterations", "learner/uptime_s": time.monotonic() - started,
             "learner/resumed_from": resumed_from,
             "dataset/episodes": len(train.episodes), "dataset/steps": train.steps, **metrics})))
 

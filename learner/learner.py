@@ -62,7 +62,7 @@ class Learner:
         self.resumed_from: int | None = None
         if resume:
             self._resume()
-        self.total_updates = max(1, config.launch.env_steps // config.ppo.batch_steps)
+        self.total_updates = max(1, config.learner.env_steps // config.ppo.batch_steps)
 
     # -------------------------------------------------------------------------- checkpoints
     def _resume(self) -> None:
@@ -192,6 +192,8 @@ def run_learner(config: RunConfig, run_dir: Path, learner_id: str = "0", resume:
             "learner/resumed_from": -1 if learner.resumed_from is None else learner.resumed_from,
             "learner/uptime_s": time.monotonic() - start,
             "learner/final": final,
+            "learner/done": learner.intake.received_steps >= config.learner.env_steps,
+            "learner/budget": f"{config.learner.env_steps:,} env steps received",
             **{f"rejected/{k}": v for k, v in learner.intake.rejected.items()},
             **{f"count/{k}": v for k, v in counts.items()},
             **metrics,

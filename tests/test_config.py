@@ -205,7 +205,7 @@ def parsed(assignment: str):
     ("seed=7", 7),
     ("ppo.lr=1e-4", 1e-4),
     ("ppo.clip=0.1", 0.1),
-    ("launch.env_steps=1_000", 1000),
+    ("learner.env_steps=1_000", 1000),
     ("ppo.anneal_lr=false", False),
     ("bus.shared_memory=true", True),
     ('bus.connect=["tcp/1.2.3.4:7447"]', ["tcp/1.2.3.4:7447"]),

@@ -51,7 +51,7 @@ def test_debug_run_records_and_accounts_for_every_chunk(tmp_path):
     run_dir = tmp_path / "run"
     result = run_zforce("launch", "debug", "--run-dir", str(run_dir))
     assert result.returncode == 0, result.stdout + result.stderr
-    assert "budget of 4,000 env steps reached" in result.stdout
+    assert "the learner finished its training budget (4,000 env steps received)" in result.stdout
     assert "env steps" in result.stdout and "weights v" in result.stdout  # live progress lines
 
     book = ledger(run_dir)
