@@ -63,8 +63,21 @@ def now_iso() -> str:
     return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
 
 
+def portable(text: str) -> str:
+    """A path as a reader can use it: relative to the repository when inside it, else only its
+    last part (where one machine's benchmark wrote its scratch files is no part of the result)."""
+    if not os.path.isabs(text):
+        return text
+    path = Path(text)
+    try:
+        return str(path.resolve().relative_to(REPO))
+    except ValueError:
+        return f"<out>/{path.name}"
+
+
 def command() -> str:
-    return shlex.join([sys.executable, *sys.argv])
+    """The command as run from the repository: ``python bench/x.py ARGS``."""
+    return shlex.join(["python", portable(sys.argv[0]), *(portable(a) for a in sys.argv[1:])])
 
 
 def emit(result: dict) -> None:

@@ -27,7 +27,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
 
-from _common import command, emit, machine, now_iso  # noqa: E402
+from _common import command, emit, machine, now_iso, portable  # noqa: E402
 from zforce.common.recording import read_log  # noqa: E402
 
 TASKS = {"Reacher-v5": ("reacher-ppo", 500_000), "HalfCheetah-v5": ("halfcheetah-ppo", 1_000_000)}
@@ -81,7 +81,7 @@ def run_one(preset: str, env_steps: int, seed: int, out_dir: Path, extra: list[s
     return {"seed": seed, "return_last100": last100, "episodes": len(returns), "wall_s": round(wall, 1),
             "env_steps_consumed": ledger["counts"].get("consumed_steps", 0), "updates": ledger["updates"],
             "dropped": {k: v for k, v in ledger["counts"].items() if k.startswith("dropped_")},
-            "run_dir": str(run_dir)}
+            "run_dir": portable(str(run_dir))}
 
 
 def main() -> None:
