@@ -80,15 +80,12 @@ def cmd_launch(args) -> int:
 
 
 def cmd_learner(args) -> int:
+    from zforce.learner.shell import run
+
     config = _resolve(args)
     _check_env(config)
-    if config.learner.method != "ppo":
-        from zforce.learner.imitation import run_imitation_learner
-
-        return run_imitation_learner(config, _run_dir(config), resume=args.resume)
-    from zforce.learner.learner import run_learner
-
-    return run_learner(config, _run_dir(config), resume=args.resume)
+    # The shell runs the method learner.method names (registry: learner/methods.py).
+    return run(config, _run_dir(config), learner_id=args.instance, resume=args.resume)
 
 
 def cmd_actor(args) -> int:
@@ -166,7 +163,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("learner", help="run the learner role alone")
     _config_args(p)
-    p.add_argument("--resume", action="store_true", help="continue from the run folder's latest checkpoint")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from the run folder's latest checkpoint (or, when the learner before died "
+                        "before its first, from the initial weights; refused in a folder no learner ran in)")
+    p.add_argument("--instance", default="0", metavar="ID",
+                   help="this incarnation's id: its stats go out on stats/learner/<ID> (default 0)")
     p.set_defaults(func=cmd_learner)
 
     p = sub.add_parser("actor", help="run one actor process alone")

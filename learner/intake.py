@@ -5,7 +5,12 @@ Every chunk that reaches the learner ends in exactly one ledger entry:
   ``stale``     dropped because its policy was more than ``max_policy_lag`` updates behind
   ``overflow``  dropped because the queue was full (oldest first)
   ``pending``   still queued when the learner stopped
-and every payload that fails decoding or validation is counted under ``rejected`` by reason.
+and every payload that fails decoding or validation is counted under ``rejected`` by reason,
+among them ``impersonation`` (a chunk whose ``actor`` is not the one its key names, checked
+before the duplicate check so that a forged chunk cannot make the real one a duplicate) and the
+bus's attachment errors (``missing_attachment``, ``bad_attachment``, ``bad_publish_time``).
+The ledger also keeps the outcomes booked since the journal last took them
+(``take_fresh``, ``learner/journal.py``), so that they outlive the process.
 """
 
 from __future__ import annotations
@@ -14,7 +19,11 @@ import collections
 import logging
 
 from zforce.common.envs import EnvSpec
-from zforce.common.protocol import MAX_TRAJ_BYTES, ProtocolError, TrajectoryChunk, check_chunk_against_space, decode
+from zforce.common.protocol import (MAX_STR, MAX_TRAJ_BYTES, EpisodeSummary, ProtocolError, TrajectoryChunk,
+                                    check_chunk_against_space, decode)
+from zforce.common.topics import split
+
+MAX_EPISODE_BYTES = 64 * 1024  # an episode summary is a few scalars
 
 log = logging.getLogger(__name__)
 
@@ -27,9 +36,16 @@ class Ledger:
     def __init__(self):
         self.actors: dict[str, dict[str, list[int]]] = {}
         self.seen: dict[str, set[int]] = {}
+        self._fresh: list[tuple[str, int, str]] = []
 
     def mark(self, chunk: TrajectoryChunk, outcome: str) -> None:
         self.actors.setdefault(chunk.actor, {o: [] for o in self.OUTCOMES})[outcome].append(chunk.seq)
+        self._fresh.append((chunk.actor, chunk.seq, outcome))
+
+    def take_fresh(self) -> list[tuple[str, int, str]]:
+        """The (actor, seq, outcome) booked since the last call: what the journal writes next."""
+        fresh, self._fresh = self._fresh, []
+        return fresh
 
     def last_seq(self) -> dict[str, int]:
         return {actor: max(seqs) for actor, seqs in self.seen.items() if seqs}
@@ -71,6 +87,33 @@ class VersionMap:
         self.segments.append([next_version, None, update + checkpoint_version - first])
 
 
+def sender_of(key: str, segment: str) -> str | None:
+    """``zforce/<run>/traj/a0.1`` -> ``a0.1``: the actor a key under ``segment`` names, or None."""
+    parts = split(key)
+    if parts is None or parts[1] != segment or not parts[2]:
+        return None
+    return "/".join(parts[2])
+
+
+def check_sender(actor: str, key: str | None, segment: str) -> None:
+    """Raise ``impersonation`` when a message's ``actor`` is not the one its key names
+    (``key`` None: no key to check against, as in unit tests)."""
+    if key is not None and sender_of(key, segment) != actor:
+        raise ProtocolError("impersonation", f"{actor[:MAX_STR]!r} on {key[:MAX_STR]}")
+
+
+def check_episode(payload: bytes, key: str | None, attachment_error: str = "") -> EpisodeSummary:
+    """Decode one ``episodes/<actor>`` sample; raise :class:`ProtocolError` with the reason
+    (the same checks as a trajectory chunk's: attachment, decoding, kind, sender)."""
+    if attachment_error:
+        raise ProtocolError(attachment_error, key or "")
+    message = decode(payload, max_bytes=MAX_EPISODE_BYTES)
+    if not isinstance(message, EpisodeSummary):
+        raise ProtocolError("wrong_kind", message.kind)
+    check_sender(message.actor, key, "episodes")
+    return message
+
+
 class Intake:
     def __init__(self, spec: EnvSpec, max_policy_lag: int, capacity_steps: int, need_logp: bool = True):
         self.spec = spec
@@ -87,12 +130,18 @@ class Intake:
         self.counts = collections.Counter()
         self._stale_checked_version = -1
 
-    def offer(self, payload: bytes, current_version: int) -> TrajectoryChunk | None:
-        """Decode, validate and queue one payload; never raises for bad input."""
+    def offer(self, payload: bytes, current_version: int, key: str | None = None,
+              attachment_error: str = "") -> TrajectoryChunk | None:
+        """Decode, validate and queue one payload; never raises for bad input. ``key`` is the
+        key it arrived on (live or in the log): its chunk must be the actor's the key names;
+        ``attachment_error`` is the bus's verdict on its time-stamp attachment."""
         try:
+            if attachment_error:
+                raise ProtocolError(attachment_error, key or "")
             message = decode(payload, max_bytes=MAX_TRAJ_BYTES)
             if not isinstance(message, TrajectoryChunk):
                 raise ProtocolError("wrong_kind", message.kind)
+            check_sender(message.actor, key, "traj")
             check_chunk_against_space(message, self.spec.obs_shape, self.spec.act_shape)
             if message.env_id != self.spec.env_id:
                 raise ProtocolError("wrong_env", f"{message.env_id} != {self.spec.env_id}")

@@ -1,46 +1,50 @@
-"""The learner role: intake -> PPO updates -> versioned weights -> checkpoints.
+"""PPO as a learner method: intake -> PPO updates -> versioned policy weights.
 
-Loop::
+The shell (``learner/shell.py``) runs it: it feeds ``traj/**`` into :meth:`PPOMethod.offer_traj`
+(validation, identity, ledger, bounded queue), calls :meth:`PPOMethod.step`, which drops chunks
+more than ``max_policy_lag`` updates old and, when a batch is ready, runs one PPO update and
+raises the ``policy`` version; it publishes each new version, checkpoints every
+``learner.checkpoint_every`` updates and at a clean stop, where it also writes the ledger
+(``learner-ledger.json``: every (actor, seq) a learner of the run saw and what became of it).
 
-    publish weights v (and serve them on weights/policy/latest)
-    while running:
-        drain traj/** into the intake (validate, ledger, bounded queue)
-        drop chunks more than max_policy_lag updates old
-        if a batch is ready: PPO update, v += 1, publish weights, maybe checkpoint
-        publish stats every stats_interval_s
-
-On SIGINT/SIGTERM it drains what is still arriving, writes a final checkpoint and its ledger
-(``learner-ledger.json``: every (actor, seq) it saw and what became of it), and exits 0.
+On ``--resume`` the checkpoint's weights go out as a version above every one published, and
+every chunk the checkpoint had not resolved is re-read from the run's MCAP log.
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
 
-from zforce.common.bus import Bus
+from zforce.common.bus import Received
 from zforce.common.config import RunConfig, to_dict
 from zforce.common.envs import env_spec
 from zforce.common.policy import GaussianPolicy
-from zforce.common.process import StopFlag, drain_until_quiet
-from zforce.common.protocol import Stats, encode, peek
+from zforce.common.process import drain_until_quiet
+from zforce.common.protocol import Weights, peek
 from zforce.common.recording import read_log
 from zforce.common.topics import Topics
-from zforce.common.weights import (CheckpointError, load_checkpoint, load_optimizer, note_published, optimizer_tensors,
-                            save_checkpoint, to_message, version_after)
+from zforce.common.weights import load_optimizer, optimizer_tensors, to_message
 from zforce.learner import ppo
-from zforce.learner.intake import Intake, VersionMap
+from zforce.learner.intake import Intake, Ledger, VersionMap
+from zforce.learner.shell import Method
 
 log = logging.getLogger(__name__)
 
 
-class Learner:
-    def __init__(self, config: RunConfig, run_dir: Path, resume: bool = False):
+class PPOMethod(Method):
+    """PPO on the actors' trajectories; one weight stream, ``policy``."""
+
+    streams = ("policy",)
+    checkpoint_name = "policy"
+    inputs = ("traj",)
+
+    def __init__(self, config: RunConfig, run_dir: Path):
         self.config = config
         self.run_dir = Path(run_dir)
         self.checkpoint_dir = self.run_dir / "checkpoints"
@@ -59,17 +63,27 @@ class Learner:
         self.intake = Intake(self.spec, config.learner.max_policy_lag, capacity_steps=capacity)
         self.version = 0
         self.updates = 0
+        self.metrics: dict = {}
         self.resumed_from: int | None = None
-        if resume:
-            self._resume()
+        # Per actor, the seq through which earlier incarnations resolved every chunk: carried
+        # into this one's checkpoints for the actors it has seen nothing of since.
+        self.resolved_before: dict[str, int] = {}
+        self._checkpoint_due = False
         self.total_updates = max(1, config.learner.env_steps // config.ppo.batch_steps)
 
     # -------------------------------------------------------------------------- checkpoints
-    def _resume(self) -> None:
-        try:
-            meta, states = load_checkpoint(self.checkpoint_dir, "policy")
-        except (CheckpointError, FileNotFoundError) as exc:
-            raise SystemExit(f"--resume: {exc}") from None
+    def restore(self, meta: dict | None, states: dict | None, first_versions: dict[str, int]) -> None:
+        # Versions never repeat: the killed learner may have published versions after its
+        # checkpoint (from updates lost with it), so the checkpoint's weights go out as the
+        # version after the highest ever published (first_versions).
+        self.version = first_versions["policy"]
+        if meta is None:  # the learner before died before its first checkpoint: start over
+            if self.version > 0:  # versions 1.. it published stand for update 0, as version 0 does
+                self.intake.versions.resume(0, self.version)
+            log.info("resumed with no checkpoint: initial weights as version %d; re-reading the whole log",
+                     self.version)
+            self.recover_from_log({})
+            return
         self.policy.load_state_dict(states["policy"])
         load_optimizer(self.optimizer, states.get("optimizer", {}), meta["optimizer_groups"])
         if self.scaler is not None and meta.get("reward_scaler"):
@@ -77,15 +91,12 @@ class Learner:
         self.updates = meta["updates"]
         self.intake.received_steps = meta.get("received_steps", 0)
         self.resumed_from = meta["version"]
-        # Versions never repeat: the killed learner may have published versions after its
-        # checkpoint (from updates lost with it), so the checkpoint's weights go out as the
-        # version after the highest ever published.
-        self.version = version_after(self.checkpoint_dir, "policy", meta["version"])
         self.intake.versions = VersionMap(meta.get("version_segments"))
         self.intake.versions.resume(meta["version"], self.version)
+        self.resolved_before = dict(meta.get("last_seq", {}))
         log.info("resumed from checkpoint version %d (%d updates); publishing as version %d",
                  self.resumed_from, self.updates, self.version)
-        self.recover_from_log(meta.get("last_seq", {}))
+        self.recover_from_log(self.resolved_before)
 
     def recover_from_log(self, last_seq: dict[str, int]) -> int:
         """Re-read from the run's MCAP log every chunk the checkpoint had not consumed.
@@ -105,34 +116,61 @@ class Learner:
                 continue  # the live intake counted this payload when it first came
             if header.seq <= last_seq.get(header.actor, -1):
                 continue
-            if self.intake.offer(message.payload, self.version) is not None:
+            if self.intake.offer(message.payload, self.version, key=message.key) is not None:
                 recovered += 1
         self.intake.counts["recovered_from_log"] = recovered
         log.info("re-read %d chunks from %d log file(s)%s", recovered, len(files),
                  " (a file was cut short)" if reader.truncated else "")
         return recovered
 
-    def checkpoint(self) -> Path:
+    def last_seq(self) -> dict[str, int]:
+        """What a checkpoint records: per actor, the seq through which every chunk is resolved,
+        by this incarnation or (actors it has seen nothing of since) the ones before it."""
+        through = dict(self.resolved_before)
+        for actor, seq in self.intake.resolved_through().items():
+            through[actor] = max(seq, through.get(actor, -1))
+        return through
+
+    def state(self) -> tuple[dict, dict]:
         tensors, groups = optimizer_tensors(self.optimizer)
         meta = {
             "updates": self.updates, "received_steps": self.intake.received_steps,
             "model_config": self.policy.model_config, "run_config": to_dict(self.config),
-            "optimizer_groups": groups, "last_seq": self.intake.resolved_through(),
+            "optimizer_groups": groups, "last_seq": self.last_seq(),
             "reward_scaler": self.scaler.state() if self.scaler else None,
             "version_segments": self.intake.versions.segments,
         }
-        path = save_checkpoint(self.checkpoint_dir, "policy", self.version,
-                               {"policy": self.policy.state_dict(), "optimizer": tensors}, meta,
-                               keep=self.config.learner.keep_checkpoints)
-        log.info("checkpoint %s", path.name)
-        return path
+        return {"policy": self.policy.state_dict(), "optimizer": tensors}, meta
+
+    def checkpoint_due(self) -> bool:
+        due, self._checkpoint_due = self._checkpoint_due, False
+        return due
 
     # -------------------------------------------------------------------------- training
-    def weights_payload(self) -> bytes:
-        """The current weights as a message; their version is written down first (before the
-        caller serves or publishes them), so that a resumed learner can skip past it."""
-        note_published(self.checkpoint_dir, "policy", self.version)
-        return encode(to_message("policy", self.version, self.policy, self.policy.model_config))
+    def versions(self) -> dict[str, int]:
+        return {"policy": self.version}
+
+    def weights(self, stream: str = "policy") -> Weights:
+        return to_message("policy", self.version, self.policy, self.policy.model_config)
+
+    @property
+    def ledger(self) -> Ledger:
+        return self.intake.ledger
+
+    @property
+    def done(self) -> bool:
+        return self.intake.received_steps >= self.config.learner.env_steps
+
+    def offer_traj(self, received: Received) -> None:
+        self.intake.offer(received.payload, self.version, key=received.key,
+                          attachment_error=received.attachment_error)
+
+    def step(self, idle_s: float = 0.0) -> dict[str, float] | None:
+        metrics = self.train_step(idle_s)
+        if metrics is not None:
+            self.metrics = metrics
+            self._checkpoint_due = self.updates % self.config.learner.checkpoint_every == 0
+        return metrics
 
     def train_step(self, idle_s: float = 0.0) -> dict[str, float] | None:
         """One PPO update if enough fresh data is queued (or some is, and nothing arrived for
@@ -161,83 +199,35 @@ class Learner:
                         "learner/lr": self.optimizer.param_groups[0]["lr"]})
         return metrics
 
+    # -------------------------------------------------------------------------- reporting, stopping
+    def stats(self) -> dict:
+        intake, counts = self.intake, self.intake.counts
+        return {
+            "learner/updates": self.updates,
+            "learner/received_steps": intake.received_steps,
+            "learner/received_chunks": intake.received_chunks,
+            "learner/queued_steps": intake.queued_steps,
+            "learner/rejected": sum(intake.rejected.values()),
+            "learner/dropped": sum(v for k, v in counts.items() if k.startswith("dropped_") and not k.endswith("steps")),
+            "learner/budget": f"{self.config.learner.env_steps:,} env steps received",
+            **{f"rejected/{k}": v for k, v in intake.rejected.items()},
+            **{f"count/{k}": v for k, v in counts.items()},
+            **self.metrics,
+        }
+
+    def finish(self, drain: Callable[[], int]) -> None:
+        drain_until_quiet(drain)  # what is still on its way: actors stop before the learner
+        self.intake.drop_stale(self.version)
+        self.intake.close()
+
+    def ledger_header(self) -> dict:
+        return {"version": self.version, "updates": self.updates, "resumed_from": self.resumed_from,
+                "rejected": dict(self.intake.rejected), "counts": dict(self.intake.counts)}
+
 
 def run_learner(config: RunConfig, run_dir: Path, learner_id: str = "0", resume: bool = False) -> int:
-    torch.set_num_threads(config.learner.torch_threads)
-    learner = Learner(config, run_dir, resume=resume)
-    bus = Bus(config.bus, config.name)
-    stop = StopFlag()
-    latest = {"payload": learner.weights_payload()}
-    weights_pub = bus.publisher(bus.topics.weights("policy"))
-    bus.serve(bus.topics.latest("policy"), lambda: latest["payload"])
-    stats_pub = bus.publisher(bus.topics.stats("learner", learner_id), reliable=False)
-    subscription = bus.subscribe(bus.topics.traj(), capacity=config.learner.queue_chunks)
-    bus.token(bus.topics.alive("learner", learner_id))
-    weights_pub.put(latest["payload"])
-    log.info("learner up: version %d, env %s, obs %s, act %s", learner.version, config.env.id,
-             learner.spec.obs_shape, learner.spec.act_shape)
-    last_stats = 0.0
-    metrics: dict = {}
-    start = time.monotonic()
+    """The PPO learner role (kept for callers of the old entry point): the shell runs it."""
+    from zforce.learner.shell import run
 
-    def publish_stats(final: bool = False) -> None:
-        counts = learner.intake.counts
-        stats = {
-            "learner/version": learner.version, "learner/updates": learner.updates,
-            "learner/received_steps": learner.intake.received_steps,
-            "learner/received_chunks": learner.intake.received_chunks,
-            "learner/queued_steps": learner.intake.queued_steps,
-            "learner/rejected": sum(learner.intake.rejected.values()),
-            "learner/dropped": sum(v for k, v in counts.items() if k.startswith("dropped_") and not k.endswith("steps")),
-            "learner/resumed_from": -1 if learner.resumed_from is None else learner.resumed_from,
-            "learner/uptime_s": time.monotonic() - start,
-            "learner/final": final,
-            "learner/done": learner.intake.received_steps >= config.learner.env_steps,
-            "learner/budget": f"{config.learner.env_steps:,} env steps received",
-            **{f"rejected/{k}": v for k, v in learner.intake.rejected.items()},
-            **{f"count/{k}": v for k, v in counts.items()},
-            **metrics,
-        }
-        stats_pub.put(encode(Stats(role="learner", id=learner_id, metrics=stats)))
+    return run(config, run_dir, learner_id=learner_id, resume=resume)
 
-    def drain(limit: int = 4096) -> int:
-        n = 0
-        for received in subscription.drain(limit):
-            learner.intake.offer(received.payload, learner.version)
-            n += 1
-        return n
-
-    last_arrival = time.monotonic()
-    try:
-        while not stop:
-            got = drain()
-            if got:
-                last_arrival = time.monotonic()
-            result = learner.train_step(idle_s=time.monotonic() - last_arrival)
-            if result is not None:
-                metrics = result
-                last_arrival = time.monotonic()
-                latest["payload"] = learner.weights_payload()
-                weights_pub.put(latest["payload"])
-                if learner.updates % config.learner.checkpoint_every == 0:
-                    learner.checkpoint()
-            elif got == 0:
-                time.sleep(0.002)
-            if time.monotonic() - last_stats >= config.learner.stats_interval_s:
-                publish_stats()
-                last_stats = time.monotonic()
-        drain_until_quiet(drain)  # what is still on its way: actors stop before the learner
-        learner.intake.drop_stale(learner.version)
-        learner.intake.close()
-        learner.checkpoint()
-        ledger = {"version": learner.version, "updates": learner.updates,
-                  "resumed_from": learner.resumed_from,
-                  "rejected": dict(learner.intake.rejected), "counts": dict(learner.intake.counts),
-                  "actors": learner.intake.ledger.to_json()}
-        name = "learner-ledger.json" if learner.resumed_from is None else f"learner-ledger-resumed-{learner.resumed_from}.json"
-        (learner.run_dir / name).write_text(json.dumps(ledger))
-        publish_stats(final=True)
-        log.info("learner stopped at version %d after %d updates", learner.version, learner.updates)
-    finally:
-        bus.close()
-    return 0

@@ -150,12 +150,28 @@ def test_checkpoint_round_trip_and_digest_check(tmp_path):
         load_checkpoint(tmp_path)
 
 
-def test_learner_resumes_optimizer_and_version(tmp_path):
-    from zforce.learner.learner import Learner
+def _ppo(tmp_path, resume=False):
+    from zforce.learner.learner import PPOMethod
+    from zforce.learner.shell import open_method
 
     config = from_dict(RunConfig, {"env": {"id": "Reacher-v5"}, "ppo": {"batch_steps": 100, "minibatch_size": 50,
                                                                         "epochs": 1}})
-    learner = Learner(config, tmp_path)
+    return open_method(PPOMethod, config, tmp_path, resume=resume)
+
+
+def _publish(learner, tmp_path):
+    """What the shell's outlet does before weights go out: note their version."""
+    note_published(tmp_path / "checkpoints", "policy", learner.versions()["policy"])
+
+
+def _checkpoint(learner, tmp_path, journal=None):
+    from zforce.learner.shell import write_checkpoint
+
+    return write_checkpoint(learner, tmp_path / "checkpoints", keep=3, journal=journal)
+
+
+def test_learner_resumes_optimizer_and_version(tmp_path):
+    learner = _ppo(tmp_path)
     obs_dim, act_dim = learner.spec.obs_shape[0], learner.spec.act_shape[0]
 
     def train_once(learner, first_seq):  # a batch of 4 chunks of 25 steps, then one update
@@ -167,13 +183,13 @@ def test_learner_resumes_optimizer_and_version(tmp_path):
             learner.intake.offer(encode(chunk), learner.version)
         return learner.train_step()
 
-    learner.weights_payload()  # published: version 0
+    _publish(learner, tmp_path)  # published: version 0
     assert train_once(learner, 0) is not None and learner.version == 1
-    learner.weights_payload()
-    learner.checkpoint()
+    _publish(learner, tmp_path)
+    _checkpoint(learner, tmp_path)
     # The killed learner went on to publish versions 2 and 3 after its checkpoint.
     note_published(tmp_path / "checkpoints", "policy", 3)
-    resumed = Learner(config, tmp_path, resume=True)
+    resumed = _ppo(tmp_path, resume=True)
     # The checkpoint's weights go out as a version none was published as: 4, not 1 again.
     assert resumed.version == 4 and resumed.updates == 1 and resumed.resumed_from == 1
     for key, value in learner.policy.state_dict().items():
@@ -192,9 +208,9 @@ def test_learner_resumes_optimizer_and_version(tmp_path):
     # The map travels in the checkpoint, so a second resume keeps the first one's history.
     for first_seq in (4, 8):
         assert train_once(resumed, first_seq) is not None
-        resumed.weights_payload()
+        _publish(resumed, tmp_path)
     assert resumed.version == 6 and resumed.updates == 3
-    resumed.checkpoint()
-    again = Learner(config, tmp_path, resume=True)
+    _checkpoint(resumed, tmp_path)
+    again = _ppo(tmp_path, resume=True)
     assert again.version == 7 and again.updates == 3
     assert [again.intake.behind(7, v) for v in (0, 1, 3, 4, 6, 7)] == [3, 2, 2, 2, 0, 0]

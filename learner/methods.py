@@ -1,0 +1,16 @@
+"""The registry of learner methods: ``learner.method`` -> the :class:`~zforce.learner.shell.Method`
+class the shell runs. A new method is a class in its own file and one line here."""
+
+from __future__ import annotations
+
+from zforce.learner.imitation import ImitationMethod
+from zforce.learner.learner import PPOMethod
+
+METHODS: dict[str, type] = {"ppo": PPOMethod, **{kind: ImitationMethod for kind in ImitationMethod.KINDS}}
+
+
+def method_class(name: str) -> type:
+    try:
+        return METHODS[name]
+    except KeyError:
+        raise SystemExit(f"learner.method = {name!r}: no such method (one of {', '.join(sorted(METHODS))})") from None
