@@ -207,8 +207,11 @@ def write_checkpoint(method: Method, checkpoint_dir: Path, keep: int, journal: J
     states, meta = method.state()
     versions = method.versions()
     meta = {**meta, "versions": versions}
-    path = _write(checkpoint_dir, lambda: save_checkpoint(checkpoint_dir, method.checkpoint_name,
-                                                          versions[method.streams[0]], states, meta, keep=keep))
+    version = versions[method.streams[0]]
+    # A failed write() names no file: name the checkpoint being written.
+    what = checkpoint_dir / f"{method.checkpoint_name}-v{version:06d}.safetensors"
+    path = _write(what, lambda: save_checkpoint(checkpoint_dir, method.checkpoint_name, version, states, meta,
+                                                keep=keep))
     log.info("checkpoint %s", path.name)
     return path
 

@@ -201,6 +201,11 @@ def test_learner_killed_and_resumed_continues_from_its_checkpoint(tmp_path):
     summary = summarize(run_dir)
     assert {"a0.0", "a1.0", "a0.1", "a1.1"} <= set(summary["actors"])
     assert all(info["duplicate_seq"] == [] for info in summary["actors"].values())
+    # The killed learner's outcomes outlived it (its journal): with the resumed one's, every
+    # (actor, seq) in the log is in the ledger, which says which incarnation booked what.
+    check_every_chunk_accounted(run_dir, [book])
+    killed, resumed = book["incarnations"]
+    assert killed["resumed_from"] is None and killed["kept"] > 0 and resumed["resumed_from"] == saved_version
 
 
 def test_recorder_killed_mid_run_leaves_a_log_readable_up_to_the_cut(tmp_path):

@@ -190,7 +190,8 @@ def test_full_disk_ends_the_learner_with_exit_3_and_keeps_the_last_checkpoint(tm
                 assert code == 3, text
                 assert "Traceback" not in text
                 [line] = [line for line in text.splitlines() if "cannot write" in line]
-                assert str(run_dir) in line and "No space left on device" in line, line
+                assert f"{run_dir}/checkpoints/policy-v000001.safetensors" in line, line
+                assert "No space left on device" in line, line
         meta, _ = load_checkpoint(run_dir / "checkpoints", "policy")  # the one before is intact
         assert meta["version"] == 0
     finally:
