@@ -198,3 +198,19 @@ def test_full_disk_ends_the_learner_with_exit_3_and_keeps_the_last_checkpoint(tm
         if process is not None and process.poll() is None:
             kill_group(process)
         subprocess.run(["umount", "-l", str(disk)], capture_output=True)
+
+
+def test_chunks_re_read_from_the_log_pass_the_identity_check(tmp_path):
+    from zforce.common.recording import RunLog
+
+    config = from_dict(RunConfig, CONFIG)
+    scratch = open_method(PPOMethod, config, tmp_path / "scratch")
+    log = RunLog(tmp_path)
+    for seq, key in [(0, "zforce/default/traj/evil"), (0, "zforce/default/traj/a0.0"), (1, "zforce/default/traj/a0.0")]:
+        log.write(key.replace("default", config.name), encode(reacher_chunk(scratch, seq)), log_time_ns=seq + 1,
+                  publish_time_ns=seq + 1)
+    log.close()
+    Journal(tmp_path, "0", None).close()  # a learner ran here and died before its first checkpoint
+    resumed = open_method(PPOMethod, config, tmp_path, resume=True)
+    assert resumed.intake.rejected == {"impersonation": 1}  # the forged copy came first and was refused
+    assert resumed.intake.counts["recovered_from_log"] == 2 and resumed.intake.ledger.seen == {"a0.0": {0, 1}}
