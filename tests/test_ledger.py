@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from zforce.common.config import RunConfig, from_dict
+from zforce.common.recording import read_log
 from zforce.common.protocol import EpisodeSummary, ProtocolError, encode
 from zforce.common.weights import load_checkpoint, note_published
 from zforce.learner.intake import Intake, Ledger, check_episode
@@ -214,3 +215,29 @@ def test_chunks_re_read_from_the_log_pass_the_identity_check(tmp_path):
     resumed = open_method(PPOMethod, config, tmp_path, resume=True)
     assert resumed.intake.rejected == {"impersonation": 1}  # the forged copy came first and was refused
     assert resumed.intake.counts["recovered_from_log"] == 2 and resumed.intake.ledger.seen == {"a0.0": {0, 1}}
+
+
+def test_launch_resume_after_a_learner_killed_before_its_first_checkpoint(tmp_path):
+    from tests.helpers import run_zforce
+    from tests.test_e2e import check_every_chunk_accounted
+
+    run_dir, log_path = tmp_path / "run", tmp_path / "learner.log"
+    learner = start_zforce("learner", "debug", "--run-dir", str(run_dir), "--listen", f"tcp/127.0.0.1:{free_port()}",
+                           log_path=log_path)
+    try:  # no actors: it publishes version 0 and never checkpoints
+        wait_for(lambda: "learner up" in log_path.read_text(), 90, "the learner to start")
+        os.kill(learner.pid, signal.SIGKILL)
+        learner.wait(30)
+    finally:
+        kill_group(learner) if learner.poll() is None else None
+    assert not (run_dir / "checkpoints" / "latest-policy.json").exists()
+    result = run_zforce("launch", "debug", "--run-dir", str(run_dir), "--resume", "--env-steps", "2000")
+    assert result.returncode == 0, result.stdout + result.stderr
+    book = json.loads((run_dir / "learner-ledger-resumed-none.json").read_text())
+    assert book["resumed_from"] is None and book["counts"]["consumed_steps"] >= 2000
+    assert [s["resumed_from"] for s in book["incarnations"]] == [None, None]
+    check_every_chunk_accounted(run_dir, [book])
+    weights = [msgpack.unpackb(m.payload)["version"] for m in read_log(run_dir, topics=["zforce/*/weights/policy"])]
+    # Above the killed learner's version 0 (the first put goes out before the recorder is there).
+    assert weights[0] >= 1 and weights == sorted(set(weights))
+    assert "resumed with no checkpoint: initial weights as version 1" in (run_dir / "logs" / "learner.log").read_text()
