@@ -24,6 +24,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import time
 from pathlib import Path
 
@@ -55,7 +56,8 @@ class Journal:
     def __init__(self, run_dir: Path, instance: str, resumed_from: int | None):
         folder = Path(run_dir) / FOLDER
         started = time.time_ns()
-        self.path = folder / f"learner-{started:019d}-{instance}.jsonl"
+        safe = re.sub(r"[^A-Za-z0-9._-]", "_", instance)[:64]  # an id, not a path
+        self.path = folder / f"learner-{started:019d}-{safe}.jsonl"
         try:
             folder.mkdir(parents=True, exist_ok=True)
             self._file = open(self.path, "x", encoding="utf-8")
