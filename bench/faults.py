@@ -43,6 +43,7 @@ from zforce.common.config import BusConfig
 from zforce.common.protocol import Stats, Weights, decode, encode, peek
 from zforce.common.recording import read_log, summarize
 from zforce.common.weights import bytes_to_state, state_to_bytes
+from zforce.learner.journal import journal_paths, read_journal
 
 REPO = Path(__file__).resolve().parent.parent
 RUN = "debug"
@@ -169,20 +170,16 @@ def published_per_actor(run_dir: Path) -> dict[str, int]:
 
 
 def ledger_pairs(run_dir: Path) -> set[tuple[str, int]]:
-    """Every (actor, seq) any learner incarnation booked: ledgers, and journals if present."""
+    """Every (actor, seq) any learner incarnation booked: its ledgers, and the journals (which
+    hold a killed incarnation's outcomes too)."""
     pairs: set[tuple[str, int]] = set()
     for path in run_dir.glob("learner-ledger*.json"):
         for actor, outcomes in json.loads(path.read_text()).get("actors", {}).items():
             for seqs in outcomes.values():
                 pairs.update((actor, seq) for seq in seqs)
-    for path in run_dir.glob("learner-journal*.jsonl"):
-        for line in path.read_text().splitlines():
-            try:
-                entry = json.loads(line)
-            except json.JSONDecodeError:
-                continue  # a line cut by a kill
-            for actor, seqs in entry.get("seqs", {}).items():
-                pairs.update((actor, seq) for seq in seqs)
+    for path in journal_paths(run_dir):
+        for actor, seqs in read_journal(path)[1].items():
+            pairs.update((actor, seq) for seq in seqs)
     return pairs
 
 
