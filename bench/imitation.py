@@ -40,8 +40,8 @@ TASKS = {  # env id: (preset, expert, dataset episodes, imitation overrides)
     "HalfCheetah-v5": ("halfcheetah-imitate", "experts/halfcheetah-v5", 100, []),
 }
 QUICK = ["--set", "imitate.iterations=60", "--set", "imitate.publish_every=20", "--set", "imitate.test_every=60",
-         "--set", "imitate.batch_size=8", "--set", "imitate.hidden=64", "--set", "imitate.embed=64",
-         "--set", "imitate.mlp=64", "--set", "imitate.latent=16"]
+         "--set", "imitate.batch_size=8", "--set", "model.hidden=64", "--set", "model.embed=64",
+         "--set", "model.mlp=64", "--set", "model.latent=16"]
 
 
 def zforce(*args: str, log_path: Path) -> None:

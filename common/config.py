@@ -110,6 +110,20 @@ class ElboConfig:
 
 
 @dataclass
+class ModelSizes:
+    """The latent model's sizes (common/model.py), also the baselines'; the authors' HalfCheetah
+    sizes are embed/hidden/latent/mlp 512/512/256/256."""
+
+    embed: int = 256                # observation embedding (input of both LSTMs)
+    hidden: int = 256               # forward and backward LSTM size (authors: 512)
+    latent: int = 64                # z size (authors: 256)
+    mlp: int = 256                  # hidden width of every MLP head (prior, posterior, decoders, aux)
+    # Pixel observations: the conv encoder's channels (kernel 4, stride 2, batch norm, leaky ReLU;
+    # the authors' 32-64-128-256 at 64x64); the decoder mirrors them with transposed convs.
+    conv_channels: list[int] = field(default_factory=lambda: [32, 64, 128, 256])
+
+
+@dataclass
 class ImitationConfig:
     """Imitation learning from a dataset (learner.method = latent | recurrent-*); paper appendix."""
 
@@ -120,13 +134,6 @@ class ImitationConfig:
     iterations: int = 2000          # the training budget
     publish_every: int = 20         # iterations between weight broadcasts (evaluation actors adopt them)
     test_every: int = 100           # iterations between test-set evaluations
-    embed: int = 256
-    hidden: int = 256               # forward/backward LSTM size (authors: 512)
-    latent: int = 64                # z size (authors: 256)
-    mlp: int = 256
-    # Pixel datasets: the conv encoder's channels (kernel 4, stride 2, batch norm, leaky ReLU;
-    # the authors' 32-64-128-256 at 64x64); the decoder mirrors them with transposed convs.
-    conv_channels: list[int] = field(default_factory=lambda: [32, 64, 128, 256])
     prediction_prefix: int = 20     # open-loop prediction test: steps read before rolling out
     # Training starts when the recorder and an evaluation actor are up (or after this long),
     # so the whole curve is recorded; the run ends once final_episodes evaluation episodes of
@@ -193,6 +200,7 @@ class RunConfig:
     ppo: PPOConfig = field(default_factory=PPOConfig)
     learner: LearnerConfig = field(default_factory=LearnerConfig)
     imitate: ImitationConfig = field(default_factory=ImitationConfig)
+    model: ModelSizes = field(default_factory=ModelSizes)
     elbo: ElboConfig = field(default_factory=ElboConfig)
     recorder: RecorderConfig = field(default_factory=RecorderConfig)
     launch: LaunchConfig = field(default_factory=LaunchConfig)
@@ -226,8 +234,10 @@ class RunConfig:
             (self.env.obs == "state" or self.learner.method != "ppo" or self.actor.behaviour != "ppo",
              "env.obs", "the PPO learner trains on state vectors: pixels need learner.method = latent | "
              "recurrent-policy | recurrent-decoder"),
-            (bool(self.imitate.conv_channels) and all(c >= 1 for c in self.imitate.conv_channels),
-             "imitate.conv_channels", "one or more positive channel counts"),
+            (bool(self.model.conv_channels) and all(c >= 1 for c in self.model.conv_channels),
+             "model.conv_channels", "one or more positive channel counts"),
+            (min(self.model.embed, self.model.hidden, self.model.latent, self.model.mlp) >= 1,
+             "model.embed", "embed, hidden, latent and mlp must be >= 1"),
             (self.learner.max_policy_lag >= 0, "learner.max_policy_lag", "must be >= 0"),
             (self.learner.queue_chunks >= 1, "learner.queue_chunks", "must be >= 1"),
             (self.launch.actors >= 1, "launch.actors", "must be >= 1"),

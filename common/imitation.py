@@ -2,10 +2,11 @@
 
 - :class:`Dataset`: expert episodes read back from an MCAP log (``zforce collect``), chunks
   re-joined by ``(actor, env_index, episode)`` in ``t0`` order; only finished episodes are kept.
-- :class:`ImitationModel`: a sequence model of ``common/model.py`` behind a fixed observation
+- :class:`NormalisedModel`: a sequence model of ``common/model.py`` behind a fixed observation
   and action normalisation (the dataset's mean and std, stored as buffers so they travel with
-  the weights), with the batched policy interface the evaluation actors run:
-  ``start(obs)`` -> state, ``act(state)`` -> (action, z), ``observe(state, obs, z)`` -> state.
+  the weights), with the batched interface the evaluation actors and the planner run, in real
+  units: ``start(obs)`` -> recurrent, ``act(recurrent)`` -> (action, z),
+  ``observe(recurrent, obs, z)`` -> recurrent, ``imagine(recurrent, z | generator)`` -> Imagined.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from zforce.common.model import ModelConfig, ModelOutput, build_model
+from zforce.common.model import Imagined, ModelConfig, ModelOutput, build_model
 from zforce.common.protocol import ProtocolError, TrajectoryChunk, decode
 from zforce.common.recording import read_log
 from zforce.common.topics import ANY_RUN
@@ -151,11 +152,14 @@ class Dataset:
         return sum(e.actions.shape[0] for e in self.episodes)
 
 
-class ImitationModel(nn.Module):
-    """A sequence model on normalised observations and actions (statistics as buffers)."""
+class NormalisedModel(nn.Module):
+    """A sequence model of ``common/model.py`` on normalised observations and actions: the
+    training set's mean and std are buffers, so they travel with the weights. Every method
+    takes and returns real units; ``model`` is the inner model (normalised units)."""
 
     def __init__(self, config: ModelConfig):
         super().__init__()
+        # "imitation": the weights' model kind on the wire and in checkpoints.
         self.model_config = {"kind": "imitation", "model": config.to_dict()}
         self.model = build_model(config)
         # Frames are normalised by one scalar (Dataset.statistics), states per dimension.
@@ -165,10 +169,14 @@ class ImitationModel(nn.Module):
             self.register_buffer(f"{name}_std", torch.ones(dim))
 
     @classmethod
-    def from_config(cls, config: dict) -> "ImitationModel":
+    def from_config(cls, config: dict) -> "NormalisedModel":
         if config.get("kind") != "imitation":
             raise ValueError(f"weights are for model kind {config.get('kind')!r}, not imitation")
         return cls(ModelConfig(**config["model"]))
+
+    @property
+    def config(self) -> ModelConfig:
+        return self.model.config
 
     def set_statistics(self, stats: dict[str, np.ndarray]) -> None:
         for name, value in stats.items():
@@ -178,24 +186,37 @@ class ImitationModel(nn.Module):
         inner = getattr(self.model, "backward_parameters", None)
         return inner() if inner else []
 
-    def _obs(self, obs: torch.Tensor) -> torch.Tensor:
+    def normalise_obs(self, obs: torch.Tensor) -> torch.Tensor:
         return (obs - self.obs_mean) / self.obs_std
 
+    def normalise_actions(self, actions: torch.Tensor) -> torch.Tensor:
+        return (actions - self.act_mean) / self.act_std
+
     def forward(self, obs, actions, state=None, generator=None) -> ModelOutput:
-        return self.model(self._obs(obs), (actions - self.act_mean) / self.act_std, state=state, generator=generator)
+        return self.model(self.normalise_obs(obs), self.normalise_actions(actions), state=state, generator=generator)
 
     @torch.no_grad()
     def start(self, obs: torch.Tensor):
-        return self.model.start(self._obs(obs))
+        """The recurrent state (h, c) after the first observation of an episode."""
+        return self.model.start(self.normalise_obs(obs))
 
     @torch.no_grad()
-    def act(self, state, generator=None):
-        action, z = self.model.act(state, generator=generator)
+    def act(self, recurrent, generator=None):
+        action, z = self.model.act(recurrent, generator=generator)
         return action * self.act_std + self.act_mean, z
 
     @torch.no_grad()
-    def observe(self, state, obs: torch.Tensor, z):
-        return self.model.observe(state, self._obs(obs), z)
+    def observe(self, recurrent, obs: torch.Tensor, z):
+        return self.model.observe(recurrent, self.normalise_obs(obs), z)
+
+    @torch.no_grad()
+    def imagine(self, recurrent, z=None, action: torch.Tensor | None = None, generator=None) -> Imagined:
+        """The inner model's one-step ``imagine`` (common/model.py) in real units: ``action``
+        and the returned action and observation are denormalised (frames: [0, 255] floats)."""
+        step = self.model.imagine(recurrent, z=z, action=None if action is None else self.normalise_actions(action),
+                                  generator=generator)
+        return dataclasses.replace(step, action=step.action * self.act_std + self.act_mean,
+                                   obs=step.obs * self.obs_std + self.obs_mean)
 
 
 def load_dataset_paths(spec: str) -> list[Path]:

@@ -30,24 +30,28 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from zforce.common.config import ModelSizes
 from zforce.common.recurrence import LOG_VAR_CLAMP, posterior_recurrence
+
 LOG_2PI = math.log(2 * math.pi)
 
 
-@dataclasses.dataclass
-class ModelConfig:
-    """Sizes of the latent model (the authors' HalfCheetah sizes are 512/512/256/256)."""
+@dataclasses.dataclass(kw_only=True)
+class ModelConfig(ModelSizes):
+    """The built model's config: the run's sizes (``[model]``, :class:`ModelSizes`: embed,
+    hidden, latent, mlp, conv_channels) plus what the data and the method fix. It travels
+    flat, as ``to_dict()``, in every weights message and checkpoint."""
 
     obs_dim: int               # state size; for pixels, the frame's size x size x 3
     act_dim: int
-    embed: int = 256
-    hidden: int = 256          # forward and backward LSTM size
-    latent: int = 64           # z size
-    mlp: int = 256             # hidden width of every MLP head
     kind: str = "latent"       # "latent" | "recurrent-policy" | "recurrent-decoder"
     obs: str = "state"         # "state" | "pixels": (size, size, 3) frames, normalised
     image_size: int = 0
-    conv_channels: list = dataclasses.field(default_factory=lambda: [32, 64, 128, 256])
+
+    @classmethod
+    def from_sizes(cls, sizes: ModelSizes, **fields) -> "ModelConfig":
+        """The run config's ``[model]`` sizes with the shapes and kind in ``fields``."""
+        return cls(**dataclasses.asdict(sizes), **fields)
 
     def __post_init__(self):
         if self.obs not in ("state", "pixels"):
@@ -104,7 +108,7 @@ class ConvEncoder(nn.Module):
         sizes = _conv_sizes(size, len(channels))
         if sizes[-1] < 1:
             raise ValueError(f"{len(channels)} stride-2 convolutions do not fit a {size}x{size} frame "
-                             f"(sizes {sizes}): use fewer imitate.conv_channels or a larger env.image_size")
+                             f"(sizes {sizes}): use fewer model.conv_channels or a larger env.image_size")
         layers, inputs = [], 3
         for width in channels:
             layers += [nn.Conv2d(inputs, width, 4, 2), nn.BatchNorm2d(width), nn.LeakyReLU()]
@@ -290,21 +294,52 @@ class LatentModel(nn.Module):
         return (torch.stack(hs, 1), torch.stack(zs, 1), torch.stack(post_means, 1),
                 torch.stack(post_log_vars, 1), h, cell_state)
 
-    # ----------------------------------------------------------------- acting (imitation policy)
+    # ------------------------------------------------- acting and imagining (policy, planner)
+    def prior_sample(self, h: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """z_t ~ p(z_t | h_{t-1}), one reparameterised sample per row of h (B, H) -> (B, Z)."""
+        mean, log_var = self.prior(h)
+        return mean + torch.exp(0.5 * log_var) * torch.randn(mean.shape, generator=generator, device=h.device)
+
     @torch.no_grad()
-    def act(self, state, generator: torch.Generator | None = None):
+    def act(self, recurrent, generator: torch.Generator | None = None):
         """The imitation policy's step: z_t from the prior p(z_t | h_{t-1}), the action
         decoder's mean for (h_{t-1}, z_t). Returns (action, z_t)."""
-        h, _ = state
-        mean, log_var = self.prior(h)
-        z = mean + torch.exp(0.5 * log_var) * torch.randn(mean.shape, generator=generator, device=h.device)
+        h, _ = recurrent
+        z = self.prior_sample(h, generator)
         action, _ = self.action_decoder(torch.cat([h, z], -1))
         return action, z
 
     @torch.no_grad()
-    def observe(self, state, obs: torch.Tensor, z: torch.Tensor):
+    def observe(self, recurrent, obs: torch.Tensor, z: torch.Tensor):
         """h_t = f(o_t, h_{t-1}, z_t) after the real environment answered with o_t."""
-        return self.cell(torch.cat([self.embed(obs), z], -1), state)
+        return self.cell(torch.cat([self.embed(obs), z], -1), recurrent)
+
+    @torch.no_grad()
+    def imagine(self, recurrent, z: torch.Tensor | None = None, action: torch.Tensor | None = None,
+                generator: torch.Generator | None = None) -> "Imagined":
+        """One model step with no environment, batched over the rows of ``recurrent``:
+        z_t (given, or from the prior with ``generator``), a_{t-1} the action decoder's mean
+        for (h_{t-1}, z_t), o_t the observation decoder's mean for (a, h_{t-1}, z_t) where a is
+        ``action`` if given (an open-loop test on recorded actions) else the decoded one, and
+        h_t = f(o_t, h_{t-1}, z_t) advanced with that predicted o_t. The planner calls it on
+        (N envs x m candidates) rows at once; nothing loops over the batch."""
+        h, _ = recurrent                                                   # (B, H)
+        if z is None:
+            z = self.prior_sample(h, generator)                            # (B, Z)
+        hz = torch.cat([h, z], -1)
+        decoded, _ = self.action_decoder(hz)                               # (B, A)
+        obs, _ = self.obs_decoder(torch.cat([decoded if action is None else action, hz], -1))  # (B, *obs)
+        return Imagined(action=decoded, obs=obs, z=z, recurrent=self.observe(recurrent, obs, z))
+
+
+@dataclasses.dataclass
+class Imagined:
+    """One imagined step of a batch of B rows (``imagine``), in the model's (normalised) units."""
+
+    action: torch.Tensor                         # (B, A): the action decoder's mean
+    obs: torch.Tensor                            # (B, *obs_shape): the predicted o_t (mean)
+    z: torch.Tensor | None                       # (B, Z) z_t, None for the baselines
+    recurrent: tuple[torch.Tensor, torch.Tensor]  # (h_t, c_t), each (B, H), after the predicted o_t
 
 
 class RecurrentBaseline(nn.Module):
@@ -344,14 +379,26 @@ class RecurrentBaseline(nn.Module):
         return h[0], c[0]
 
     @torch.no_grad()
-    def act(self, state, generator: torch.Generator | None = None):
-        action, _ = self.action_decoder(state[0])
+    def act(self, recurrent, generator: torch.Generator | None = None):
+        action, _ = self.action_decoder(recurrent[0])
         return action, None
 
     @torch.no_grad()
-    def observe(self, state, obs: torch.Tensor, z=None):
-        _, (h, c) = self.lstm(self.embed(obs[:, None]), tuple(s.unsqueeze(0) for s in state))
+    def observe(self, recurrent, obs: torch.Tensor, z=None):
+        _, (h, c) = self.lstm(self.embed(obs[:, None]), tuple(s.unsqueeze(0) for s in recurrent))
         return h[0], c[0]
+
+    @torch.no_grad()
+    def imagine(self, recurrent, z=None, action: torch.Tensor | None = None,
+                generator: torch.Generator | None = None) -> Imagined:
+        """:meth:`LatentModel.imagine` without a latent: a_t from h_t, o_{t+1} from (h_t, a),
+        the LSTM advanced on the prediction. Only the recurrent decoder predicts observations."""
+        if self.obs_decoder is None:
+            raise ValueError("only the latent model and the recurrent decoder predict observations")
+        h = recurrent[0]
+        decoded, _ = self.action_decoder(h)
+        obs, _ = self.obs_decoder(torch.cat([h, decoded if action is None else action], -1))
+        return Imagined(action=decoded, obs=obs, z=None, recurrent=self.observe(recurrent, obs))
 
 
 def build_model(config: ModelConfig) -> nn.Module:

@@ -108,11 +108,11 @@ def trace(checkpoint: str, data: str, episode: int, out: Path) -> dict:
     import matplotlib.pyplot as plt
     import torch
 
-    from zforce.common.imitation import Dataset, ImitationModel
+    from zforce.common.imitation import Dataset, NormalisedModel
     from zforce.common.weights import load_checkpoint
 
     meta, states = load_checkpoint(Path(checkpoint), "model")
-    model = ImitationModel.from_config(meta["model_config"])
+    model = NormalisedModel.from_config(meta["model_config"])
     model.load_state_dict(states["model"])
     model.eval()  # batch norm (pixel models) from its running statistics
     if model.model.config.kind != "latent":

@@ -4,9 +4,10 @@ For each held-out episode, the model reads a prefix o_0..o_P teacher-forced (the
 with its posterior, as in training), then rolls out open loop: at each step it predicts the
 next observation from its own state and the episode's real action, and feeds the prediction,
 not the real observation, back in. The latent model samples z_t from its sequential prior
-p(z_t | h_{t-1}); the recurrent decoder has no latent. The error at horizon k is the mean
-squared error, in the dataset's normalised units, between the predicted and the real o_{P+k},
-averaged over episodes and ``samples`` rollouts.
+p(z_t | h_{t-1}); the recurrent decoder has no latent. Each open-loop step is the model's own
+``imagine`` (common/model.py), the primitive the planner rolls out too. The error at horizon k
+is the mean squared error, in the dataset's normalised units, between the predicted and the
+real o_{P+k}, averaged over episodes and ``samples`` rollouts.
 """
 
 from __future__ import annotations
@@ -14,27 +15,11 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from zforce.common.imitation import Dataset, ImitationModel
-from zforce.common.model import LatentModel, RecurrentBaseline
+from zforce.common.imitation import Dataset, NormalisedModel
 
 
 @torch.no_grad()
-def _imagine(model, state, action: torch.Tensor, generator: torch.Generator):
-    """One open-loop step: (predicted o_t, state after it), normalised units."""
-    if isinstance(model, LatentModel):
-        h, _ = state
-        mean, log_var = model.prior(h)
-        z = mean + torch.exp(0.5 * log_var) * torch.randn(mean.shape, generator=generator, device=h.device)
-        predicted, _ = model.obs_decoder(torch.cat([action, h, z], -1))
-        return predicted, model.cell(torch.cat([model.embed(predicted), z], -1), state)
-    if isinstance(model, RecurrentBaseline) and model.obs_decoder is not None:
-        predicted, _ = model.obs_decoder(torch.cat([state[0], action], -1))
-        return predicted, model.observe(state, predicted)
-    raise ValueError("only the latent model and the recurrent decoder predict observations")
-
-
-@torch.no_grad()
-def open_loop_errors(wrapper: ImitationModel, dataset: Dataset, prefix: int, horizons: list[int],
+def open_loop_errors(wrapper: NormalisedModel, dataset: Dataset, prefix: int, horizons: list[int],
                      samples: int = 4, seed: int = 0) -> dict[int, float | None]:
     """Mean squared prediction error at each horizon; None where episodes are too short."""
     training = wrapper.training
@@ -56,8 +41,9 @@ def _open_loop_errors(wrapper, dataset, prefix, horizons, samples, seed):
     steps = min(min(e.actions.shape[0] for e in episodes) - prefix, longest)
     obs = torch.from_numpy(np.stack([e.obs[: prefix + steps + 1] for e in episodes])).to(device)
     actions = torch.from_numpy(np.stack([e.actions[: prefix + steps] for e in episodes])).to(device)
-    obs = wrapper._obs(obs)
-    actions = (actions - wrapper.act_mean) / wrapper.act_std
+    # The inner model's units: the errors are in the dataset's normalised units.
+    obs = wrapper.normalise_obs(obs)
+    actions = wrapper.normalise_actions(actions)
     errors = np.zeros((samples, steps))
     for sample in range(samples):
         if prefix > 0:
@@ -65,7 +51,8 @@ def _open_loop_errors(wrapper, dataset, prefix, horizons, samples, seed):
         else:
             state = model.start(obs[:, 0])
         for k in range(steps):
-            predicted, state = _imagine(model, state, actions[:, prefix + k], generator)
-            errors[sample, k] = (predicted - obs[:, prefix + k + 1]).square().mean().item()
+            step = model.imagine(state, action=actions[:, prefix + k], generator=generator)
+            errors[sample, k] = (step.obs - obs[:, prefix + k + 1]).square().mean().item()
+            state = step.recurrent
     mean = errors.mean(0)
     return {k: (float(mean[k - 1]) if k <= steps else None) for k in horizons}

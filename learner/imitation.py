@@ -34,7 +34,7 @@ import torch
 
 from zforce.common.bus import Bus
 from zforce.common.config import RunConfig, to_dict
-from zforce.common.imitation import Dataset, DatasetError, ImitationModel, load_dataset_paths
+from zforce.common.imitation import Dataset, DatasetError, NormalisedModel, load_dataset_paths
 from zforce.common.model import ModelConfig
 from zforce.common.process import StopFlag
 from zforce.common.protocol import ProtocolError, Stats, decode, encode
@@ -48,7 +48,7 @@ log = logging.getLogger(__name__)
 
 
 @torch.no_grad()
-def test_metrics(model: ImitationModel, dataset: Dataset | None, config: ElboConfig, iteration: int,
+def test_metrics(model: NormalisedModel, dataset: Dataset | None, config: ElboConfig, iteration: int,
                  generator: torch.Generator, batch: int = 64) -> dict[str, float]:
     """Per-step test losses on held-out episodes (one posterior sample, full KL weight)."""
     if dataset is None:
@@ -83,7 +83,7 @@ def split_digest(train: Dataset, test: Dataset | None) -> str:
     return digest.hexdigest()
 
 
-def save_training(directory: Path, version: int, iteration: int, model: ImitationModel,
+def save_training(directory: Path, version: int, iteration: int, model: NormalisedModel,
                   optimizer: torch.optim.Optimizer, rng: np.random.Generator, generator: torch.Generator,
                   metadata: dict, keep: int = 3) -> Path:
     """A checkpoint ``resume_training`` continues from; ``metadata`` adds to its JSON."""
@@ -94,7 +94,7 @@ def save_training(directory: Path, version: int, iteration: int, model: Imitatio
                             "optimizer_groups": groups, "numpy_rng": rng.bit_generator.state}, keep=keep)
 
 
-def resume_training(directory: Path, model: ImitationModel, optimizer: torch.optim.Optimizer,
+def resume_training(directory: Path, model: NormalisedModel, optimizer: torch.optim.Optimizer,
                     rng: np.random.Generator, generator: torch.Generator, split: str) -> dict:
     """Load the latest checkpoint in ``directory`` into the model, optimizer and both random
     streams; return its metadata (``iteration``, ``version``, ...). Exits with the reason when
@@ -113,7 +113,7 @@ def resume_training(directory: Path, model: ImitationModel, optimizer: torch.opt
         was = ", ".join(f"{k}={saved.get(k)!r}" for k in differ)
         now = ", ".join(f"{k}={wanted.get(k)!r}" for k in differ)
         raise SystemExit(f"--resume: {name} holds a model with {was}, but this run's config makes one with {now} "
-                         f"(learner.method and imitate.embed/hidden/latent/mlp must be as before)")
+                         f"(learner.method and the [model] sizes must be as before)")
     if "optimizer_groups" not in meta or "numpy_rng" not in meta:
         raise SystemExit(f"--resume: {name} holds no optimizer or random state (written before resume was supported)")
     if meta.get("split") != split:
@@ -151,11 +151,10 @@ def run_imitation_learner(config: RunConfig, run_dir: Path, learner_id: str = "0
     if have != described(config.env.obs, config.env.image_size):
         raise SystemExit(f"imitate.dataset holds {have}, but the run's env.obs / env.image_size give "
                          f"{described(config.env.obs, config.env.image_size)}")
-    model_config = ModelConfig(**obs_fields, act_dim=train.episodes[0].actions.shape[1], embed=cfg.embed,
-                               hidden=cfg.hidden, latent=cfg.latent, mlp=cfg.mlp, kind=config.learner.method,
-                               conv_channels=list(cfg.conv_channels))
+    model_config = ModelConfig.from_sizes(config.model, **obs_fields, act_dim=train.episodes[0].actions.shape[1],
+                                          kind=config.learner.method)
     try:
-        model = ImitationModel(model_config).to(device)
+        model = NormalisedModel(model_config).to(device)
     except ValueError as exc:  # e.g. conv layers that do not fit the frame
         raise SystemExit(f"imitate: {exc}") from None
     model.set_statistics(train.statistics())

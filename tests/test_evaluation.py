@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from zforce.common.imitation import Dataset, Episode, ImitationModel
+from zforce.common.imitation import Dataset, Episode, NormalisedModel
 from zforce.common.model import ModelConfig
 from zforce.common.config import ElboConfig
 from zforce.learner.elbo import train_on_sequences
@@ -33,7 +33,7 @@ def synthetic(n=12, steps=30, seed=0) -> Dataset:
 def test_open_loop_error_falls_with_training_and_reports_horizons(kind):
     torch.manual_seed(0)
     data = synthetic()
-    model = ImitationModel(ModelConfig(obs_dim=2, act_dim=1, embed=16, hidden=32, latent=4, mlp=32, kind=kind))
+    model = NormalisedModel(ModelConfig(obs_dim=2, act_dim=1, embed=16, hidden=32, latent=4, mlp=32, kind=kind))
     model.set_statistics(data.statistics())
     before = open_loop_errors(model, data, prefix=5, horizons=[1, 10, 100], samples=2)
     assert before[100] is None  # 30-step episodes: no 100-step horizon after a 5-step prefix
@@ -51,6 +51,6 @@ def test_open_loop_error_falls_with_training_and_reports_horizons(kind):
 
 def test_recurrent_policy_cannot_predict_observations():
     data = synthetic(n=2)
-    model = ImitationModel(ModelConfig(obs_dim=2, act_dim=1, embed=8, hidden=8, latent=2, mlp=8, kind="recurrent-policy"))
+    model = NormalisedModel(ModelConfig(obs_dim=2, act_dim=1, embed=8, hidden=8, latent=2, mlp=8, kind="recurrent-policy"))
     with pytest.raises(ValueError, match="predict observations"):
         open_loop_errors(model, data, prefix=2, horizons=[1])

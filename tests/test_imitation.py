@@ -15,7 +15,7 @@ import torch
 
 from zforce.common.config import ElboConfig
 from zforce.common.envs import EnvConfig, env_spec
-from zforce.common.imitation import Dataset, Episode, ImitationModel
+from zforce.common.imitation import Dataset, Episode, NormalisedModel
 from zforce.common.model import ModelConfig
 from zforce.common.policy import GaussianPolicy
 from zforce.common.recording import read_log
@@ -58,8 +58,8 @@ def test_imitation_run_trains_and_evaluates_over_the_bus(dataset, tmp_path, meth
     result = run_zforce(
         "launch", "reacher-imitate", "--run-dir", str(run_dir), "--set", f"learner.method={method}",
         "--set", f"imitate.dataset={dataset}", "--set", "imitate.iterations=60", "--set", "imitate.publish_every=10",
-        "--set", "imitate.test_every=30", "--set", "imitate.batch_size=4", "--set", "imitate.hidden=32",
-        "--set", "imitate.embed=32", "--set", "imitate.mlp=32", "--set", "imitate.latent=8",
+        "--set", "imitate.test_every=30", "--set", "imitate.batch_size=4", "--set", "model.hidden=32",
+        "--set", "model.embed=32", "--set", "model.mlp=32", "--set", "model.latent=8",
         "--set", "env.num_envs=2", "--set", "imitate.final_episodes=25", "--set", "launch.max_wall_s=240")
     assert result.returncode == 0, result.stdout + result.stderr
     assert "the learner finished its training budget" in result.stdout
@@ -87,7 +87,7 @@ def test_imitation_run_trains_and_evaluates_over_the_bus(dataset, tmp_path, meth
     from zforce.common.weights import load_checkpoint
 
     meta, states = load_checkpoint(run_dir / "checkpoints", "model")
-    model = ImitationModel.from_config(meta["model_config"])
+    model = NormalisedModel.from_config(meta["model_config"])
     model.load_state_dict(states["model"])
     assert model.model.config.kind == method and meta["iteration"] == 60
 
@@ -109,7 +109,7 @@ def test_evaluation_policy_switches_weights_only_at_episode_starts():
 
     config = ModelConfig(obs_dim=3, act_dim=2, embed=8, hidden=8, latent=2, mlp=8, kind="latent")
     torch.manual_seed(0)
-    first, second = ImitationModel(config), ImitationModel(config)
+    first, second = NormalisedModel(config), NormalisedModel(config)
     behaviour = ImitationBehaviour(to_message("model", 0, first, first.model_config), "cpu", seed=0)
     obs = np.zeros((2, 3), np.float32)
     actions, _ = behaviour.act(obs)
@@ -126,10 +126,10 @@ def test_evaluation_policy_switches_weights_only_at_episode_starts():
 
 
 # ------------------------------------------------------------------------------ pixels
-PIXEL_SETTINGS = ["--set", "env.obs=pixels", "--set", "env.image_size=16", "--set", "imitate.conv_channels=[4, 8]",
+PIXEL_SETTINGS = ["--set", "env.obs=pixels", "--set", "env.image_size=16", "--set", "model.conv_channels=[4, 8]",
                   "--set", "imitate.iterations=20", "--set", "imitate.publish_every=10", "--set", "imitate.test_every=20",
-                  "--set", "imitate.batch_size=2", "--set", "imitate.hidden=16", "--set", "imitate.embed=16",
-                  "--set", "imitate.mlp=16", "--set", "imitate.latent=4", "--set", "env.num_envs=2",
+                  "--set", "imitate.batch_size=2", "--set", "model.hidden=16", "--set", "model.embed=16",
+                  "--set", "model.mlp=16", "--set", "model.latent=4", "--set", "env.num_envs=2",
                   "--set", "imitate.final_episodes=2", "--set", "launch.max_wall_s=240"]
 
 
@@ -181,7 +181,7 @@ def test_pixel_dataset_with_a_state_run_config_is_refused(pixel_dataset, tmp_pat
     assert result.returncode != 0
     assert "holds 16x16 frames, but the run's env.obs / env.image_size give state vectors" in result.stderr
     result = run_zforce("learner", "reacher-imitate", "--run-dir", str(tmp_path / "run"), *PIXEL_SETTINGS,
-                        "--set", f"imitate.dataset={pixel_dataset}", "--set", "imitate.conv_channels=[4, 8, 16]")
+                        "--set", f"imitate.dataset={pixel_dataset}", "--set", "model.conv_channels=[4, 8, 16]")
     assert result.returncode != 0 and "do not fit a 16x16 frame" in result.stderr
 
 
@@ -189,7 +189,7 @@ def test_pixel_dataset_with_a_state_run_config_is_refused(pixel_dataset, tmp_pat
 def _learner_parts(method: str, seed: int, hidden: int = 16):
     """Model, Adam and both random streams, made as run_imitation_learner makes them."""
     torch.manual_seed(seed)
-    model = ImitationModel(ModelConfig(obs_dim=3, act_dim=2, embed=8, hidden=hidden, latent=4, mlp=8, kind=method))
+    model = NormalisedModel(ModelConfig(obs_dim=3, act_dim=2, embed=8, hidden=hidden, latent=4, mlp=8, kind=method))
     return (model, torch.optim.Adam(model.parameters(), lr=1e-3, fused=True), np.random.default_rng(0),
             torch.Generator().manual_seed(0))
 
@@ -287,8 +287,8 @@ def test_imitation_learner_killed_and_resumed_finishes_with_versions_rising(data
     run_dir, log_path = tmp_path / "run", tmp_path / "launch.log"
     checkpoints = run_dir / "checkpoints"
     settings = ["--run-dir", str(run_dir), "--set", f"imitate.dataset={dataset}", "--set", "imitate.publish_every=2",
-                "--set", "imitate.test_every=10", "--set", "imitate.batch_size=4", "--set", "imitate.hidden=32",
-                "--set", "imitate.embed=32", "--set", "imitate.mlp=32", "--set", "imitate.latent=8",
+                "--set", "imitate.test_every=10", "--set", "imitate.batch_size=4", "--set", "model.hidden=32",
+                "--set", "model.embed=32", "--set", "model.mlp=32", "--set", "model.latent=8",
                 "--set", "env.num_envs=2", "--set", "launch.max_wall_s=200"]
     # A budget it will not reach: the learner is killed once it published past a checkpoint.
     launcher = start_zforce("launch", "reacher-imitate", *settings, "--set", "imitate.iterations=1000000",

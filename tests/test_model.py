@@ -360,3 +360,117 @@ def test_pixel_model_saved_and_loaded_gives_identical_outputs():
     b = restored(frames, actions, generator=torch.Generator().manual_seed(5))
     for field in ("obs_nll", "act_nll", "kl", "aux_nll"):
         torch.testing.assert_close(getattr(a, field), getattr(b, field), rtol=0, atol=0)
+
+
+# ------------------------------------------------------------------ imagine: the planner's step
+class _Replay(torch.nn.Module):
+    """Stands in for the observation decoder: answers each call with the next given o_t, and
+    keeps the inputs it was called with."""
+
+    def __init__(self, outputs: list[torch.Tensor]):
+        super().__init__()
+        self.outputs, self.inputs = list(outputs), []
+
+    def forward(self, x):
+        self.inputs.append(x)
+        mean = self.outputs.pop(0)
+        return mean, torch.zeros_like(mean)
+
+
+def test_imagine_with_the_posterior_z_and_the_real_obs_follows_the_teacher_forced_path():
+    torch.manual_seed(0)
+    model = LatentModel(ModelConfig(**SMALL))
+    obs, actions = _batch(steps=6)
+    seen = []  # the decoders' input [h_{t-1}, z_t] of the teacher-forced pass, (B, T, H + Z)
+    hook = model.action_decoder.register_forward_pre_hook(lambda module, args: seen.append(args[0].detach()))
+    with torch.no_grad():
+        out = model(obs, actions, generator=torch.Generator().manual_seed(3))
+    hook.remove()
+    hz = seen[0]
+    h_prev, z = hz.split([SMALL["hidden"], SMALL["latent"]], -1)
+    steps = actions.shape[1]
+    model.obs_decoder = _Replay([obs[:, t] for t in range(1, steps + 1)])
+    recurrent = model.start(obs[:, 0])
+    for t in range(steps):
+        torch.testing.assert_close(recurrent[0], h_prev[:, t], rtol=1e-5, atol=1e-5)
+        step = model.imagine(recurrent, z=z[:, t])
+        torch.testing.assert_close(step.action, model.action_decoder(hz[:, t])[0])
+        torch.testing.assert_close(step.obs, obs[:, t + 1])
+        # The observation decoder read (decoded action, h_{t-1}, z_t).
+        torch.testing.assert_close(model.obs_decoder.inputs[-1], torch.cat([step.action, hz[:, t]], -1))
+        recurrent = step.recurrent
+    torch.testing.assert_close(recurrent[0], out.state[0], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(recurrent[1], out.state[1], rtol=1e-5, atol=1e-5)
+
+
+def test_imagine_samples_the_prior_per_row_and_takes_a_given_action():
+    torch.manual_seed(0)
+    model = LatentModel(ModelConfig(**SMALL))
+    obs, _ = _batch(batch=6)
+    recurrent = model.start(obs[:, 0])
+    first = model.imagine(recurrent, generator=torch.Generator().manual_seed(7))
+    again = model.imagine(recurrent, generator=torch.Generator().manual_seed(7))
+    torch.testing.assert_close(first.z, again.z)
+    torch.testing.assert_close(first.recurrent[0], again.recurrent[0])
+    mean, log_var = model.prior(recurrent[0])
+    noise = torch.randn(mean.shape, generator=torch.Generator().manual_seed(7))
+    torch.testing.assert_close(first.z, mean + torch.exp(0.5 * log_var) * noise)
+    assert first.z.shape == (6, SMALL["latent"]) and first.obs.shape == (6, SMALL["obs_dim"])
+    # Rows are independent: one row imagined alone gives what it gave in the batch.
+    alone = model.imagine(tuple(s[2:3] for s in recurrent), z=first.z[2:3])
+    torch.testing.assert_close(alone.obs, first.obs[2:3], rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(alone.recurrent[1], first.recurrent[1][2:3], rtol=1e-5, atol=1e-6)
+    # A given action replaces the decoded one in the observation prediction only.
+    action = torch.randn(6, SMALL["act_dim"])
+    given = model.imagine(recurrent, z=first.z, action=action)
+    torch.testing.assert_close(given.action, first.action)
+    hz = torch.cat([recurrent[0], first.z], -1)
+    torch.testing.assert_close(given.obs, model.obs_decoder(torch.cat([action, hz], -1))[0])
+    assert not torch.allclose(given.obs, first.obs)
+
+
+def test_recurrent_decoder_imagines_without_a_latent_and_the_policy_baseline_cannot():
+    torch.manual_seed(0)
+    decoder = build_model(ModelConfig(**SMALL, kind="recurrent-decoder"))
+    obs, _ = _batch(batch=4)
+    recurrent = decoder.start(obs[:, 0])
+    step = decoder.imagine(recurrent)
+    assert step.z is None and step.obs.shape == (4, SMALL["obs_dim"])
+    torch.testing.assert_close(step.action, decoder.action_decoder(recurrent[0])[0])
+    torch.testing.assert_close(step.recurrent[0], decoder.observe(recurrent, step.obs)[0])
+    policy = build_model(ModelConfig(**SMALL, kind="recurrent-policy"))
+    with pytest.raises(ValueError, match="predict observations"):
+        policy.imagine(policy.start(obs[:, 0]))
+
+
+def test_normalised_model_imagines_in_real_units():
+    from zforce.common.imitation import NormalisedModel
+
+    torch.manual_seed(0)
+    wrapper = NormalisedModel(ModelConfig(**SMALL))
+    g = torch.Generator().manual_seed(1)
+    wrapper.set_statistics({"obs_mean": torch.randn(5, generator=g), "obs_std": torch.rand(5, generator=g) + 0.5,
+                            "act_mean": torch.randn(2, generator=g), "act_std": torch.rand(2, generator=g) + 0.5})
+    obs, _ = _batch(batch=3)
+    recurrent = wrapper.start(obs[:, 0])
+    action = torch.randn(3, 2, generator=g)
+    real = wrapper.imagine(recurrent, action=action, generator=torch.Generator().manual_seed(2))
+    inner = wrapper.model.imagine(recurrent, action=(action - wrapper.act_mean) / wrapper.act_std,
+                                  generator=torch.Generator().manual_seed(2))
+    torch.testing.assert_close(real.obs, inner.obs * wrapper.obs_std + wrapper.obs_mean)
+    torch.testing.assert_close(real.action, inner.action * wrapper.act_std + wrapper.act_mean)
+    torch.testing.assert_close(real.recurrent[0], inner.recurrent[0])
+
+
+def test_model_sizes_come_from_the_run_configs_model_table():
+    from zforce.common.config import ConfigError, resolve
+    from zforce.deploy.configs import load
+
+    config = resolve({"model": {"hidden": 12, "latent": 3}})
+    built = ModelConfig.from_sizes(config.model, obs_dim=5, act_dim=2, kind="latent")
+    assert (built.hidden, built.latent, built.embed) == (12, 3, 256)
+    assert LatentModel(built).cell.hidden_size == 12
+    # The old copies in [imitate] are gone: the loader refuses them as unknown keys.
+    with pytest.raises(ConfigError, match="unknown key imitate.hidden"):
+        resolve({"imitate": {"hidden": 12}})
+    assert load("reacher-imitate-pixels").model.conv_channels == [32, 64, 128, 256]
