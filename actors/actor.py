@@ -2,8 +2,10 @@
 
 Loop::
 
-    fetch the latest weights (queryable), then adopt each new version as it arrives
-    every step: one batched policy call for all envs, step them, append to each env's chunk
+    build the behaviour (actors/behaviours/: it fetches the learner's latest weights if it needs any)
+    every step: offer each weights message to the behaviour (checked before adoption,
+    actors/adoption.py; a rejection is counted as rejected/<reason>), one batched behaviour
+    call for all envs, step them, append to each env's chunk
     a chunk is published when it reaches chunk_length steps or its episode ends
     stats every stats_interval_s
 
@@ -19,109 +21,56 @@ from __future__ import annotations
 import collections
 import logging
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
 
-from zforce.common.bus import Bus
+from zforce.actors.adoption import WeightsRejected
+from zforce.actors.behaviours import make_behaviour
+from zforce.common.bus import Bus, Received
 from zforce.common.config import RunConfig
-from zforce.common.envs import EnvPool
-from zforce.common.policy import GaussianPolicy
+from zforce.common.envs import EnvPool, env_spec
 from zforce.common.process import StopFlag
 from zforce.common.protocol import EpisodeSummary, ProtocolError, Stats, TrajectoryChunk, Weights, decode, encode
-from zforce.common.weights import bytes_to_state
 
 log = logging.getLogger(__name__)
-
-
-class RandomBehaviour:
-    name = "random"
-    version = 0
-    acts_on = "state"   # the pool's state vectors (also when chunks record pixels)
-
-    def __init__(self, spec, seed: int):
-        self.low, self.high = spec.act_low, spec.act_high
-        self.rng = np.random.default_rng(seed)
-
-    def act(self, obs: np.ndarray):
-        actions = self.rng.uniform(self.low, self.high, size=(obs.shape[0], *self.low.shape)).astype(np.float32)
-        return actions, None
-
-
-class PPOBehaviour:
-    """Gaussian MLP policy; its weights come from the learner."""
-
-    name = "ppo"
-    acts_on = "state"
-
-    def __init__(self, weights: Weights, device: str, seed: int):
-        self.device = torch.device(device)
-        self.policy = GaussianPolicy.from_config(weights.config).to(self.device)
-        self.generator = torch.Generator(device=self.device).manual_seed(seed)
-        self.version = -1
-        self.sha = ""
-        self.adopt(weights)
-
-    def adopt(self, weights: Weights) -> bool:
-        """Load ``weights`` unless they are the ones held; any newer message from the learner
-        wins, even with a lower version (a learner resumed from an older checkpoint)."""
-        if weights.sha256 == self.sha and weights.version == self.version:
-            return False
-        self.policy.load_state_dict(bytes_to_state(weights.data))
-        self.version, self.sha = weights.version, weights.sha256
-        return True
-
-    def act(self, obs: np.ndarray):
-        actions, logp = self.policy.act(obs, self.generator)
-        return actions.astype(np.float32), logp.astype(np.float32)
-
-
-class ExpertBehaviour(PPOBehaviour):
-    """A trained PPO policy loaded from a checkpoint, fixed for the actor's life (experts for
-    imitation datasets). Stamps its chunks with the checkpoint's version."""
-
-    name = "expert"
-
-    def __init__(self, checkpoint: str, device: str, seed: int, deterministic: bool):
-        from zforce.common.weights import load_checkpoint
-
-        meta, states = load_checkpoint(Path(checkpoint), "policy")
-        self.device = torch.device(device)
-        self.policy = GaussianPolicy.from_config(meta["model_config"]).to(self.device)
-        self.policy.load_state_dict(states["policy"])
-        self.generator = torch.Generator(device=self.device).manual_seed(seed)
-        self.version, self.sha = meta["version"], meta["sha256"]
-        self.deterministic = deterministic
-
-    def act(self, obs: np.ndarray):
-        actions, logp = self.policy.act(obs, self.generator, deterministic=self.deterministic)
-        return actions.astype(np.float32), logp.astype(np.float32)
 
 
 class ChunkBuilder:
     """Steps of one environment since its last published chunk."""
 
-    def __init__(self, first_obs: np.ndarray, state):
+    def __init__(self, first_obs: np.ndarray, sim_state):
         self.episode = 0
         self.t0 = 0
         self.episode_return = 0.0
         self.episode_length = 0
-        self.start(first_obs, state)
+        self.start(first_obs, sim_state)
 
-    def start(self, obs: np.ndarray, state) -> None:
+    def start(self, obs: np.ndarray, sim_state) -> None:
         self.obs = [obs.copy()]
         self.actions, self.rewards, self.logp, self.qpos, self.qvel = [], [], [], [], []
         self.versions: list[int] = []
-        self.append_state(state)
+        self.append_sim_state(sim_state)
 
-    def append_state(self, state) -> None:
-        if state is not None:
-            self.qpos.append(state[0])
-            self.qvel.append(state[1])
+    def append_sim_state(self, sim_state) -> None:
+        """The MuJoCo (qpos, qvel) of the observation just appended, if the pool records it."""
+        if sim_state is not None:
+            self.qpos.append(sim_state[0])
+            self.qvel.append(sim_state[1])
 
     def __len__(self) -> int:
         return len(self.rewards)
+
+
+def weights_message(received: Received) -> Weights:
+    """The weights in a received sample; ProtocolError (or WeightsRejected for a bad time-stamp
+    attachment) with the reason to count otherwise."""
+    if received.attachment_error:
+        raise WeightsRejected(received.attachment_error, f"on {received.key}")
+    message = decode(received.payload)
+    if not isinstance(message, Weights):
+        raise ProtocolError("wrong_kind", f"expected weights on {received.key}")
+    return message
 
 
 def fetch_weights(bus: Bus, timeout_s: float, name: str = "policy") -> Weights:
@@ -131,12 +80,9 @@ def fetch_weights(bus: Bus, timeout_s: float, name: str = "policy") -> Weights:
     while time.monotonic() < deadline:
         for reply in bus.query(key, timeout_s=1.0):
             try:
-                message = decode(reply.payload)
-            except ProtocolError as exc:
+                return weights_message(reply)
+            except (ProtocolError, WeightsRejected) as exc:
                 log.warning("bad weights reply: %s", exc)
-                continue
-            if isinstance(message, Weights):
-                return message
         time.sleep(0.2)
     raise SystemExit(f"no weights on {key} after {timeout_s:.0f} s: is the learner running "
                      f"and reachable (bus.connect)?")
@@ -147,33 +93,22 @@ class Actor:
         self.config = config
         self.name = name
         self.bus = bus
-        self.pool = EnvPool(config.env, seed, record_state=config.actor.record_state)
-        self.spec = self.pool.spec
-        if config.actor.behaviour == "random":
-            self.behaviour = RandomBehaviour(self.spec, seed)
-            self.weights_sub = None
-        elif config.actor.behaviour == "imitate":
-            from zforce.actors.imitation import ImitationBehaviour
-
-            self.behaviour = ImitationBehaviour(fetch_weights(bus, config.actor.weights_timeout_s, "model"),
-                                                config.actor.device, seed)
-            trained_on = tuple(self.behaviour.model.model.config.obs_shape)
-            if trained_on != tuple(self.spec.obs_shape):
-                raise SystemExit(f"the learner's model takes observations of shape {trained_on}, but this "
-                                 f"actor's env gives {tuple(self.spec.obs_shape)} (env.obs / env.image_size)")
-            self.weights_sub = bus.subscribe(bus.topics.weights("model"), capacity=1, ring=True)
-        elif config.actor.behaviour == "expert":
-            self.behaviour = ExpertBehaviour(config.actor.expert, config.actor.device, seed,
-                                             config.actor.deterministic)
-            self.weights_sub = None
-        else:
-            self.behaviour = PPOBehaviour(fetch_weights(bus, config.actor.weights_timeout_s),
-                                          config.actor.device, seed)
-            self.weights_sub = bus.subscribe(bus.topics.weights("policy"), capacity=1, ring=True)
+        self.spec = env_spec(config.env)
+        try:
+            self.behaviour = make_behaviour(config, self.spec, seed,
+                                            lambda stream: fetch_weights(bus, config.actor.weights_timeout_s, stream))
+        except WeightsRejected as exc:
+            raise SystemExit(f"the learner's first weights were refused ({exc}): is it another run's "
+                             f"learner, or a learner of another version?") from None
+        self.pool = EnvPool(config.env, seed, record_state=config.actor.record_state or self.behaviour.record_state)
+        stream = self.behaviour.weights_stream
+        # A small ring: the newest few messages, each checked in turn (a forged or broken one
+        # cannot hide the learner's next real one for long).
+        self.weights_sub = None if stream is None else bus.subscribe(bus.topics.weights(stream), capacity=4, ring=True)
         self.traj_pub = bus.publisher(bus.topics.traj(name))
         self.episode_pub = bus.publisher(bus.topics.episodes(name))
         self.stats_pub = bus.publisher(bus.topics.stats("actor", name), reliable=False)
-        self.builders = [ChunkBuilder(self.pool.obs[i], self._state(self.pool.states, i))
+        self.builders = [ChunkBuilder(self.pool.obs[i], self._sim_state(self.pool.sim_states, i))
                          for i in range(self.pool.num_envs)]
         self.seq = 0
         self.env_steps = 0
@@ -182,32 +117,31 @@ class Actor:
         self.adoption_latency_ms = collections.deque(maxlen=100)
         self.weight_updates = 0
         self.steps_this_version = 0
+        self.rejected: collections.Counter[str] = collections.Counter()  # weights refused, by reason
 
     @staticmethod
-    def _state(states, index: int):
-        return None if states is None else states[index]
+    def _sim_state(sim_states, index: int):
+        return None if sim_states is None else sim_states[index]
 
     # --------------------------------------------------------------------------- weights
     def poll_weights(self) -> None:
         if self.weights_sub is None:
             return
-        apply_pending = getattr(self.behaviour, "apply_pending", None)
-        if apply_pending is not None and apply_pending():  # weights held until an episode start
+        if self.behaviour.poll():  # weights held until now (e.g. until every episode started)
             self.weight_updates += 1
             self.steps_this_version = 0
-        received = self.weights_sub.try_recv()
-        if received is None:
-            return
-        try:
-            message = decode(received.payload)
-            if not isinstance(message, Weights):
-                raise ProtocolError("wrong_kind", "expected weights")
-            if self.behaviour.adopt(message):
+        for received in self.weights_sub.drain():
+            try:
+                message = weights_message(received)
+                adopted = self.behaviour.offer_weights(message)
+            except (ProtocolError, WeightsRejected) as exc:
+                self.rejected[exc.reason] += 1
+                log.warning("refused weights on %s: %s", received.key, exc)
+                continue
+            if adopted:
                 self.weight_updates += 1
                 self.steps_this_version = 0
                 self.adoption_latency_ms.append((time.time_ns() - message.time_ns) / 1e6)
-        except (ProtocolError, RuntimeError, KeyError, ValueError) as exc:
-            log.warning("ignored weights message: %s", exc)
 
     # --------------------------------------------------------------------------- chunks
     def publish_chunk(self, index: int, terminated: bool, truncated: bool) -> None:
@@ -216,14 +150,14 @@ class Actor:
         term = np.zeros(steps, bool)
         trunc = np.zeros(steps, bool)
         term[-1], trunc[-1] = terminated, truncated
-        has_state = len(b.qpos) == steps + 1
+        has_sim_state = len(b.qpos) == steps + 1
         chunk = TrajectoryChunk(
             actor=self.name, seq=self.seq, env_index=index, episode=b.episode, t0=b.t0,
             policy_version=min(b.versions), behaviour=self.behaviour.name, env_id=self.spec.env_id,
             obs=np.stack(b.obs), actions=np.stack(b.actions),  # float32 states or uint8 frames
             rewards=np.asarray(b.rewards, np.float32), terminated=term, truncated=trunc,
             logp=np.asarray(b.logp, np.float32) if b.logp else None,
-            qpos=np.stack(b.qpos) if has_state else None, qvel=np.stack(b.qvel) if has_state else None,
+            qpos=np.stack(b.qpos) if has_sim_state else None, qvel=np.stack(b.qvel) if has_sim_state else None,
         )
         self.traj_pub.put(encode(chunk))
         self.seq += 1
@@ -233,8 +167,7 @@ class Actor:
         obs = self.pool.obs if self.behaviour.acts_on == "obs" else self.pool.state_obs
         actions, logp = self.behaviour.act(obs)
         next_obs, rewards, terminated, truncated, final_obs = self.pool.step(actions)
-        if hasattr(self.behaviour, "observe"):  # recurrent behaviours update their state
-            self.behaviour.observe(next_obs, terminated | truncated)
+        self.behaviour.observe(next_obs, terminated | truncated)
         version = self.behaviour.version
         for i, b in enumerate(self.builders):
             b.actions.append(actions[i])
@@ -245,7 +178,7 @@ class Actor:
             b.obs.append(final_obs[i].copy())
             b.episode_return += float(rewards[i])
             b.episode_length += 1
-            b.append_state(self._state(self.pool.final_states, i))
+            b.append_sim_state(self._sim_state(self.pool.final_sim_states, i))
             done = bool(terminated[i] or truncated[i])
             if done or len(b) >= self.config.actor.chunk_length:
                 self.publish_chunk(i, bool(terminated[i]), bool(truncated[i]) and not terminated[i])
@@ -255,7 +188,7 @@ class Actor:
                     b.t0 = 0
                 else:
                     b.t0 += len(b)
-                b.start(next_obs[i], self._state(self.pool.states, i))
+                b.start(next_obs[i], self._sim_state(self.pool.sim_states, i))
         self.env_steps += self.pool.num_envs
         self.steps_this_version += self.pool.num_envs
 
@@ -277,7 +210,7 @@ class Actor:
             if len(b):
                 self.publish_chunk(i, False, False)
                 b.t0 += len(b)
-                b.start(self.pool.obs[i], self._state(self.pool.states, i))
+                b.start(self.pool.obs[i], self._sim_state(self.pool.sim_states, i))
 
     def wait_for_weights(self, stop: StopFlag) -> None:
         """On-policy pacing: cut the open chunks, then wait for a newer policy version."""
@@ -286,7 +219,7 @@ class Actor:
         # Held (not yet loaded) weights end the wait too: the behaviour loads them at the next
         # episode start, which only comes by playing on.
         while (not stop and self.behaviour.version == version and time.monotonic() < deadline
-               and getattr(self.behaviour, "pending", None) is None):
+               and not self.behaviour.holds_weights):
             self.poll_weights()
             time.sleep(0.0005)
         self.steps_this_version = 0
@@ -300,6 +233,7 @@ class Actor:
             "actor/final": final,
             "episode/return_mean100": float(np.mean(self.returns)) if self.returns else None,
             "weights/adoption_ms_p50": latency[len(latency) // 2] if latency else None,
+            **{f"rejected/{reason}": count for reason, count in self.rejected.items()},
         }
         self.stats_pub.put(encode(Stats(role="actor", id=self.name, metrics=metrics)))
 
@@ -322,7 +256,7 @@ def run_actor(config: RunConfig, name: str, seed: int) -> int:
                 break
             pace = config.actor.steps_per_version
             if (pace and actor.weights_sub is not None and actor.steps_this_version >= pace
-                    and getattr(actor.behaviour, "paced", True)):
+                    and actor.behaviour.paced):
                 actor.wait_for_weights(stop)
             now = time.monotonic()
             if now - last_stats >= config.actor.stats_interval_s:

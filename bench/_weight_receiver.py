@@ -1,9 +1,9 @@
 """Helper process for ``bench/weight_latency.py``: receive weights exactly as an actor does.
 
-It subscribes to ``zforce/<run>/weights/policy`` with ``Bus.subscribe(key, capacity=1,
+It subscribes to ``zforce/<run>/weights/policy`` with ``Bus.subscribe(key, capacity=4,
 ring=True)`` (as ``actors/actor.py`` does), polls it with ``try_recv`` (every ``--poll-ms``; an
 actor polls once per env step), decodes the payload with ``common.protocol.decode`` (which
-checks the sha256) and adopts it with ``actors.actor.PPOBehaviour.adopt`` (safetensors load +
+checks the sha256) and adopts it with ``actors.behaviours.policy.PolicyBehaviour.offer_weights`` (safetensors load +
 ``load_state_dict``). For every message it writes one JSON line to ``--out``::
 
     {"kind", "version", "bytes", "lat_ns", "recv_ns", "created"}
@@ -39,18 +39,18 @@ def main() -> int:
     import torch
 
     torch.set_num_threads(1)
-    from zforce.actors.actor import PPOBehaviour
+    from zforce.actors.behaviours.policy import PolicyBehaviour
     from zforce.common.bus import Bus
     from zforce.common.config import BusConfig
     from zforce.common.protocol import ProtocolError, Stats, Weights, decode
 
     bus = Bus(BusConfig(mode="peer", connect=[args.connect]), args.run)
-    behaviour: PPOBehaviour | None = None
+    behaviour: PolicyBehaviour | None = None
     held_config: dict | None = None
     poll_s = args.poll_ms / 1e3
     deadline = time.monotonic() + args.max_s
     try:
-        sub = bus.subscribe(bus.topics.weights("policy"), capacity=1, ring=True)
+        sub = bus.subscribe(bus.topics.weights("policy"), capacity=4, ring=True)
         bus.token(bus.topics.alive("weightreceiver", args.id))
         with open(args.out, "w", buffering=1) as out:
             while time.monotonic() < deadline:
@@ -74,10 +74,10 @@ def main() -> int:
                 elif isinstance(message, Weights) and message.name == "policy":
                     created = behaviour is None or message.config != held_config
                     if created:  # a new model size: build it (the actor does this once, at start)
-                        behaviour = PPOBehaviour(message, "cpu", 0)
+                        behaviour = PolicyBehaviour.from_learner(message, "cpu", 0)
                         held_config = message.config
                     else:
-                        behaviour.adopt(message)
+                        behaviour.offer_weights(message)
                     done = time.time_ns()
                     out.write(json.dumps({"kind": "weights", "version": message.version,
                                           "bytes": len(received.payload), "lat_ns": done - message.time_ns,

@@ -7,8 +7,8 @@ free port on 127.0.0.1), builds real policy weights with ``common.weights.to_mes
 ``common.protocol.encode``, exactly as ``learner/learner.py`` does after an update.
 
 The receiver is a separate process, ``bench/_weight_receiver.py``: it subscribes as the actor
-does (``Bus.subscribe(key, capacity=1, ring=True)``), polls, decodes (sha256 checked) and adopts
-with ``actors.actor.PPOBehaviour.adopt``, and writes every latency
+does (``Bus.subscribe(key, capacity=4, ring=True)``), polls, decodes (sha256 checked) and adopts
+with ``PolicyBehaviour.offer_weights`` (checks, then load), and writes every latency
 (``time.time_ns()`` after adoption - the weights' ``time_ns``, the actor's own measure) to a
 file. Both run on one machine, so their clocks agree.
 
@@ -178,7 +178,7 @@ def main() -> int:
                 "policy_256x256": {k: phases_out["policy_256x256"]["latency"].get(k) for k in ("p50_ms", "p99_ms")},
                 "policy_1024x1024": {k: phases_out["policy_1024x1024"]["latency"].get(k) for k in ("p50_ms", "p99_ms")},
                 "measurement": ("per message: time.time_ns() in the receiver after decode (sha256) and "
-                                "PPOBehaviour.adopt, minus the weights' time_ns (set by encode in the "
+                                "PolicyBehaviour.offer_weights, minus the weights' time_ns (set by encode in the "
                                 "sender); the same clock, one machine. 'until_received' stops at the "
                                 "subscriber's try_recv. Warm-up messages and the model-building first "
                                 "message are not counted."),

@@ -136,9 +136,9 @@ class EnvPool:
         self.pixels = self.spec.pixels
         self.state_obs = np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(self.envs)]).astype(np.float32)
         self.obs = self._frames() if self.pixels else self.state_obs
-        # MuJoCo (qpos, qvel) matching self.obs, and matching final_obs after a step.
-        self.states = [mujoco_state(env) for env in self.envs] if record_state else None
-        self.final_states = list(self.states) if record_state else None
+        # The MuJoCo state (qpos, qvel) matching self.obs, and matching final_obs after a step.
+        self.sim_states = [mujoco_state(env) for env in self.envs] if record_state else None
+        self.final_sim_states = list(self.sim_states) if record_state else None
 
     def _frames(self) -> np.ndarray:
         return np.stack([render(env, self.config.image_size) for env in self.envs])
@@ -161,13 +161,13 @@ class EnvPool:
             final_obs[i] = render(env, self.config.image_size) if self.pixels else obs
             rewards[i], terminated[i], truncated[i] = reward, term, trunc
             if self.record_state:
-                self.final_states[i] = mujoco_state(env)
+                self.final_sim_states[i] = mujoco_state(env)
             if term or trunc:
                 obs, _ = env.reset()
                 if self.record_state:
-                    self.states[i] = mujoco_state(env)
+                    self.sim_states[i] = mujoco_state(env)
             elif self.record_state:
-                self.states[i] = self.final_states[i]
+                self.sim_states[i] = self.final_sim_states[i]
             self.state_obs[i] = obs
             if self.pixels:
                 self.obs[i] = render(env, self.config.image_size) if term or trunc else final_obs[i]

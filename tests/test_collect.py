@@ -75,7 +75,7 @@ def test_pixel_pool_renders_frames_and_keeps_states_for_acting():
     # Rendering the restored final state gives the final frame again.
     env = make_env(EnvConfig(id="Reacher-v5", num_envs=1, obs="pixels", image_size=16))
     env.reset(seed=0)
-    qpos, qvel = pool.final_states[0]
+    qpos, qvel = pool.final_sim_states[0]
     env.unwrapped.set_state(qpos, qvel)
     np.testing.assert_array_equal(env.render(), final[0])
     env.close()

@@ -103,28 +103,6 @@ def test_imitation_run_trains_and_evaluates_over_the_bus(dataset, tmp_path, meth
         assert traced.returncode != 0 and "only the latent model" in traced.stderr
 
 
-def test_evaluation_policy_switches_weights_only_at_episode_starts():
-    from zforce.actors.imitation import ImitationBehaviour
-    from zforce.common.weights import to_message
-
-    config = ModelConfig(obs_dim=3, act_dim=2, embed=8, hidden=8, latent=2, mlp=8, kind="latent")
-    torch.manual_seed(0)
-    first, second = NormalisedModel(config), NormalisedModel(config)
-    behaviour = ImitationBehaviour(to_message("model", 0, first, first.model_config), "cpu", seed=0)
-    obs = np.zeros((2, 3), np.float32)
-    actions, _ = behaviour.act(obs)
-    assert actions.shape == (2, 2)
-    behaviour.observe(obs, np.array([False, False]))  # mid-episode in both envs
-    assert behaviour.adopt(to_message("model", 1, second, second.model_config)) is False
-    assert behaviour.version == 0 and behaviour.pending is not None
-    behaviour.act(obs)
-    behaviour.observe(obs, np.array([True, False]))  # only one env restarted: still held
-    assert behaviour.apply_pending() is False and behaviour.version == 0
-    behaviour.act(obs)
-    behaviour.observe(obs, np.array([True, True]))  # both at an episode start: loaded
-    assert behaviour.apply_pending() is True and behaviour.version == 1 and behaviour.pending is None
-
-
 # ------------------------------------------------------------------------------ pixels
 PIXEL_SETTINGS = ["--set", "env.obs=pixels", "--set", "env.image_size=16", "--set", "model.conv_channels=[4, 8]",
                   "--set", "imitate.iterations=20", "--set", "imitate.publish_every=10", "--set", "imitate.test_every=20",

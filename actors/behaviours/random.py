@@ -1,0 +1,25 @@
+"""Uniform random actions in the action box: version 0, needs no learner (first data, baselines)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from zforce.actors.behaviours import BaseBehaviour, register
+
+
+class RandomBehaviour(BaseBehaviour):
+    name = "random"
+    acts_on = "state_obs"   # only the batch size matters (also when chunks record frames)
+
+    def __init__(self, spec, seed: int):
+        self.low, self.high = spec.act_low, spec.act_high
+        self.rng = np.random.default_rng(seed)
+
+    def act(self, obs: np.ndarray):
+        actions = self.rng.uniform(self.low, self.high, size=(obs.shape[0], *self.low.shape)).astype(np.float32)
+        return actions, None
+
+
+@register("random")
+def random_behaviour(config, spec, seed: int, fetch) -> RandomBehaviour:
+    return RandomBehaviour(spec, seed)
