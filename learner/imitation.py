@@ -36,7 +36,7 @@ import torch
 
 from zforce.common.bus import Bus, Received
 from zforce.common.config import RunConfig, to_dict
-from zforce.common.imitation import Dataset, DatasetError, ImitationModel, load_dataset_paths
+from zforce.common.imitation import Dataset, DatasetError, NormalisedModel, load_dataset_paths
 from zforce.common.model import ModelConfig
 from zforce.common.process import StopFlag
 from zforce.common.protocol import ProtocolError, Weights
@@ -52,7 +52,7 @@ log = logging.getLogger(__name__)
 
 
 @torch.no_grad()
-def test_metrics(model: ImitationModel, dataset: Dataset | None, config: ElboConfig, iteration: int,
+def test_metrics(model: NormalisedModel, dataset: Dataset | None, config: ElboConfig, iteration: int,
                  generator: torch.Generator, batch: int = 64) -> dict[str, float]:
     """Per-step test losses on held-out episodes (one posterior sample, full KL weight)."""
     if dataset is None:
@@ -87,7 +87,7 @@ def split_digest(train: Dataset, test: Dataset | None) -> str:
     return digest.hexdigest()
 
 
-def training_state(iteration: int, model: ImitationModel, optimizer: torch.optim.Optimizer,
+def training_state(iteration: int, model: NormalisedModel, optimizer: torch.optim.Optimizer,
                    rng: np.random.Generator, generator: torch.Generator, metadata: dict) -> tuple[dict, dict]:
     """The tensors and JSON of a checkpoint ``restore_training`` continues from."""
     tensors, groups = optimizer_tensors(optimizer)
@@ -96,7 +96,7 @@ def training_state(iteration: int, model: ImitationModel, optimizer: torch.optim
              "optimizer_groups": groups, "numpy_rng": rng.bit_generator.state})
 
 
-def save_training(directory: Path, version: int, iteration: int, model: ImitationModel,
+def save_training(directory: Path, version: int, iteration: int, model: NormalisedModel,
                   optimizer: torch.optim.Optimizer, rng: np.random.Generator, generator: torch.Generator,
                   metadata: dict, keep: int = 3) -> Path:
     """A checkpoint ``resume_training`` continues from; ``metadata`` adds to its JSON."""
@@ -104,7 +104,7 @@ def save_training(directory: Path, version: int, iteration: int, model: Imitatio
     return save_checkpoint(directory, "model", version, states, meta, keep=keep)
 
 
-def resume_training(directory: Path, model: ImitationModel, optimizer: torch.optim.Optimizer,
+def resume_training(directory: Path, model: NormalisedModel, optimizer: torch.optim.Optimizer,
                     rng: np.random.Generator, generator: torch.Generator, split: str) -> dict:
     """Load the latest checkpoint in ``directory`` into the model, optimizer and both random
     streams; return its metadata (``iteration``, ``version``, ...). Exits with the reason when
@@ -119,7 +119,7 @@ def resume_training(directory: Path, model: ImitationModel, optimizer: torch.opt
     return meta
 
 
-def restore_training(meta: dict, states: dict, model: ImitationModel, optimizer: torch.optim.Optimizer,
+def restore_training(meta: dict, states: dict, model: NormalisedModel, optimizer: torch.optim.Optimizer,
                      rng: np.random.Generator, generator: torch.Generator, split: str) -> None:
     """Load a loaded checkpoint into the model, optimizer and both random streams; exits with
     the reason when it is for another model (method, sizes) or another dataset split."""
@@ -131,7 +131,7 @@ def restore_training(meta: dict, states: dict, model: ImitationModel, optimizer:
         was = ", ".join(f"{k}={saved.get(k)!r}" for k in differ)
         now = ", ".join(f"{k}={wanted.get(k)!r}" for k in differ)
         raise SystemExit(f"--resume: {name} holds a model with {was}, but this run's config makes one with {now} "
-                         f"(learner.method and imitate.embed/hidden/latent/mlp must be as before)")
+                         f"(learner.method and the [model] sizes must be as before)")
     if "optimizer_groups" not in meta or "numpy_rng" not in meta:
         raise SystemExit(f"--resume: {name} holds no optimizer or random state (written before resume was supported)")
     if meta.get("split") != split:
@@ -176,11 +176,10 @@ class ImitationMethod(Method):
         if have != described(config.env.obs, config.env.image_size):
             raise SystemExit(f"imitate.dataset holds {have}, but the run's env.obs / env.image_size give "
                              f"{described(config.env.obs, config.env.image_size)}")
-        model_config = ModelConfig(**obs_fields, act_dim=self.train.episodes[0].actions.shape[1], embed=cfg.embed,
-                                   hidden=cfg.hidden, latent=cfg.latent, mlp=cfg.mlp, kind=config.learner.method,
-                                   conv_channels=list(cfg.conv_channels))
+        model_config = ModelConfig.from_sizes(config.model, **obs_fields, act_dim=self.train.episodes[0].actions.shape[1],
+                                              kind=config.learner.method)
         try:
-            self.model = ImitationModel(model_config).to(self.device)
+            self.model = NormalisedModel(model_config).to(self.device)
         except ValueError as exc:  # e.g. conv layers that do not fit the frame
             raise SystemExit(f"imitate: {exc}") from None
         self.model.set_statistics(self.train.statistics())
