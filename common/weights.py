@@ -18,6 +18,7 @@ import torch
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
+from zforce.common.files import atomic_write
 from zforce.common.protocol import Weights
 
 log = logging.getLogger(__name__)
@@ -38,12 +39,8 @@ def to_message(name: str, version: int, module: torch.nn.Module, model_config: d
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    # A unique temporary name per write (common/files.py): two writers never share one.
+    atomic_write(path, data)
 
 
 def save_checkpoint(directory: Path, name: str, version: int, states: dict[str, dict[str, torch.Tensor]],

@@ -59,7 +59,7 @@ def _run_dir(config: RunConfig) -> Path:
 
 
 def cmd_launch(args) -> int:
-    from zforce.deploy.launcher import Launcher
+    from zforce.deploy.launcher import Launcher, disk_message, lock_run_dir
 
     extra = []
     if args.env_steps is not None:
@@ -69,14 +69,24 @@ def cmd_launch(args) -> int:
     config = _resolve(args, extra)
     _check_env(config)
     run_dir = _run_dir(config)
-    used = sorted(p.name for p in [*run_dir.glob("log-*.mcap"), run_dir / "checkpoints"] if p.exists())
-    if used and not args.resume:
-        # A second run here would append its log to the first one's: two runs in one record.
-        raise SystemExit(f"zforce: run folder {run_dir} already holds a run ({', '.join(used)}): pass --resume "
-                         f"to continue it, or choose another --run-dir")
-    config = load(args.config, list(args.overrides) + extra + [f"run_dir={json.dumps(str(run_dir))}"])
-    print("zforce: resolved config\n" + dumps_toml(config), flush=True)
-    return Launcher(config, run_dir, resume=args.resume).run()
+    try:
+        lock = lock_run_dir(run_dir)  # held until this launch ends: a second launch here is refused
+    except OSError as exc:
+        print(disk_message(exc, f"the run folder {run_dir}"), file=sys.stderr)
+        return 3
+    with lock:
+        used = sorted(p.name for p in [*run_dir.glob("log-*.mcap"), run_dir / "checkpoints"] if p.exists())
+        if used and not args.resume:
+            # A second run here would append its log to the first one's: two runs in one record.
+            raise SystemExit(f"zforce: run folder {run_dir} already holds a run ({', '.join(used)}): pass --resume "
+                             f"to continue it, or choose another --run-dir")
+        config = load(args.config, list(args.overrides) + extra + [f"run_dir={json.dumps(str(run_dir))}"])
+        print("zforce: resolved config\n" + dumps_toml(config), flush=True)
+        try:
+            return Launcher(config, run_dir, resume=args.resume).run()
+        except OSError as exc:  # the launcher's own writes (config, logs, incarnations)
+            print(disk_message(exc, f"into the run folder {run_dir}"), file=sys.stderr)
+            return 3
 
 
 def cmd_learner(args) -> int:
@@ -85,10 +95,10 @@ def cmd_learner(args) -> int:
     if config.learner.method != "ppo":
         from zforce.learner.imitation import run_imitation_learner
 
-        return run_imitation_learner(config, _run_dir(config), resume=args.resume)
+        return run_imitation_learner(config, _run_dir(config), learner_id=args.instance, resume=args.resume)
     from zforce.learner.learner import run_learner
 
-    return run_learner(config, _run_dir(config), resume=args.resume)
+    return run_learner(config, _run_dir(config), learner_id=args.instance, resume=args.resume)
 
 
 def cmd_actor(args) -> int:
@@ -104,7 +114,7 @@ def cmd_record(args) -> int:
     from zforce.deploy.recorder import run_recorder
 
     config = _resolve(args)
-    return run_recorder(config, _run_dir(config))
+    return run_recorder(config, _run_dir(config), recorder_id=args.instance)
 
 
 def cmd_router(args) -> int:
@@ -167,6 +177,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("learner", help="run the learner role alone")
     _config_args(p)
     p.add_argument("--resume", action="store_true", help="continue from the run folder's latest checkpoint")
+    p.add_argument("--instance", default="0", metavar="ID", help="this incarnation's id: its stats go on stats/learner/ID")
     p.set_defaults(func=cmd_learner)
 
     p = sub.add_parser("actor", help="run one actor process alone")
@@ -177,6 +188,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("record", help="run the recorder alone: every key of the run to MCAP")
     _config_args(p)
+    p.add_argument("--instance", default="0", metavar="ID",
+                   help="this incarnation's id: its stats go on stats/recorder/ID (the launcher gives each a fresh one)")
     p.set_defaults(func=cmd_record)
 
     p = sub.add_parser("router", help="run a Zenoh router (for runs spread over machines)")

@@ -1,29 +1,58 @@
-"""``zforce launch``: start learner, recorder and N actors from one config, watch, stop in order.
+"""``zforce launch``: start learner, recorder and N actors from one config, supervise, stop in order.
 
-Start order: learner (it listens on 127.0.0.1), recorder (connects; it must be subscribed before
-any data flows), then the actors. Stop order: actors (they flush unfinished chunks), learner (it
-drains, checkpoints, writes its ledger), recorder (it drains, closes the MCAP file). Children run
-in their own process group, so a Ctrl-C reaches only the launcher, which then stops them in that
-order. An actor that dies is restarted as a new incarnation (bounded retries, logged).
+The launcher's own Zenoh session listens on the run's endpoint (``tcp/127.0.0.1:<port>``) and
+every child connects to it; Zenoh's gossip then meshes the children directly. The hub is the
+launcher because it is the one process that lives as long as the run: with the learner as the
+hub (as before), a dead learner took the endpoint with it and a restarted one had nothing to
+join through.
+
+Start order: learner, recorder (it must be subscribed before any data flows), then the actors.
+Stop order: actors (they flush unfinished chunks), learner (drains, checkpoints, writes its
+ledger), recorder (drains, closes the MCAP file). Children run in their own process group, so a
+Ctrl-C reaches only the launcher, which then stops them in that order.
+
+Supervision: a child that dies is restarted, at most ``launch.max_restarts`` times per actor
+slot, for the learner and for the recorder: an actor as a new incarnation (a new name), the
+learner with ``--resume`` and the recorder (its log continues the file numbering), each with a
+fresh ``--instance`` id whose stats alone the launcher then reads. A child whose liveliness
+token goes while its process still runs (hung, e.g. SIGSTOP: the token goes after Zenoh's lease)
+is killed and so restarted. A child that exits with 3 (its disk is full or not writable) is not
+restarted: the run stops with exit 3.
+
+Exit codes: 0 the run completed; 1 it could not reach its budget (every actor gone, learner or
+recorder restarts exhausted, zero updates trained, a role failed); 3 a disk is full or not
+writable; 4 the run completed but data was lost (a ``lost/*`` metric > 0). ``summary.json``
+says why, with the restarts, the losses and the final counts.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import fcntl
 import json
 import logging
+import os
+import secrets
 import signal
 import socket
 import subprocess
 import time
 from pathlib import Path
 
+import zenoh
+
 from zforce.common.bus import Bus
 from zforce.common.config import BusConfig, RunConfig, dumps_toml, to_dict
-from zforce.common.protocol import EpisodeSummary, ProtocolError, Stats, decode
-from zforce.deploy.processes import log_tail, spawn_role, stop_processes
+from zforce.common.files import atomic_write_text
+from zforce.deploy.processes import log_tail, signal_group, spawn_role, stop_processes
+from zforce.deploy.watch import RunView
 
 log = logging.getLogger(__name__)
+
+EXIT_OK, EXIT_FAILED, EXIT_DISK, EXIT_LOST = 0, 1, 3, 4
+DISK_EXIT = 3          # what a role exits with when its disk is full or not writable
+HANG_GRACE_S = 2.0     # a token gone this long while the process runs: it is hung, not exiting
+STATS_SILENT_S = 20.0  # no stats from a live child for this long: warn (it may be hung or starved)
 
 
 def free_port() -> int:
@@ -36,13 +65,55 @@ def default_run_dir(config: RunConfig) -> Path:
     return Path(config.run_dir or f"runs/{config.name}-{time.strftime('%Y%m%d-%H%M%S')}")
 
 
+class RunFolderBusy(SystemExit):
+    """Another launch holds the run folder's lock."""
+
+
+def lock_run_dir(run_dir: Path):
+    """Create ``run_dir`` and hold ``<run_dir>/.lock`` (``fcntl.flock``) for the caller's life.
+
+    Returns the open lock file (closing it releases the lock; so does the process's death).
+    Raises :class:`RunFolderBusy` when another launch holds it, ``OSError`` when the folder
+    cannot be made or written. A lock rather than an existence check: two launches that check at
+    the same moment both see an empty folder."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    lock = open(run_dir / ".lock", "a+")  # not "w": the holder's pid must survive our open
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        lock.seek(0)
+        holder = lock.read().strip() or "another process"
+        lock.close()
+        raise RunFolderBusy(f"zforce: run folder {run_dir} is in use by another launch ({holder}): "
+                            f"wait for it to end, or choose another --run-dir") from None
+    lock.seek(0)
+    lock.truncate()
+    lock.write(f"pid {os.getpid()}\n")
+    lock.flush()
+    return lock
+
+
+def disk_message(exc: OSError, what: str) -> str:
+    where = f" ({exc.filename})" if exc.filename else ""
+    return f"zforce: cannot write {what}{where}: {exc.strerror or exc} (disk full or not writable)"
+
+
 @dataclasses.dataclass
 class Child:
-    role: str
-    name: str
+    role: str            # the CLI command: "actor", "learner", "record"
+    name: str            # its log's name: a0.1, learner, recorder
     process: subprocess.Popen
+    token: str           # its liveliness key
     slot: int = -1
     incarnation: int = 0
+    instance: str = ""   # learner/recorder: the --instance id its stats come under
+    started: float = 0.0
+    gone_since: float | None = None   # when its token went while the process still ran
+    warned_silent: bool = False
+
+    @property
+    def label(self) -> str:
+        return self.name if self.role == "actor" else f"{self.name}/{self.instance}"
 
 
 class Launcher:
@@ -50,109 +121,173 @@ class Launcher:
         self.config = config
         self.run_dir = run_dir
         self.resume = resume
-        self.children: dict[str, Child] = {}
-        self.restarts: dict[int, int] = {}
+        self.children: dict[str, Child] = {}       # the live ones, by name
+        self.restarts: dict = {"actors": {}, "learner": 0, "recorder": 0}
+        self.given_up: set[int] = set()            # actor slots out of restarts
+        self.exit_codes: dict[str, int] = {}
+        self.instances: dict[str, list[str]] = {"learner": [], "recorder": []}
         self.stopping = False
         self.stop_reason = ""
-        self.actor_stats: dict[str, dict] = {}
-        self.learner_stats: dict = {}
-        self.recorder_stats: dict = {}
-        self.returns: list[float] = []
-        self.episodes = 0
+        self.code = EXIT_OK
+        self.view = RunView(time.monotonic)
+        self.updates_first: int | None = None      # the learner's update count when this launch began
+        self.updates_last = 0
         self.events: list[dict] = []
 
-    # ---------------------------------------------------------------------------- children
-    def _spawn(self, role: str, name: str, extra: list[str], slot: int = -1, incarnation: int = 0) -> Child:
-        process = spawn_role(role, name, self.run_dir, extra)
-        child = Child(role, name, process, slot, incarnation)
-        self.children[name] = child
-        self.events.append({"t": time.time(), "event": "start", "name": name, "pid": process.pid})
-        return child
+    # ---------------------------------------------------------------------------- outcome
+    def _fail(self, code: int, reason: str) -> None:
+        """Stop the run; the first failure names the reason and the exit code."""
+        if not self.stopping or self.code == EXIT_OK:
+            self.stop_reason = reason
+        self.stopping = True
+        if self.code == EXIT_OK:
+            self.code = code
+        print(f"zforce: {reason}", flush=True)
 
-    def _next_incarnation(self, slot: int) -> int:
-        """Incarnations count up per slot for the life of the run folder, across launches
-        (``--resume``), so an actor name, and so every (actor, seq), is never reused."""
+    # ---------------------------------------------------------------------------- children
+    def _counter(self, key: str) -> int:
+        """Incarnations count up per actor slot (and per learner/recorder) for the life of the run
+        folder, across launches (``--resume``), so an actor name, and so every (actor, seq), is
+        never reused."""
         path = self.run_dir / "incarnations.json"
         counters = json.loads(path.read_text()) if path.exists() else {}
-        incarnation = counters.get(str(slot), -1) + 1
-        counters[str(slot)] = incarnation
-        path.write_text(json.dumps(counters))
-        return incarnation
+        value = counters.get(key, -1) + 1
+        counters[key] = value
+        atomic_write_text(path, json.dumps(counters))
+        return value
+
+    def _spawn(self, role: str, name: str, extra: list[str], token: str, **fields) -> Child:
+        process = spawn_role(role, name, self.run_dir, extra)
+        child = Child(role, name, process, token, started=time.monotonic(), **fields)
+        self.children[name] = child
+        self.events.append({"t": time.time(), "event": "start", "name": child.label, "pid": process.pid})
+        return child
+
+    def _instance(self, role: str) -> str:
+        # A counter for people, a random part so that nobody can publish as the next incarnation.
+        instance = f"{self._counter(role)}-{secrets.token_hex(3)}"
+        self.instances[role].append(instance)
+        self.view.expect(role, instance)
+        return instance
+
+    def _spawn_learner(self, resume: bool) -> Child:
+        instance = self._instance("learner")
+        print(f"zforce: starting the learner as instance {instance}" + (" (--resume)" if resume else ""), flush=True)
+        extra = ["--connect", self.endpoint, "--instance", instance] + (["--resume"] if resume else [])
+        return self._spawn("learner", "learner", extra, self.bus.topics.alive("learner", instance),
+                           instance=instance)
+
+    def _spawn_recorder(self) -> Child:
+        instance = self._instance("recorder")
+        print(f"zforce: starting the recorder as instance {instance}", flush=True)
+        return self._spawn("record", "recorder", ["--connect", self.endpoint, "--instance", instance],
+                           self.bus.topics.alive("recorder", instance), instance=instance)
 
     def _spawn_actor(self, slot: int) -> Child:
-        incarnation = self._next_incarnation(slot)
+        incarnation = self._counter(str(slot))
         name = f"a{slot}.{incarnation}"
         seed = self.config.seed * 1_000_003 + slot * 7919 + incarnation * 104_729
+        self.view.expect("actor", name)
         return self._spawn("actor", name, ["--connect", self.endpoint, "--name", name, "--seed", str(seed)],
-                           slot=slot, incarnation=incarnation)
+                           self.bus.topics.alive("actor", name), slot=slot, incarnation=incarnation)
 
     def _log_path(self, child: Child) -> Path:
         return self.run_dir / "logs" / f"{child.name}.log"
 
     def _stop(self, children: list[Child], timeout_s: float = 60.0) -> None:
-        stop_processes({child.name: child.process for child in children}, timeout_s)
+        stop_processes({child.label: child.process for child in children}, timeout_s)
+        for child in children:
+            self.exit_codes[child.label] = child.process.returncode
 
     # ---------------------------------------------------------------------------- bus
     def _watch(self) -> None:
         for received in self.stats_sub.drain(10_000):
-            try:
-                message = decode(received.payload)
-            except ProtocolError:
-                continue
-            if isinstance(message, Stats):
-                if message.role == "actor":
-                    self.actor_stats[message.id] = message.metrics
-                elif message.role == "learner":
-                    self.learner_stats = message.metrics
-                elif message.role == "recorder":
-                    self.recorder_stats = message.metrics
+            self.view.take_stats(received)
         for received in self.episode_sub.drain(10_000):
-            try:
-                message = decode(received.payload)
-            except ProtocolError:
-                continue
-            if isinstance(message, EpisodeSummary):
-                self.returns.append(message.episode_return)
-                self.returns = self.returns[-100:]
-                self.episodes += 1
-
-    def _wait_for(self, key: str, what: str, timeout_s: float = 60.0) -> None:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if self.bus.alive(key, timeout_s=0.5):
-                return
+            self.view.take_episode(received)
+        while (sample := self.alive_sub.try_recv()) is not None:
+            key = str(sample.key_expr)
             for child in self.children.values():
-                if child.process.poll() is not None:
-                    raise SystemExit(f"{child.name} exited with {child.process.returncode} during start-up; "
-                                     f"see {self._log_path(child)}\n{log_tail(self._log_path(child))}")
+                if child.token == key:
+                    gone = sample.kind == zenoh.SampleKind.DELETE
+                    child.gone_since = (child.gone_since or time.monotonic()) if gone else None
+        updates = self.view.stats_of("learner").get("learner/updates")
+        if updates is not None:
+            if self.updates_first is None:
+                self.updates_first = updates
+            self.updates_last = max(self.updates_last, updates)
+
+    def _check_hung(self) -> None:
+        """Kill a child whose token is gone while its process runs; the exit path restarts it."""
+        now = time.monotonic()
+        for child in self.children.values():
+            if child.process.poll() is not None:
+                continue
+            if child.gone_since is not None and now - child.gone_since >= HANG_GRACE_S:
+                print(f"zforce: {child.label} stopped answering (its liveliness token is gone but the "
+                      f"process runs): killing it", flush=True)
+                self.events.append({"t": time.time(), "event": "hung", "name": child.label})
+                signal_group(child.process, signal.SIGKILL)
+                child.gone_since = None
+                continue
+            role = "recorder" if child.role == "record" else child.role
+            id = child.name if role == "actor" else child.instance
+            source = self.view.sources.get((role, id))
+            last = source.last_monotonic if source and source.last_monotonic else child.started
+            if now - last >= STATS_SILENT_S and not child.warned_silent:
+                print(f"zforce: warning: no stats from {child.label} for {now - last:.0f} s", flush=True)
+                child.warned_silent = True
+            elif now - last < STATS_SILENT_S:
+                child.warned_silent = False
+
+    def _wait_for(self, child: Child, what: str, timeout_s: float = 60.0) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and not self.stopping:
+            if self.bus.alive(child.token, timeout_s=0.5):
+                return True
+            for other in list(self.children.values()):
+                code = other.process.poll()
+                if code is not None:
+                    del self.children[other.name]
+                    self.exit_codes[other.label] = code
+                    self._fail(EXIT_DISK if code == DISK_EXIT else EXIT_FAILED,
+                               f"{other.label} exited with {code} during start-up"
+                               + (" (disk full or not writable)" if code == DISK_EXIT else "")
+                               + f"; see {self._log_path(other)}\n{log_tail(self._log_path(other))}")
+                    return False
             time.sleep(0.1)
-        raise SystemExit(f"{what} did not come up within {timeout_s:.0f} s")
+        if not self.stopping:
+            self._fail(EXIT_FAILED, f"{what} did not come up within {timeout_s:.0f} s")
+        return False
 
     def progress(self, elapsed: float) -> str:
-        steps = sum(int(s.get("actor/env_steps") or 0) for s in self.actor_stats.values())
-        rate = sum(float(s.get("rate/env_steps_per_s") or 0) for name, s in self.actor_stats.items()
-                   if name in self.children and self.children[name].process.poll() is None)
-        ls = self.learner_stats
-        mean_return = sum(self.returns) / len(self.returns) if self.returns else float("nan")
-        live = sum(1 for c in self.children.values() if c.role == "actor" and c.process.poll() is None)
+        actors = self.view.actors()
+        steps = sum(s.get("actor/env_steps", 0) for s in actors.values())
+        rate = sum(s.get("rate/env_steps_per_s", 0) for name, s in actors.items() if name in self.children)
+        ls = self.view.stats_of("learner")
+        returns = self.view.returns
+        mean_return = sum(returns) / len(returns) if returns else float("nan")
+        live = sum(1 for c in self.children.values() if c.role == "actor")
         return (f"[{elapsed:7.1f}s] env steps {steps:,} ({rate:,.0f}/s) | learner received "
-                f"{int(ls.get('learner/received_steps', 0)):,} | episodes {self.episodes} | return "
+                f"{ls.get('learner/received_steps', 0):,} | episodes {self.view.episodes} | return "
                 f"{mean_return:.2f} | updates {ls.get('learner/updates', 0)} | weights v{ls.get('learner/version', 0)}"
                 f" | rejected {ls.get('learner/rejected', 0)} dropped {ls.get('learner/dropped', 0)}"
-                f" | actors {live}/{self.config.launch.actors} | recorded {self.recorder_stats.get('recorder/messages', 0)}")
+                f" | actors {live}/{self.config.launch.actors}"
+                f" | recorded {self.view.stats_of('recorder').get('recorder/messages', 0)}")
 
     # ---------------------------------------------------------------------------- main loop
     def run(self) -> int:
         cfg = self.config
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        (self.run_dir / "config.toml").write_text(dumps_toml(cfg))
-        (self.run_dir / "config.json").write_text(json.dumps(to_dict(cfg), indent=1))
+        atomic_write_text(self.run_dir / "config.toml", dumps_toml(cfg))
+        atomic_write_text(self.run_dir / "config.json", json.dumps(to_dict(cfg), indent=1))
         port = cfg.launch.port or free_port()
         self.endpoint = f"tcp/127.0.0.1:{port}"
         print(f"zforce: run {cfg.name} in {self.run_dir} (bus {self.endpoint})", flush=True)
-        self.bus = Bus(BusConfig(mode="peer", connect=[self.endpoint]), cfg.name)
+        self.bus = Bus(BusConfig(mode="peer", listen=[self.endpoint]), cfg.name)
         self.stats_sub = self.bus.subscribe(self.bus.topics.stats(), capacity=4096, ring=True)
         self.episode_sub = self.bus.subscribe(self.bus.topics.episodes(), capacity=65536)
+        self.alive_sub = self.bus.watch_liveliness(self.bus.topics.alive())
 
         def on_signal(signum, frame):
             if not self.stopping:
@@ -161,74 +296,130 @@ class Launcher:
 
         signal.signal(signal.SIGINT, on_signal)
         signal.signal(signal.SIGTERM, on_signal)
-        code = 0
         try:
-            self._spawn("learner", "learner", ["--listen", self.endpoint] + (["--resume"] if self.resume else []))
-            self._wait_for(self.bus.topics.alive("learner"), "the learner")
-            self._spawn("record", "recorder", ["--connect", self.endpoint])
-            self._wait_for(self.bus.topics.alive("recorder"), "the recorder")
-            for slot in range(cfg.launch.actors):
-                self._spawn_actor(slot)
-            code = self._supervise()
+            if (self._wait_for(self._spawn_learner(self.resume), "the learner")
+                    and self._wait_for(self._spawn_recorder(), "the recorder")):
+                for slot in range(cfg.launch.actors):
+                    self._spawn_actor(slot)
+                self._supervise()
         finally:
-            actors = [c for c in self.children.values() if c.role == "actor"]
-            self._stop(actors)
-            self._stop([c for c in self.children.values() if c.role == "learner"])
-            self._stop([c for c in self.children.values() if c.role == "record"])
+            self._stop([c for c in self.children.values() if c.role == "actor"])
+            roles = [c for c in self.children.values() if c.role != "actor"]
+            self._stop([c for c in roles if c.role == "learner"])
+            self._stop([c for c in roles if c.role == "record"])
             self._watch()
-            summary = {"run_dir": str(self.run_dir), "stop_reason": self.stop_reason,
-                       "learner": self.learner_stats, "actors": self.actor_stats,
-                       "recorder": self.recorder_stats, "restarts": self.restarts,
-                       "exit_codes": {n: c.process.returncode for n, c in self.children.items()},
-                       "events": self.events}
-            (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
             self.bus.close()
-            failed = [n for n, c in self.children.items() if c.role != "actor" and c.process.returncode not in (0,)]
-            if failed and code == 0:
-                code = 1
-                print(f"zforce: {', '.join(failed)} exited with an error; see {self.run_dir / 'logs'}", flush=True)
-        print(f"zforce: run folder {self.run_dir} ({self.stop_reason})", flush=True)
-        return code
+            failed = [c.label for c in roles if c.process.returncode != 0]
+            if failed and self.code == EXIT_OK:
+                self._fail(EXIT_FAILED, f"{', '.join(failed)} exited with an error while stopping; "
+                                        f"see {self.run_dir / 'logs'}")
+            self._finish()
+        return self.code
 
-    def _supervise(self) -> int:
+    def _finish(self) -> None:
+        """The exit code and summary.json, once every child has stopped."""
+        trained = self.updates_last - (self.updates_first or 0)
+        if self.code == EXIT_OK and trained <= 0:
+            self._fail(EXIT_FAILED, "the learner trained zero updates in this launch")
+        lost = self.view.lost()
+        gone = {k: v for k, v in lost.items() if v > 0}
+        if gone:
+            print("zforce: data lost beyond recovery: " + ", ".join(f"{k} = {v:,}" for k, v in gone.items()), flush=True)
+            if self.code == EXIT_OK:
+                self.code = EXIT_LOST
+        else:
+            print("zforce: lost 0 (no process reported lost data)", flush=True)
+        actors = self.view.actors()
+        ls, rs = self.view.stats_of("learner"), self.view.stats_of("recorder")
+        summary = {
+            "run_dir": str(self.run_dir), "stop_reason": self.stop_reason, "exit_code": self.code,
+            "lost": lost, "restarts": self.restarts, "instances": self.instances,
+            "counts": {"env_steps": sum(s.get("actor/env_steps", 0) for s in actors.values()),
+                       "episodes": self.view.episodes,
+                       "learner_received_steps": ls.get("learner/received_steps", 0),
+                       "updates_this_launch": max(trained, 0), "updates": ls.get("learner/updates", 0),
+                       "version": ls.get("learner/version", 0),
+                       "recorded_messages": rs.get("recorder/messages", 0)},
+            "launcher": self.view.counters(),
+            "learner": ls, "actors": actors, "recorder": rs,
+            "exit_codes": self.exit_codes, "events": self.events,
+        }
+        try:
+            atomic_write_text(self.run_dir / "summary.json", json.dumps(summary, indent=1, default=str))
+        except OSError as exc:
+            print(disk_message(exc, "the run's summary"), flush=True)
+            if self.code == EXIT_OK:
+                self.code = EXIT_DISK
+        print(f"zforce: run folder {self.run_dir} ({self.stop_reason}; exit {self.code})", flush=True)
+
+    def _supervise(self) -> None:
         cfg = self.config
         started = time.monotonic()
         last_progress = 0.0
         while not self.stopping:
             time.sleep(0.1)
             self._watch()
+            self._check_hung()
             elapsed = time.monotonic() - started
             for child in list(self.children.values()):
                 code = child.process.poll()
-                if code is None:
-                    continue
-                if child.role != "actor":
-                    self.stopping, self.stop_reason = True, f"{child.name} exited with {code}"
-                    print(f"zforce: {child.name} exited with {code}; stopping the run "
-                          f"(its log, {self._log_path(child)}, ends:)\n{log_tail(self._log_path(child))}", flush=True)
-                    return 1
-                if code != 0:
-                    self.events.append({"t": time.time(), "event": "exit", "name": child.name, "code": code})
-                    del self.children[child.name]
-                    used = self.restarts.get(child.slot, 0)
-                    if used >= cfg.launch.max_restarts:
-                        log.error("actor slot %d died %d times: not restarting", child.slot, used + 1)
-                        print(f"zforce: actor slot {child.slot} died too often; running without it", flush=True)
-                        continue
-                    self.restarts[child.slot] = used + 1
-                    print(f"zforce: {child.name} died (exit {code}); restarting slot {child.slot} "
-                          f"({used + 1}/{cfg.launch.max_restarts})", flush=True)
-                    self._spawn_actor(child.slot)
-            if self.learner_stats.get("learner/done"):  # the learner owns the stop condition
-                budget = self.learner_stats.get("learner/budget")
+                if code is not None and not self.stopping:
+                    self._on_exit(child, code)
+            if self.stopping:
+                break
+            if self.view.stats_of("learner").get("learner/done") is True:  # the learner owns the stop condition
+                budget = self.view.stats_of("learner").get("learner/budget")
                 self.stopping, self.stop_reason = True, "the learner finished its training budget" + (
-                    f" ({budget})" if isinstance(budget, str) else "")
+                    f" ({budget})" if budget else "")
             elif cfg.launch.max_wall_s and elapsed >= cfg.launch.max_wall_s:
                 self.stopping, self.stop_reason = True, f"wall-clock limit {cfg.launch.max_wall_s:.0f} s"
-            elif not any(c.role == "actor" and c.process.poll() is None for c in self.children.values()):
-                self.stopping, self.stop_reason = True, "no actor left running"
+            elif not any(c.role == "actor" for c in self.children.values()):
+                if self.given_up:
+                    self._fail(EXIT_FAILED, "no actor left running: every slot died more than "
+                                            f"launch.max_restarts = {cfg.launch.max_restarts} times")
+                else:
+                    self.stopping, self.stop_reason = True, "every actor finished on its own"
             if time.monotonic() - last_progress >= cfg.launch.progress_interval_s:
                 print(self.progress(elapsed), flush=True)
                 last_progress = time.monotonic()
         print(self.progress(time.monotonic() - started), flush=True)
-        return 0
+
+    def _on_exit(self, child: Child, code: int) -> None:
+        """A child exited while the run goes on: restart it within its bound, or stop the run."""
+        cfg = self.config
+        del self.children[child.name]
+        self.exit_codes[child.label] = code
+        self.events.append({"t": time.time(), "event": "exit", "name": child.label, "code": code})
+        tail = log_tail(self._log_path(child))
+        if code == DISK_EXIT:  # restarting would only fail again
+            self._fail(EXIT_DISK, f"{child.label} stopped: disk full or not writable (exit 3); "
+                                  f"its log, {self._log_path(child)}, ends:\n{tail}")
+            return
+        if child.role == "actor":
+            if code == 0:
+                return  # it finished on its own (actor.max_env_steps or max_episodes)
+            used = self.restarts["actors"].get(str(child.slot), 0)
+            if used >= cfg.launch.max_restarts:
+                log.error("actor slot %d died %d times: not restarting", child.slot, used + 1)
+                print(f"zforce: actor slot {child.slot} died too often; running without it", flush=True)
+                self.given_up.add(child.slot)
+                return
+            self.restarts["actors"][str(child.slot)] = used + 1
+            print(f"zforce: {child.name} died (exit {code}); restarting slot {child.slot} "
+                  f"({used + 1}/{cfg.launch.max_restarts})", flush=True)
+            self._spawn_actor(child.slot)
+            return
+        role = "learner" if child.role == "learner" else "recorder"
+        used = self.restarts[role]
+        if used >= cfg.launch.max_restarts:
+            self._fail(EXIT_FAILED, f"the {role} died (exit {code}) and its restarts are exhausted "
+                                    f"(launch.max_restarts = {cfg.launch.max_restarts}); its log, "
+                                    f"{self._log_path(child)}, ends:\n{tail}")
+            return
+        self.restarts[role] = used + 1
+        print(f"zforce: the {role} died (exit {code}); restarting it ({used + 1}/{cfg.launch.max_restarts}); "
+              f"its log ends:\n{tail}", flush=True)
+        if role == "learner":
+            self._spawn_learner(resume=True)
+        else:
+            self._spawn_recorder()
