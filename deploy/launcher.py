@@ -51,6 +51,9 @@ log = logging.getLogger(__name__)
 
 EXIT_OK, EXIT_FAILED, EXIT_DISK, EXIT_LOST = 0, 1, 3, 4
 DISK_EXIT = 3          # what a role exits with when its disk is full or not writable
+# A role that crashes on a full or read-only disk instead of exiting 3 says so in its log's last
+# lines (Python's OSError text); the launcher treats that the same way, so it never restarts in a loop.
+DISK_ERRNOS = ("[Errno 28]", "[Errno 30]", "[Errno 122]")  # ENOSPC, EROFS, EDQUOT
 HANG_GRACE_S = 2.0     # a token gone this long while the process runs: it is hung, not exiting
 STATS_SILENT_S = 20.0  # no stats from a live child for this long: warn (it may be hung or starved)
 
@@ -96,6 +99,10 @@ def lock_run_dir(run_dir: Path):
 def disk_message(exc: OSError, what: str) -> str:
     where = f" ({exc.filename})" if exc.filename else ""
     return f"zforce: cannot write {what}{where}: {exc.strerror or exc} (disk full or not writable)"
+
+
+def is_disk_error(code: int, log_tail_text: str) -> bool:
+    return code == DISK_EXIT or any(errno in log_tail_text for errno in DISK_ERRNOS)
 
 
 @dataclasses.dataclass
@@ -250,10 +257,12 @@ class Launcher:
                 if code is not None:
                     del self.children[other.name]
                     self.exit_codes[other.label] = code
-                    self._fail(EXIT_DISK if code == DISK_EXIT else EXIT_FAILED,
+                    tail = log_tail(self._log_path(other))
+                    disk = is_disk_error(code, tail)
+                    self._fail(EXIT_DISK if disk else EXIT_FAILED,
                                f"{other.label} exited with {code} during start-up"
-                               + (" (disk full or not writable)" if code == DISK_EXIT else "")
-                               + f"; see {self._log_path(other)}\n{log_tail(self._log_path(other))}")
+                               + (" (disk full or not writable)" if disk else "")
+                               + f"; see {self._log_path(other)}\n{tail}")
                     return False
             time.sleep(0.1)
         if not self.stopping:
@@ -302,6 +311,8 @@ class Launcher:
                 for slot in range(cfg.launch.actors):
                     self._spawn_actor(slot)
                 self._supervise()
+        except OSError as exc:  # the launcher's own writes: a child's log, incarnations.json
+            self._fail(EXIT_DISK, disk_message(exc, f"into the run folder {self.run_dir}"))
         finally:
             self._stop([c for c in self.children.values() if c.role == "actor"])
             roles = [c for c in self.children.values() if c.role != "actor"]
@@ -387,12 +398,12 @@ class Launcher:
     def _on_exit(self, child: Child, code: int) -> None:
         """A child exited while the run goes on: restart it within its bound, or stop the run."""
         cfg = self.config
-        del self.children[child.name]
+        self.children.pop(child.name, None)
         self.exit_codes[child.label] = code
         self.events.append({"t": time.time(), "event": "exit", "name": child.label, "code": code})
         tail = log_tail(self._log_path(child))
-        if code == DISK_EXIT:  # restarting would only fail again
-            self._fail(EXIT_DISK, f"{child.label} stopped: disk full or not writable (exit 3); "
+        if is_disk_error(code, tail):  # a restart would only fail again
+            self._fail(EXIT_DISK, f"{child.label} stopped: disk full or not writable (exit {code}); "
                                   f"its log, {self._log_path(child)}, ends:\n{tail}")
             return
         if child.role == "actor":

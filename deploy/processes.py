@@ -15,6 +15,27 @@ from pathlib import Path
 log = logging.getLogger(__name__)
 
 
+def _find_prctl():
+    try:
+        import ctypes
+
+        return ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+
+
+# Looked up here, not in the child: between fork and exec the child must not import or take locks
+# (the parent has Zenoh's threads running).
+_PRCTL = _find_prctl() if sys.platform.startswith("linux") else None
+_SIGTERM = int(signal.SIGTERM)
+
+
+def _stop_with_parent() -> None:
+    """In the child before exec: SIGTERM it (a clean stop) when the parent dies, so a launcher
+    killed with -9 leaves no orphaned roles behind (Linux ``PR_SET_PDEATHSIG``)."""
+    _PRCTL(1, _SIGTERM)  # 1 = PR_SET_PDEATHSIG
+
+
 def spawn_role(role: str, name: str, run_dir: Path, extra: list[str]) -> subprocess.Popen:
     """Start ``zforce <role> <run_dir>/config.toml --run-dir <run_dir> <extra...>``."""
     logs = run_dir / "logs"
@@ -22,7 +43,8 @@ def spawn_role(role: str, name: str, run_dir: Path, extra: list[str]) -> subproc
     argv = [sys.executable, "-m", "zforce.deploy.cli", role, str(run_dir / "config.toml"), "--run-dir", str(run_dir), *extra]
     with open(logs / f"{name}.log", "ab") as out:
         process = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, start_new_session=True,
-                                   env=dict(os.environ, PYTHONUNBUFFERED="1"))
+                                   env=dict(os.environ, PYTHONUNBUFFERED="1"),
+                                   preexec_fn=_stop_with_parent if _PRCTL is not None else None)
     log.info("started %s (pid %d)", name, process.pid)
     return process
 

@@ -102,3 +102,57 @@ def final_actor_stats(path) -> dict[str, dict]:
 
 def ledger(run_dir: Path, name: str = "learner-ledger.json") -> dict:
     return json.loads((run_dir / name).read_text())
+
+
+def pids_of(log_text: str, name: str) -> list[int]:
+    """Every pid a launcher log says it started ``name`` with, oldest first (restarts append)."""
+    return [int(p) for p in re.findall(rf"started {re.escape(name)} \(pid (\d+)\)", log_text)]
+
+
+def instance_of(log_text: str, role: str) -> str | None:
+    """The ``--instance`` id the launcher gave its newest ``role`` ("learner", "recorder")."""
+    found = re.findall(rf"starting the {role} as instance (\S+)", log_text)
+    return found[-1] if found else None
+
+
+def learner_outcomes(run_dir: Path) -> dict[str, set]:
+    """Every (actor, seq) the learner's ledgers (``learner-ledger*.json``, the union over its
+    incarnations) give an outcome, as {actor: {seq, ...}}."""
+    outcomes: dict[str, set] = {}
+    for path in sorted(Path(run_dir).glob("learner-ledger*.json")):
+        for actor, entries in json.loads(path.read_text())["actors"].items():
+            for seqs in entries.values():
+                outcomes.setdefault(actor, set()).update(seqs)
+    return outcomes
+
+
+def check_every_chunk_accounted(run_dir: Path, ledgers: list[dict] | None = None,
+                                allow_truncated: bool = False) -> dict:
+    """Every (actor, seq) an actor published is in the MCAP log and has an outcome in a learner
+    ledger (``ledgers``, or the union of the run's ``learner-ledger*.json``): nothing lost
+    between the two. ``allow_truncated``: a recorder was killed, so one file lacks its footer."""
+    from zforce.common.recording import summarize
+
+    summary = summarize(run_dir)
+    if not allow_truncated:
+        assert not summary["truncated"]
+    finals = final_actor_stats(run_dir)
+    if ledgers is None:
+        outcomes = learner_outcomes(run_dir)
+    else:
+        outcomes = {}
+        for book in ledgers:
+            for actor, entries in book["actors"].items():
+                for seqs in entries.values():
+                    outcomes.setdefault(actor, set()).update(seqs)
+    for actor, info in summary["actors"].items():
+        assert info["missing_seq"] == [] and info["duplicate_seq"] == [], (actor, info)
+        if actor in finals:  # a clean exit: it said how many chunks it published
+            assert info["chunks"] == finals[actor]["actor/chunks_published"], actor
+        assert outcomes.get(actor, set()) == set(range(info["first_seq"], info["last_seq"] + 1)), actor
+    assert set(outcomes) <= set(summary["actors"]), set(outcomes) - set(summary["actors"])
+    return summary
+
+
+def launcher_summary(run_dir: Path) -> dict:
+    return json.loads((Path(run_dir) / "summary.json").read_text())

@@ -17,28 +17,10 @@ import pytest
 from zforce.common.bus import Bus
 from zforce.common.config import BusConfig
 from zforce.common.recording import read_log, summarize
-from tests.helpers import (final_actor_stats, free_port, kill_group, ledger, pid_of, run_zforce, start_zforce,
-                           stop, traj_chunks, wait_for)
+from tests.helpers import (check_every_chunk_accounted, free_port, instance_of, kill_group, launcher_summary,
+                           ledger, pid_of, pids_of, run_zforce, start_zforce, stop, traj_chunks, wait_for)
 
 pytestmark = pytest.mark.timeout(300)
-
-
-def check_every_chunk_accounted(run_dir, ledgers: list[dict]) -> dict:
-    """Every (actor, seq) an actor published is in the MCAP log and in a learner ledger."""
-    summary = summarize(run_dir)
-    assert not summary["truncated"]
-    finals = final_actor_stats(run_dir)
-    outcomes: dict[str, set] = {}
-    for book in ledgers:
-        for actor, entries in book["actors"].items():
-            for seqs in entries.values():
-                outcomes.setdefault(actor, set()).update(seqs)
-    for actor, info in summary["actors"].items():
-        assert info["missing_seq"] == [] and info["duplicate_seq"] == [], (actor, info)
-        if actor in finals:  # a clean exit: it said how many chunks it published
-            assert info["chunks"] == finals[actor]["actor/chunks_published"], actor
-        assert outcomes.get(actor, set()) == set(range(info["first_seq"], info["last_seq"] + 1)), actor
-    return summary
 
 
 def start_unbounded_debug(run_dir, log_path, *extra: str):
@@ -115,7 +97,7 @@ def test_killed_actor_is_restarted_and_run_completes(tmp_path):
     assert "a0.0 died (exit -9); restarting slot 0" in text
     summary = check_every_chunk_accounted(run_dir, [ledger(run_dir)])
     assert "a0.1" in summary["actors"] and summary["actors"]["a0.1"]["chunks"] > 0
-    assert json.loads((run_dir / "summary.json").read_text())["restarts"] == {"0": 1}
+    assert launcher_summary(run_dir)["restarts"] == {"actors": {"0": 1}, "learner": 0, "recorder": 0}
 
 
 def test_garbage_on_trajectory_topic_is_rejected_and_training_goes_on(tmp_path):
@@ -170,16 +152,18 @@ def test_truncated_log_reads_up_to_the_cut(tmp_path):
 def test_learner_killed_and_resumed_continues_from_its_checkpoint(tmp_path):
     run_dir = tmp_path / "run"
     log_path = tmp_path / "launch.log"
-    launcher = start_unbounded_debug(run_dir, log_path)
+    # No restarts allowed: the learner's death ends this launch, and a second one resumes it.
+    launcher = start_unbounded_debug(run_dir, log_path, "--set", "launch.max_restarts=0")
     try:
         pid = wait_for(lambda: pid_of(log_path.read_text(), "learner"), 60, "the learner to start")
         checkpoints = run_dir / "checkpoints"
         wait_for(lambda: len(list(checkpoints.glob("policy-v*.json"))) >= 2, 90, "two checkpoints")
         os.kill(pid, signal.SIGKILL)
-        assert launcher.wait(120) == 1  # the run stops when its learner dies
+        assert launcher.wait(120) == 1  # the learner died with no restart left: the budget is out of reach
     finally:
         kill_group(launcher) if launcher.poll() is None else None
-    assert "learner exited with -9" in log_path.read_text()
+    assert "the learner died (exit -9) and its restarts are exhausted" in log_path.read_text()
+    assert launcher_summary(run_dir)["exit_code"] == 1
     saved = json.loads((checkpoints / "latest-policy.json").read_text())["checkpoint"]
     saved_version = json.loads((checkpoints / saved).read_text())["version"]
     received_before = json.loads((checkpoints / saved).read_text())["received_steps"]
@@ -212,7 +196,11 @@ def test_recorder_killed_mid_run_leaves_a_log_readable_up_to_the_cut(tmp_path):
         wait_for(lambda: (run_dir / "log-000.mcap").exists()
                  and (run_dir / "log-000.mcap").stat().st_size > 50_000, 90, "the log to grow")
         os.kill(pid, signal.SIGKILL)
-        assert launcher.wait(120) == 1  # a run without its recorder stops
+        # A dead recorder is restarted (its log goes on in the next file), and the run goes on.
+        wait_for(lambda: len(pids_of(log_path.read_text(), "recorder")) == 2, 60, "the recorder's restart")
+        wait_for(lambda: (run_dir / "log-001.mcap").exists(), 60, "the restarted recorder's file")
+        assert launcher.poll() is None, log_path.read_text()
+        assert stop(launcher, 120) == 0, log_path.read_text()
     finally:
         kill_group(launcher) if launcher.poll() is None else None
     result = run_zforce("inspect", str(run_dir / "log-000.mcap"), "--json")

@@ -1,0 +1,373 @@
+"""The launcher as supervisor: restarts, hangs, the exit code's truth, forged and poisoned stats,
+operator errors. Real processes over Zenoh on 127.0.0.1 (the ``debug`` preset), except the
+first tests, which feed :class:`zforce.deploy.watch.RunView` samples directly.
+
+Two kinds of check need another engineer's branch merged first; they are marked where they
+are made (``pytest.xfail`` while the flag below says the part is missing):
+- LEDGER_DURABLE: a killed learner's ledger survives it (the learner branch), so the union of
+  ``learner-ledger*.json`` accounts for every (actor, seq) across a learner restart;
+- RECORDER_RECOVERS: a restarted recorder recovers from the publishers' history what it missed
+  (the bus branch; it brings ``bus.recovery_s``), and roles exit 3 on a full disk.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import struct
+import subprocess
+import time
+
+import pytest
+import zenoh
+
+from zforce.common.bus import Bus, Received
+from zforce.common.config import BusConfig
+from zforce.common.protocol import EpisodeSummary, Stats, encode
+from zforce.deploy.watch import RunView
+from tests.helpers import (check_every_chunk_accounted, free_port, instance_of, kill_group, launcher_summary,
+                           pids_of, run_zforce, start_zforce, stop, wait_for)
+
+pytestmark = pytest.mark.timeout(400)
+
+LEDGER_DURABLE = False  # set True once the learner branch's durable ledger is merged
+RECORDER_RECOVERS = "recovery_s" in BusConfig.__dataclass_fields__
+
+
+def accounted_or_xfail(run_dir, needs: bool, what: str, **kwargs):
+    try:
+        return check_every_chunk_accounted(run_dir, **kwargs)
+    except AssertionError:
+        if not needs:
+            pytest.xfail(f"needs {what}")
+        raise
+
+
+def start_debug(run_dir, log_path, *extra: str, env_steps: int = 1_000_000):
+    """A debug run; with the default budget it goes on until the test stops it."""
+    return start_zforce("launch", "debug", "--run-dir", str(run_dir), "--env-steps", str(env_steps),
+                        "--set", "launch.max_wall_s=0", *extra, log_path=log_path)
+
+
+def learner_received(log_path) -> int:
+    import re
+
+    found = re.findall(r"learner received ([\d,]+)", log_path.read_text())
+    return int(found[-1].replace(",", "")) if found else 0
+
+
+def stamp() -> bytes:
+    return struct.pack("<q", time.time_ns())
+
+
+# ------------------------------------------------------------------------------------ RunView
+def received(key: str, payload: bytes, attachment_error: str = "") -> Received:
+    return Received(key, payload, time.time_ns(), time.time_ns(), attachment_error)
+
+
+def stats_payload(role: str, id: str, **metrics) -> bytes:
+    return encode(Stats(role=role, id=id, metrics={k.replace("__", "/"): v for k, v in metrics.items()}))
+
+
+def test_run_view_rejects_every_poisoned_stats_message_and_keeps_the_last_good_one():
+    view = RunView(time.monotonic)
+    view.expect("learner", "1-aa")
+    view.expect("actor", "a0.0")
+    key = "zforce/r/stats/learner/1-aa"
+    view.take_stats(received(key, stats_payload("learner", "1-aa", learner__received_steps=10, learner__done=False)))
+    poisons = [
+        stats_payload("learner", "1-aa", learner__received_steps="10"),            # a string
+        stats_payload("learner", "1-aa", learner__received_steps=-1),              # negative
+        stats_payload("learner", "1-aa", learner__received_steps=1 << 62),         # huge
+        stats_payload("learner", "1-aa", learner__received_steps=3.0),             # a float count
+        stats_payload("learner", "1-aa", learner__done="true"),                    # not a bool
+        stats_payload("learner", "1-aa", lost__x=-3),                              # a negative loss
+        stats_payload("learner", "1-aa", lost__x=True),                            # a bool loss
+        stats_payload("actor", "1-aa", learner__done=True),                        # another role's body
+        encode(EpisodeSummary("a0.0", 0, 0, 1.0, 5, "ppo", 0, "Reacher-v5")),      # wrong kind
+        b"\x00garbage", os.urandom(64), b"",
+    ]
+    for payload in poisons:
+        view.take_stats(received(key, payload))
+    actor_key = "zforce/r/stats/actor/a0.0"
+    for rate in (math.nan, math.inf, -1.0):
+        view.take_stats(received(actor_key, stats_payload("actor", "a0.0", rate__env_steps_per_s=rate)))
+    view.take_stats(received(actor_key, stats_payload("actor", "a0.1", actor__env_steps=5)))  # id != key
+    view.take_stats(received(key, stats_payload("learner", "1-aa", learner__done=True), "missing_attachment"))
+    assert sum(view.rejected.values()) == len(poisons) + 5, view.rejected
+    assert view.rejected["missing_attachment"] == 1 and view.rejected["wrong_kind"] == 1
+    assert view.stats_of("learner") == {"learner/received_steps": 10, "learner/done": False}
+    assert view.counters()["launcher/rejected_stats"] == len(poisons) + 5
+
+
+def test_run_view_acts_only_on_the_incarnations_it_started():
+    view = RunView(time.monotonic)
+    view.expect("learner", "0-aa")
+    view.expect("learner", "1-bb")   # restarted: 0-aa is no longer current
+    view.expect("recorder", "0-cc")
+    for id in ("0", "0-aa"):
+        view.take_stats(received(f"zforce/r/stats/learner/{id}", stats_payload("learner", id, learner__done=True)))
+        view.take_stats(received(f"zforce/r/stats/recorder/{id}", stats_payload("recorder", id, lost__y=5)))
+    view.take_stats(received("zforce/r/stats/actor/a9.0", stats_payload("actor", "a9.0", lost__z=1)))
+    assert view.stats_of("learner") == {} and view.lost() == {}
+    assert view.ignored == 5 and sum(view.rejected.values()) == 0
+    view.take_stats(received("zforce/r/stats/recorder/0-cc", stats_payload("recorder", "0-cc", lost__y=3)))
+    view.take_stats(received("zforce/r/stats/recorder/0-cc", stats_payload("recorder", "0-cc", recorder__messages=9)))
+    assert view.lost() == {"lost/y": 3}  # cumulative: a later message without it does not undo it
+
+
+def test_run_view_checks_episode_summaries_against_their_key():
+    view = RunView(time.monotonic)
+    good = encode(EpisodeSummary("a0.0", 0, 0, 2.5, 5, "ppo", 0, "Reacher-v5"))
+    view.take_episode(received("zforce/r/episodes/a0.0", good))
+    view.take_episode(received("zforce/r/episodes/a1.0", good))                  # another actor's name
+    view.take_episode(received("zforce/r/episodes/a0.0", good, "bad_attachment"))
+    view.take_episode(received("zforce/r/episodes/a0.0", stats_payload("actor", "a0.0")))
+    view.take_episode(received("zforce/r/episodes/a0.0", b"\xc1"))
+    assert view.episodes == 1 and view.returns == [2.5]
+    assert dict(view.rejected_episodes) == {"wrong_identity": 1, "bad_attachment": 1, "wrong_kind": 1,
+                                            "malformed": 1}
+
+
+def test_a_child_exiting_with_3_stops_the_run_as_a_disk_error_without_restart(tmp_path):
+    from zforce.deploy.configs import load
+    from zforce.deploy.launcher import Child, Launcher
+
+    config = load("debug", [])
+    launcher = Launcher(config, tmp_path)
+    (tmp_path / "logs").mkdir()
+    (tmp_path / "logs" / "recorder.log").write_text("OSError: [Errno 28] No space left on device\n")
+    process = subprocess.Popen(["python", "-c", "raise SystemExit(3)"])
+    process.wait()
+    launcher._on_exit(Child("record", "recorder", process, "k", instance="0-aa"), 3)
+    assert launcher.stopping and launcher.code == 3 and launcher.children == {}
+    assert launcher.restarts["recorder"] == 0
+    assert "disk full or not writable" in launcher.stop_reason and "No space left" in launcher.stop_reason
+
+
+# ------------------------------------------------------------------------------------ kill -9
+def test_killed_learner_is_restarted_with_resume_and_the_run_completes(tmp_path):
+    run_dir, log_path = tmp_path / "run", tmp_path / "launch.log"
+    launcher = start_debug(run_dir, log_path, env_steps=12_000)
+    try:
+        pid = wait_for(lambda: pids_of(log_path.read_text(), "learner"), 60, "the learner to start")[0]
+        first = instance_of(log_path.read_text(), "learner")
+        wait_for(lambda: len(list((run_dir / "checkpoints").glob("policy-v*.json"))) >= 2, 90, "two checkpoints")
+        os.kill(pid, signal.SIGKILL)
+        assert launcher.wait(240) == 0, log_path.read_text()
+    finally:
+        kill_group(launcher) if launcher.poll() is None else None
+    text = log_path.read_text()
+    assert "the learner died (exit -9); restarting it (1/3)" in text
+    summary = launcher_summary(run_dir)
+    assert summary["restarts"]["learner"] == 1 and summary["lost"] == {}
+    assert summary["instances"]["learner"][0] == first and len(summary["instances"]["learner"]) == 2
+    assert summary["counts"]["learner_received_steps"] >= 12_000
+    assert "the learner finished its training budget" in summary["stop_reason"]
+    assert list(run_dir.glob("learner-ledger-resumed-*.json"))
+    accounted_or_xfail(run_dir, LEDGER_DURABLE, "the learner's durable ledger (learner branch)")
+
+
+def test_killed_recorder_is_restarted_and_the_run_completes_with_nothing_lost(tmp_path):
+    run_dir, log_path = tmp_path / "run", tmp_path / "launch.log"
+    launcher = start_debug(run_dir, log_path, "--set", "recorder.flush_interval_s=0.2", env_steps=10_000)
+    try:
+        pid = wait_for(lambda: pids_of(log_path.read_text(), "recorder"), 60, "the recorder to start")[0]
+        wait_for(lambda: learner_received(log_path) >= 2000, 90, "the run to be under way")
+        os.kill(pid, signal.SIGKILL)
+        assert launcher.wait(240) == 0, log_path.read_text()
+    finally:
+        kill_group(launcher) if launcher.poll() is None else None
+    assert "the recorder died (exit -9); restarting it (1/3)" in log_path.read_text()
+    summary = launcher_summary(run_dir)
+    assert summary["restarts"]["recorder"] == 1 and summary["lost"] == {}
+    assert (run_dir / "log-001.mcap").exists()  # the restarted recorder went on in the next file
+    accounted_or_xfail(run_dir, RECORDER_RECOVERS, "the recorder's recovery (bus branch)", allow_truncated=True)
+
+
+def test_killed_actor_and_sigstopped_actor_lose_nothing(tmp_path):
+    """kill -9 of one actor, SIGSTOP of the other for 20 s: both slots are restarted (the hung
+    one once its liveliness token goes with Zenoh's lease), the run completes, nothing lost."""
+    run_dir, log_path = tmp_path / "run", tmp_path / "launch.log"
+    launcher = start_debug(run_dir, log_path)
+    try:
+        text = lambda: log_path.read_text()  # noqa: E731
+        killed = wait_for(lambda: pids_of(text(), "a0.0"), 60, "actor a0.0 to start")[0]
+        hung = wait_for(lambda: pids_of(text(), "a1.0"), 60, "actor a1.0 to start")[0]
+        wait_for(lambda: learner_received(log_path) >= 1000, 90, "the run to be under way")
+        os.kill(killed, signal.SIGKILL)
+        os.kill(hung, signal.SIGSTOP)
+        stopped_at = time.monotonic()
+        try:
+            wait_for(lambda: "a1.0 stopped answering" in text(), 40, "the launcher to see a1.0 hung")
+            wait_for(lambda: pids_of(text(), "a1.1"), 20, "slot 1's restart")
+            time.sleep(max(0.0, 20 - (time.monotonic() - stopped_at)))  # the SIGSTOP lasts 20 s ...
+        finally:
+            try:
+                os.kill(hung, signal.SIGCONT)  # ... unless the launcher killed it already
+            except ProcessLookupError:
+                pass
+        wait_for(lambda: pids_of(text(), "a0.1"), 20, "slot 0's restart")
+        before = learner_received(log_path)
+        wait_for(lambda: learner_received(log_path) >= before + 1000, 90, "training to go on")
+        assert stop(launcher, 120) == 0, text()
+    finally:
+        kill_group(launcher) if launcher.poll() is None else None
+    summary = launcher_summary(run_dir)
+    assert summary["restarts"]["actors"] == {"0": 1, "1": 1}
+    assert summary["exit_codes"]["a1.0"] == -9 and summary["lost"] == {}
+    assert {"a0.1", "a1.1"} <= set(check_every_chunk_accounted(run_dir)["actors"])
+
+
+def test_every_actor_gone_exits_non_zero(tmp_path):
+    run_dir, log_path = tmp_path / "run", tmp_path / "launch.log"
+    launcher = start_debug(run_dir, log_path, "--set", "launch.max_restarts=0")
+    try:
+        pids = [wait_for(lambda: pids_of(log_path.read_text(), n), 60, n)[0] for n in ("a0.0", "a1.0")]
+        wait_for(lambda: learner_received(log_path) >= 400, 90, "the run to be under way")
+        for pid in pids:
+            os.kill(pid, signal.SIGKILL)
+        assert launcher.wait(120) == 1, log_path.read_text()
+    finally:
+        kill_group(launcher) if launcher.poll() is None else None
+    assert "no actor left running" in launcher_summary(run_dir)["stop_reason"]
+
+
+def test_zero_updates_trained_exits_non_zero(tmp_path):
+    # Each actor stops after its first step: the learner never gets a batch.
+    result = run_zforce("launch", "debug", "--run-dir", str(tmp_path / "run"), "--set", "actor.max_env_steps=1")
+    assert result.returncode == 1, result.stdout + result.stderr
+    assert "the learner trained zero updates in this launch" in result.stdout
+
+
+# ------------------------------------------------------------------------------------ stats
+def test_lost_data_reported_by_the_current_recorder_makes_the_exit_code_non_zero(tmp_path):
+    run_dir, log_path = tmp_path / "run", tmp_path / "launch.log"
+    port = free_port()
+    launcher = start_debug(run_dir, log_path, "--set", f"launch.port={port}")
+    bus = None
+    try:
+        wait_for(lambda: learner_received(log_path) >= 1000, 90, "the run to be under way")
+        recorder = instance_of(log_path.read_text(), "recorder")
+        bus = Bus(BusConfig(connect=[f"tcp/127.0.0.1:{port}"]), "debug")
+        fake = bus.publisher(bus.topics.stats("recorder", recorder))
+        time.sleep(1.0)
+        for _ in range(3):
+            fake.put(encode(Stats("recorder", recorder, {"lost/recorder/traj/a0.1": 3})))
+        time.sleep(1.0)
+        assert stop(launcher, 120) == 4, log_path.read_text()
+    finally:
+        if bus is not None:
+            bus.close()
+        kill_group(launcher) if launcher.poll() is None else None
+    assert "lost/recorder/traj/a0.1 = 3" in log_path.read_text()
+    summary = launcher_summary(run_dir)
+    assert summary["lost"] == {"lost/recorder/traj/a0.1": 3} and summary["exit_code"] == 4
+
+
+def test_poisoned_and_forged_stats_neither_crash_nor_stop_the_run(tmp_path):
+    """Poison on the current learner's and an actor's stats keys is counted and ignored; a forged
+    ``learner/done`` (and a forged loss) from an incarnation the launcher did not start is
+    ignored: the run ends only when the test stops it, with exit 0."""
+    run_dir, log_path = tmp_path / "run", tmp_path / "launch.log"
+    port = free_port()
+    launcher = start_debug(run_dir, log_path, "--set", f"launch.port={port}")
+    bus = None
+    try:
+        wait_for(lambda: "weights v" in log_path.read_text(), 90, "the run to start")
+        learner = instance_of(log_path.read_text(), "learner")
+        bus = Bus(BusConfig(connect=[f"tcp/127.0.0.1:{port}"]), "debug")
+        keys = {"learner": (bus.topics.stats("learner", learner), learner),
+                "actor": (bus.topics.stats("actor", "a0.0"), "a0.0")}
+        publishers = {role: bus.publisher(key) for role, (key, _) in keys.items()}
+        forged = {"learner": bus.publisher(bus.topics.stats("learner", "0")),
+                  "recorder": bus.publisher(bus.topics.stats("recorder", "0"))}
+        time.sleep(1.0)
+        poisoned = 0
+        for role, (key, id) in keys.items():
+            count = "learner/received_steps" if role == "learner" else "actor/env_steps"
+            rate = "rate/env_steps_per_s"
+            for metrics in ({count: "lots"}, {count: -7}, {count: 1 << 62}, {count: 1.5}, {rate: math.nan},
+                            {rate: math.inf}, {"learner/done": "yes"}, {"lost/x": -1}):
+                publishers[role].put(encode(Stats(role, id, metrics)))
+                poisoned += 1
+            publishers[role].put(encode(EpisodeSummary("a0.0", 0, 0, 1.0, 5, "ppo", 0, "Reacher-v5")))
+            publishers[role].put(os.urandom(200))
+            block = zenoh.CongestionControl.BLOCK
+            bus.session.put(key, encode(Stats(role, id, {count: 1})), congestion_control=block)  # no attachment
+            bus.session.put(key, encode(Stats(role, id, {count: 1})), attachment=b"\x01\x02", congestion_control=block)
+            poisoned += 4
+        for _ in range(3):
+            forged["learner"].put(encode(Stats("learner", "0", {"learner/done": True, "learner/updates": 1})))
+            forged["recorder"].put(encode(Stats("recorder", "0", {"lost/recorder/traj/a0.0": 9})))
+        time.sleep(4.0)
+        assert launcher.poll() is None, log_path.read_text()  # neither crashed nor stopped
+        before = learner_received(log_path)
+        wait_for(lambda: learner_received(log_path) > before, 60, "progress after the poison")
+        assert stop(launcher, 120) == 0, log_path.read_text()
+    finally:
+        if bus is not None:
+            bus.close()
+        kill_group(launcher) if launcher.poll() is None else None
+    summary = launcher_summary(run_dir)
+    assert summary["launcher"]["launcher/rejected_stats"] == poisoned, summary["launcher"]
+    assert summary["launcher"]["launcher/ignored_stats"] >= 6
+    assert summary["stop_reason"] == "signal SIGINT" and summary["lost"] == {}
+    assert "Traceback" not in log_path.read_text()
+
+
+# ------------------------------------------------------------------------------------ operator errors
+def test_a_second_launch_into_a_running_folder_is_refused(tmp_path):
+    run_dir, log_path = tmp_path / "run", tmp_path / "launch.log"
+    launcher = start_debug(run_dir, log_path)
+    try:
+        wait_for(lambda: "weights v" in log_path.read_text(), 90, "the first run to start")
+        for extra in ([], ["--resume"]):  # the lock refuses even a --resume into a live run
+            second = run_zforce("launch", "debug", "--run-dir", str(run_dir), *extra, timeout=60)
+            assert second.returncode != 0
+            assert "is in use by another launch (pid" in second.stderr, second.stderr
+        assert launcher.poll() is None
+        before = learner_received(log_path)
+        wait_for(lambda: learner_received(log_path) > before, 60, "the first run to go on")
+        assert stop(launcher, 120) == 0, log_path.read_text()
+    finally:
+        kill_group(launcher) if launcher.poll() is None else None
+    assert launcher_summary(run_dir)["exit_code"] == 0
+
+
+def mount_tmpfs(path, options: str) -> None:
+    path.mkdir(parents=True, exist_ok=True)
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(path)], capture_output=True)
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.decode().strip()}")
+
+
+def unmount(path) -> None:
+    subprocess.run(["umount", "-l", str(path)], capture_output=True)
+
+
+def test_a_read_only_run_folder_is_a_clear_error(tmp_path):
+    mount = tmp_path / "ro"
+    mount_tmpfs(mount, "size=1m,ro")
+    try:
+        result = run_zforce("launch", "debug", "--run-dir", str(mount / "run"), timeout=60)
+    finally:
+        unmount(mount)
+    assert result.returncode == 3, result.stdout + result.stderr
+    assert "disk full or not writable" in result.stderr and "Read-only file system" in result.stderr
+    assert "Traceback" not in result.stdout + result.stderr
+
+
+def test_a_full_disk_is_a_clear_error_and_no_restart_loop(tmp_path):
+    mount = tmp_path / "small"
+    mount_tmpfs(mount, "size=400k")
+    try:
+        result = run_zforce("launch", "debug", "--run-dir", str(mount / "run"), timeout=240)
+    finally:
+        unmount(mount)
+    out = result.stdout + result.stderr
+    own = "\n".join(line for line in out.splitlines() if not line.startswith("  | "))  # not the child's log tail
+    assert result.returncode == 3, out
+    assert "disk full or not writable" in out and "restarting" not in out, out
+    assert "Traceback" not in own, out
