@@ -36,6 +36,7 @@ import secrets
 import signal
 import socket
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -149,7 +150,7 @@ class Launcher:
         self.stopping = True
         if self.code == EXIT_OK:
             self.code = code
-        print(f"zforce: {reason}", flush=True)
+        print(f"zforce: {reason}", file=sys.stderr, flush=True)
 
     # ---------------------------------------------------------------------------- children
     def _counter(self, key: str) -> int:
@@ -260,7 +261,7 @@ class Launcher:
                     tail = log_tail(self._log_path(other))
                     disk = is_disk_error(code, tail)
                     self._fail(EXIT_DISK if disk else EXIT_FAILED,
-                               f"{other.label} exited with {code} during start-up"
+                               f"{other.name} exited with {code} during start-up"
                                + (" (disk full or not writable)" if disk else "")
                                + f"; see {self._log_path(other)}\n{tail}")
                     return False
@@ -330,7 +331,8 @@ class Launcher:
     def _finish(self) -> None:
         """The exit code and summary.json, once every child has stopped."""
         trained = self.updates_last - (self.updates_first or 0)
-        if self.code == EXIT_OK and trained <= 0:
+        done = self.view.stats_of("learner").get("learner/done") is True  # e.g. resumed at its budget
+        if self.code == EXIT_OK and trained <= 0 and not done:
             self._fail(EXIT_FAILED, "the learner trained zero updates in this launch")
         lost = self.view.lost()
         gone = {k: v for k, v in lost.items() if v > 0}

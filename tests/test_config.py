@@ -263,7 +263,7 @@ def test_launch_refuses_a_run_folder_that_holds_a_run(tmp_path):
     (run_dir / "log-000.mcap").write_bytes(b"")
     result = run_zforce("launch", "debug", "--run-dir", str(run_dir), timeout=120)
     assert result.returncode == 1 and "already holds a run (log-000.mcap): pass --resume" in result.stderr
-    assert sorted(p.name for p in run_dir.iterdir()) == ["log-000.mcap"]  # nothing started, nothing written
+    assert sorted(p.name for p in run_dir.iterdir()) == [".lock", "log-000.mcap"]  # nothing started, nothing written but the lock
 
 
 def test_behaviour_refusal_lists_allowed_values_on_the_command_line(tmp_path):

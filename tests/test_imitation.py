@@ -292,17 +292,17 @@ def test_imitation_learner_killed_and_resumed_finishes_with_versions_rising(data
                 "--set", "env.num_envs=2", "--set", "launch.max_wall_s=200"]
     # A budget it will not reach: the learner is killed once it published past a checkpoint.
     launcher = start_zforce("launch", "reacher-imitate", *settings, "--set", "imitate.iterations=1000000",
-                            log_path=log_path)
+                            "--set", "launch.max_restarts=0", log_path=log_path)
     try:
         pid = wait_for(lambda: pid_of(log_path.read_text(), "learner"), 60, "the learner to start")
         wait_for(lambda: (saved := _latest_checkpoint(checkpoints)) is not None
                  and last_published(checkpoints, "model") > saved["version"], 120,
                  "weights published after a checkpoint")
         os.kill(pid, signal.SIGKILL)
-        assert launcher.wait(120) == 1  # the run stops when its learner dies
+        assert launcher.wait(120) == 1  # no restart allowed: the run stops when its learner dies
     finally:
         kill_group(launcher) if launcher.poll() is None else None
-    assert "learner exited with -9" in log_path.read_text()
+    assert "the learner died (exit -9) and its restarts are exhausted" in log_path.read_text()
     saved = _latest_checkpoint(checkpoints)
     _, saved_states = load_checkpoint(checkpoints, "model")
     published_before = last_published(checkpoints, "model")

@@ -238,7 +238,7 @@ def test_zero_updates_trained_exits_non_zero(tmp_path):
     # Each actor stops after its first step: the learner never gets a batch.
     result = run_zforce("launch", "debug", "--run-dir", str(tmp_path / "run"), "--set", "actor.max_env_steps=1")
     assert result.returncode == 1, result.stdout + result.stderr
-    assert "the learner trained zero updates in this launch" in result.stdout
+    assert "the learner trained zero updates in this launch" in result.stderr
 
 
 # ------------------------------------------------------------------------------------ stats
