@@ -174,9 +174,9 @@ class LaunchConfig:
     """What ``zforce launch`` starts and when it stops."""
 
     actors: int = 2
-    max_restarts: int = 3            # per actor slot
+    max_restarts: int = 3            # per actor slot, and for the learner and the recorder
     progress_interval_s: float = 2.0
-    port: int = 0                    # learner's listen port on 127.0.0.1 (0: pick a free one)
+    port: int = 0                    # the launcher's listen port on 127.0.0.1 (0: pick a free one)
     max_wall_s: float = 0.0          # stop after this long regardless (0: no limit)
 
 

@@ -371,3 +371,30 @@ def test_a_full_disk_is_a_clear_error_and_no_restart_loop(tmp_path):
     assert result.returncode == 3, out
     assert "disk full or not writable" in out and "restarting" not in out, out
     assert "Traceback" not in own, out
+
+
+def test_concurrent_atomic_writes_of_one_file_never_collide(tmp_path):
+    """Each write has its own temporary name: with a shared ``<name>.tmp`` two writers rename
+    each other's file away (FileNotFoundError) or publish a mix."""
+    import threading
+
+    from zforce.common.weights import _atomic_write
+
+    target, errors = tmp_path / "published-policy.json", []
+
+    def write(i: int) -> None:
+        try:
+            for _ in range(100):
+                _atomic_write(target, str(i).encode() * 4096)
+        except Exception as exc:  # noqa: BLE001 - the test reports whatever a writer hit
+            errors.append(exc)
+
+    threads = [threading.Thread(target=write, args=(i,)) for i in range(4)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert errors == []
+    data = target.read_bytes()
+    assert len(data) == 4096 and len(set(data)) == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == [target.name]  # no temporary file left
