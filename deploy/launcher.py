@@ -158,8 +158,11 @@ class Launcher:
         folder, across launches (``--resume``), so an actor name, and so every (actor, seq), is
         never reused."""
         path = self.run_dir / "incarnations.json"
-        counters = json.loads(path.read_text()) if path.exists() else {}
-        value = counters.get(key, -1) + 1
+        try:
+            counters = json.loads(path.read_text()) if path.exists() else {}
+            value = counters.get(key, -1) + 1
+        except (ValueError, AttributeError, TypeError):  # edited by hand or not ours: names could repeat
+            raise SystemExit(f"zforce: {path} is not a map of counters; restore it or move it away") from None
         counters[key] = value
         atomic_write_text(path, json.dumps(counters))
         return value

@@ -17,7 +17,7 @@ import pytest
 from zforce.common.bus import Bus
 from zforce.common.config import BusConfig
 from zforce.common.recording import read_log, summarize
-from tests.helpers import (check_every_chunk_accounted, free_port, instance_of, kill_group, launcher_summary,
+from tests.helpers import (check_every_chunk_accounted, free_port, kill_group, launcher_summary,
                            ledger, pid_of, pids_of, run_zforce, start_zforce, stop, traj_chunks, wait_for)
 
 pytestmark = pytest.mark.timeout(300)
