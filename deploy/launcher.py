@@ -118,6 +118,7 @@ class Child:
     started: float = 0.0
     gone_since: float | None = None   # when its token went while the process still ran
     warned_silent: bool = False
+    log_offset: int = 0               # where this incarnation's lines begin in its log
 
     @property
     def label(self) -> str:
@@ -143,14 +144,15 @@ class Launcher:
         self.events: list[dict] = []
 
     # ---------------------------------------------------------------------------- outcome
-    def _fail(self, code: int, reason: str) -> None:
-        """Stop the run; the first failure names the reason and the exit code."""
+    def _fail(self, code: int, reason: str, detail: str = "") -> None:
+        """Stop the run; the first failure names the reason and the exit code. ``detail`` (a
+        child's log tail) goes to the terminal only."""
         if not self.stopping or self.code == EXIT_OK:
             self.stop_reason = reason
         self.stopping = True
         if self.code == EXIT_OK:
             self.code = code
-        print(f"zforce: {reason}", file=sys.stderr, flush=True)
+        print(f"zforce: {reason}" + (f"\n{detail}" if detail else ""), file=sys.stderr, flush=True)
 
     # ---------------------------------------------------------------------------- children
     def _counter(self, key: str) -> int:
@@ -168,8 +170,10 @@ class Launcher:
         return value
 
     def _spawn(self, role: str, name: str, extra: list[str], token: str, **fields) -> Child:
+        log_path = self.run_dir / "logs" / f"{name}.log"
+        offset = log_path.stat().st_size if log_path.exists() else 0
         process = spawn_role(role, name, self.run_dir, extra)
-        child = Child(role, name, process, token, started=time.monotonic(), **fields)
+        child = Child(role, name, process, token, started=time.monotonic(), log_offset=offset, **fields)
         self.children[name] = child
         self.events.append({"t": time.time(), "event": "start", "name": child.label, "pid": process.pid})
         return child
@@ -204,6 +208,10 @@ class Launcher:
 
     def _log_path(self, child: Child) -> Path:
         return self.run_dir / "logs" / f"{child.name}.log"
+
+    def _tail(self, child: Child) -> str:
+        """The last lines this incarnation wrote (a restart appends to its predecessor's log)."""
+        return log_tail(self._log_path(child), start=child.log_offset)
 
     def _stop(self, children: list[Child], timeout_s: float = 60.0) -> None:
         stop_processes({child.label: child.process for child in children}, timeout_s)
@@ -261,12 +269,12 @@ class Launcher:
                 if code is not None:
                     del self.children[other.name]
                     self.exit_codes[other.label] = code
-                    tail = log_tail(self._log_path(other))
+                    tail = self._tail(other)
                     disk = is_disk_error(code, tail)
                     self._fail(EXIT_DISK if disk else EXIT_FAILED,
                                f"{other.name} exited with {code} during start-up"
                                + (" (disk full or not writable)" if disk else "")
-                               + f"; see {self._log_path(other)}\n{tail}")
+                               + f"; see {self._log_path(other)}", tail)
                     return False
             time.sleep(0.1)
         if not self.stopping:
@@ -406,10 +414,10 @@ class Launcher:
         self.children.pop(child.name, None)
         self.exit_codes[child.label] = code
         self.events.append({"t": time.time(), "event": "exit", "name": child.label, "code": code})
-        tail = log_tail(self._log_path(child))
+        tail = self._tail(child)
         if is_disk_error(code, tail):  # a restart would only fail again
             self._fail(EXIT_DISK, f"{child.label} stopped: disk full or not writable (exit {code}); "
-                                  f"its log, {self._log_path(child)}, ends:\n{tail}")
+                                  f"its log, {self._log_path(child)}, ends:", tail)
             return
         if child.role == "actor":
             if code == 0:
@@ -430,7 +438,7 @@ class Launcher:
         if used >= cfg.launch.max_restarts:
             self._fail(EXIT_FAILED, f"the {role} died (exit {code}) and its restarts are exhausted "
                                     f"(launch.max_restarts = {cfg.launch.max_restarts}); its log, "
-                                    f"{self._log_path(child)}, ends:\n{tail}")
+                                    f"{self._log_path(child)}, ends:", tail)
             return
         self.restarts[role] = used + 1
         print(f"zforce: the {role} died (exit {code}); restarting it ({used + 1}/{cfg.launch.max_restarts}); "

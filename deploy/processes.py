@@ -49,11 +49,12 @@ def spawn_role(role: str, name: str, run_dir: Path, extra: list[str]) -> subproc
     return process
 
 
-def log_tail(path: Path, lines: int = 6, max_bytes: int = 16384) -> str:
-    """The last ``lines`` non-empty lines of a process log (for a terminal message), or ''."""
+def log_tail(path: Path, lines: int = 6, max_bytes: int = 16384, start: int = 0) -> str:
+    """The last ``lines`` non-empty lines of a process log from byte ``start`` on (for a terminal
+    message), or ''."""
     try:
         with open(path, "rb") as f:
-            f.seek(max(0, f.seek(0, os.SEEK_END) - max_bytes))
+            f.seek(max(start, f.seek(0, os.SEEK_END) - max_bytes))
             text = f.read().decode("utf-8", "replace")
     except OSError:
         return ""

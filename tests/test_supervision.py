@@ -130,7 +130,7 @@ def test_run_view_checks_episode_summaries_against_their_key():
                                             "malformed": 1}
 
 
-def test_a_child_exiting_with_3_stops_the_run_as_a_disk_error_without_restart(tmp_path):
+def test_a_child_exiting_with_3_stops_the_run_as_a_disk_error_without_restart(tmp_path, capsys):
     from zforce.deploy.configs import load
     from zforce.deploy.launcher import Child, Launcher
 
@@ -143,7 +143,8 @@ def test_a_child_exiting_with_3_stops_the_run_as_a_disk_error_without_restart(tm
     launcher._on_exit(Child("record", "recorder", process, "k", instance="0-aa"), 3)
     assert launcher.stopping and launcher.code == 3 and launcher.children == {}
     assert launcher.restarts["recorder"] == 0
-    assert "disk full or not writable" in launcher.stop_reason and "No space left" in launcher.stop_reason
+    assert "disk full or not writable" in launcher.stop_reason
+    assert "  | OSError: [Errno 28] No space left on device" in capsys.readouterr().err  # its log's tail
 
 
 # ------------------------------------------------------------------------------------ kill -9
@@ -184,6 +185,41 @@ def test_killed_recorder_is_restarted_and_the_run_completes_with_nothing_lost(tm
     assert summary["restarts"]["recorder"] == 1 and summary["lost"] == {}
     assert (run_dir / "log-001.mcap").exists()  # the restarted recorder went on in the next file
     accounted_or_xfail(run_dir, RECORDER_RECOVERS, "the recorder's recovery (bus branch)", allow_truncated=True)
+
+
+def test_learner_killed_before_its_first_checkpoint_is_restarted_and_the_run_completes(tmp_path):
+    run_dir, log_path = tmp_path / "run", tmp_path / "launch.log"
+    launcher = start_debug(run_dir, log_path, env_steps=6000)
+    try:
+        pid = wait_for(lambda: pids_of(log_path.read_text(), "learner"), 60, "the learner to start")[0]
+        wait_for(lambda: "starting the recorder" in log_path.read_text(), 60, "the learner's token")
+        assert not list((run_dir / "checkpoints").glob("policy-v*.json"))
+        os.kill(pid, signal.SIGKILL)
+        code = launcher.wait(240)
+    finally:
+        kill_group(launcher) if launcher.poll() is None else None
+    try:
+        assert code == 0, log_path.read_text()
+    except AssertionError:
+        if not LEDGER_DURABLE:
+            pytest.xfail("needs --resume without a checkpoint (learner branch)")
+        raise
+    assert launcher_summary(run_dir)["restarts"]["learner"] == 1
+    check_every_chunk_accounted(run_dir)
+
+
+def test_recorder_out_of_restarts_exits_non_zero(tmp_path):
+    run_dir, log_path = tmp_path / "run", tmp_path / "launch.log"
+    launcher = start_debug(run_dir, log_path, "--set", "launch.max_restarts=0")
+    try:
+        pid = wait_for(lambda: pids_of(log_path.read_text(), "recorder"), 60, "the recorder to start")[0]
+        wait_for(lambda: learner_received(log_path) >= 400, 90, "the run to be under way")
+        os.kill(pid, signal.SIGKILL)
+        assert launcher.wait(120) == 1, log_path.read_text()
+    finally:
+        kill_group(launcher) if launcher.poll() is None else None
+    assert "the recorder died (exit -9) and its restarts are exhausted" in log_path.read_text()
+    assert launcher_summary(run_dir)["exit_code"] == 1
 
 
 def test_killed_actor_and_sigstopped_actor_lose_nothing(tmp_path):
