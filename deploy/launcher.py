@@ -305,7 +305,11 @@ class Launcher:
         port = cfg.launch.port or free_port()
         self.endpoint = f"tcp/127.0.0.1:{port}"
         print(f"zforce: run {cfg.name} in {self.run_dir} (bus {self.endpoint})", flush=True)
-        self.bus = Bus(BusConfig(mode="peer", listen=[self.endpoint]), cfg.name)
+        try:
+            self.bus = Bus(BusConfig(mode="peer", listen=[self.endpoint]), cfg.name)
+        except zenoh.ZError as exc:  # most often launch.port is taken
+            raise SystemExit(f"zforce: cannot listen on {self.endpoint} ({exc}): is launch.port = {port} "
+                             f"in use? Choose another, or 0 for a free one") from None
         self.stats_sub = self.bus.subscribe(self.bus.topics.stats(), capacity=4096, ring=True)
         self.episode_sub = self.bus.subscribe(self.bus.topics.episodes(), capacity=65536)
         self.alive_sub = self.bus.watch_liveliness(self.bus.topics.alive())

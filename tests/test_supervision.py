@@ -434,3 +434,16 @@ def test_concurrent_atomic_writes_of_one_file_never_collide(tmp_path):
     data = target.read_bytes()
     assert len(data) == 4096 and len(set(data)) == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == [target.name]  # no temporary file left
+
+
+def test_a_taken_port_is_a_clear_error(tmp_path):
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        result = run_zforce("launch", "debug", "--run-dir", str(tmp_path / "run"), "--set", f"launch.port={port}",
+                            timeout=60)
+    assert result.returncode == 1, result.stdout + result.stderr
+    assert f"cannot listen on tcp/127.0.0.1:{port}" in result.stderr and "Traceback" not in result.stderr
