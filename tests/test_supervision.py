@@ -187,6 +187,29 @@ def test_killed_recorder_is_restarted_and_the_run_completes_with_nothing_lost(tm
     accounted_or_xfail(run_dir, RECORDER_RECOVERS, "the recorder's recovery (bus branch)", allow_truncated=True)
 
 
+def test_sigstopped_learner_is_killed_restarted_and_the_run_completes(tmp_path):
+    run_dir, log_path = tmp_path / "run", tmp_path / "launch.log"
+    launcher = start_debug(run_dir, log_path, env_steps=12_000)
+    try:
+        pid = wait_for(lambda: pids_of(log_path.read_text(), "learner"), 60, "the learner to start")[0]
+        wait_for(lambda: len(list((run_dir / "checkpoints").glob("policy-v*.json"))) >= 2, 90, "two checkpoints")
+        os.kill(pid, signal.SIGSTOP)
+        try:
+            wait_for(lambda: "stopped answering" in log_path.read_text(), 40, "the launcher to see the learner hung")
+        finally:
+            try:
+                os.kill(pid, signal.SIGCONT)
+            except ProcessLookupError:
+                pass
+        assert launcher.wait(240) == 0, log_path.read_text()
+    finally:
+        kill_group(launcher) if launcher.poll() is None else None
+    summary = launcher_summary(run_dir)
+    assert summary["restarts"]["learner"] == 1 and summary["exit_codes"][f"learner/{summary['instances']['learner'][0]}"] == -9
+    assert summary["counts"]["learner_received_steps"] >= 12_000
+    accounted_or_xfail(run_dir, LEDGER_DURABLE, "the learner's durable ledger (learner branch)")
+
+
 def test_learner_killed_before_its_first_checkpoint_is_restarted_and_the_run_completes(tmp_path):
     run_dir, log_path = tmp_path / "run", tmp_path / "launch.log"
     launcher = start_debug(run_dir, log_path, env_steps=6000)
