@@ -4,7 +4,12 @@
   default (DROP) loses messages under load. Only stats use DROP.
 - Subscribers receive into a bounded handler (FIFO blocks the sender's side when full, ring keeps
   the newest) and are drained by the caller's own loop, never worked on in Zenoh's dispatch
-  thread, which is shared by every subscriber of the session.
+  thread, which is shared by every subscriber of the session. :class:`DroppingSubscription`
+  is the exception for lossy traffic: a tiny callback that drops and counts overflow.
+- Reliable publishers keep a history of ``bus.recovery_s`` (sized in samples by
+  :func:`history_samples`); ``subscribe(..., recover=True)`` fetches what it missed from it and
+  counts what is gone (:meth:`Subscription.misses`). Both are Zenoh's ``zenoh.ext`` advanced
+  publisher and subscriber; no session timestamping is needed (the history is bounded by count).
 - Every put carries an 8-byte attachment: the sender's wall-clock time in ns, which becomes the
   MCAP ``publish_time``.
 
@@ -13,19 +18,27 @@ Key expressions: ``zforce/<run>/<topic>/...``, built by :mod:`zforce.common.topi
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import json
 import logging
+import math
 import struct
+import threading
 import time
 from typing import Callable, Iterator
 
 import zenoh
+import zenoh.ext as zenoh_ext
 
 from zforce.common.config import BusConfig
-from zforce.common.topics import Topics
+from zforce.common.topics import Topics, kind_of
 
 log = logging.getLogger(__name__)
+
+# Period of a reliable publisher's heartbeat (sent only when it published since the last one).
+HEARTBEAT_S = 1.0
+
 @dataclasses.dataclass
 class Received:
     key: str
@@ -74,11 +87,61 @@ def _sample_to_received(sample) -> Received:
 
 
 class Subscription:
-    """A subscriber draining into a bounded handler; keep a reference or it is undeclared."""
+    """A subscriber draining into a bounded handler; keep a reference or it is undeclared.
 
-    def __init__(self, session: zenoh.Session, key: str, capacity: int, ring: bool):
+    ``recover=True`` makes it a Zenoh advanced subscriber: it detects, per publisher, the
+    samples it missed (sequence numbers carried by :class:`Publisher`'s advanced publisher and
+    its heartbeat), fetches them from that publisher's history (late joiners and publishers
+    that come back get the history too), and counts what the history no longer holds in
+    :meth:`misses`. Recovered samples arrive late, so out of order.
+    """
+
+    def __init__(self, session: zenoh.Session, key: str, capacity: int, ring: bool,
+                 recover: bool = False):
         handler = zenoh.handlers.RingChannel(capacity) if ring else zenoh.handlers.FifoChannel(capacity)
-        self._subscriber = session.declare_subscriber(key, handler)
+        self.key = key
+        self._extras: list = []
+        self._lock = threading.Lock()
+        self._missed: collections.Counter = collections.Counter()  # publisher key -> samples
+        self._source_keys: dict[str, str] = {}  # str(EntityGlobalId) -> publisher key
+        if not recover:
+            self._subscriber = session.declare_subscriber(key, handler)
+            return
+        if ring:
+            raise ValueError("recover=True needs a FIFO: a ring drops what recovery fetched")
+        self._subscriber = zenoh_ext.declare_advanced_subscriber(
+            session, key, handler,
+            history=zenoh_ext.HistoryConfig(detect_late_publishers=True),
+            recovery=zenoh_ext.RecoveryConfig(periodic_queries=None, heartbeat=True),
+            subscriber_detection=True)
+        # Both callbacks run in Zenoh's threads: they only touch two small dicts under a lock.
+        self._extras.append(self._subscriber.detect_publishers(self._on_publisher, history=True))
+        self._extras.append(self._subscriber.sample_miss_listener(self._on_miss))
+
+    def _on_publisher(self, sample) -> None:
+        # An advanced publisher's token: <publisher key>/@adv/pub/<zid>/<eid>/...
+        token = str(sample.key_expr)
+        if "/@adv/pub/" not in token:
+            return
+        publisher_key, rest = token.split("/@adv/pub/", 1)
+        parts = rest.split("/")
+        if len(parts) >= 2:
+            with self._lock:
+                self._source_keys[_source_name(parts[0], parts[1])] = publisher_key
+
+    def _on_miss(self, miss) -> None:
+        source = miss.source
+        name = _source_name(str(source.zid), str(source.eid))
+        with self._lock:
+            key = self._source_keys.get(name, f"unknown-publisher/{name}")
+            self._missed[key] += int(miss.nb)
+        log.warning("%d samples from %s are lost beyond recovery (no longer in its history)",
+                    miss.nb, key)
+
+    def misses(self) -> dict[str, int]:
+        """Samples known to be missed beyond recovery, per publisher key (recover=True only)."""
+        with self._lock:
+            return dict(self._missed)
 
     def try_recv(self) -> Received | None:
         sample = self._subscriber.try_recv()
@@ -103,15 +166,90 @@ class Subscription:
             yield _sample_to_received(sample)
 
     def close(self) -> None:
-        self._subscriber.undeclare()
+        for entity in (*self._extras, self._subscriber):
+            try:
+                entity.undeclare()
+            except Exception:  # already gone with a closing session
+                pass
+        self._extras.clear()
+
+
+def _source_name(zid: str, eid: str) -> str:
+    return f"{zid.lower()}/{eid}"
+
+
+class DroppingSubscription:
+    """A subscriber that can never block its senders: samples go into a bounded queue from a
+    callback that drops (and counts, per kind of key) whatever does not fit, and ignores keys
+    for which ``skip(key)`` is true (those have their own subscription).
+
+    For traffic where losing samples is acceptable but silence is not (stats, unknown keys): a
+    FIFO handler would block Zenoh's delivery when full, and with it every put of this process
+    that the subscription matches, including its own.
+    """
+
+    def __init__(self, session: zenoh.Session, key: str, capacity: int,
+                 skip: Callable[[str], bool] = lambda key: False):
+        self.capacity = capacity
+        self.dropped: collections.Counter = collections.Counter()  # kind_of(key) -> samples
+        self._queue: collections.deque = collections.deque()
+        self._skip = skip
+
+        def on_sample(sample) -> None:  # Zenoh's thread: cheap, never waits
+            key = str(sample.key_expr)
+            if self._skip(key):
+                return
+            if len(self._queue) >= self.capacity:
+                self.dropped[kind_of(key)] += 1
+                return
+            self._queue.append(_sample_to_received(sample))
+
+        self._subscriber = session.declare_subscriber(key, on_sample)
+
+    def drain(self, limit: int = 1 << 30) -> Iterator[Received]:
+        for _ in range(limit):
+            try:
+                yield self._queue.popleft()
+            except IndexError:
+                return
+
+    def close(self) -> None:
+        try:
+            self._subscriber.undeclare()
+        except Exception:  # already gone with a closing session
+            pass
+
+
+def history_samples(config: BusConfig, key: str) -> int:
+    """How many samples a reliable publisher on ``key`` keeps for receivers that come back:
+    ``recovery_s`` at the bounded rate ``history_rate_hz`` (weights: at most ``weights_history``)."""
+    samples = math.ceil(config.recovery_s * config.history_rate_hz)
+    return min(samples, config.weights_history) if kind_of(key) == "weights" else samples
 
 
 class Publisher:
-    def __init__(self, session: zenoh.Session, key: str, reliable: bool):
+    """A publisher; reliable ones (BLOCK) keep ``history`` samples for late or returning
+    receivers (a Zenoh advanced publisher: cache, sequence numbers, a heartbeat announcing the
+    last one, and a liveliness token so subscribers detect it and fetch its history)."""
+
+    def __init__(self, session: zenoh.Session, key: str, reliable: bool, history: int = 0):
         congestion = zenoh.CongestionControl.BLOCK if reliable else zenoh.CongestionControl.DROP
         self.key = key
-        self._publisher = session.declare_publisher(
-            key, congestion_control=congestion, reliability=zenoh.Reliability.RELIABLE)
+        if reliable and history > 0:
+            self._publisher = zenoh_ext.declare_advanced_publisher(
+                session, key, congestion_control=congestion, reliability=zenoh.Reliability.RELIABLE,
+                # Replies to recovery queries must not be dropped either (the default is DROP,
+                # which lost part of a large recovery burst in our trials).
+                cache=zenoh_ext.CacheConfig(history, replies_config=zenoh_ext.RepliesConfig(
+                    congestion_control=zenoh.CongestionControl.BLOCK)),
+                # A heartbeat (only when something new was sent) lets a receiver notice that it
+                # missed the last samples even when no later sample comes to reveal the gap.
+                sample_miss_detection=zenoh_ext.MissDetectionConfig(
+                    heartbeat=None, sporadic_heartbeat=HEARTBEAT_S),
+                publisher_detection=True)
+        else:
+            self._publisher = session.declare_publisher(
+                key, congestion_control=congestion, reliability=zenoh.Reliability.RELIABLE)
 
     def put(self, payload: bytes) -> None:
         self._publisher.put(payload, attachment=_stamp())
@@ -131,10 +269,16 @@ class Bus:
         self._keep: list = []
 
     def publisher(self, key: str, *, reliable: bool = True) -> Publisher:
-        return Publisher(self.session, key, reliable)
+        """Reliable (BLOCK) publishers keep :func:`history_samples` samples; DROP ones none."""
+        return Publisher(self.session, key, reliable, history_samples(self.config, key) if reliable else 0)
 
-    def subscribe(self, key: str, *, capacity: int = 1024, ring: bool = False) -> Subscription:
-        return Subscription(self.session, key, capacity, ring)
+    def subscribe(self, key: str, *, capacity: int = 1024, ring: bool = False,
+                  recover: bool = False) -> Subscription:
+        return Subscription(self.session, key, capacity, ring, recover)
+
+    def subscribe_dropping(self, key: str, *, capacity: int,
+                           skip: Callable[[str], bool] = lambda key: False) -> DroppingSubscription:
+        return DroppingSubscription(self.session, key, capacity, skip)
 
     def serve(self, key: str, reply: Callable[[], bytes | None]) -> None:
         """Answer queries on ``key`` with ``reply()``'s bytes (nothing when it returns None)."""

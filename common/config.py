@@ -36,6 +36,19 @@ class BusConfig:
     connect: list[str] = field(default_factory=list)   # endpoints to connect to
     multicast_scouting: bool = False                   # off: explicit endpoints only
     shared_memory: bool = True                         # Zenoh SHM between local processes
+    # How long reliable publishers keep what they sent, for receivers that come back (a
+    # recorder or learner paused, restarted or slow): what they miss within this is recovered,
+    # beyond it detected and counted (Bus section of docs/architecture.md).
+    recovery_s: float = 30.0
+    # Upper bound on one reliable publisher's rate, in samples/s: its history holds
+    # ceil(recovery_s * history_rate_hz) samples (Zenoh caches count samples, not seconds).
+    history_rate_hz: float = 100.0
+    # Weights are big and superseded by the next version: their history is capped at this.
+    weights_history: int = 8
+
+    def __post_init__(self):
+        if not (self.recovery_s > 0 and self.history_rate_hz > 0 and self.weights_history >= 1):
+            raise ConfigError("bus.recovery_s: recovery_s and history_rate_hz must be > 0, weights_history >= 1")
 
 
 @dataclass
@@ -166,7 +179,12 @@ class RecorderConfig:
     chunk_kib: int = 256
     flush_interval_s: float = 1.0
     max_file_mib: int = 1024
-    queue_samples: int = 65536
+    queue_samples: int = 65536       # per data key (traj, episodes, weights, starts): FIFO, never dropped
+    other_queue_samples: int = 16384  # stats and unknown keys: overflow is dropped and counted
+
+    def __post_init__(self):
+        if not (self.queue_samples >= 1 and self.other_queue_samples >= 1):
+            raise ConfigError("recorder.queue_samples: queue_samples and other_queue_samples must be >= 1")
 
 
 @dataclass

@@ -161,9 +161,15 @@ class RunLog:
 
     def _close_file(self) -> None:
         if self._writer is not None:
-            self._writer.finish()
-            self._file.close()
-            self._writer = self._file = None
+            writer, file, self._writer, self._file = self._writer, self._file, None, None
+            try:
+                writer.finish()
+            finally:  # a full disk fails finish(): still let go of the file, then raise
+                try:
+                    file.close()
+                except OSError:
+                    if not file.closed:
+                        raise
 
     def _channel(self, key: str) -> int:
         channel = self._channels.get(key)

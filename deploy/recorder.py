@@ -1,13 +1,27 @@
 """The recorder role: every key under ``zforce/<run>/**`` to MCAP, bytes as received.
 
-Its own process, so a slow disk never slows the learner. Liveliness changes (a process joining
-or dying) are recorded too, as ``alive`` messages on the token's key. The open MCAP chunk is
-flushed on a timer and whenever the bus goes quiet, so a ``kill -9`` loses at most about
-``recorder.flush_interval_s`` of data and the file stays readable up to its last chunk.
+Its own process, so a slow disk never slows the learner. Two paths in, so that nothing can
+stall it:
+
+- data keys (traj, episodes, weights, starts): one recovering FIFO subscription each
+  (``Bus.subscribe(recover=True)``); never dropped, what is missed while the recorder is
+  paused or restarting is fetched from the publishers' history, and what is gone beyond it is
+  reported as ``lost/recorder/<key tail>`` in its stats and logged.
+- everything else (stats, including its own, and unknown keys): a bounded queue fed by a
+  callback that drops and counts overflow (``recorder/dropped/<kind>``), so a flood on some key
+  cannot fill a FIFO and block Zenoh's delivery, and with it the recorder's own stats put.
+
+Liveliness changes (a process joining or dying) are recorded too, as ``alive`` messages on the
+token's key. The open MCAP chunk is flushed on a timer and whenever the bus goes quiet, so a
+``kill -9`` loses at most about ``recorder.flush_interval_s`` of data and the file stays readable
+up to its last chunk. A recorder restarted in a folder skips trajectory chunks already in its
+files (publishers' history re-sends them), counting ``recorder/duplicates_skipped``. A write that
+fails (disk full, read-only) ends it with one log line and exit code 3.
 """
 
 from __future__ import annotations
 
+import collections
 import logging
 import time
 from pathlib import Path
@@ -18,32 +32,88 @@ import zenoh
 from zforce.common.bus import Bus
 from zforce.common.config import RunConfig, to_dict
 from zforce.common.process import StopFlag, drain_until_quiet
-from zforce.common.protocol import Stats, encode
-from zforce.common.recording import RunLog
+from zforce.common.protocol import Stats, encode, peek
+from zforce.common.recording import RunLog, read_log
+from zforce.common.topics import split
 
 log = logging.getLogger(__name__)
+
+# Keys whose samples must all be recorded; the rest (stats, unknown) may be dropped, counted.
+DATA_SEGMENTS = ("traj", "episodes", "weights", "starts")
+EXIT_CANNOT_WRITE = 3
+
+
+def recorded_chunks(run_dir: Path, stem: str = "log") -> set[tuple[str, int]]:
+    """(actor, seq) of every trajectory chunk already in the folder's log files (a restarted
+    recorder's predecessors); a cut or damaged file contributes what is readable."""
+    paths = sorted(Path(run_dir).glob(f"{stem}-*.mcap"))
+    seen: set[tuple[str, int]] = set()
+    if paths:
+        for message in read_log(paths, topics=["zforce/*/traj/**"]):
+            header = peek(message.payload)
+            if header is not None and header.actor is not None and header.seq is not None:
+                seen.add((header.actor, header.seq))
+    return seen
+
+
+def _is_data(key: str) -> bool:
+    parts = split(key)
+    return parts is not None and parts[1] in DATA_SEGMENTS
+
+
+def _cannot_write(exc: OSError, path) -> int:
+    log.error("recorder: cannot write %s: %s", exc.filename or path, exc.strerror or exc)
+    return EXIT_CANNOT_WRITE
 
 
 def run_recorder(config: RunConfig, run_dir: Path, recorder_id: str = "0") -> int:
     stop = StopFlag()
     cfg = config.recorder
-    run_log = RunLog(Path(run_dir), stem="log", config=to_dict(config), chunk_size=cfg.chunk_kib * 1024,
-                     flush_interval_s=cfg.flush_interval_s, max_file_bytes=cfg.max_file_mib << 20)
+    run_dir = Path(run_dir)
+    already = recorded_chunks(run_dir)
+    try:
+        run_log = RunLog(run_dir, stem="log", config=to_dict(config), chunk_size=cfg.chunk_kib * 1024,
+                         flush_interval_s=cfg.flush_interval_s, max_file_bytes=cfg.max_file_mib << 20)
+    except OSError as exc:
+        return _cannot_write(exc, run_dir)
     bus = Bus(config.bus, config.name)
-    subscription = bus.subscribe(bus.topics.all(), capacity=cfg.queue_samples)
-    liveliness = bus.watch_liveliness(bus.topics.alive())
-    stats_pub = bus.publisher(bus.topics.stats("recorder", recorder_id), reliable=False)
-    bus.token(bus.topics.alive("recorder", recorder_id))
-    log.info("recorder up: writing %s", run_log.paths[-1] if run_log.paths else run_dir)
+    topics = bus.topics
+    data_subs = [bus.subscribe(topics.key(segment, "**"), capacity=cfg.queue_samples, recover=True)
+                 for segment in DATA_SEGMENTS]
+    other_sub = bus.subscribe_dropping(topics.all(), capacity=cfg.other_queue_samples, skip=_is_data)
+    liveliness = bus.watch_liveliness(topics.alive())
+    stats_pub = bus.publisher(topics.stats("recorder", recorder_id), reliable=False)
+    bus.token(topics.alive("recorder", recorder_id))
+    log.info("recorder up: writing %s (%d chunks already recorded in this folder)",
+             run_log.paths[-1] if run_log.paths else run_dir, len(already))
     started = time.monotonic()
     last_stats = 0.0
+    rejected: collections.Counter = collections.Counter()
+    duplicates = 0
+    reported_lost: dict[str, int] = {}
+    prefix = topics.key("")
+
+    def write(received) -> None:
+        nonlocal duplicates
+        if received.attachment_error:  # recorded anyway, stamped with the receive time
+            rejected[received.attachment_error] += 1
+        if received.key.startswith(topics.key("traj", "")):
+            header = peek(received.payload)
+            if header is not None and header.actor is not None and header.seq is not None:
+                ident = (header.actor, header.seq)
+                if ident in already:  # re-sent from a publisher's history: recorded before
+                    duplicates += 1
+                    return
+                already.add(ident)
+        run_log.write(received.key, received.payload, log_time_ns=received.receive_time_ns,
+                      publish_time_ns=received.publish_time_ns or received.receive_time_ns)
 
     def drain() -> int:
         n = 0
-        for received in subscription.drain(4096):
-            run_log.write(received.key, received.payload, log_time_ns=received.receive_time_ns,
-                          publish_time_ns=received.publish_time_ns or received.receive_time_ns)
-            n += 1
+        for subscription in (*data_subs, other_sub):
+            for received in subscription.drain(4096):
+                write(received)
+                n += 1
         while (sample := liveliness.try_recv()) is not None:
             event = "put" if sample.kind == zenoh.SampleKind.PUT else "delete"
             key = str(sample.key_expr)
@@ -53,13 +123,30 @@ def run_recorder(config: RunConfig, run_dir: Path, recorder_id: str = "0") -> in
             n += 1
         return n
 
+    def lost() -> dict[str, int]:
+        out: collections.Counter = collections.Counter()
+        for subscription in data_subs:
+            for key, count in subscription.misses().items():
+                out[f"lost/recorder/{key[len(prefix):] if key.startswith(prefix) else key}"] += count
+        for name, count in out.items():
+            if count != reported_lost.get(name):
+                log.warning("recorder: %d samples of %s missed beyond recovery (bus.recovery_s = %g s)",
+                            count, name[len("lost/recorder/"):], config.bus.recovery_s)
+                reported_lost[name] = count
+        return dict(out)
+
     def publish_stats() -> None:
         elapsed = max(time.monotonic() - started, 1e-9)
-        stats_pub.put(encode(Stats(role="recorder", id=recorder_id, metrics={
+        metrics = {
             "recorder/messages": run_log.messages_written, "recorder/bytes": run_log.bytes_written,
             "rate/recorder_mb_per_s": run_log.bytes_written / elapsed / 1e6,
-            "recorder/files": len(run_log.paths)})))
+            "recorder/files": len(run_log.paths), "recorder/duplicates_skipped": duplicates,
+            **{f"recorder/dropped/{kind}": n for kind, n in other_sub.dropped.items()},
+            **{f"recorder/rejected/{reason}": n for reason, n in rejected.items()},
+            **(losses := lost()), "recorder/lost": sum(losses.values())}
+        stats_pub.put(encode(Stats(role="recorder", id=recorder_id, metrics=metrics)))
 
+    code = 0
     unflushed = 0
     try:
         while not stop:
@@ -74,9 +161,19 @@ def run_recorder(config: RunConfig, run_dir: Path, recorder_id: str = "0") -> in
                 publish_stats()
                 last_stats = time.monotonic()
         drain_until_quiet(drain)  # the launcher stops the recorder last
+        publish_stats()  # the final word: what was lost, dropped, skipped ...
+        drain()  # ... recorded too (local delivery to our own callback is immediate)
+    except OSError as exc:
+        code = _cannot_write(exc, run_log.paths[-1] if run_log.paths else run_dir)
     finally:
-        run_log.close()
+        try:
+            run_log.close()
+        except OSError as exc:
+            if code == 0:
+                code = _cannot_write(exc, run_log.paths[-1] if run_log.paths else run_dir)
         bus.close()
-    log.info("recorder stopped: %d messages, %.1f MB in %s", run_log.messages_written,
-             run_log.bytes_written / 1e6, ", ".join(str(p) for p in run_log.paths))
-    return 0
+    log.info("recorder stopped: %d messages, %.1f MB in %s; %d duplicates skipped, dropped %s, "
+             "rejected %s, lost %s", run_log.messages_written, run_log.bytes_written / 1e6,
+             ", ".join(str(p) for p in run_log.paths), duplicates, dict(other_sub.dropped),
+             dict(rejected), lost() or "none")
+    return code
