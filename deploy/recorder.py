@@ -135,7 +135,7 @@ def run_recorder(config: RunConfig, run_dir: Path, recorder_id: str = "0") -> in
                 reported_lost[name] = count
         return dict(out)
 
-    def publish_stats() -> None:
+    def publish_stats() -> bytes:
         elapsed = max(time.monotonic() - started, 1e-9)
         metrics = {
             "recorder/messages": run_log.messages_written, "recorder/bytes": run_log.bytes_written,
@@ -144,7 +144,9 @@ def run_recorder(config: RunConfig, run_dir: Path, recorder_id: str = "0") -> in
             **{f"recorder/dropped/{kind}": n for kind, n in other_sub.dropped.items()},
             **{f"recorder/rejected/{reason}": n for reason, n in rejected.items()},
             **(losses := lost()), "recorder/lost": sum(losses.values())}
-        stats_pub.put(encode(Stats(role="recorder", id=recorder_id, metrics=metrics)))
+        payload = encode(Stats(role="recorder", id=recorder_id, metrics=metrics))
+        stats_pub.put(payload)
+        return payload
 
     code = 0
     unflushed = 0
@@ -161,8 +163,10 @@ def run_recorder(config: RunConfig, run_dir: Path, recorder_id: str = "0") -> in
                 publish_stats()
                 last_stats = time.monotonic()
         drain_until_quiet(drain)  # the launcher stops the recorder last
-        publish_stats()  # the final word: what was lost, dropped, skipped ...
-        drain()  # ... recorded too (local delivery to our own callback is immediate)
+        # The final word (what was lost, dropped, skipped) goes into the log directly: our own
+        # put reaches our subscription through Zenoh, but not before we stop draining.
+        now = time.time_ns()
+        run_log.write(stats_pub.key, publish_stats(), log_time_ns=now, publish_time_ns=now)
     except OSError as exc:
         code = _cannot_write(exc, run_log.paths[-1] if run_log.paths else run_dir)
     finally:
