@@ -220,42 +220,58 @@ class DroppingSubscription:
             pass
 
 
-def history_samples(config: BusConfig, key: str) -> int:
-    """How many samples a reliable publisher on ``key`` keeps for receivers that come back:
-    ``recovery_s`` at the bounded rate ``history_rate_hz`` (weights: at most ``weights_history``)."""
-    samples = math.ceil(config.recovery_s * config.history_rate_hz)
-    return min(samples, config.weights_history) if kind_of(key) == "weights" else samples
+def history_samples(config: BusConfig, sample_bytes: int) -> int:
+    """How many samples a reliable publisher keeps for receivers that come back: ``recovery_s``
+    at the bounded rate ``history_rate_hz``, within ``history_mib`` for samples of this size."""
+    by_time = math.ceil(config.recovery_s * config.history_rate_hz)
+    by_memory = (config.history_mib << 20) // max(sample_bytes, 1)
+    return max(1, min(by_time, by_memory))
 
 
 class Publisher:
-    """A publisher; reliable ones (BLOCK) keep ``history`` samples for late or returning
-    receivers (a Zenoh advanced publisher: cache, sequence numbers, a heartbeat announcing the
-    last one, and a liveliness token so subscribers detect it and fetch its history)."""
+    """A publisher; a reliable one (BLOCK) given a ``history`` config keeps
+    :func:`history_samples` samples for late or returning receivers: a Zenoh advanced publisher
+    with a cache, sequence numbers, a heartbeat announcing the last one, and a liveliness token
+    so that subscribers detect it and fetch its history. It is declared at the first put, whose
+    size sizes the cache (the payloads of one key are of one size: chunks, weights of one model).
+    """
 
-    def __init__(self, session: zenoh.Session, key: str, reliable: bool, history: int = 0):
-        congestion = zenoh.CongestionControl.BLOCK if reliable else zenoh.CongestionControl.DROP
+    def __init__(self, session: zenoh.Session, key: str, reliable: bool,
+                 history: BusConfig | None = None):
         self.key = key
-        if reliable and history > 0:
-            self._publisher = zenoh_ext.declare_advanced_publisher(
-                session, key, congestion_control=congestion, reliability=zenoh.Reliability.RELIABLE,
-                # Replies to recovery queries must not be dropped either (the default is DROP,
-                # which lost part of a large recovery burst in our trials).
-                cache=zenoh_ext.CacheConfig(history, replies_config=zenoh_ext.RepliesConfig(
-                    congestion_control=zenoh.CongestionControl.BLOCK)),
-                # A heartbeat (only when something new was sent) lets a receiver notice that it
-                # missed the last samples even when no later sample comes to reveal the gap.
-                sample_miss_detection=zenoh_ext.MissDetectionConfig(
-                    heartbeat=None, sporadic_heartbeat=HEARTBEAT_S),
-                publisher_detection=True)
-        else:
+        self.history = 0  # samples kept, once declared
+        self._session = session
+        self._history_config = history if reliable else None
+        self._congestion = zenoh.CongestionControl.BLOCK if reliable else zenoh.CongestionControl.DROP
+        self._publisher = None
+        if self._history_config is None:
             self._publisher = session.declare_publisher(
-                key, congestion_control=congestion, reliability=zenoh.Reliability.RELIABLE)
+                key, congestion_control=self._congestion, reliability=zenoh.Reliability.RELIABLE)
+
+    def _declare_advanced(self, sample_bytes: int):
+        self.history = history_samples(self._history_config, sample_bytes)
+        log.debug("%s keeps %d samples of history", self.key, self.history)
+        return zenoh_ext.declare_advanced_publisher(
+            self._session, self.key, congestion_control=self._congestion,
+            reliability=zenoh.Reliability.RELIABLE,
+            # Replies to recovery queries must not be dropped either (the default is DROP,
+            # which lost part of a large recovery burst in our trials).
+            cache=zenoh_ext.CacheConfig(self.history, replies_config=zenoh_ext.RepliesConfig(
+                congestion_control=zenoh.CongestionControl.BLOCK)),
+            # A heartbeat (only when something new was sent) lets a receiver notice that it
+            # missed the last samples even when no later sample comes to reveal the gap.
+            sample_miss_detection=zenoh_ext.MissDetectionConfig(
+                heartbeat=None, sporadic_heartbeat=HEARTBEAT_S),
+            publisher_detection=True)
 
     def put(self, payload: bytes) -> None:
+        if self._publisher is None:
+            self._publisher = self._declare_advanced(len(payload))
         self._publisher.put(payload, attachment=_stamp())
 
     def close(self) -> None:
-        self._publisher.undeclare()
+        if self._publisher is not None:
+            self._publisher.undeclare()
 
 
 class Bus:
@@ -270,7 +286,7 @@ class Bus:
 
     def publisher(self, key: str, *, reliable: bool = True) -> Publisher:
         """Reliable (BLOCK) publishers keep :func:`history_samples` samples; DROP ones none."""
-        return Publisher(self.session, key, reliable, history_samples(self.config, key) if reliable else 0)
+        return Publisher(self.session, key, reliable, self.config)
 
     def subscribe(self, key: str, *, capacity: int = 1024, ring: bool = False,
                   recover: bool = False) -> Subscription:

@@ -40,15 +40,15 @@ class BusConfig:
     # recorder or learner paused, restarted or slow): what they miss within this is recovered,
     # beyond it detected and counted (Bus section of docs/architecture.md).
     recovery_s: float = 30.0
-    # Upper bound on one reliable publisher's rate, in samples/s: its history holds
-    # ceil(recovery_s * history_rate_hz) samples (Zenoh caches count samples, not seconds).
+    # Zenoh caches count samples, not seconds: a reliable publisher's history holds
+    # ceil(recovery_s * history_rate_hz) samples (history_rate_hz: an upper bound on its rate),
+    # but never more than history_mib of memory (counted in samples of its first put's size).
     history_rate_hz: float = 100.0
-    # Weights are big and superseded by the next version: their history is capped at this.
-    weights_history: int = 8
+    history_mib: int = 256
 
     def __post_init__(self):
-        if not (self.recovery_s > 0 and self.history_rate_hz > 0 and self.weights_history >= 1):
-            raise ConfigError("bus.recovery_s: recovery_s and history_rate_hz must be > 0, weights_history >= 1")
+        if not (self.recovery_s > 0 and self.history_rate_hz > 0 and self.history_mib >= 1):
+            raise ConfigError("bus.recovery_s: recovery_s and history_rate_hz must be > 0, history_mib >= 1")
 
 
 @dataclass

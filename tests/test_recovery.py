@@ -292,3 +292,13 @@ def test_full_disk_ends_the_recorder_with_exit_3_and_a_readable_file(tmp_path):
         if process is not None:
             kill_group(process)
         subprocess.run(["umount", "-l", str(disk)], check=False)
+
+
+def test_history_is_sized_by_time_and_bounded_by_memory():
+    from zforce.common.bus import history_samples
+
+    config = BusConfig(recovery_s=30.0, history_rate_hz=100.0, history_mib=256)
+    assert history_samples(config, 5_000) == 3000            # 30 s at <= 100 samples/s
+    assert history_samples(config, 10 << 20) == 25           # 10 MiB weights: 256 MiB / 10 MiB
+    assert history_samples(config, 1 << 30) == 1             # always at least the last one
+    assert history_samples(BusConfig(recovery_s=1.0), 5_000) == 100
