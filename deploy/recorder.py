@@ -56,6 +56,56 @@ def recorded_chunks(run_dir: Path, stem: str = "log") -> set[tuple[str, int]]:
     return seen
 
 
+class SeenChunks:
+    """Every (actor, seq) recorded in this folder, and the seqs missing among them.
+
+    Zenoh's miss detection only sees gaps after a publisher's first sample that reached us, so
+    a recorder that was stopped before an actor's first chunk arrived would never hear of the
+    chunks it missed. An actor numbers its chunks 0, 1, 2, ...: a seq below the highest one
+    seen that never came is missing too. Recovered chunks arrive late, so a seq only counts once
+    a higher one has been known for ``grace_s`` (``final=True``: at once).
+    """
+
+    def __init__(self, initial: set[tuple[str, int]], grace_s: float = 10.0):
+        self.grace_s = grace_s
+        self._seqs: dict[str, set[int]] = collections.defaultdict(set)
+        self._top: dict[str, int] = {}
+        self._low: dict[str, int] = collections.defaultdict(int)  # every seq below it is present
+        self._marks: dict[str, collections.deque] = collections.defaultdict(collections.deque)
+        for actor, seq in initial:
+            self.add(actor, seq)
+
+    def __len__(self) -> int:
+        return sum(len(seqs) for seqs in self._seqs.values())
+
+    def add(self, actor: str, seq: int) -> bool:
+        """False when (actor, seq) was recorded before."""
+        seqs = self._seqs[actor]
+        if seq in seqs:
+            return False
+        seqs.add(seq)
+        self._top[actor] = max(seq, self._top.get(actor, -1))
+        return True
+
+    def missing(self, final: bool = False) -> dict[str, int]:
+        """Actor -> seqs below its settled highest seq that were never recorded."""
+        now = time.monotonic()
+        out = {}
+        for actor, seqs in self._seqs.items():
+            marks = self._marks[actor]
+            marks.append((now, self._top[actor]))
+            while len(marks) > 1 and marks[1][0] <= now - self.grace_s:
+                marks.popleft()  # keep the newest mark that is old enough, and younger ones
+            settled = self._top[actor] if final else (marks[0][1] if marks[0][0] <= now - self.grace_s else -1)
+            low = self._low[actor]
+            while low in seqs:
+                low += 1
+            self._low[actor] = low
+            if settled >= low:
+                out[actor] = settled - low + 1 - sum(1 for seq in seqs if low < seq <= settled)
+        return out
+
+
 def _is_data(key: str) -> bool:
     parts = split(key)
     return parts is not None and parts[1] in DATA_SEGMENTS
@@ -70,7 +120,7 @@ def run_recorder(config: RunConfig, run_dir: Path, recorder_id: str = "0") -> in
     stop = StopFlag()
     cfg = config.recorder
     run_dir = Path(run_dir)
-    already = recorded_chunks(run_dir)
+    seen = SeenChunks(recorded_chunks(run_dir))
     try:
         run_log = RunLog(run_dir, stem="log", config=to_dict(config), chunk_size=cfg.chunk_kib * 1024,
                          flush_interval_s=cfg.flush_interval_s, max_file_bytes=cfg.max_file_mib << 20)
@@ -85,7 +135,7 @@ def run_recorder(config: RunConfig, run_dir: Path, recorder_id: str = "0") -> in
     stats_pub = bus.publisher(topics.stats("recorder", recorder_id), reliable=False)
     bus.token(topics.alive("recorder", recorder_id))
     log.info("recorder up: writing %s (%d chunks already recorded in this folder)",
-             run_log.paths[-1] if run_log.paths else run_dir, len(already))
+             run_log.paths[-1] if run_log.paths else run_dir, len(seen))
     started = time.monotonic()
     last_stats = 0.0
     rejected: collections.Counter = collections.Counter()
@@ -100,11 +150,9 @@ def run_recorder(config: RunConfig, run_dir: Path, recorder_id: str = "0") -> in
         if received.key.startswith(topics.key("traj", "")):
             header = peek(received.payload)
             if header is not None and header.actor is not None and header.seq is not None:
-                ident = (header.actor, header.seq)
-                if ident in already:  # re-sent from a publisher's history: recorded before
+                if not seen.add(header.actor, header.seq):  # re-sent from a history: recorded before
                     duplicates += 1
                     return
-                already.add(ident)
         run_log.write(received.key, received.payload, log_time_ns=received.receive_time_ns,
                       publish_time_ns=received.publish_time_ns or received.receive_time_ns)
 
@@ -123,11 +171,14 @@ def run_recorder(config: RunConfig, run_dir: Path, recorder_id: str = "0") -> in
             n += 1
         return n
 
-    def lost() -> dict[str, int]:
+    def lost(final: bool = False) -> dict[str, int]:
         out: collections.Counter = collections.Counter()
         for subscription in data_subs:
             for key, count in subscription.misses().items():
                 out[f"lost/recorder/{key[len(prefix):] if key.startswith(prefix) else key}"] += count
+        for actor, count in seen.missing(final).items():  # the two see the same gaps, or one of them
+            name = f"lost/recorder/traj/{actor}"
+            out[name] = max(out[name], count)
         for name, count in out.items():
             if count != reported_lost.get(name):
                 log.warning("recorder: %d samples of %s missed beyond recovery (bus.recovery_s = %g s)",
@@ -135,7 +186,7 @@ def run_recorder(config: RunConfig, run_dir: Path, recorder_id: str = "0") -> in
                 reported_lost[name] = count
         return dict(out)
 
-    def publish_stats() -> bytes:
+    def publish_stats(final: bool = False) -> bytes:
         elapsed = max(time.monotonic() - started, 1e-9)
         metrics = {
             "recorder/messages": run_log.messages_written, "recorder/bytes": run_log.bytes_written,
@@ -143,7 +194,7 @@ def run_recorder(config: RunConfig, run_dir: Path, recorder_id: str = "0") -> in
             "recorder/files": len(run_log.paths), "recorder/duplicates_skipped": duplicates,
             **{f"recorder/dropped/{kind}": n for kind, n in other_sub.dropped.items()},
             **{f"recorder/rejected/{reason}": n for reason, n in rejected.items()},
-            **(losses := lost()), "recorder/lost": sum(losses.values())}
+            **(losses := lost(final)), "recorder/lost": sum(losses.values())}
         payload = encode(Stats(role="recorder", id=recorder_id, metrics=metrics))
         stats_pub.put(payload)
         return payload
@@ -166,7 +217,7 @@ def run_recorder(config: RunConfig, run_dir: Path, recorder_id: str = "0") -> in
         # The final word (what was lost, dropped, skipped) goes into the log directly: our own
         # put reaches our subscription through Zenoh, but not before we stop draining.
         now = time.time_ns()
-        run_log.write(stats_pub.key, publish_stats(), log_time_ns=now, publish_time_ns=now)
+        run_log.write(stats_pub.key, publish_stats(final=True), log_time_ns=now, publish_time_ns=now)
     except OSError as exc:
         code = _cannot_write(exc, run_log.paths[-1] if run_log.paths else run_dir)
     finally:
@@ -179,5 +230,5 @@ def run_recorder(config: RunConfig, run_dir: Path, recorder_id: str = "0") -> in
     log.info("recorder stopped: %d messages, %.1f MB in %s; %d duplicates skipped, dropped %s, "
              "rejected %s, lost %s", run_log.messages_written, run_log.bytes_written / 1e6,
              ", ".join(str(p) for p in run_log.paths), duplicates, dict(other_sub.dropped),
-             dict(rejected), lost() or "none")
+             dict(rejected), lost(final=True) or "none")
     return code

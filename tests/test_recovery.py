@@ -156,11 +156,12 @@ def test_recorder_stopped_beyond_a_tiny_history_reports_the_loss(tmp_path):
     lost = {k: v for k, v in final.items() if k.startswith("lost/recorder/")}
     assert any(k.startswith("lost/recorder/traj/") and v > 0 for k, v in lost.items()), final
     assert final["recorder/lost"] == sum(lost.values())
-    # What was lost is what inspect finds missing (at least: a lost weights or episodes sample
-    # counts too, and inspect cannot see chunks lost after an actor's last recorded seq).
+    # Every chunk inspect finds missing is reported, per actor (the report may say more: chunks
+    # lost after an actor's last recorded seq are invisible to inspect).
     summary = summarize(run_dir)
-    missing = sum(len(a["missing_seq"]) for a in summary["actors"].values())
-    assert 0 < missing <= sum(v for k, v in lost.items() if "/traj/" in k)
+    assert any(a["missing_seq"] for a in summary["actors"].values()), summary["actors"]
+    for actor, info in summary["actors"].items():
+        assert len(info["missing_seq"]) <= lost.get(f"lost/recorder/traj/{actor}", 0), (actor, lost)
     assert "missed beyond recovery" in (run_dir / "logs" / "recorder.log").read_text()
 
 
@@ -302,3 +303,17 @@ def test_history_is_sized_by_time_and_bounded_by_memory():
     assert history_samples(config, 10 << 20) == 25           # 10 MiB weights: 256 MiB / 10 MiB
     assert history_samples(config, 1 << 30) == 1             # always at least the last one
     assert history_samples(BusConfig(recovery_s=1.0), 5_000) == 100
+
+
+def test_seen_chunks_counts_gaps_once_settled():
+    from zforce.deploy.recorder import SeenChunks
+
+    seen = SeenChunks({("a", 0), ("a", 1)}, grace_s=0.2)
+    assert not seen.add("a", 1) and seen.add("a", 5) and seen.add("b", 3)
+    assert seen.missing() == {}  # 2-4 (a) and 0-2 (b) may still be recovered
+    assert seen.missing(final=True) == {"a": 3, "b": 3}
+    time.sleep(0.3)
+    assert seen.missing() == {"a": 3, "b": 3}
+    assert seen.add("a", 3) and seen.add("b", 0)  # recovered late
+    assert seen.missing(final=True) == {"a": 2, "b": 2}
+    assert len(seen) == 6
