@@ -43,9 +43,11 @@ session = zenoh.open(config)
 time.sleep(1.0)  # let the declarations of the run's subscribers reach us
 publishers = [session.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP)
               for key in ("zforce/debug/junk/x", "zforce/debug/stats/junk/x")]
-for i in range(n):
+i, until = 0, time.monotonic() + 3.0  # at least n puts, and for at least 3 s (some stats ticks)
+while i < n or time.monotonic() < until:
     publishers[i % 2].put(b"x")
-print("flooded", n, flush=True)
+    i += 1
+print("flooded", i, flush=True)
 session.close()
 """
 
@@ -81,14 +83,16 @@ def assert_every_chunk_recorded(run_dir) -> dict:
 def test_flood_on_unused_and_stats_keys_does_not_stall_the_recorder(tmp_path):
     launcher, log_path, run_dir, port = launch(
         tmp_path, "learner.env_steps=20000", "launch.max_wall_s=240",
-        "recorder.other_queue_samples=1000")  # small, so that the flood certainly overflows it
+        # Small queues, so that the flood certainly overflows what it reaches (a FIFO it filled
+        # would block Zenoh's delivery, and with it the recorder's own stats put).
+        "recorder.queue_samples=1000", "recorder.other_queue_samples=1000")
     flood = None
     try:
         wait_for(lambda: pid_of(log_path.read_text(), "a0.0"), 120, "the actors to start")
         flood = subprocess.Popen([sys.executable, "-c", FLOOD, f"tcp/127.0.0.1:{port}", "200000"],
                                  cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         out, _ = flood.communicate(timeout=180)
-        assert "flooded 200000" in out, out
+        assert int(out.split("flooded ")[1].split()[0]) >= 200_000, out
         flood_end_ns = time.time_ns()
         code = launcher.wait(240)
         assert code == 0, log_path.read_text()[-3000:]
