@@ -43,7 +43,7 @@ class BusConfig:
     # Zenoh caches count samples, not seconds: a reliable publisher's history holds
     # ceil(recovery_s * history_rate_hz) samples (history_rate_hz: an upper bound on its rate),
     # but never more than history_mib of memory (counted in samples of its first put's size).
-    history_rate_hz: float = 100.0
+    history_rate_hz: float = 250.0
     history_mib: int = 256
 
     def __post_init__(self):

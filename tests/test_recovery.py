@@ -145,7 +145,7 @@ def test_recorder_stopped_20s_recovers_everything_from_history(tmp_path):
 
 
 def test_recorder_stopped_beyond_a_tiny_history_reports_the_loss(tmp_path):
-    # bus.recovery_s = 1 s: a history of 100 samples per publisher, far less than 20 s of chunks.
+    # bus.recovery_s = 1 s: a history of 250 samples per publisher, far less than 20 s of chunks.
     launcher, log_path, run_dir, _ = launch(tmp_path, "learner.env_steps=10000000", "launch.max_wall_s=300",
                                             "bus.recovery_s=1.0")
     try:
@@ -306,7 +306,7 @@ def test_history_is_sized_by_time_and_bounded_by_memory():
     assert history_samples(config, 5_000) == 3000            # 30 s at <= 100 samples/s
     assert history_samples(config, 10 << 20) == 25           # 10 MiB weights: 256 MiB / 10 MiB
     assert history_samples(config, 1 << 30) == 1             # always at least the last one
-    assert history_samples(BusConfig(recovery_s=1.0), 5_000) == 100
+    assert history_samples(BusConfig(recovery_s=1.0), 5_000) == 250  # the default rate bound
 
 
 def test_seen_chunks_counts_gaps_once_settled():
