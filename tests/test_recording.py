@@ -205,6 +205,39 @@ def test_restart_continues_numbering_and_sorts_numerically(tmp_path):
     assert [p.name for p in reader.paths] == ["log-999.mcap", "log-1000.mcap"]
 
 
+def test_a_restarted_recorder_knows_the_chunks_already_recorded(tmp_path):
+    """recorder.recorded_chunks: (actor, seq) of every file of the folder, a cut one up to the cut."""
+    from zforce.deploy.recorder import recorded_chunks
+
+    assert recorded_chunks(tmp_path / "nothing-yet") == set()
+    write_all(tmp_path, sample_messages(8)).close()  # a0.1 and a1.1, seqs 0 and 1
+    second = write_all(tmp_path, [(f"{RUN}/traj/a0.1", traj("a0.1", 2), 2_000, 2_000)])
+    second.flush()  # left open, as by a kill -9: no footer
+    (tmp_path / "log-002.mcap").write_bytes(b"")  # an empty file (killed at once)
+    assert recorded_chunks(tmp_path) == {("a0.1", 0), ("a0.1", 1), ("a1.1", 0), ("a1.1", 1), ("a0.1", 2)}
+    second.close()
+
+
+def test_close_after_a_failed_write_lets_go_of_the_file(tmp_path, monkeypatch):
+    """A full disk fails the footer: close() still closes the file, raises once, and what was
+    flushed before reads back (marked truncated)."""
+    messages = sample_messages(8)
+    runlog = write_all(tmp_path, messages)
+    runlog.flush()
+    file = runlog._file
+
+    def no_space():
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(runlog._writer, "finish", no_space)
+    with pytest.raises(OSError):
+        runlog.close()
+    assert file.closed
+    runlog.close()  # nothing left to do
+    reader = read_log(tmp_path)
+    assert as_tuples(reader) == messages and reader.truncated
+
+
 # ------------------------------------------------------------------------------- crashes
 def test_cut_at_every_offset(tmp_path):
     """A file cut anywhere reads as a byte-identical prefix, reports truncation, never raises."""
