@@ -103,7 +103,7 @@ class Subscription:
         self._extras: list = []
         self._lock = threading.Lock()
         self._missed: collections.Counter = collections.Counter()  # publisher key -> samples
-        self._source_keys: dict[str, str] = {}  # str(EntityGlobalId) -> publisher key
+        self._source_keys: dict[str, str] = {}  # "<zid>/<eid>" of a publisher -> its key
         if not recover:
             self._subscriber = session.declare_subscriber(key, handler)
             return
