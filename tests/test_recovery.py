@@ -111,11 +111,14 @@ def test_flood_on_unused_and_stats_keys_does_not_stall_the_recorder(tmp_path):
     assert len(after) >= 1, "no recorder stats after the flood"
 
 
-def stop_recorder_for(log_path, seconds: float) -> None:
+def stop_recorder_for(log_path, seconds: float, after_chunks: int = 1) -> None:
+    """SIGSTOP the launch's recorder once ``after_chunks`` chunks are in the log, SIGCONT it
+    ``seconds`` later."""
     pid = wait_for(lambda: pid_of(log_path.read_text(), "recorder"), 120, "the recorder to start")
     wait_for(lambda: pid_of(log_path.read_text(), "a1.0"), 120, "the actors to start")
-    wait_for(lambda: any(True for _ in read_log(log_path.parent / "run", topics=["zforce/*/traj/**"])),
-             120, "chunks in the log")
+    traj = ["zforce/*/traj/**"]
+    wait_for(lambda: sum(1 for _ in read_log(log_path.parent / "run", topics=traj)) >= after_chunks,
+             120, f"{after_chunks} chunks in the log")
     os.kill(pid, signal.SIGSTOP)
     try:
         time.sleep(seconds)  # the fault itself: a recorder that does nothing for this long
@@ -128,7 +131,7 @@ def test_recorder_stopped_20s_recovers_everything_from_history(tmp_path):
     # stop, or the publishers (and their history) are gone before the recorder is back.
     launcher, log_path, run_dir, _ = launch(tmp_path, "learner.env_steps=10000000", "launch.max_wall_s=300")
     try:
-        stop_recorder_for(log_path, 20)
+        stop_recorder_for(log_path, 20, after_chunks=200)  # mid-run: it knows every publisher
         resumed_ns = time.time_ns()
         # Back: it must catch up and go on recording new chunks (logged by the launcher).
         time.sleep(15)
@@ -149,6 +152,8 @@ def test_recorder_stopped_beyond_a_tiny_history_reports_the_loss(tmp_path):
     launcher, log_path, run_dir, _ = launch(tmp_path, "learner.env_steps=10000000", "launch.max_wall_s=300",
                                             "bus.recovery_s=1.0")
     try:
+        # Stopped early: an actor whose first chunk had not reached it yet is a publisher Zenoh
+        # cannot report misses for; the recorder's seq bookkeeping must.
         stop_recorder_for(log_path, 20)
         time.sleep(10)
         assert launcher.poll() is None, log_path.read_text()[-3000:]
