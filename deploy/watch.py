@@ -12,8 +12,9 @@ anyone on the bus can publish them, so nothing here trusts a payload:
   ``--instance`` id, actors by the names the launcher gave them. Anything else is counted as
   ``launcher/ignored_stats`` and ignored (a forged ``learner/done`` on ``stats/learner/0``
   stops nothing);
-- ``lost/<what>`` metrics (data gone beyond recovery, ints >= 0) are cumulative: the highest
-  value each incarnation reported is kept, so a later message without it does not undo a loss.
+- ``lost/<what>`` metrics (data gone beyond recovery, ints >= 0) are each incarnation's current
+  count: the latest value of each key counts (a recorder's count can fall again when a late
+  recovery fills a gap it had counted), and a later message without a key does not drop it.
 """
 
 from __future__ import annotations
@@ -64,7 +65,7 @@ ROLES = ("actor", "learner", "recorder")
 
 @dataclasses.dataclass
 class Source:
-    """The latest good stats of one incarnation, and the highest ``lost/*`` values it reported."""
+    """The latest good stats of one incarnation, and the latest value of each ``lost/*`` key it reported."""
 
     role: str
     id: str
@@ -139,7 +140,7 @@ class RunView:
                 return "bad_value"
         for key, value in message.metrics.items():
             if key.startswith(LOST):
-                source.lost[key] = max(value, source.lost.get(key, 0))
+                source.lost[key] = value
         source.metrics = message.metrics
         source.received += 1
         source.last_monotonic = self.clock()

@@ -259,11 +259,14 @@ def _run(cls, config: RunConfig, run_dir: Path, learner_id: str, resume: bool) -
             outlet.attach(bus)
         stats_pub = bus.publisher(bus.topics.stats("learner", learner_id), reliable=False)
         subscriptions = []
+        # Data subscriptions recover what they missed while this learner was paused or slow from
+        # the publishers' history (bus.recovery_s); what is gone beyond it goes out as lost/*.
         if "traj" in method.inputs:
-            subscriptions.append((bus.subscribe(bus.topics.traj(), capacity=config.learner.queue_chunks),
-                                  method.offer_traj))
+            subscriptions.append((bus.subscribe(bus.topics.traj(), capacity=config.learner.queue_chunks,
+                                                recover=True), method.offer_traj))
         if "episodes" in method.inputs:
-            subscriptions.append((bus.subscribe(bus.topics.episodes(), capacity=4096), method.offer_episode))
+            subscriptions.append((bus.subscribe(bus.topics.episodes(), capacity=4096, recover=True),
+                                  method.offer_episode))
         bus.token(bus.topics.alive("learner", learner_id))
         method.start(bus, stop)
         for outlet in outlets.values():
@@ -281,6 +284,8 @@ def _run(cls, config: RunConfig, run_dir: Path, learner_id: str, resume: bool) -
                        "learner/final": final, "learner/done": method.done}
             if len(versions) > 1:
                 metrics.update({f"learner/version/{s}": v for s, v in versions.items()})
+            for subscription, _ in subscriptions:
+                metrics.update({f"lost/learner/{key.split('/', 2)[2]}": n for key, n in subscription.misses().items()})
             stats_pub.put(encode(Stats(role="learner", id=learner_id, metrics=metrics)))
 
         def drain(limit: int = 4096) -> int:
