@@ -1,13 +1,6 @@
 """The launcher as supervisor: restarts, hangs, the exit code's truth, forged and poisoned stats,
 operator errors. Real processes over Zenoh on 127.0.0.1 (the ``debug`` preset), except the
 first tests, which feed :class:`zforce.deploy.watch.RunView` samples directly.
-
-Two kinds of check need another engineer's branch merged first; they are marked where they
-are made (``pytest.xfail`` while the flag below says the part is missing):
-- LEDGER_DURABLE: a killed learner's ledger survives it (the learner branch), so the union of
-  ``learner-ledger*.json`` accounts for every (actor, seq) across a learner restart;
-- RECORDER_RECOVERS: a restarted recorder recovers from the publishers' history what it missed
-  (the bus branch; it brings ``bus.recovery_s``), and roles exit 3 on a full disk.
 """
 
 from __future__ import annotations
@@ -30,19 +23,6 @@ from tests.helpers import (check_every_chunk_accounted, free_port, instance_of, 
                            pids_of, run_zforce, start_zforce, stop, wait_for)
 
 pytestmark = pytest.mark.timeout(400)
-
-LEDGER_DURABLE = True  # set True once the learner branch's durable ledger is merged
-RECORDER_RECOVERS = "recovery_s" in BusConfig.__dataclass_fields__
-
-
-def accounted_or_xfail(run_dir, needs: bool, what: str, **kwargs):
-    try:
-        return check_every_chunk_accounted(run_dir, **kwargs)
-    except AssertionError:
-        if not needs:
-            pytest.xfail(f"needs {what}")
-        raise
-
 
 def start_debug(run_dir, log_path, *extra: str, env_steps: int = 1_000_000):
     """A debug run; with the default budget it goes on until the test stops it."""
@@ -167,7 +147,7 @@ def test_killed_learner_is_restarted_with_resume_and_the_run_completes(tmp_path)
     assert summary["counts"]["learner_received_steps"] >= 12_000
     assert "the learner finished its training budget" in summary["stop_reason"]
     assert list(run_dir.glob("learner-ledger-resumed-*.json"))
-    accounted_or_xfail(run_dir, LEDGER_DURABLE, "the learner's durable ledger (learner branch)")
+    check_every_chunk_accounted(run_dir)
 
 
 def test_killed_recorder_is_restarted_and_the_run_completes_with_nothing_lost(tmp_path):
@@ -184,7 +164,7 @@ def test_killed_recorder_is_restarted_and_the_run_completes_with_nothing_lost(tm
     summary = launcher_summary(run_dir)
     assert summary["restarts"]["recorder"] == 1 and summary["lost"] == {}
     assert (run_dir / "log-001.mcap").exists()  # the restarted recorder went on in the next file
-    accounted_or_xfail(run_dir, RECORDER_RECOVERS, "the recorder's recovery (bus branch)", allow_truncated=True)
+    check_every_chunk_accounted(run_dir, allow_truncated=True)
 
 
 def test_sigstopped_learner_is_killed_restarted_and_the_run_completes(tmp_path):
@@ -207,7 +187,7 @@ def test_sigstopped_learner_is_killed_restarted_and_the_run_completes(tmp_path):
     summary = launcher_summary(run_dir)
     assert summary["restarts"]["learner"] == 1 and summary["exit_codes"][f"learner/{summary['instances']['learner'][0]}"] == -9
     assert summary["counts"]["learner_received_steps"] >= 12_000
-    accounted_or_xfail(run_dir, LEDGER_DURABLE, "the learner's durable ledger (learner branch)")
+    check_every_chunk_accounted(run_dir)
 
 
 def test_learner_killed_before_its_first_checkpoint_is_restarted_and_the_run_completes(tmp_path):
@@ -221,12 +201,7 @@ def test_learner_killed_before_its_first_checkpoint_is_restarted_and_the_run_com
         code = launcher.wait(240)
     finally:
         kill_group(launcher) if launcher.poll() is None else None
-    try:
-        assert code == 0, log_path.read_text()
-    except AssertionError:
-        if not LEDGER_DURABLE:
-            pytest.xfail("needs --resume without a checkpoint (learner branch)")
-        raise
+    assert code == 0, log_path.read_text()
     assert launcher_summary(run_dir)["restarts"]["learner"] == 1
     check_every_chunk_accounted(run_dir)
 
