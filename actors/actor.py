@@ -238,6 +238,34 @@ class Actor:
         self.stats_pub.put(encode(Stats(role="actor", id=self.name, metrics=metrics)))
 
 
+def wait_until_recorded(bus: Bus, name: str, chunks: int, timeout_s: float) -> bool:
+    """Stay on the bus, serving this actor's history, until a recorder of the run reports
+    ``recorder/chunks/<name>`` >= ``chunks`` (at most ``timeout_s``; not at all when no recorder
+    is alive). A recorder restarted just before the end fetches what it missed from that
+    history, which would leave with the actor. True when the recorder confirmed."""
+    if chunks == 0 or timeout_s <= 0 or not bus.alive(bus.topics.alive("recorder"), timeout_s=0.5):
+        return chunks == 0
+    subscription = bus.subscribe_dropping(bus.topics.stats("recorder"), capacity=64)
+    key = f"recorder/chunks/{name}"
+    deadline = time.monotonic() + timeout_s
+    try:
+        while time.monotonic() < deadline:
+            for received in subscription.drain():
+                try:
+                    message = decode(received.payload)
+                except ProtocolError:
+                    continue
+                count = message.metrics.get(key) if isinstance(message, Stats) else None
+                if isinstance(count, int) and not isinstance(count, bool) and count >= chunks:
+                    return True
+            time.sleep(0.02)
+    finally:
+        subscription.close()
+    log.warning("actor %s: no recorder confirmed all %d chunks within %.0f s (actor.flush_timeout_s); "
+                "the recorder counts what it lacks", name, chunks, timeout_s)
+    return False
+
+
 def run_actor(config: RunConfig, name: str, seed: int) -> int:
     torch.set_num_threads(config.actor.torch_threads)
     stop = StopFlag()
@@ -268,6 +296,7 @@ def run_actor(config: RunConfig, name: str, seed: int) -> int:
         # out with DROP, so send it twice a moment apart.
         time.sleep(0.05)
         actor.stats(0.0, final=True)
+        wait_until_recorded(bus, name, actor.seq, config.actor.flush_timeout_s)
         log.info("actor %s stopped: %d env steps, %d chunks", name, actor.env_steps, actor.seq)
         actor.pool.close()
     finally:

@@ -78,6 +78,10 @@ class SeenChunks:
     def __len__(self) -> int:
         return sum(len(seqs) for seqs in self._seqs.values())
 
+    def counts(self) -> dict[str, int]:
+        """Actor -> distinct chunks recorded (an actor's stop waits for its own to reach its seq)."""
+        return {actor: len(seqs) for actor, seqs in self._seqs.items()}
+
     def add(self, actor: str, seq: int) -> bool:
         """False when (actor, seq) was recorded before."""
         seqs = self._seqs[actor]
@@ -104,6 +108,9 @@ class SeenChunks:
             if settled >= low:
                 out[actor] = settled - low + 1 - sum(1 for seq in seqs if low < seq <= settled)
         return out
+
+
+MAX_ACTOR_COUNTS = 256  # per-actor chunk counts in one stats message (the protocol caps it at 512 metrics)
 
 
 def _is_data(key: str) -> bool:
@@ -192,9 +199,12 @@ def run_recorder(config: RunConfig, run_dir: Path, recorder_id: str = "0") -> in
             "recorder/messages": run_log.messages_written, "recorder/bytes": run_log.bytes_written,
             "rate/recorder_mb_per_s": run_log.bytes_written / elapsed / 1e6,
             "recorder/files": len(run_log.paths), "recorder/duplicates_skipped": duplicates,
+            "recorder/final": final,
             **{f"recorder/dropped/{kind}": n for kind, n in other_sub.dropped.items()},
             **{f"recorder/rejected/{reason}": n for reason, n in rejected.items()},
-            **(losses := lost(final)), "recorder/lost": sum(losses.values())}
+            **(losses := lost(final)), "recorder/lost": sum(losses.values()),
+            # The actors of this launch (the newest entries; stats hold at most 512 metrics).
+            **{f"recorder/chunks/{actor}": n for actor, n in list(seen.counts().items())[-MAX_ACTOR_COUNTS:]}}
         payload = encode(Stats(role="recorder", id=recorder_id, metrics=metrics))
         stats_pub.put(payload)
         return payload

@@ -57,9 +57,10 @@ READ: dict[str, Callable[[object], bool]] = {
     "learner/received_steps": _count, "learner/updates": _count, "learner/version": _count,
     "learner/rejected": _count, "learner/dropped": _count, "learner/done": _flag,
     "learner/final": _flag, "learner/budget": _text,
-    "recorder/messages": _count,
+    "recorder/messages": _count, "recorder/final": _flag,
 }
 LOST = "lost/"
+RECORDED = "recorder/chunks/"   # recorder/chunks/<actor>: distinct chunks of that actor in the log
 ROLES = ("actor", "learner", "recorder")
 
 
@@ -136,7 +137,7 @@ class RunView:
         for key, value in message.metrics.items():
             if key in READ and not READ[key](value):
                 return "bad_value"
-            if key.startswith(LOST) and not _count(value):
+            if (key.startswith(LOST) or key.startswith(RECORDED)) and not _count(value):
                 return "bad_value"
         for key, value in message.metrics.items():
             if key.startswith(LOST):
@@ -177,7 +178,25 @@ class RunView:
         for (role, id), source in self.sources.items():
             if role == "actor" or self.current.get(role) == id:
                 total.update(source.lost)
+        for key, count in self.unrecorded().items():  # what the recorder could not know it lacks
+            total[key] = max(total[key], count)
         return dict(sorted(total.items()))
+
+    def unrecorded(self) -> dict[str, int]:
+        """Chunks an actor incarnation says it published that the recorder's final word does not
+        have (``lost/recorder/traj/<actor>``). A recorder only sees a gap below a seq it has; the
+        tail of an actor whose last chunks and stats it never got is visible only here. Checked
+        only against a recorder's final stats (mid-run counts lag behind)."""
+        recorder = self.stats_of("recorder")
+        if not recorder.get("recorder/final"):
+            return {}
+        out = {}
+        for actor, metrics in self.actors().items():
+            published = metrics.get("actor/chunks_published", 0)
+            recorded = recorder.get(RECORDED + actor, 0)
+            if published > recorded:
+                out[f"lost/recorder/traj/{actor}"] = published - recorded
+        return out
 
     def counters(self) -> dict[str, int]:
         out = {"launcher/rejected_stats": sum(self.rejected.values()),

@@ -16,6 +16,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import msgpack
@@ -113,7 +114,9 @@ def test_flood_on_unused_and_stats_keys_does_not_stall_the_recorder(tmp_path):
 
 def stop_recorder_for(log_path, seconds: float, after_chunks: int = 1) -> None:
     """SIGSTOP the launch's recorder once ``after_chunks`` chunks are in the log, SIGCONT it
-    ``seconds`` later."""
+    ``seconds`` later. The launcher sees its liveliness token go after Zenoh's lease (10 s) and
+    kills and restarts it, so the recorder that records the rest is a new instance: what the
+    stopped one missed must come back from the publishers' history either way."""
     pid = wait_for(lambda: pid_of(log_path.read_text(), "recorder"), 120, "the recorder to start")
     wait_for(lambda: pid_of(log_path.read_text(), "a1.0"), 120, "the actors to start")
     traj = ["zforce/*/traj/**"]
@@ -123,7 +126,10 @@ def stop_recorder_for(log_path, seconds: float, after_chunks: int = 1) -> None:
     try:
         time.sleep(seconds)  # the fault itself: a recorder that does nothing for this long
     finally:
-        os.kill(pid, signal.SIGCONT)
+        try:
+            os.kill(pid, signal.SIGCONT)
+        except ProcessLookupError:
+            pass  # the launcher killed the hung recorder and started another
 
 
 def test_recorder_stopped_20s_recovers_everything_from_history(tmp_path):
@@ -158,9 +164,11 @@ def test_recorder_stopped_beyond_a_tiny_history_reports_the_loss(tmp_path):
         time.sleep(10)
         assert launcher.poll() is None, log_path.read_text()[-3000:]
         os.killpg(launcher.pid, signal.SIGINT)
-        launcher.wait(120)  # its exit code is the launcher's business (non-zero once it sums lost/*)
+        code = launcher.wait(120)
     finally:
         stop(launcher)
+    assert code == 4, log_path.read_text()[-3000:]  # completed, but data was lost: the exit code says so
+    assert "data lost beyond recovery: lost/recorder/traj/" in log_path.read_text()
     final = recorder_stats(run_dir)[-1]
     lost = {k: v for k, v in final.items() if k.startswith("lost/recorder/")}
     assert any(k.startswith("lost/recorder/traj/") and v > 0 for k, v in lost.items()), final
@@ -326,3 +334,44 @@ def test_seen_chunks_counts_gaps_once_settled():
     assert seen.add("a", 3) and seen.add("b", 0)  # recovered late
     assert seen.missing(final=True) == {"a": 2, "b": 2}
     assert len(seen) == 6
+
+
+def test_a_stopping_actor_stays_until_the_recorder_has_its_chunks():
+    from zforce.actors.actor import wait_until_recorded
+    from zforce.common.protocol import Stats, encode
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    recorder = Bus(BusConfig(listen=[endpoint]), "debug")
+    actor = client_bus(endpoint)
+    try:
+        # No recorder on the bus: nothing to wait for.
+        started = time.monotonic()
+        assert wait_until_recorded(actor, "a0.0", 5, timeout_s=10) is False
+        assert time.monotonic() - started < 5
+        recorder.token(recorder.topics.alive("recorder", "0-x"))
+        stats = recorder.publisher(recorder.topics.stats("recorder", "0-x"), reliable=False)
+        wait_for(lambda: actor.alive(actor.topics.alive("recorder"), timeout_s=0.5), 30, "the token")
+        done = {}
+
+        def confirm(counts):
+            for _ in range(40):
+                if "result" in done:
+                    return
+                stats.put(encode(Stats(role="recorder", id="0-x", metrics=counts)))
+                time.sleep(0.05)
+
+        # The recorder has 3 of its 5 chunks: the actor waits out its timeout and says so.
+        thread = threading.Thread(target=confirm, args=({"recorder/chunks/a0.0": 3},), daemon=True)
+        thread.start()
+        started = time.monotonic()
+        assert wait_until_recorded(actor, "a0.0", 5, timeout_s=1.5) is False
+        assert time.monotonic() - started >= 1.4
+        thread.join()
+        thread = threading.Thread(target=confirm, args=({"recorder/chunks/a0.0": 5},), daemon=True)
+        thread.start()
+        done["result"] = wait_until_recorded(actor, "a0.0", 5, timeout_s=10)
+        assert done["result"] is True
+        thread.join()
+    finally:
+        actor.close()
+        recorder.close()

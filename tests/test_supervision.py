@@ -94,7 +94,28 @@ def test_run_view_acts_only_on_the_incarnations_it_started():
     assert view.ignored == 5 and sum(view.rejected.values()) == 0
     view.take_stats(received("zforce/r/stats/recorder/0-cc", stats_payload("recorder", "0-cc", lost__y=3)))
     view.take_stats(received("zforce/r/stats/recorder/0-cc", stats_payload("recorder", "0-cc", recorder__messages=9)))
-    assert view.lost() == {"lost/y": 3}  # cumulative: a later message without it does not undo it
+    assert view.lost() == {"lost/y": 3}  # a later message without the key does not undo it
+    view.take_stats(received("zforce/r/stats/recorder/0-cc", stats_payload("recorder", "0-cc", lost__y=0)))
+    assert view.lost() == {"lost/y": 0}  # the latest value counts: a late recovery filled the gap
+
+
+def test_run_view_counts_chunks_an_actor_published_that_the_recorders_final_word_lacks():
+    view = RunView(time.monotonic)
+    view.expect("recorder", "0-cc")
+    view.expect("actor", "a0.0")
+    view.expect("actor", "a1.0")
+    for actor, published in (("a0.0", 12), ("a1.0", 7)):
+        view.take_stats(received(f"zforce/r/stats/actor/{actor}",
+                                 stats_payload("actor", actor, actor__chunks_published=published, actor__final=True)))
+    recorder = "zforce/r/stats/recorder/0-cc"
+    counts = {"recorder__chunks__a0.0": 9, "recorder__chunks__a1.0": 7}
+    view.take_stats(received(recorder, stats_payload("recorder", "0-cc", recorder__final=False, **counts)))
+    assert view.lost() == {}  # mid-run counts lag behind: only the recorder's final word is checked
+    view.take_stats(received(recorder, stats_payload("recorder", "0-cc", recorder__final=True, **counts)))
+    assert view.lost() == {"lost/recorder/traj/a0.0": 3}
+    view.take_stats(received(recorder, stats_payload("recorder", "0-cc", recorder__final=True,
+                                                     **{"recorder__chunks__a0.0": "9"})))
+    assert view.rejected["bad_value"] == 1  # a count that is not one is refused
 
 
 def test_run_view_checks_episode_summaries_against_their_key():
