@@ -26,6 +26,7 @@ import argparse
 import hashlib
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -83,7 +84,10 @@ def pause_role(run_dir: Path, role: str, seconds: float = STOP_S) -> None:
     try:
         time.sleep(seconds)
     finally:
-        os.kill(pid, signal.SIGCONT)
+        try:
+            os.kill(pid, signal.SIGCONT)
+        except ProcessLookupError:
+            pass  # the launcher found it hung (its liveliness token went) and killed it
 
 
 # ------------------------------------------------------------------------------- attacks
@@ -155,16 +159,23 @@ QUICK = ["kill -9 actor", "junk burst (200k puts)"]
 
 # ------------------------------------------------------------------------------- accounting
 def published_per_actor(run_dir: Path) -> dict[str, int]:
-    """The highest ``actor/chunks_published`` each incarnation reported (its final one if it
-    stopped cleanly)."""
+    """What each actor incarnation published: the count its own log ends with ("actor a0.0
+    stopped: ... N chunks") when it stopped cleanly, else the highest ``actor/chunks_published``
+    it reported on the bus (a lower bound for a killed incarnation)."""
     out: dict[str, int] = {}
+    for path in (run_dir / "logs").glob("a*.log"):
+        match = re.search(r"actor (\S+) stopped: \d+ env steps, (\d+) chunks", path.read_text(errors="replace"))
+        if match:
+            out[match.group(1)] = int(match.group(2))
+    stopped = set(out)
     for message in read_log(run_dir, topics=[f"zforce/{RUN}/stats/actor/*"]):
         try:
             stats = decode(message.payload)
         except Exception:
             continue
         value = stats.metrics.get("actor/chunks_published")
-        if isinstance(value, int) and not isinstance(value, bool) and message.key.endswith("/" + stats.id):
+        if (isinstance(value, int) and not isinstance(value, bool) and message.key.endswith("/" + stats.id)
+                and stats.id not in stopped):
             out[stats.id] = max(out.get(stats.id, 0), value)
     return out
 
@@ -253,6 +264,8 @@ def run_row(fault: str, out_dir: Path, env_steps: int, settle_s: float) -> dict:
     row = {"fault": fault, "exit_code": code, "stop_reason": summary.get("stop_reason"),
            "restarts": summary.get("restarts"), "reported_lost": summary.get("lost"),
            "wall_s": round(wall, 1), **injected, **account(run_dir)}
+    # What the run itself reported lost counts even where this script's own reading finds less.
+    row["lost"] = max(row["lost"], sum((row["reported_lost"] or {}).values()))
     progress(f"{fault}: exit {code}, lost {row['lost']} ({row['published']} published, {row['in_log']} in log, "
              f"{row['in_ledgers']} booked) in {wall:.0f} s")
     return row

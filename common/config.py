@@ -86,9 +86,10 @@ class ActorConfig:
     steps_per_version: int = 0
     max_wait_s: float = 30.0        # longest wait for new weights before going on regardless
     # On stop, stay (serving the history of what it published) until the run's recorder says it
-    # has recorded every chunk of this actor, at most this long: a recorder that restarted just
-    # before the end would otherwise find the history gone with the actor.
-    flush_timeout_s: float = 10.0
+    # has recorded every chunk of this actor, at most this long: a recorder that was paused or
+    # restarted just before the end would otherwise find the history gone with the actor. As
+    # long as bus.recovery_s by default, the window a receiver has to come back in.
+    flush_timeout_s: float = 30.0
 
 
 @dataclass
