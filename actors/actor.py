@@ -31,6 +31,7 @@ from zforce.common.bus import Bus, Received
 from zforce.common.config import RunConfig
 from zforce.common.envs import EnvPool, env_spec
 from zforce.common.process import StopFlag
+from zforce.common.history import ChunkHistory
 from zforce.common.protocol import EpisodeSummary, ProtocolError, Stats, TrajectoryChunk, Weights, decode, encode
 
 log = logging.getLogger(__name__)
@@ -106,6 +107,9 @@ class Actor:
         # cannot hide the learner's next real one for long).
         self.weights_sub = None if stream is None else bus.subscribe(bus.topics.weights(stream), capacity=4, ring=True)
         self.traj_pub = bus.publisher(bus.topics.traj(name))
+        # Its recent chunks by seq, for a recorder that knows which ones it lacks (common/history.py).
+        self.history = ChunkHistory(config.bus.recovery_s, config.bus.history_mib << 20)
+        bus.serve_many(bus.topics.history(name), self.history.replies)
         self.episode_pub = bus.publisher(bus.topics.episodes(name))
         self.stats_pub = bus.publisher(bus.topics.stats("actor", name), reliable=False)
         self.builders = [ChunkBuilder(self.pool.obs[i], self._sim_state(self.pool.sim_states, i))
@@ -159,7 +163,8 @@ class Actor:
             logp=np.asarray(b.logp, np.float32) if b.logp else None,
             qpos=np.stack(b.qpos) if has_sim_state else None, qvel=np.stack(b.qvel) if has_sim_state else None,
         )
-        self.traj_pub.put(encode(chunk))
+        payload = encode(chunk)
+        self.history.add(self.seq, payload, self.traj_pub.put(payload))
         self.seq += 1
 
     def step(self) -> None:

@@ -12,7 +12,7 @@ it trains, injects one fault, lets the run finish, and then checks the run folde
 The outcome column is the launcher's exit code and stop reason, the restarts it made, and what
 it reported as lost (``summary.json["lost"]``).
 
-    python bench/faults.py             # every fault (about 10 minutes on 2 cores)
+    python bench/faults.py             # every fault (about 6 minutes on 2 cores)
     python bench/faults.py --quick     # kill -9 of an actor and a junk burst (about a minute)
     python bench/faults.py --only "SIGSTOP recorder 20 s"
 
@@ -291,7 +291,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help=f"only {', '.join(QUICK)}, smaller budget")
     parser.add_argument("--only", action="append", default=[], help="run only this fault (repeatable)")
-    parser.add_argument("--env-steps", type=int, default=0, help="budget per run (default 40000; quick 12000)")
+    parser.add_argument("--env-steps", type=int, default=0, help="budget per run (default 100000; quick 12000)")
     parser.add_argument("--out", help="scratch folder for the run folders (default: a temporary one)")
     parser.add_argument("--table", metavar="JSON", help="print the README table from a result file and exit")
     args = parser.parse_args()
@@ -302,7 +302,7 @@ def main() -> int:
     unknown = [f for f in faults if f not in FAULTS]
     if unknown:
         parser.error(f"unknown fault {unknown[0]!r} (known: {', '.join(FAULTS)})")
-    env_steps = args.env_steps or (12_000 if args.quick else 40_000)
+    env_steps = args.env_steps or (12_000 if args.quick else 100_000)
     out_dir = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="zforce-faults-"))
     out_dir.mkdir(parents=True, exist_ok=True)
     rows = [run_row(fault, out_dir, env_steps, settle_s=2.0 if args.quick else 5.0) for fault in faults]

@@ -26,7 +26,7 @@ import math
 import struct
 import threading
 import time
-from typing import Callable, Iterator
+from typing import Callable, Iterable, Iterator
 
 import zenoh
 import zenoh.ext as zenoh_ext
@@ -264,10 +264,13 @@ class Publisher:
                 heartbeat=None, sporadic_heartbeat=HEARTBEAT_S),
             publisher_detection=True)
 
-    def put(self, payload: bytes) -> None:
+    def put(self, payload: bytes) -> bytes:
+        """Publish ``payload``; returns the time-stamp attachment it went out with."""
         if self._publisher is None:
             self._publisher = self._declare_advanced(len(payload))
-        self._publisher.put(payload, attachment=_stamp())
+        stamp = _stamp()
+        self._publisher.put(payload, attachment=stamp)
+        return stamp
 
     def close(self) -> None:
         if self._publisher is not None:
@@ -306,9 +309,22 @@ class Bus:
 
         self._keep.append(self.session.declare_queryable(key, on_query))
 
-    def query(self, key: str, timeout_s: float = 2.0) -> list[Received]:
+    def serve_many(self, key: str, replies: Callable[[str], Iterable[tuple[bytes, bytes]]]) -> None:
+        """Answer queries on ``key`` with every (payload, 8-byte stamp) ``replies(parameters)``
+        gives; the stamp is the original put's, so a re-fetched sample keeps its publish time."""
+
+        def on_query(query):
+            for payload, stamp in replies(str(query.parameters)):
+                query.reply(key, payload, attachment=stamp)
+
+        self._keep.append(self.session.declare_queryable(key, on_query))
+
+    def query(self, key: str, timeout_s: float = 2.0, *, every_reply: bool = False) -> list[Received]:
+        """Replies to a query on ``key`` (a selector: ``key?a=1;b=2``). Zenoh consolidates replies
+        on one key to the latest by default; ``every_reply`` keeps them all (serve_many)."""
         out = []
-        for reply in self.session.get(key, timeout=timeout_s):
+        consolidation = zenoh.ConsolidationMode.NONE if every_reply else None
+        for reply in self.session.get(key, timeout=timeout_s, consolidation=consolidation):
             if reply.ok is not None:
                 out.append(_sample_to_received(reply.ok))
         return out

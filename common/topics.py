@@ -9,6 +9,7 @@
     topics.weights("policy")   # zforce/r1/weights/policy
     topics.latest("policy")    # zforce/r1/weights/policy/latest (queryable)
     topics.stats("learner")    # zforce/r1/stats/learner/**
+    topics.history("a0.1")     # zforce/r1/history/traj/a0.1 (queryable: chunks by seq)
     kind_of("zforce/r1/stats/actor/a0.1")  # "stats"
 """
 
@@ -45,6 +46,10 @@ class Topics:
 
     def latest(self, name: str) -> str:
         return self.key("weights", name, "latest")
+
+    def history(self, actor: str = ALL) -> str:
+        """Queryable: an actor's recent chunks by seq (common/history.py)."""
+        return self.key("history", "traj", actor)
 
     def stats(self, role: str = ALL, id: str | None = None) -> str:
         return self.key("stats", role) if role == ALL else self.key("stats", role, id or ALL)

@@ -260,13 +260,21 @@ class Launcher:
                 child.warned_silent = False
 
     def _wait_for(self, child: Child, what: str, timeout_s: float = 60.0) -> bool:
+        """Wait for ``child``'s liveliness token. A child killed by a signal meanwhile (kill -9
+        during start-up) is restarted as during the run, and the wait goes on for whichever
+        process now has the role; one that exits with a code of its own failed to start (a
+        refused config or --resume): a restart would fail again, so the launch stops."""
         deadline = time.monotonic() + timeout_s
+        role = child.role
         while time.monotonic() < deadline and not self.stopping:
-            if self.bus.alive(child.token, timeout_s=0.5):
+            current = next((c for c in self.children.values() if c.role == role), None)
+            if current is not None and self.bus.alive(current.token, timeout_s=0.5):
                 return True
             for other in list(self.children.values()):
                 code = other.process.poll()
-                if code is not None:
+                if code is not None and code < 0:
+                    self._on_exit(other, code)  # killed: restarted within launch.max_restarts
+                elif code is not None:
                     del self.children[other.name]
                     self.exit_codes[other.label] = code
                     tail = self._tail(other)

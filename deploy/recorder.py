@@ -29,10 +29,11 @@ from pathlib import Path
 import msgpack
 import zenoh
 
-from zforce.common.bus import Bus
+from zforce.common.bus import Bus, Received
 from zforce.common.config import RunConfig, to_dict
 from zforce.common.process import StopFlag, drain_until_quiet
-from zforce.common.protocol import Stats, encode, peek
+from zforce.common.history import ranges
+from zforce.common.protocol import ProtocolError, Stats, decode, encode, peek
 from zforce.common.recording import RunLog, read_log
 from zforce.common.topics import split
 
@@ -78,6 +79,23 @@ class SeenChunks:
     def __len__(self) -> int:
         return sum(len(seqs) for seqs in self._seqs.values())
 
+    def published(self, actor: str, chunks: int) -> None:
+        """An actor's stats say it published ``chunks``: its seqs up to chunks - 1 are due, also
+        those after the last one that reached us (a tail no later seq would reveal)."""
+        if chunks > 0:
+            self._seqs[actor]  # an actor none of whose chunks came is due too
+            self._top[actor] = max(chunks - 1, self._top.get(actor, -1))
+
+    def gaps(self, actor: str) -> list[int]:
+        """The seqs of ``actor`` below its highest known one that were never recorded."""
+        seqs, low = self._seqs.get(actor, set()), self._low.get(actor, 0)
+        while low in seqs:
+            low += 1
+        return [seq for seq in range(low, self._top.get(actor, -1) + 1) if seq not in seqs]
+
+    def actors(self) -> list[str]:
+        return list(self._seqs)
+
     def counts(self) -> dict[str, int]:
         """Actor -> distinct chunks recorded (an actor's stop waits for its own to reach its seq)."""
         return {actor: len(seqs) for actor, seqs in self._seqs.items()}
@@ -110,7 +128,18 @@ class SeenChunks:
         return out
 
 
+REFETCH_EVERY_S = 2.0    # how often missing chunks are asked for again
+REFETCH_TIMEOUT_S = 5.0  # one request; an actor answers at once with what its history holds
+REFETCH_RANGES = 16      # requests per actor per round (a long run of gaps is one request)
 MAX_ACTOR_COUNTS = 256  # per-actor chunk counts in one stats message (the protocol caps it at 512 metrics)
+
+
+def _actor_stats(payload: bytes) -> Stats | None:
+    try:
+        message = decode(payload)
+    except ProtocolError:
+        return None
+    return message if isinstance(message, Stats) and message.role == "actor" else None
 
 
 def _is_data(key: str) -> bool:
@@ -149,6 +178,10 @@ def run_recorder(config: RunConfig, run_dir: Path, recorder_id: str = "0") -> in
     duplicates = 0
     reported_lost: dict[str, int] = {}
     prefix = topics.key("")
+    live_actors: set[str] = set()
+    waiting: dict[str, set[int]] = {}  # per actor, the seqs missing at the last refetch round
+    refetched = 0
+    last_refetch = time.monotonic()
 
     def write(received) -> None:
         nonlocal duplicates
@@ -160,6 +193,12 @@ def run_recorder(config: RunConfig, run_dir: Path, recorder_id: str = "0") -> in
                 if not seen.add(header.actor, header.seq):  # re-sent from a history: recorded before
                     duplicates += 1
                     return
+        elif received.key.startswith(topics.key("stats", "actor", "")):
+            stats = _actor_stats(received.payload)
+            if stats is not None and received.key.endswith("/" + stats.id):
+                chunks = stats.metrics.get("actor/chunks_published")
+                if type(chunks) is int and 0 <= chunks < 1 << 53:
+                    seen.published(stats.id, chunks)
         run_log.write(received.key, received.payload, log_time_ns=received.receive_time_ns,
                       publish_time_ns=received.publish_time_ns or received.receive_time_ns)
 
@@ -172,20 +211,54 @@ def run_recorder(config: RunConfig, run_dir: Path, recorder_id: str = "0") -> in
         while (sample := liveliness.try_recv()) is not None:
             event = "put" if sample.kind == zenoh.SampleKind.PUT else "delete"
             key = str(sample.key_expr)
+            if key.startswith(topics.key("alive", "actor", "")):
+                name = key[len(topics.key("alive", "actor", "")):]
+                (live_actors.add if event == "put" else live_actors.discard)(name)
             payload = msgpack.packb({"v": 1, "kind": "alive", "key": key, "event": event})
             now = time.time_ns()
             run_log.write(key, payload, log_time_ns=now, publish_time_ns=now)
             n += 1
         return n
 
+    def refetch() -> int:
+        """Ask each live actor's chunk history for the seqs this folder lacks (common/history.py):
+        Zenoh's recovery gives up after its fixed query timeout; the (actor, seq) bookkeeping
+        knows exactly what is missing and asks again, every REFETCH_EVERY_S, until it is there
+        or out of the actor's history."""
+        got = 0
+        for actor in seen.actors():
+            if actor not in live_actors:
+                continue  # a dead actor's history is gone with it; asking would only wait
+            # Only what was missing a round ago too: a chunk can still be on its way.
+            gaps = set(seen.gaps(actor))
+            due, waiting[actor] = sorted(gaps & waiting.get(actor, set())), gaps
+            if due:
+                log.info("recorder: asking %s's history for %d missing chunks (seq %d..%d)", actor, len(due),
+                         due[0], due[-1])
+            for first, last in ranges(due)[:REFETCH_RANGES]:
+                for received in bus.query(f"{topics.history(actor)}?from={first};to={last}",
+                                          timeout_s=REFETCH_TIMEOUT_S, every_reply=True):
+                    header = peek(received.payload)
+                    if header is None or header.actor != actor or header.seq is None:
+                        rejected["bad_refetch"] += 1
+                        continue
+                    if not first <= header.seq <= last:
+                        continue
+                    before = len(seen)
+                    write(Received(topics.traj(actor), received.payload, received.publish_time_ns,
+                                   received.receive_time_ns, received.attachment_error))
+                    got += len(seen) - before
+        return got
+
     def lost(final: bool = False) -> dict[str, int]:
         out: collections.Counter = collections.Counter()
         for subscription in data_subs:
             for key, count in subscription.misses().items():
-                out[f"lost/recorder/{key[len(prefix):] if key.startswith(prefix) else key}"] += count
-        for actor, count in seen.missing(final).items():  # the two see the same gaps, or one of them
-            name = f"lost/recorder/traj/{actor}"
-            out[name] = max(out[name], count)
+                tail = key[len(prefix):] if key.startswith(prefix) else key
+                if not tail.startswith("traj/"):  # chunks: the seq bookkeeping below is exact
+                    out[f"lost/recorder/{tail}"] += count
+        for actor, count in seen.missing(final).items():
+            out[f"lost/recorder/traj/{actor}"] = count
         for name, count in out.items():
             if count != reported_lost.get(name):
                 log.warning("recorder: %d samples of %s missed beyond recovery (bus.recovery_s = %g s)",
@@ -199,7 +272,7 @@ def run_recorder(config: RunConfig, run_dir: Path, recorder_id: str = "0") -> in
             "recorder/messages": run_log.messages_written, "recorder/bytes": run_log.bytes_written,
             "rate/recorder_mb_per_s": run_log.bytes_written / elapsed / 1e6,
             "recorder/files": len(run_log.paths), "recorder/duplicates_skipped": duplicates,
-            "recorder/final": final,
+            "recorder/final": final, "recorder/refetched": refetched,
             **{f"recorder/dropped/{kind}": n for kind, n in other_sub.dropped.items()},
             **{f"recorder/rejected/{reason}": n for reason, n in rejected.items()},
             **(losses := lost(final)), "recorder/lost": sum(losses.values()),
@@ -220,10 +293,14 @@ def run_recorder(config: RunConfig, run_dir: Path, recorder_id: str = "0") -> in
                     run_log.flush()
                     unflushed = 0
                 time.sleep(0.005)
+            if time.monotonic() - last_refetch >= REFETCH_EVERY_S:
+                refetched += refetch()
+                last_refetch = time.monotonic()
             if time.monotonic() - last_stats >= 1.0:
                 publish_stats()
                 last_stats = time.monotonic()
         drain_until_quiet(drain)  # the launcher stops the recorder last
+        refetched += refetch()  # the actors that are still up can still fill a last gap
         # The final word (what was lost, dropped, skipped) goes into the log directly: our own
         # put reaches our subscription through Zenoh, but not before we stop draining.
         now = time.time_ns()
