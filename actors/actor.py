@@ -74,6 +74,9 @@ def weights_message(received: Received) -> Weights:
     return message
 
 
+ASK_LATEST_EVERY_S = 2.0  # while waiting for new weights, how often to ask the latest queryable too
+
+
 def fetch_weights(bus: Bus, timeout_s: float, name: str = "policy") -> Weights:
     """Ask the learner's queryable for the newest weights, retrying until ``timeout_s``."""
     deadline = time.monotonic() + timeout_s
@@ -135,17 +138,21 @@ class Actor:
             self.weight_updates += 1
             self.steps_this_version = 0
         for received in self.weights_sub.drain():
-            try:
-                message = weights_message(received)
-                adopted = self.behaviour.offer_weights(message)
-            except (ProtocolError, WeightsRejected) as exc:
-                self.rejected[exc.reason] += 1
-                log.warning("refused weights on %s: %s", received.key, exc)
-                continue
-            if adopted:
-                self.weight_updates += 1
-                self.steps_this_version = 0
-                self.adoption_latency_ms.append((time.time_ns() - message.time_ns) / 1e6)
+            self.offer_weights(received)
+
+    def offer_weights(self, received) -> None:
+        """Check one weights sample and offer it to the behaviour; a refusal is counted."""
+        try:
+            message = weights_message(received)
+            adopted = self.behaviour.offer_weights(message)
+        except (ProtocolError, WeightsRejected) as exc:
+            self.rejected[exc.reason] += 1
+            log.warning("refused weights on %s: %s", received.key, exc)
+            return
+        if adopted:
+            self.weight_updates += 1
+            self.steps_this_version = 0
+            self.adoption_latency_ms.append((time.time_ns() - message.time_ns) / 1e6)
 
     # --------------------------------------------------------------------------- chunks
     def publish_chunk(self, index: int, terminated: bool, truncated: bool) -> None:
@@ -223,9 +230,16 @@ class Actor:
         version, deadline = self.behaviour.version, time.monotonic() + self.config.actor.max_wait_s
         # Held (not yet loaded) weights end the wait too: the behaviour loads them at the next
         # episode start, which only comes by playing on.
+        asked = time.monotonic()
         while (not stop and self.behaviour.version == version and time.monotonic() < deadline
                and not self.behaviour.holds_weights):
             self.poll_weights()
+            if time.monotonic() - asked >= ASK_LATEST_EVERY_S:
+                # A broadcast can pass by before this actor subscribed (it fetched the weights
+                # just before the learner's next version went out), so ask for the newest too.
+                for received in self.bus.query(self.bus.topics.latest(self.behaviour.weights_stream), timeout_s=1.0):
+                    self.offer_weights(received)
+                asked = time.monotonic()
             time.sleep(0.0005)
         self.steps_this_version = 0
 

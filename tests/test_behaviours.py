@@ -185,8 +185,9 @@ class _Pub:
     def __init__(self, sent: list):
         self.sent = sent
 
-    def put(self, payload: bytes) -> None:
+    def put(self, payload: bytes) -> bytes:
         self.sent.append(payload)
+        return b"\0" * 8  # the time-stamp attachment it went out with
 
 
 class FakeBus:
@@ -206,6 +207,9 @@ class FakeBus:
 
     def publisher(self, key, reliable=True):
         return _Pub(self.sent[key])
+
+    def serve_many(self, key, replies):
+        self.served = (key, replies)
 
 
 def test_actor_counts_each_refused_weights_message_by_reason_and_keeps_acting():
