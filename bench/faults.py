@@ -276,8 +276,10 @@ def table(result: dict) -> str:
     lines = ["| fault | outcome | restarts | published | in log | booked by the learner | lost |",
              "|---|---|---|---|---|---|---|"]
     for row in result["rows"]:
-        restarts = ", ".join(f"{k} {v}" for k, v in (row.get("restarts") or {}).items() if v) or "none"
-        outcome = f"exit {row['exit_code']}: {row.get('stop_reason') or '?'}"
+        made = row.get("restarts") or {}
+        restarts = ", ".join([f"actor slot {slot}: {n}" for slot, n in (made.get("actors") or {}).items()]
+                             + [f"{role}: {made[role]}" for role in ("learner", "recorder") if made.get(role)]) or "none"
+        outcome = f"exit {row['exit_code']}" + ("" if row["exit_code"] == 0 else f": {row.get('stop_reason') or '?'}")
         if row.get("reported_lost"):
             outcome += f"; reported lost {row['reported_lost']}"
         if row.get("error"):
