@@ -13,7 +13,7 @@ The outcome column is the launcher's exit code and stop reason, the restarts it 
 it reported as lost (``summary.json["lost"]``).
 
     python bench/faults.py             # every fault (about 6 minutes on 2 cores)
-    python bench/faults.py --quick     # kill -9 of an actor and a junk burst (about a minute)
+    python bench/faults.py --quick     # kill -9 of an actor and a junk burst (about 30 s)
     python bench/faults.py --only "SIGSTOP recorder 20 s"
 
 Progress on stderr; the last stdout line is one JSON object (bench/results/faults.json); ``--table``
