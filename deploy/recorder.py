@@ -236,8 +236,11 @@ def run_recorder(config: RunConfig, run_dir: Path, recorder_id: str = "0") -> in
                 log.info("recorder: asking %s's history for %d missing chunks (seq %d..%d)", actor, len(due),
                          due[0], due[-1])
             for first, last in ranges(due)[:REFETCH_RANGES]:
-                for received in bus.query(f"{topics.history(actor)}?from={first};to={last}",
-                                          timeout_s=REFETCH_TIMEOUT_S, every_reply=True):
+                replies = bus.query(f"{topics.history(actor)}?from={first};to={last}",
+                                    timeout_s=REFETCH_TIMEOUT_S, every_reply=True)
+                if not replies:
+                    break  # out of its history, or not answering (hung): no more waits on it this round
+                for received in replies:
                     header = peek(received.payload)
                     if header is None or header.actor != actor or header.seq is None:
                         rejected["bad_refetch"] += 1
