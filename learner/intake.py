@@ -102,16 +102,23 @@ def check_sender(actor: str, key: str | None, segment: str) -> None:
         raise ProtocolError("impersonation", f"{actor[:MAX_STR]!r} on {key[:MAX_STR]}")
 
 
+def decode_from_actor(payload: bytes, key: str | None, attachment_error: str, kind: type, segment: str,
+                      max_bytes: int):
+    """Decode one sample an actor sent on ``<segment>/<actor>``: its attachment, the payload, its
+    kind and its sender, in that order; raise :class:`ProtocolError` with the first reason."""
+    if attachment_error:
+        raise ProtocolError(attachment_error, key or "")
+    message = decode(payload, max_bytes=max_bytes)
+    if not isinstance(message, kind):
+        raise ProtocolError("wrong_kind", message.kind)
+    check_sender(message.actor, key, segment)
+    return message
+
+
 def check_episode(payload: bytes, key: str | None, attachment_error: str = "") -> EpisodeSummary:
     """Decode one ``episodes/<actor>`` sample; raise :class:`ProtocolError` with the reason
     (the same checks as a trajectory chunk's: attachment, decoding, kind, sender)."""
-    if attachment_error:
-        raise ProtocolError(attachment_error, key or "")
-    message = decode(payload, max_bytes=MAX_EPISODE_BYTES)
-    if not isinstance(message, EpisodeSummary):
-        raise ProtocolError("wrong_kind", message.kind)
-    check_sender(message.actor, key, "episodes")
-    return message
+    return decode_from_actor(payload, key, attachment_error, EpisodeSummary, "episodes", MAX_EPISODE_BYTES)
 
 
 class Intake:
@@ -136,12 +143,7 @@ class Intake:
         key it arrived on (live or in the log): its chunk must be the actor's the key names;
         ``attachment_error`` is the bus's verdict on its time-stamp attachment."""
         try:
-            if attachment_error:
-                raise ProtocolError(attachment_error, key or "")
-            message = decode(payload, max_bytes=MAX_TRAJ_BYTES)
-            if not isinstance(message, TrajectoryChunk):
-                raise ProtocolError("wrong_kind", message.kind)
-            check_sender(message.actor, key, "traj")
+            message = decode_from_actor(payload, key, attachment_error, TrajectoryChunk, "traj", MAX_TRAJ_BYTES)
             check_chunk_against_space(message, self.spec.obs_shape, self.spec.act_shape)
             if message.env_id != self.spec.env_id:
                 raise ProtocolError("wrong_env", f"{message.env_id} != {self.spec.env_id}")
