@@ -26,6 +26,8 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from zforce.common.topics import split
+
 VERSION = 1
 
 # Caps on what a decoder accepts. A message over any of them is rejected before it is parsed
@@ -36,6 +38,7 @@ MAX_STR = 256
 MAX_DIMS = 4
 MAX_CHUNK_STEPS = 100_000
 MAX_STATS_ENTRIES = 512
+MAX_EPISODE_BYTES = 64 * 1024  # an episode summary is a few scalars
 
 DTYPES = {
     "float32": np.float32,
@@ -373,3 +376,38 @@ def check_chunk_against_space(chunk: TrajectoryChunk, obs_shape: tuple, act_shap
         raise ProtocolError("wrong_obs_shape", f"{chunk.obs.shape[1:]} != {tuple(obs_shape)}")
     if tuple(chunk.actions.shape[1:]) != tuple(act_shape):
         raise ProtocolError("wrong_action_shape", f"{chunk.actions.shape[1:]} != {tuple(act_shape)}")
+
+
+# ----------------------------------------------------------------------------------- senders
+def sender_of(key: str, segment: str) -> str | None:
+    """``zforce/<run>/traj/a0.1`` -> ``a0.1``: the actor a key under ``segment`` names, or None."""
+    parts = split(key)
+    if parts is None or parts[1] != segment or not parts[2]:
+        return None
+    return "/".join(parts[2])
+
+
+def check_sender(actor: str, key: str | None, segment: str) -> None:
+    """Raise ``impersonation`` when a message's ``actor`` is not the one its key names
+    (``key`` None: no key to check against, as in unit tests)."""
+    if key is not None and sender_of(key, segment) != actor:
+        raise ProtocolError("impersonation", f"{actor[:MAX_STR]!r} on {key[:MAX_STR]}")
+
+
+def decode_from_actor(payload: bytes, key: str | None, attachment_error: str, kind: type, segment: str,
+                      max_bytes: int):
+    """Decode one sample an actor sent on ``<segment>/<actor>``: its attachment, the payload, its
+    kind and its sender, in that order; raise :class:`ProtocolError` with the first reason."""
+    if attachment_error:
+        raise ProtocolError(attachment_error, key or "")
+    message = decode(payload, max_bytes=max_bytes)
+    if not isinstance(message, kind):
+        raise ProtocolError("wrong_kind", message.kind)
+    check_sender(message.actor, key, segment)
+    return message
+
+
+def check_episode(payload: bytes, key: str | None, attachment_error: str = "") -> EpisodeSummary:
+    """Decode one ``episodes/<actor>`` sample; raise :class:`ProtocolError` with the reason
+    (the same checks as a trajectory chunk's: attachment, decoding, kind, sender)."""
+    return decode_from_actor(payload, key, attachment_error, EpisodeSummary, "episodes", MAX_EPISODE_BYTES)

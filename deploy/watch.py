@@ -25,7 +25,7 @@ from collections import Counter
 from typing import Callable
 
 from zforce.common.bus import Received
-from zforce.common.protocol import EpisodeSummary, ProtocolError, Stats, decode
+from zforce.common.protocol import ProtocolError, Stats, check_episode, decode
 from zforce.common.topics import split
 
 MAX_COUNT = 1 << 53      # the largest count a float still holds exactly; above it a value is junk
@@ -153,19 +153,10 @@ class RunView:
             self.rejected_episodes[reason] += 1
 
     def _episode_error(self, received: Received) -> str:
-        if received.attachment_error:
-            return received.attachment_error
-        parts = split(received.key)
-        if parts is None or parts[1] != "episodes" or len(parts[2]) != 1:
-            return "bad_key"
-        try:
-            message = decode(received.payload)
+        try:  # the learner's checks: attachment, decoding, kind, the sender its key names
+            message = check_episode(received.payload, received.key, received.attachment_error)
         except ProtocolError as exc:
             return exc.reason
-        if not isinstance(message, EpisodeSummary):
-            return "wrong_kind"
-        if message.actor != parts[2][0]:
-            return "wrong_identity"
         self.returns = (self.returns + [message.episode_return])[-100:]
         self.episodes += 1
         return ""

@@ -45,7 +45,7 @@ from zforce.common.weights import (CheckpointError, load_checkpoint, load_optimi
 from zforce.common.config import ElboConfig
 from zforce.learner.elbo import objective, train_on_sequences
 from zforce.learner.evaluation import open_loop_errors
-from zforce.learner.intake import check_episode
+from zforce.common.protocol import check_episode
 from zforce.learner.shell import Method
 
 log = logging.getLogger(__name__)

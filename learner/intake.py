@@ -19,11 +19,8 @@ import collections
 import logging
 
 from zforce.common.envs import EnvSpec
-from zforce.common.protocol import (MAX_STR, MAX_TRAJ_BYTES, EpisodeSummary, ProtocolError, TrajectoryChunk,
-                                    check_chunk_against_space, decode)
-from zforce.common.topics import split
-
-MAX_EPISODE_BYTES = 64 * 1024  # an episode summary is a few scalars
+from zforce.common.protocol import (MAX_TRAJ_BYTES, ProtocolError, TrajectoryChunk, check_chunk_against_space,
+                                    decode_from_actor)
 
 log = logging.getLogger(__name__)
 
@@ -85,40 +82,6 @@ class VersionMap:
         first, _, update = self.segments[-1]
         self.segments[-1][1] = checkpoint_version
         self.segments.append([next_version, None, update + checkpoint_version - first])
-
-
-def sender_of(key: str, segment: str) -> str | None:
-    """``zforce/<run>/traj/a0.1`` -> ``a0.1``: the actor a key under ``segment`` names, or None."""
-    parts = split(key)
-    if parts is None or parts[1] != segment or not parts[2]:
-        return None
-    return "/".join(parts[2])
-
-
-def check_sender(actor: str, key: str | None, segment: str) -> None:
-    """Raise ``impersonation`` when a message's ``actor`` is not the one its key names
-    (``key`` None: no key to check against, as in unit tests)."""
-    if key is not None and sender_of(key, segment) != actor:
-        raise ProtocolError("impersonation", f"{actor[:MAX_STR]!r} on {key[:MAX_STR]}")
-
-
-def decode_from_actor(payload: bytes, key: str | None, attachment_error: str, kind: type, segment: str,
-                      max_bytes: int):
-    """Decode one sample an actor sent on ``<segment>/<actor>``: its attachment, the payload, its
-    kind and its sender, in that order; raise :class:`ProtocolError` with the first reason."""
-    if attachment_error:
-        raise ProtocolError(attachment_error, key or "")
-    message = decode(payload, max_bytes=max_bytes)
-    if not isinstance(message, kind):
-        raise ProtocolError("wrong_kind", message.kind)
-    check_sender(message.actor, key, segment)
-    return message
-
-
-def check_episode(payload: bytes, key: str | None, attachment_error: str = "") -> EpisodeSummary:
-    """Decode one ``episodes/<actor>`` sample; raise :class:`ProtocolError` with the reason
-    (the same checks as a trajectory chunk's: attachment, decoding, kind, sender)."""
-    return decode_from_actor(payload, key, attachment_error, EpisodeSummary, "episodes", MAX_EPISODE_BYTES)
 
 
 class Intake:

@@ -18,7 +18,8 @@ from zforce.common.config import RunConfig, from_dict
 from zforce.common.recording import read_log
 from zforce.common.protocol import EpisodeSummary, ProtocolError, encode
 from zforce.common.weights import load_checkpoint, note_published
-from zforce.learner.intake import Intake, Ledger, check_episode
+from zforce.common.protocol import check_episode
+from zforce.learner.intake import Intake, Ledger
 from zforce.learner.journal import Journal, WriteFailed, journal_paths, merge_journals, read_journal
 from zforce.learner.learner import PPOMethod
 from zforce.learner.shell import open_method, write_checkpoint, write_ledger

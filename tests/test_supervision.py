@@ -127,7 +127,7 @@ def test_run_view_checks_episode_summaries_against_their_key():
     view.take_episode(received("zforce/r/episodes/a0.0", stats_payload("actor", "a0.0")))
     view.take_episode(received("zforce/r/episodes/a0.0", b"\xc1"))
     assert view.episodes == 1 and view.returns == [2.5]
-    assert dict(view.rejected_episodes) == {"wrong_identity": 1, "bad_attachment": 1, "wrong_kind": 1,
+    assert dict(view.rejected_episodes) == {"impersonation": 1, "bad_attachment": 1, "wrong_kind": 1,
                                             "malformed": 1}
 
 
