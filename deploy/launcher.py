@@ -55,6 +55,7 @@ DISK_EXIT = 3          # what a role exits with when its disk is full or not wri
 # A role that crashes on a full or read-only disk instead of exiting 3 says so in its log's last
 # lines (Python's OSError text); the launcher treats that the same way, so it never restarts in a loop.
 DISK_ERRNOS = ("[Errno 28]", "[Errno 30]", "[Errno 122]")  # ENOSPC, EROFS, EDQUOT
+RECORDER_UP_S = 60.0  # how long the stop waits for a restarted recorder's token
 HANG_GRACE_S = 2.0     # a token gone this long while the process runs: it is hung, not exiting
 STATS_SILENT_S = 20.0  # no stats from a live child for this long: warn (it may be hung or starved)
 
@@ -338,6 +339,7 @@ class Launcher:
         except OSError as exc:  # the launcher's own writes: a child's log, incarnations.json
             self._fail(EXIT_DISK, disk_message(exc, f"into the run folder {self.run_dir}"))
         finally:
+            self._recorder_up_before_the_actors_stop()
             self._stop([c for c in self.children.values() if c.role == "actor"])
             roles = [c for c in self.children.values() if c.role != "actor"]
             self._stop([c for c in roles if c.role == "learner"])
@@ -350,6 +352,23 @@ class Launcher:
                                         f"see {self.run_dir / 'logs'}")
             self._finish()
         return self.code
+
+    def _recorder_up_before_the_actors_stop(self) -> None:
+        """A recorder restarted just before the end is still importing when the actors are told
+        to stop; an actor that sees no recorder leaves at once, and with it the history the new
+        recorder would fetch what it missed from. So the actors stop only once it is up (or has
+        died, or RECORDER_UP_S passed)."""
+        recorder = next((c for c in self.children.values() if c.role == "record"), None)
+        if recorder is None or self.config.actor.flush_timeout_s <= 0:
+            return
+        deadline = time.monotonic() + RECORDER_UP_S
+        while recorder.process.poll() is None and time.monotonic() < deadline:
+            if self.bus.alive(recorder.token, timeout_s=0.5):
+                return
+            self._watch()
+        if recorder.process.poll() is None:
+            print(f"zforce: warning: {recorder.label} did not come up within {RECORDER_UP_S:.0f} s; "
+                  "stopping the actors anyway", flush=True)
 
     def _finish(self) -> None:
         """The exit code and summary.json, once every child has stopped."""
