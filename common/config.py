@@ -69,7 +69,7 @@ class EnvConfig:
 class ActorConfig:
     """An actor process: environments, a behaviour, publishing."""
 
-    behaviour: str = choice("ppo", "random", "expert", "imitate", doc="how actions are chosen")
+    behaviour: str = choice("ppo", "random", "expert", "imitate", "mpc", "explore", doc="how actions are chosen")
     expert: str = ""                # behaviour "expert": a PPO checkpoint (its .json, or a checkpoints folder)
     deterministic: bool = True      # behaviour "expert": act with the policy's mean
     chunk_length: int = 64          # steps per trajectory chunk (a chunk never spans an episode end)
@@ -139,6 +139,74 @@ class ModelSizes:
     # Pixel observations: the conv encoder's channels (kernel 4, stride 2, batch norm, leaky ReLU;
     # the authors' 32-64-128-256 at 64x64); the decoder mirrors them with transposed convs.
     conv_channels: list[int] = field(default_factory=lambda: [32, 64, 128, 256])
+    # A learned reward head p(r_t | h_{t-1}, z_t), trained with the model (its -log p added to
+    # the ELBO); the planner scores candidates with its mean when planner.reward = "learned".
+    reward_head: bool = False
+
+
+@dataclass
+class PlannerConfig:
+    """Model-predictive control (planner/; paper, Algorithm 1). Defaults: the paper's wheeled
+    setting (m = 2048 candidates, replan every k = 19 steps) with T_MPC = 20 (SeCTAR's mpc_plan)."""
+
+    # shooting: the best of m candidates (the paper); cem / mppi: `iterations` rounds of
+    # refinement over the sequence, m // iterations candidates each (the same rollout budget).
+    method: str = choice("shooting", "cem", "mppi", doc="how the candidate sequences are chosen")
+    # latent: plan over z_{1:T} (the paper); action: plan over a_{1:T} with z from the prior
+    # (the baseline the paper's claim is tested against), at the same budget.
+    space: str = choice("latent", "action", doc="what the planner searches over")
+    # sequential: z_t ~ p(z_t | h_{t-1}) (the paper); fixed: z_t ~ N(0, I) (SeCTAR).
+    prior: str = choice("sequential", "fixed", doc="where latent candidates are drawn from")
+    candidates: int = 2048          # m: model rollouts per plan (per environment)
+    horizon: int = 20               # T_MPC
+    execute: int = 19               # k: real steps executed from each plan
+    iterations: int = 1             # cem / mppi refinement rounds (shooting: 1)
+    elites: int = 64                # cem: the best candidates refitted each round
+    temperature: float = 0.5        # mppi: softmax temperature over returns (in units of their std)
+    min_std: float = 0.05           # cem / mppi: the sampling std never shrinks below this
+    # task: the environment's reward written as a function of predicted observations
+    # (planner/rewards.py); learned: the model's reward head (model.reward_head = true).
+    reward: str = choice("task", "learned", doc="what scores a candidate")
+    precision: str = choice("float32", "bfloat16", doc="the rollout's matmul precision")
+
+    def __post_init__(self):
+        if not (self.candidates >= 1 and self.horizon >= 1 and 1 <= self.execute <= self.horizon):
+            raise ConfigError("planner.execute: need candidates >= 1, horizon >= 1 and 1 <= execute <= horizon")
+        if not (self.iterations >= 1 and self.candidates // self.iterations >= max(2, min(self.elites, 2))):
+            raise ConfigError("planner.iterations: >= 1, with at least 2 candidates per round")
+        if not (self.elites >= 1 and self.temperature > 0 and self.min_std >= 0):
+            raise ConfigError("planner.elites: elites >= 1, temperature > 0, min_std >= 0")
+
+
+@dataclass
+class MbrlConfig:
+    """The model-based loop (learner.method = "mbrl"; paper, Algorithm 2, distributed)."""
+
+    explore_len: int = 19           # mpc_explore_len: exploration steps from each start state
+    # Algorithm 2's first line: data from the random initial pi_omega before the model trains.
+    seed_steps: int = 5_000
+    replay_steps: int = 200_000     # the replay buffer's bound, in env steps (oldest out first)
+    batch_size: int = 16            # sequences per model update
+    seq_len: int = 50               # steps per training sequence (a window of an episode)
+    fresh_fraction: float = 0.5     # share of each batch from chunks not trained on yet
+    model_updates_per_chunk: float = 0.5  # model updates per arriving chunk (the replay ratio)
+    publish_every: int = 10         # model updates between weights/model broadcasts
+    starts_every: int = 10          # model updates between start-state broadcasts
+    starts_per_message: int = 64    # states per starts message
+    starts_from_last: int = 64      # pick start states from the newest this-many MPC chunks
+    # The exploration reward's terms: the learner's own per-step objective (learner/elbo.py).
+    reward_scale: float = 1.0
+    precision: str = choice("float32", "bfloat16", doc="the model update's autocast precision")
+
+    def __post_init__(self):
+        if not (self.explore_len >= 1 and self.batch_size >= 1 and self.seq_len >= 2
+                and 0 <= self.fresh_fraction <= 1 and self.replay_steps >= self.seq_len):
+            raise ConfigError("mbrl.explore_len: explore_len >= 1, batch_size >= 1, seq_len >= 2, "
+                              "fresh_fraction in [0, 1], replay_steps >= seq_len")
+        if not (self.publish_every >= 1 and self.starts_every >= 1 and self.starts_per_message >= 1
+                and self.starts_from_last >= 1 and self.model_updates_per_chunk > 0):
+            raise ConfigError("mbrl.publish_every: publish_every, starts_every, starts_per_message and "
+                              "starts_from_last >= 1, model_updates_per_chunk > 0")
 
 
 @dataclass
@@ -166,8 +234,9 @@ class ImitationConfig:
 class LearnerConfig:
     """The learner process: intake, training, weights, checkpoints."""
 
-    method: str = choice("ppo", "latent", "recurrent-policy", "recurrent-decoder",
-                         doc="ppo: RL on env reward; the others: imitation from imitate.dataset")
+    method: str = choice("ppo", "latent", "recurrent-policy", "recurrent-decoder", "mbrl",
+                         doc="ppo: RL on env reward; mbrl: the model-based loop (paper, Algorithm 2); "
+                             "the others: imitation from imitate.dataset")
     # The learner's stop condition: a method that learns from actors' data (ppo) says
     # learner/done once it has received this many env steps; imitation ends after
     # imitate.iterations. The launcher stops the run when the learner is done.
@@ -208,6 +277,9 @@ class LaunchConfig:
     progress_interval_s: float = 2.0
     port: int = 0                    # the launcher's listen port on 127.0.0.1 (0: pick a free one)
     max_wall_s: float = 0.0          # stop after this long regardless (0: no limit)
+    # Per actor slot, its behaviour (slot i runs behaviours[i % len]); empty: actor.behaviour
+    # for every slot. The model-based presets run MPC and exploration actors side by side.
+    behaviours: list[str] = field(default_factory=list)
 
 
 @dataclass
@@ -225,10 +297,13 @@ class RunConfig:
     imitate: ImitationConfig = field(default_factory=ImitationConfig)
     model: ModelSizes = field(default_factory=ModelSizes)
     elbo: ElboConfig = field(default_factory=ElboConfig)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    mbrl: MbrlConfig = field(default_factory=MbrlConfig)
     recorder: RecorderConfig = field(default_factory=RecorderConfig)
     launch: LaunchConfig = field(default_factory=LaunchConfig)
 
     def __post_init__(self):
+        behaviours = ActorConfig.__dataclass_fields__["behaviour"].metadata["choices"]
         checks = [
             (self.env.num_envs >= 1, "env.num_envs", "must be >= 1"),
             (self.actor.chunk_length >= 1, "actor.chunk_length", "must be >= 1"),
@@ -244,7 +319,11 @@ class RunConfig:
              "a non-empty list of positive layer sizes"),
             (self.actor.behaviour != "expert" or bool(self.actor.expert), "actor.expert",
              "behaviour 'expert' needs actor.expert = a checkpoint path"),
-            (self.learner.method == "ppo" or bool(self.imitate.dataset), "imitate.dataset",
+            (all(b in behaviours for b in self.launch.behaviours), "launch.behaviours",
+             f"each one of {', '.join(behaviours)}"),
+            (self.planner.reward != "learned" or self.model.reward_head, "planner.reward",
+             "'learned' scores with the model's reward head: set model.reward_head = true"),
+            (self.learner.method in ("ppo", "mbrl") or bool(self.imitate.dataset), "imitate.dataset",
              f"learner.method {self.learner.method!r} trains from a dataset: set imitate.dataset"),
             (self.imitate.batch_size >= 1 and self.imitate.iterations >= 1 and self.imitate.publish_every >= 1,
              "imitate.batch_size", "batch_size, iterations and publish_every must be >= 1"),

@@ -13,6 +13,7 @@ Kinds:
   ``episode``  episode summary, actor -> all
   ``weights``  versioned safetensors weights, learner -> actors
   ``stats``    flat metrics map, all -> all
+  ``starts``   MuJoCo states (qpos, qvel) picked from recent MPC chunks, learner -> exploration actors
 """
 
 from __future__ import annotations
@@ -172,8 +173,29 @@ class Stats:
     kind = "stats"
 
 
-Message = TrajectoryChunk | EpisodeSummary | Weights | Stats
-KINDS = {cls.kind: cls for cls in (TrajectoryChunk, EpisodeSummary, Weights, Stats)}
+MAX_STARTS = 4096  # states in one starts message
+
+
+@dataclasses.dataclass
+class Starts:
+    """Start states for exploration episodes (paper, Algorithm 2: "run the exploration policy
+    starting from a random point on the trajectory visited by MPC"): S MuJoCo states, each
+    recorded at step ``t`` of chunk ``(actor, seq)`` of an MPC actor (``sources``, S x [actor,
+    seq, t]: where it came from, so a log can be checked against it)."""
+
+    id: int                  # per learner incarnation, from 0
+    env_id: str
+    model_version: int       # the model version current when they were picked
+    qpos: np.ndarray         # (S, nq) float64
+    qvel: np.ndarray         # (S, nv) float64
+    sources: list            # S x [actor: str, seq: int, t: int]
+    time_ns: int = 0
+
+    kind = "starts"
+
+
+Message = TrajectoryChunk | EpisodeSummary | Weights | Stats | Starts
+KINDS = {cls.kind: cls for cls in (TrajectoryChunk, EpisodeSummary, Weights, Stats, Starts)}
 _TRAJ_ARRAYS = ("obs", "actions", "rewards", "terminated", "truncated", "logp", "qpos", "qvel")
 _TRAJ_OPTIONAL = ("logp", "qpos", "qvel")
 
@@ -331,8 +353,27 @@ def _decode_stats(body: dict) -> Stats:
                  time_ns=_nonneg(body, "time_ns"))
 
 
+def _decode_starts(body: dict) -> Starts:
+    qpos, qvel = unpack_array(body.get("qpos"), "qpos", ndim=2), unpack_array(body.get("qvel"), "qvel", ndim=2)
+    sources = _field(body, "sources", list)
+    count = qpos.shape[0]
+    if not 1 <= count <= MAX_STARTS or qvel.shape[0] != count or len(sources) != count:
+        raise ProtocolError("bad_shape", f"starts: {count} qpos, {qvel.shape[0]} qvel, {len(sources)} sources")
+    for name, array in (("qpos", qpos), ("qvel", qvel)):
+        if array.dtype not in (np.float32, np.float64):
+            raise ProtocolError("wrong_dtype", f"{name} is {array.dtype}")
+        _check_finite(array, name)
+    for source in sources:
+        if not (isinstance(source, list) and len(source) == 3 and isinstance(source[0], str)
+                and len(source[0]) <= MAX_STR and all(type(v) is int and v >= 0 for v in source[1:])):
+            raise ProtocolError("bad_field", "a starts source is not [actor, seq, t]")
+    return Starts(id=_nonneg(body, "id"), env_id=_field(body, "env_id", str),
+                  model_version=_nonneg(body, "model_version"), qpos=qpos.astype(np.float64),
+                  qvel=qvel.astype(np.float64), sources=sources, time_ns=_nonneg(body, "time_ns"))
+
+
 _DECODERS = {"traj": _decode_traj, "episode": _decode_episode, "weights": _decode_weights,
-             "stats": _decode_stats}
+             "stats": _decode_stats, "starts": _decode_starts}
 
 
 @dataclasses.dataclass

@@ -93,6 +93,10 @@ SCHEMAS: dict[str, dict] = {
         "role": _STR, "id": _STR, "time_ns": _UINT,
         "metrics": {"type": "object", "maxProperties": protocol.MAX_STATS_ENTRIES,
                     "additionalProperties": {"type": ["number", "string", "boolean", "null"]}}}),
+    "starts": _kind_schema("starts", {
+        "id": _UINT, "env_id": _STR, "model_version": _UINT, "qpos": _ARRAY, "qvel": _ARRAY,
+        "sources": {"type": "array", "items": {"type": "array", "minItems": 3, "maxItems": 3}},
+        "time_ns": _UINT}),
     "alive": {"$schema": _DRAFT, "title": "zforce.alive", "type": "object",
               "required": ["key", "event"],
               "properties": {"key": {"type": "string"}, "event": {"enum": ["put", "delete"]}}},

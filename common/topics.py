@@ -22,7 +22,7 @@ ALL = "**"
 
 # First segment after the run -> message kind (the ``kind`` field of its payloads).
 KIND_BY_SEGMENT = {"traj": "traj", "episodes": "episode", "weights": "weights", "stats": "stats",
-                   "alive": "alive"}
+                   "alive": "alive", "starts": "starts"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,6 +46,10 @@ class Topics:
 
     def latest(self, name: str) -> str:
         return self.key("weights", name, "latest")
+
+    def starts(self) -> str:
+        """Start states for exploration actors (learner -> actors; protocol.Starts)."""
+        return self.key("starts")
 
     def history(self, actor: str = ALL) -> str:
         """Queryable: an actor's recent chunks by seq (common/history.py)."""

@@ -1,4 +1,3 @@
-"""Planning in the latent model's space (paper, Algorithm 1); built in the planner issue.
+"""Model-predictive control with the latent model (paper, Algorithm 1) and its baselines.
 
-It imports ``zforce.common`` only; actors import it.
-"""
+It imports ``zforce.common`` only; the ``mpc`` actor behaviour (actors/behaviours/mpc.py) calls it.
