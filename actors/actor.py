@@ -105,6 +105,7 @@ class Actor:
             raise SystemExit(f"the learner's first weights were refused ({exc}): is it another run's "
                              f"learner, or a learner of another version?") from None
         self.pool = EnvPool(config.env, seed, record_state=config.actor.record_state or self.behaviour.record_state)
+        self.behaviour.attach(self.pool, bus)
         stream = self.behaviour.weights_stream
         # A small ring: the newest few messages, each checked in turn (a forged or broken one
         # cannot hide the learner's next real one for long).
@@ -179,7 +180,7 @@ class Actor:
         obs = self.pool.obs if self.behaviour.acts_on == "obs" else self.pool.state_obs
         actions, logp = self.behaviour.act(obs)
         next_obs, rewards, terminated, truncated, final_obs = self.pool.step(actions)
-        self.behaviour.observe(next_obs, terminated | truncated)
+        self.behaviour.observe(next_obs, terminated | truncated, rewards)
         version = self.behaviour.version
         for i, b in enumerate(self.builders):
             b.actions.append(actions[i])
@@ -203,6 +204,28 @@ class Actor:
                 b.start(next_obs[i], self._sim_state(self.pool.sim_states, i))
         self.env_steps += self.pool.num_envs
         self.steps_this_version += self.pool.num_envs
+        for index, qpos, qvel in self.behaviour.restores():
+            self.restore(index, qpos, qvel)
+
+    def restore(self, index: int, qpos: np.ndarray, qvel: np.ndarray) -> None:
+        """Start env ``index`` over from a MuJoCo state (exploration from a state an MPC actor
+        visited): the steps since the last chunk go out as a chunk cut ``truncated`` (an episode
+        that did not end by itself, as at a time limit), its episode is summarised, and a new
+        episode begins at the restored state, t0 = 0. A state the env refuses is counted."""
+        try:
+            self.pool.restore(index, qpos, qvel)
+        except ValueError as exc:
+            self.rejected["starts_bad_state"] += 1
+            log.warning("env %d: could not restore a start state: %s", index, exc)
+            return
+        b = self.builders[index]
+        if len(b):
+            self.publish_chunk(index, False, True)
+            self.finish_episode(index)
+            b.episode += 1
+        # else: the env's episode just ended and was summarised; the new one starts here instead
+        b.t0 = 0
+        b.start(self.pool.obs[index], self._sim_state(self.pool.sim_states, index))
 
     def finish_episode(self, index: int) -> None:
         b = self.builders[index]
@@ -253,6 +276,7 @@ class Actor:
             "episode/return_mean100": float(np.mean(self.returns)) if self.returns else None,
             "weights/adoption_ms_p50": latency[len(latency) // 2] if latency else None,
             **{f"rejected/{reason}": count for reason, count in self.rejected.items()},
+            **self.behaviour.metrics(),
         }
         self.stats_pub.put(encode(Stats(role="actor", id=self.name, metrics=metrics)))
 

@@ -173,6 +173,33 @@ class EnvPool:
                 self.obs[i] = render(env, self.config.image_size) if term or trunc else final_obs[i]
         return self.obs, rewards, terminated, truncated, final_obs
 
+    def restore(self, index: int, qpos: np.ndarray, qvel: np.ndarray) -> None:
+        """Start env ``index`` over from a recorded MuJoCo state: a reset (the time limit counts
+        from here), then the state set, so the next step continues as the recorded one did. An
+        env whose own task state lives outside (qpos, qvel) restores it in ``restore_state``
+        (the wheeled task's goal index). ValueError for a state of the wrong size."""
+        env = self.envs[index]
+        unwrapped = env.unwrapped
+        model = getattr(unwrapped, "model", None)
+        if model is None or not hasattr(unwrapped, "set_state"):
+            raise ValueError(f"{self.spec.env_id} has no MuJoCo state to restore")
+        qpos, qvel = np.asarray(qpos, np.float64), np.asarray(qvel, np.float64)
+        if qpos.shape != (model.nq,) or qvel.shape != (model.nv,):
+            raise ValueError(f"a state of sizes {qpos.shape}/{qvel.shape} for {self.spec.env_id}, "
+                             f"which has nq = {model.nq}, nv = {model.nv}")
+        env.reset()
+        if hasattr(unwrapped, "restore_state"):
+            obs = unwrapped.restore_state(qpos, qvel)
+        else:
+            unwrapped.set_state(qpos, qvel)
+            obs = unwrapped._get_obs()
+        self.state_obs[index] = obs
+        if self.pixels:
+            self.obs[index] = render(env, self.config.image_size)
+        if self.record_state:
+            self.sim_states[index] = mujoco_state(env)
+            self.final_sim_states[index] = self.sim_states[index]
+
     def close(self) -> None:
         for env in self.envs:
             env.close()

@@ -204,8 +204,12 @@ class Launcher:
         name = f"a{slot}.{incarnation}"
         seed = self.config.seed * 1_000_003 + slot * 7919 + incarnation * 104_729
         self.view.expect("actor", name)
-        return self._spawn("actor", name, ["--connect", self.endpoint, "--name", name, "--seed", str(seed)],
-                           self.bus.topics.alive("actor", name), slot=slot, incarnation=incarnation)
+        extra = ["--connect", self.endpoint, "--name", name, "--seed", str(seed)]
+        behaviours = self.config.launch.behaviours
+        if behaviours:  # slot i runs behaviours[i % len]: e.g. MPC and exploration actors side by side
+            extra += ["--set", f'actor.behaviour="{behaviours[slot % len(behaviours)]}"']
+        return self._spawn("actor", name, extra, self.bus.topics.alive("actor", name), slot=slot,
+                           incarnation=incarnation)
 
     def _log_path(self, child: Child) -> Path:
         return self.run_dir / "logs" / f"{child.name}.log"

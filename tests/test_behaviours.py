@@ -128,14 +128,14 @@ def test_evaluation_policy_switches_weights_only_at_episode_starts():
     obs = np.zeros((2, 3), np.float32)
     actions, _ = behaviour.act(obs)
     assert actions.shape == (2, 2)
-    behaviour.observe(obs, np.array([False, False]))  # mid-episode in both envs
+    behaviour.observe(obs, np.array([False, False]), np.zeros(2, np.float32))  # mid-episode in both envs
     assert behaviour.offer_weights(model_weights(1, seed=1)) is False
     assert behaviour.version == 0 and behaviour.holds_weights
     behaviour.act(obs)
-    behaviour.observe(obs, np.array([True, False]))  # only one env restarted: still held
+    behaviour.observe(obs, np.array([True, False]), np.zeros(2, np.float32))  # only one env restarted: still held
     assert behaviour.poll() is False and behaviour.version == 0
     behaviour.act(obs)
-    behaviour.observe(obs, np.array([True, True]))  # both at an episode start: loaded
+    behaviour.observe(obs, np.array([True, True]), np.zeros(2, np.float32))  # both at an episode start: loaded
     assert behaviour.poll() is True and behaviour.version == 1 and not behaviour.holds_weights
     assert behaviour.paced
     behaviour.offer_weights(model_weights(2, seed=2, final=True))
@@ -146,7 +146,7 @@ def test_evaluation_policy_refuses_bad_weights_at_once_even_while_it_would_hold_
     behaviour = ImitationBehaviour(model_weights(0, seed=0), "cpu", seed=0)
     obs = np.zeros((2, 3), np.float32)
     behaviour.act(obs)
-    behaviour.observe(obs, np.array([False, False]))
+    behaviour.observe(obs, np.array([False, False]), np.zeros(2, np.float32))
     nan = forged(model_weights(1, seed=1), 1, lambda s: s["obs_std"].fill_(float("nan")))
     with pytest.raises(WeightsRejected, match="non_finite"):
         behaviour.offer_weights(nan)

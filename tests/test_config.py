@@ -88,9 +88,9 @@ def test_unknown_keys_from_a_toml_file(tmp_path):
 
     # and an unknown table
     table = tmp_path / "table.toml"
-    table.write_text('[planner]\nm = 2048\n')
+    table.write_text('[plannr]\nm = 2048\n')
     message = refused(preset=str(table))
-    assert "planner" in message and "recorder" in message
+    assert "plannr" in message and "recorder" in message
 
 
 def test_a_table_given_a_scalar_and_a_scalar_given_a_table():

@@ -4,6 +4,7 @@ The actor loop (``actors/actor.py``) is the only caller, and calls a behaviour l
 
     behaviour = make_behaviour(config, spec, seed, fetch)  # fetch(stream) -> the learner's newest Weights
     pool = EnvPool(..., record_state=config.actor.record_state or behaviour.record_state)
+    behaviour.attach(pool, bus)                   # e.g. read the task's goals, subscribe to starts
     subscribe to weights/<behaviour.weights_stream> unless it is None
     loop:
         behaviour.poll()                          # held weights may be loaded now -> True
@@ -12,9 +13,12 @@ The actor loop (``actors/actor.py``) is the only caller, and calls a behaviour l
                                                   # held until poll(); raises WeightsRejected
         obs = pool.obs if behaviour.acts_on == "obs" else pool.state_obs
         actions, logp = behaviour.act(obs)        # (N, *act), (N,) or None
-        next_obs, ..., terminated, truncated, ... = pool.step(actions)
-        behaviour.observe(next_obs, terminated | truncated)
+        next_obs, rewards, terminated, truncated, ... = pool.step(actions)
+        behaviour.observe(next_obs, terminated | truncated, rewards)
+        for env i, qpos, qvel in behaviour.restores():   # exploration: start over from a state
+            env i's open chunk ends truncated, its episode is summarised, pool.restore(i, ...)
         chunks and episode summaries are stamped with behaviour.name and behaviour.version
+        behaviour.metrics() joins the actor's stats
         on-policy pacing (actor.steps_per_version) waits for a newer version only while
         behaviour.paced, and stops waiting once behaviour.holds_weights
 
@@ -53,9 +57,18 @@ class Behaviour(Protocol):
         """Actions (N, *act) float32 for the N envs' observations, and their log-probabilities
         (N,) float32 where the behaviour has them (PPO needs them), else None."""
 
-    def observe(self, next_obs: np.ndarray, done: np.ndarray) -> None:
+    def attach(self, pool, bus) -> None:
+        """Once, after the actor built its environments (common/envs.EnvPool) and joined the bus."""
+
+    def observe(self, next_obs: np.ndarray, done: np.ndarray, rewards: np.ndarray) -> None:
         """After every env step: the observations (N, ...) the envs answered with, the first of
-        a new episode where ``done`` (N,) bool."""
+        a new episode where ``done`` (N,) bool, and the step's rewards (N,)."""
+
+    def restores(self) -> list[tuple[int, np.ndarray, np.ndarray]]:
+        """After ``observe``: the envs to start over from a MuJoCo state, as (index, qpos, qvel)."""
+
+    def metrics(self) -> dict:
+        """Its own metrics for the actor's stats message (names with a ``<behaviour>/`` prefix)."""
 
     def offer_weights(self, weights: Weights) -> bool:
         """New weights from the learner. Checks them before anything is loaded (raising
@@ -86,8 +99,17 @@ class BaseBehaviour:
     def act(self, obs: np.ndarray):
         raise NotImplementedError
 
-    def observe(self, next_obs: np.ndarray, done: np.ndarray) -> None:
+    def attach(self, pool, bus) -> None:
         pass
+
+    def observe(self, next_obs: np.ndarray, done: np.ndarray, rewards: np.ndarray) -> None:
+        pass
+
+    def restores(self) -> list[tuple[int, np.ndarray, np.ndarray]]:
+        return []
+
+    def metrics(self) -> dict:
+        return {}
 
     def offer_weights(self, weights: Weights) -> bool:
         return False
@@ -122,4 +144,4 @@ def make_behaviour(config, spec, seed: int, fetch: Fetch) -> Behaviour:
 
 
 # Each module registers its behaviours on import (after the definitions above, which they use).
-from zforce.actors.behaviours import imitate, policy, random  # noqa: E402,F401
+from zforce.actors.behaviours import explore, imitate, mpc, policy, random  # noqa: E402,F401

@@ -74,7 +74,7 @@ class ImitationBehaviour(BaseBehaviour):
         action, self.z = self.model.act(recurrent, generator=self.generator)
         return action.cpu().numpy().astype(np.float32), None
 
-    def observe(self, next_obs: np.ndarray, done: np.ndarray) -> None:
+    def observe(self, next_obs: np.ndarray, done: np.ndarray, rewards: np.ndarray) -> None:
         """After the env step: h_t from the real o_t; a fresh state where an episode restarted."""
         obs_t = torch.as_tensor(next_obs, dtype=torch.float32, device=self.device)
         advanced = self.model.observe(self.episodes.recurrent, obs_t, self.z)

@@ -1,0 +1,104 @@
+"""The exploration policy pi_omega as a behaviour (paper, Algorithm 2, step 2).
+
+pi_omega is the PPO Gaussian policy of the ``ppo`` behaviour, adopted from ``weights/policy`` as
+the learner trains it on the negative ELBO of its own trajectories under the current model. It
+plays from start states the learner picks from recent MPC trajectories (``starts``, protocol
+``Starts``): each env restores a random state of the newest starts message, plays
+``mbrl.explore_len`` steps, and starts over from another. Until the first starts message comes
+it plays ordinary episodes from the env's own resets (Algorithm 2's first line: data from the
+randomly initialised pi_omega). Every chunk records qpos/qvel, so that a restored state and the
+steps after it can be checked against the log.
+
+Starts messages are checked where they arrive: kind, environment, state sizes; a bad one is
+counted under ``rejected/starts_<reason>`` and the newest good one stays in use.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from zforce.actors.behaviours import register
+from zforce.actors.behaviours.policy import PolicyBehaviour, _check_obs
+from zforce.common.protocol import ProtocolError, Starts, decode
+
+log = logging.getLogger(__name__)
+
+
+class ExploreBehaviour(PolicyBehaviour):
+    record_state = True
+
+    def __init__(self, policy_behaviour: PolicyBehaviour, explore_len: int, seed: int):
+        super().__init__("explore", policy_behaviour.policy, seed, deterministic=False, weights_stream="policy")
+        self.version, self.sha = policy_behaviour.version, policy_behaviour.sha
+        self.explore_len = explore_len
+        self.rng = np.random.default_rng(seed)
+        self.starts: Starts | None = None
+        self.subscription = None
+        self.segment_steps: np.ndarray | None = None
+        self.sizes: tuple[int, int] | None = None
+        self.env_id = ""
+        self.counts = {"restores": 0, "starts_messages": 0}
+        self.rejected: dict[str, int] = {}
+
+    def attach(self, pool, bus) -> None:
+        self.segment_steps = np.zeros(pool.num_envs, np.int64)
+        self.env_id = pool.spec.env_id
+        model = getattr(pool.envs[0].unwrapped, "model", None)
+        if model is None:
+            raise SystemExit(f"behaviour 'explore' restores MuJoCo states; {pool.spec.env_id} has none")
+        self.sizes = (model.nq, model.nv)
+        self.subscription = bus.subscribe(bus.topics.starts(), capacity=4, ring=True)
+
+    def _take_starts(self) -> None:
+        for received in self.subscription.drain():
+            try:
+                if received.attachment_error:
+                    raise ProtocolError(received.attachment_error)
+                message = decode(received.payload)
+                if not isinstance(message, Starts):
+                    raise ProtocolError("wrong_kind")
+                if message.env_id != self.env_id:
+                    raise ProtocolError("wrong_env", f"{message.env_id} != {self.env_id}")
+                if (message.qpos.shape[1], message.qvel.shape[1]) != self.sizes:
+                    raise ProtocolError("bad_shape", f"states of sizes {message.qpos.shape[1]}/"
+                                                     f"{message.qvel.shape[1]}, the env has {self.sizes}")
+            except ProtocolError as exc:
+                name = f"starts_{exc.reason}"
+                self.rejected[name] = self.rejected.get(name, 0) + 1
+                log.warning("refused a starts message: %s", exc)
+                continue
+            self.starts = message
+            self.counts["starts_messages"] += 1
+
+    def observe(self, next_obs: np.ndarray, done: np.ndarray, rewards: np.ndarray) -> None:
+        self.segment_steps += 1
+        self.segment_steps[done] = 0  # a natural episode end also begins a new segment
+
+    def restores(self) -> list[tuple[int, np.ndarray, np.ndarray]]:
+        """Envs whose segment is over (or that have never started from a start state) restore a
+        random state of the newest starts message."""
+        if self.subscription is not None:
+            self._take_starts()
+        if self.starts is None:
+            return []
+        out = []
+        for index in np.flatnonzero(self.segment_steps >= self.explore_len):
+            pick = int(self.rng.integers(len(self.starts.sources)))
+            out.append((int(index), self.starts.qpos[pick], self.starts.qvel[pick]))
+            self.segment_steps[index] = 0
+            self.counts["restores"] += 1
+        return out
+
+    def metrics(self) -> dict:
+        return {"explore/restores": self.counts["restores"],
+                "explore/starts_messages": self.counts["starts_messages"],
+                "explore/starts_id": self.starts.id if self.starts else None,
+                **{f"rejected/{k}": v for k, v in self.rejected.items()}}
+
+
+@register("explore")
+def explore_behaviour(config, spec, seed: int, fetch) -> ExploreBehaviour:
+    policy = _check_obs(PolicyBehaviour.from_learner(fetch("policy"), config.actor.device, seed), spec)
+    return ExploreBehaviour(policy, config.mbrl.explore_len, seed)

@@ -1,0 +1,220 @@
+"""Latent model-predictive control as a behaviour (paper, Algorithm 1).
+
+Each env has its own recurrent state (h, c), driven by the REAL observations. Every
+``planner.execute`` (k) steps, or when its episode restarts, an env plans (zforce.planner): m
+candidate sequences rolled out in the model from its current state, the best one kept. For the
+next k real steps its action is the action decoder's mean for (h_{t-1}, z_t) with z_t the
+plan's latents in turn, and after each step h_t = f(o_t, h_{t-1}, z_t) with the observation the
+environment returned, not the predicted one. Envs that need a plan on the same step are planned
+in one batched call. The action-space baseline (planner.space = "action") executes the plan's
+actions instead, with z_t from the prior to advance h.
+
+New model weights are adopted between plans: once every env is at a plan boundary (envs of one
+actor stay in step while their episodes have one length), or, if they are not, at the next
+boundary of any env after the weights were held for 2k steps. Adopting re-runs each env's
+recurrent state through the new model over its episode so far (the real observations and the
+latents executed), so h is the new model's own.
+
+Metrics (``mpc/...``): plan latency, plans made, and the model's honesty per executed segment:
+the return the plan predicted for its first k steps against the real return of those steps.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import time
+
+import numpy as np
+import torch
+
+from zforce.actors.adoption import WeightsRejected, checked_state
+from zforce.actors.behaviours import BaseBehaviour, register
+from zforce.common.imitation import NormalisedModel
+from zforce.common.protocol import Weights
+
+log = logging.getLogger(__name__)
+
+
+class MPCBehaviour(BaseBehaviour):
+    name = "mpc"
+    acts_on = "obs"
+    weights_stream = "model"
+    record_state = True   # exploration starts from the states MPC visits
+
+    def __init__(self, weights: Weights, config, spec, seed: int):
+        self.config = config
+        self.device = torch.device(config.actor.device)
+        try:
+            self.model = NormalisedModel.from_config(weights.config).to(self.device).eval()
+        except (KeyError, TypeError, ValueError) as exc:
+            raise WeightsRejected("bad_model_config", str(exc)) from None
+        if self.model.config.kind != "latent":
+            raise WeightsRejected("bad_model_config", f"MPC plans with the latent model, not {self.model.config.kind}")
+        self.k = config.planner.execute
+        self.space = config.planner.space
+        self.spec = spec
+        self.generator = torch.Generator(device=self.device).manual_seed(seed)
+        self.version, self.sha = -1, ""
+        self._load(weights, checked_state(weights, self.model))
+        self.planner: Planner | None = None
+        self.pool = None
+        self.recurrent = None
+        self.z = None
+        self.held = None
+        self.held_steps = 0
+        self.plan_latency_ms: collections.deque = collections.deque(maxlen=100)
+        self.segments: collections.deque = collections.deque(maxlen=100)  # (predicted, real) of executed segments
+        self.plans = 0
+
+    def _load(self, weights: Weights, state: dict) -> None:
+        self.model.load_state_dict(state)
+        self.version, self.sha = weights.version, weights.sha256
+
+    def attach(self, pool, bus) -> None:
+        self.pool = pool
+        n = pool.num_envs
+        from zforce.planner import Planner, learned_reward, task_reward  # planner/ is the actors' only
+
+        goals = getattr(pool.envs[0].unwrapped, "goals", None)
+        if self.config.planner.reward == "task":
+            self.reward = task_reward(self.spec.env_id, goals=None if goals is None else np.asarray(goals))
+            if self.reward is None:
+                raise SystemExit(f"planner.reward = 'task': {self.spec.env_id} has no reward function "
+                                 f"of its observations in planner/rewards.py; use planner.reward = 'learned' "
+                                 f"with model.reward_head = true")
+        else:
+            self.reward = learned_reward()
+        self.planner = Planner(self.model, self.config.planner, reward=self.reward, device=self.device)
+        self.step_in_plan = np.full(n, self.k, np.int64)   # k: needs a plan
+        self.latents = None            # (N, k, Z) the executed plans' latents
+        self.actions = None            # (N, k, A) their actions (space = action: executed)
+        self.predicted = np.zeros(n)   # the plan's predicted return of its first k steps
+        self.real = np.zeros(n)        # the real return so far of the segment being executed
+        self.history: list[list] = [[] for _ in range(n)]   # per env: (obs, z) of the episode so far
+
+    # ------------------------------------------------------------------ weights
+    @property
+    def holds_weights(self) -> bool:
+        return self.held is not None
+
+    def offer_weights(self, weights: Weights) -> bool:
+        if weights.sha256 == self.sha and weights.version == self.version:
+            return False
+        self.held, self.held_steps = (weights, checked_state(weights, self.model)), 0
+        return self.poll()
+
+    def poll(self) -> bool:
+        if self.held is None:
+            return False
+        boundary = self.step_in_plan >= self.k
+        if not (boundary.all() or (boundary.any() and self.held_steps >= 2 * self.k)):
+            return False
+        weights, state = self.held
+        self.held = None
+        self._load(weights, state)
+        self.planner.set_model(self.model)
+        self.recurrent = self._refilter() if self.recurrent is not None else None
+        return True
+
+    @torch.no_grad()
+    def _refilter(self):
+        """Each env's (h, c) under the new model: its episode's real observations and the
+        latents it executed, run through the forward LSTM again."""
+        rows = []
+        for steps in self.history:
+            obs0 = steps[0][0][None]
+            recurrent = self.model.start(obs0)
+            for obs, z in steps[1:]:
+                recurrent = self.model.observe(recurrent, obs[None], z[None])
+            rows.append(recurrent)
+        return torch.cat([r[0] for r in rows]), torch.cat([r[1] for r in rows])
+
+    # ------------------------------------------------------------------ acting
+    def _plan(self, rows: np.ndarray) -> None:
+        index = torch.as_tensor(rows, device=self.device)
+        recurrent = (self.recurrent[0][index], self.recurrent[1][index])
+        # The task's own state that the reward carries along each candidate (the wheeled task's
+        # goal index), read from the real envs.
+        envs = [self.pool.envs[i].unwrapped for i in rows]
+        facts = {"goal_index": np.array([env.goal_index for env in envs])} if hasattr(envs[0], "goal_index") else {}
+        reward_state = self.reward.initial_state(len(rows), **facts)
+        start = time.perf_counter()
+        plan = self.planner.plan(recurrent, reward_state=reward_state, generator=self.generator)
+        self.plan_latency_ms.append((time.perf_counter() - start) * 1e3)
+        self.plans += 1
+        if self.latents is None:
+            n = self.pool.num_envs
+            self.actions = torch.zeros(n, self.k, plan.actions.shape[-1], device=self.device)
+            if plan.latents is not None:
+                self.latents = torch.zeros(n, self.k, plan.latents.shape[-1], device=self.device)
+        if plan.latents is not None:
+            self.latents[index] = plan.latents[:, : self.k]
+        self.actions[index] = plan.actions[:, : self.k]
+        self.predicted[rows] = plan.predicted_return.cpu().numpy()
+        self.real[rows] = 0.0
+        self.step_in_plan[rows] = 0
+
+    def act(self, obs: np.ndarray):
+        obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
+        if self.recurrent is None:
+            self.recurrent = self.model.start(obs_t)
+            self.history = [[(obs_t[i], None)] for i in range(len(obs_t))]
+        rows = np.flatnonzero(self.step_in_plan >= self.k)
+        if len(rows):
+            self._plan(rows)
+        step = torch.as_tensor(self.step_in_plan, device=self.device)
+        arange = torch.arange(len(step), device=self.device)
+        if self.space == "latent":
+            self.z = self.latents[arange, step]
+            action = self.model.imagine(self.recurrent, z=self.z).action
+        else:
+            action = self.actions[arange, step]
+            _, self.z = self.model.act(self.recurrent, generator=self.generator)
+        return action.cpu().numpy().astype(np.float32), None
+
+    def observe(self, next_obs: np.ndarray, done: np.ndarray, rewards: np.ndarray) -> None:
+        """h_t from the REAL o_t; a fresh state (and a new plan) where an episode restarted."""
+        obs_t = torch.as_tensor(next_obs, dtype=torch.float32, device=self.device)
+        self.recurrent = self.model.observe(self.recurrent, obs_t, self.z)
+        self.real += rewards
+        self.step_in_plan += 1
+        for i in np.flatnonzero(self.step_in_plan == self.k):
+            self.segments.append((float(self.predicted[i]), float(self.real[i])))
+        for i in range(len(done)):
+            self.history[i].append((obs_t[i], self.z[i]))
+        if done.any():
+            index = torch.as_tensor(np.flatnonzero(done), device=self.device)
+            h0, c0 = self.model.start(obs_t[index])
+            h, c = self.recurrent[0].clone(), self.recurrent[1].clone()
+            h[index], c[index] = h0, c0
+            self.recurrent = (h, c)
+            for i in np.flatnonzero(done):
+                self.history[i] = [(obs_t[i], None)]
+            self.step_in_plan[done] = self.k  # plan afresh from the new episode's first observation
+        if self.held is not None:
+            self.held_steps += 1
+
+    def metrics(self) -> dict:
+        latency = sorted(self.plan_latency_ms)
+        predicted = [p for p, _ in self.segments]
+        real = [r for _, r in self.segments]
+        return {
+            "mpc/plans": self.plans,
+            "mpc/plan_ms_p50": latency[len(latency) // 2] if latency else None,
+            "mpc/segment_predicted_return": float(np.mean(predicted)) if predicted else None,
+            "mpc/segment_real_return": float(np.mean(real)) if real else None,
+            # The model's honesty: how far the plan's predicted return of the k executed steps
+            # is from what the environment paid for them (mean absolute gap).
+            "mpc/segment_return_gap": float(np.mean(np.abs(np.subtract(predicted, real)))) if real else None,
+        }
+
+
+@register("mpc")
+def mpc_behaviour(config, spec, seed: int, fetch) -> MPCBehaviour:
+    behaviour = MPCBehaviour(fetch("model"), config, spec, seed)
+    trained_on = tuple(behaviour.model.config.obs_shape)
+    if trained_on != tuple(spec.obs_shape):
+        raise SystemExit(f"the learner's model takes observations of shape {trained_on}, but this "
+                         f"actor's env gives {tuple(spec.obs_shape)} (env.obs / env.image_size)")
+    return behaviour

@@ -1,0 +1,147 @@
+"""Exploration from MPC states: the starts message, restoring a recorded state, the explore
+behaviour's segments and its checks at the edge, the actor's chunks around a restore."""
+
+from __future__ import annotations
+
+import msgpack
+import numpy as np
+import pytest
+
+from zforce.actors.behaviours.explore import ExploreBehaviour
+from zforce.actors.behaviours.policy import PolicyBehaviour
+from zforce.common.bus import Received
+from zforce.common.config import EnvConfig
+from zforce.common.envs import EnvPool
+from zforce.common.policy import GaussianPolicy
+from zforce.common.protocol import ProtocolError, Starts, Stats, decode, encode
+from zforce.common.topics import Topics
+
+
+def starts(count: int = 3, nq: int = 4, nv: int = 4, env_id: str = "Reacher-v5", id: int = 0) -> Starts:
+    rng = np.random.default_rng(id)
+    return Starts(id=id, env_id=env_id, model_version=1, qpos=rng.normal(size=(count, nq)),
+                  qvel=rng.normal(size=(count, nv)), sources=[["a0.0", s, 2] for s in range(count)])
+
+
+def test_starts_round_trip_and_every_malformed_one_is_refused():
+    message = starts()
+    back = decode(encode(message))
+    assert isinstance(back, Starts) and back.sources == message.sources
+    np.testing.assert_array_equal(back.qpos, message.qpos)
+    body = msgpack.unpackb(encode(message))
+
+    def refused(**change) -> str:
+        bad = dict(body, **change)
+        with pytest.raises(ProtocolError) as info:
+            decode(msgpack.packb(bad, use_bin_type=True))
+        return info.value.reason
+
+    other = starts(count=2)
+    assert refused(qpos=msgpack.unpackb(encode(other))["qpos"]) == "bad_shape"   # 2 qpos, 3 qvel
+    assert refused(sources=[["a0.0", 1, 2]] * 2) == "bad_shape"
+    assert refused(sources=[["a0.0", -1, 2]] * 3) == "bad_field"
+    assert refused(sources=[["a0.0", 1]] * 3) == "bad_field"
+    nan = message.qvel.copy()
+    nan[0, 0] = np.nan
+    with_nan = Starts(**{**message.__dict__, "qvel": nan})
+    assert refused(qvel=msgpack.unpackb(encode(with_nan))["qvel"]) == "nonfinite_qvel"
+    assert refused(model_version=-1) == "bad_field"
+    del body["env_id"]
+    with pytest.raises(ProtocolError):
+        decode(msgpack.packb(body, use_bin_type=True))
+
+
+@pytest.mark.parametrize("env_id", ["Reacher-v5", "HalfCheetah-v5"])
+def test_restoring_a_recorded_state_reproduces_the_recorded_next_observations(env_id):
+    pool = EnvPool(EnvConfig(id=env_id, num_envs=1), 0, record_state=True)
+    rng = np.random.default_rng(0)
+    recorded = []
+    for _ in range(40):
+        action = rng.uniform(-1, 1, (1, *pool.spec.act_shape)).astype(np.float32)
+        qpos, qvel = pool.sim_states[0]
+        pool.step(action)
+        recorded.append((qpos.copy(), qvel.copy(), action, pool.obs[0].copy()))
+    other = EnvPool(EnvConfig(id=env_id, num_envs=1), 123, record_state=True)
+    qpos, qvel, _, _ = recorded[15]
+    other.restore(0, qpos, qvel)
+    np.testing.assert_array_equal(other.sim_states[0][0], qpos)
+    for qpos, qvel, action, next_obs in recorded[15:]:
+        other.step(action)
+        np.testing.assert_allclose(other.obs[0], next_obs, atol=1e-9)
+    with pytest.raises(ValueError, match="nq"):
+        other.restore(0, qpos[:-1], qvel)
+
+
+class FakeSubscription:
+    def __init__(self):
+        self.items = []
+
+    def drain(self, limit=None):
+        items, self.items = self.items, []
+        return items
+
+
+class FakeBus:
+    topics = Topics("t")
+
+    def __init__(self):
+        self.subscription = FakeSubscription()
+
+    def subscribe(self, key, capacity, ring=False, recover=False):
+        assert key == self.topics.starts()
+        return self.subscription
+
+
+def received(payload: bytes, attachment_error: str = "") -> Received:
+    return Received(Topics("t").starts(), payload, 1, 1, attachment_error)
+
+
+def explore(pool: EnvPool, explore_len: int = 5) -> tuple[ExploreBehaviour, FakeBus]:
+    policy = GaussianPolicy(pool.spec.state_shape[0], pool.spec.act_shape[0], [16])
+    behaviour = ExploreBehaviour(PolicyBehaviour("ppo", policy, 0, False, "policy"), explore_len, seed=0)
+    bus = FakeBus()
+    behaviour.attach(pool, bus)
+    return behaviour, bus
+
+
+def test_explore_plays_its_own_episodes_until_starts_come_then_segments_of_explore_len():
+    pool = EnvPool(EnvConfig(id="Reacher-v5", num_envs=2), 0, record_state=True)
+    behaviour, bus = explore(pool, explore_len=5)
+    done = np.zeros(2, bool)
+    for _ in range(7):
+        behaviour.observe(pool.obs, done, np.zeros(2))
+        assert behaviour.restores() == []  # no starts message yet: plain episodes
+    message = starts(count=4, nq=pool.envs[0].unwrapped.model.nq, nv=pool.envs[0].unwrapped.model.nv)
+    bus.subscription.items.append(received(encode(message)))
+    first = behaviour.restores()  # both envs are past explore_len steps: both start over now
+    assert [i for i, _, _ in first] == [0, 1]
+    states = {tuple(q) for q in message.qpos}
+    assert all(tuple(qpos) in states for _, qpos, _ in first)
+    for step in range(1, 11):
+        behaviour.observe(pool.obs, done, np.zeros(2))
+        restored = behaviour.restores()
+        assert (len(restored) == 2) == (step % 5 == 0), step  # exactly every explore_len steps
+    assert behaviour.metrics()["explore/restores"] == 6
+
+
+def test_explore_refuses_bad_starts_and_keeps_the_good_one():
+    pool = EnvPool(EnvConfig(id="Reacher-v5", num_envs=1), 0, record_state=True)
+    behaviour, bus = explore(pool, explore_len=1)
+    nq, nv = pool.envs[0].unwrapped.model.nq, pool.envs[0].unwrapped.model.nv
+    good = starts(count=2, nq=nq, nv=nv, id=7)
+    bus.subscription.items += [
+        received(encode(good)),
+        received(encode(starts(nq=nq, nv=nv, env_id="HalfCheetah-v5"))),   # another env's states
+        received(encode(starts(nq=nq + 1, nv=nv))),                          # wrong sizes
+        received(encode(Stats(role="learner", id="0", metrics={}))),         # wrong kind
+        received(b"\x00garbage"),
+        received(encode(good), attachment_error="bad_attachment"),
+    ]
+    behaviour.observe(pool.obs, np.zeros(1, bool), np.zeros(1))
+    restored = behaviour.restores()
+    assert len(restored) == 1 and tuple(restored[0][1]) in {tuple(q) for q in good.qpos}
+    metrics = behaviour.metrics()
+    assert metrics["explore/starts_id"] == 7 and metrics["explore/starts_messages"] == 1
+    assert metrics["rejected/starts_wrong_env"] == 1 and metrics["rejected/starts_bad_shape"] == 1
+    assert metrics["rejected/starts_wrong_kind"] == 1 and metrics["rejected/starts_malformed"] == 1
+    assert metrics["rejected/starts_bad_attachment"] == 1
