@@ -307,7 +307,24 @@ class Launcher:
                 f"{mean_return:.2f} | updates {ls.get('learner/updates', 0)} | weights v{ls.get('learner/version', 0)}"
                 f" | rejected {ls.get('learner/rejected', 0)} dropped {ls.get('learner/dropped', 0)}"
                 f" | actors {live}/{self.config.launch.actors}"
-                f" | recorded {self.view.stats_of('recorder').get('recorder/messages', 0)}")
+                f" | recorded {self.view.stats_of('recorder').get('recorder/messages', 0)}"
+                + self._model_based_progress(actors, ls))
+
+    def _model_based_progress(self, actors: dict, ls: dict) -> str:
+        """The model-based loop's part of the progress line: returns per behaviour, the model's
+        loss, plan latency and the planner's predicted-vs-real return gap (its honesty)."""
+        if len(self.view.returns_by) < 2 and "loss/neg_elbo_per_step" not in ls:
+            return ""
+        parts = [" ".join(f"{name} {sum(r) / len(r):.2f}" for name, r in sorted(self.view.returns_by.items()) if r)]
+        if ls.get("loss/neg_elbo_per_step") is not None:
+            parts.append(f"model -elbo/step {ls['loss/neg_elbo_per_step']:.3f}")
+        planning = [s for s in actors.values() if s.get("mpc/plan_ms_p50") is not None]
+        if planning:
+            parts.append(f"plan {max(s['mpc/plan_ms_p50'] for s in planning):.0f} ms")
+            gaps = [s["mpc/segment_return_gap"] for s in planning if s.get("mpc/segment_return_gap") is not None]
+            if gaps:
+                parts.append(f"gap {sum(gaps) / len(gaps):.3f}")
+        return " | returns " + " | ".join(p for p in parts if p)
 
     # ---------------------------------------------------------------------------- main loop
     def run(self) -> int:

@@ -49,6 +49,10 @@ def _text(value) -> bool:
     return isinstance(value, str) and len(value) <= MAX_TEXT
 
 
+def _finite_or_none(value) -> bool:
+    return value is None or (type(value) in (int, float) and math.isfinite(value) and abs(value) <= MAX_RATE)
+
+
 # Every metric the launcher reads, and what a good value is. Metrics not listed are kept for
 # summary.json as received but never computed with.
 READ: dict[str, Callable[[object], bool]] = {
@@ -58,6 +62,9 @@ READ: dict[str, Callable[[object], bool]] = {
     "learner/rejected": _count, "learner/dropped": _count, "learner/done": _flag,
     "learner/final": _flag, "learner/budget": _text,
     "recorder/messages": _count, "recorder/final": _flag,
+    # The model-based loop's progress (mpc behaviour, mbrl learner): shown, never acted on.
+    "mpc/plan_ms_p50": _finite_or_none, "mpc/segment_return_gap": _finite_or_none,
+    "loss/neg_elbo_per_step": _finite_or_none,
 }
 LOST = "lost/"
 RECORDED = "recorder/chunks/"   # recorder/chunks/<actor>: distinct chunks of that actor in the log
@@ -89,6 +96,7 @@ class RunView:
         self.rejected_episodes: Counter = Counter()
         self.ignored = 0
         self.returns: list[float] = []
+        self.returns_by: dict[str, list[float]] = {}    # the same, per behaviour (mpc, explore, ...)
         self.episodes = 0
 
     # ------------------------------------------------------------------ who counts
@@ -158,6 +166,10 @@ class RunView:
         except ProtocolError as exc:
             return exc.reason
         self.returns = (self.returns + [message.episode_return])[-100:]
+        if message.behaviour in self.returns_by or len(self.returns_by) < 16:
+            by = self.returns_by.setdefault(message.behaviour, [])
+            by.append(message.episode_return)
+            del by[:-100]
         self.episodes += 1
         return ""
 

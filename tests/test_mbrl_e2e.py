@@ -1,0 +1,161 @@
+"""The model-based loop end to end on ``debug-mbrl`` with real processes: MPC and exploration
+actors, the mbrl learner, the recorder, the launcher (paper, Algorithm 2, distributed)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import msgpack
+import numpy as np
+
+from zforce.common.bus import Bus
+from zforce.common.config import BusConfig
+from zforce.common.protocol import Weights, decode, encode
+from zforce.common.recording import read_log
+from tests.helpers import (check_every_chunk_accounted, free_port, kill_group, launcher_summary, pids_of,
+                           start_zforce, stop, wait_for)
+
+
+def start_mbrl(run_dir, log_path, *extra: str, env_steps: int = 4000):
+    return start_zforce("launch", "debug-mbrl", "--run-dir", str(run_dir), "--env-steps", str(env_steps),
+                        *extra, log_path=log_path)
+
+
+def messages(run_dir, segment: str) -> list:
+    out = []
+    for message in read_log(sorted(run_dir.glob("log-*.mcap"))):
+        if message.key.split("/")[2] == segment:
+            try:
+                out.append((message.key, decode(message.payload)))
+            except Exception:
+                pass
+    return out
+
+
+def test_debug_mbrl_runs_the_whole_loop_and_loses_nothing(tmp_path):
+    run_dir, log_path = tmp_path / "run", tmp_path / "launch.log"
+    launcher = start_mbrl(run_dir, log_path)
+    try:
+        assert launcher.wait(240) == 0, log_path.read_text()
+    finally:
+        kill_group(launcher) if launcher.poll() is None else None
+    summary = launcher_summary(run_dir)
+    assert summary["lost"] == {} and "training budget" in summary["stop_reason"], summary["stop_reason"]
+    check_every_chunk_accounted(run_dir)
+    chunks = [m for _, m in messages(run_dir, "traj")]
+    by_behaviour = {b: [c for c in chunks if c.behaviour == b] for b in ("mpc", "explore")}
+    assert all(by_behaviour.values()), {b: len(c) for b, c in by_behaviour.items()}
+    assert all(c.qpos is not None for c in chunks)  # both behaviours record the MuJoCo state
+    # Exploration starts are states MPC visited: each starts message names its sources, which are
+    # in the log with those very states, and explore episodes begin at one of them.
+    starts = [m for _, m in messages(run_dir, "starts")]
+    assert starts, "no starts message recorded"
+    mpc = {(c.actor, c.seq): c for c in by_behaviour["mpc"]}
+    for message in starts:
+        for (actor, seq, t), qpos, qvel in zip(message.sources, message.qpos, message.qvel):
+            np.testing.assert_array_equal(mpc[(actor, seq)].qpos[t], qpos)
+            np.testing.assert_array_equal(mpc[(actor, seq)].qvel[t], qvel)
+    offered = {tuple(q) for message in starts for q in message.qpos}
+    restored = [c for c in by_behaviour["explore"] if c.t0 == 0 and tuple(c.qpos[0]) in offered]
+    assert restored, "no exploration episode began at a start state"
+    # Exploration segments: mbrl.explore_len steps from a start, cut truncated.
+    assert all(c.steps == 10 and c.truncated[-1] for c in restored if not c.terminated[-1])
+    # Both weight streams rise monotonically as published.
+    for stream in ("model", "policy"):
+        versions = [m.version for key, m in messages(run_dir, "weights") if key.endswith(f"/{stream}")]
+        assert len(versions) >= 2 and versions == sorted(versions), (stream, versions)
+    learner = summary["learner"]
+    assert learner["learner/updates"] > 0 and learner["mbrl/starts_published"] >= 1
+    mpc_stats = [s for s in summary["actors"].values() if s.get("mpc/plans")]
+    assert mpc_stats and mpc_stats[0]["mpc/plan_ms_p50"] > 0
+
+
+def test_mpc_actor_killed_mid_plan_and_learner_killed_the_run_completes(tmp_path):
+    """kill -9 the MPC actor, then the learner: both are restarted (the learner with --resume,
+    rebuilding its replay buffer from the MCAP log), the run completes, nothing lost."""
+    run_dir, log_path = tmp_path / "run", tmp_path / "launch.log"
+    launcher = start_mbrl(run_dir, log_path, env_steps=8000)
+    try:
+        wait_for(lambda: "mpc" in log_path.read_text() or (run_dir / "logs" / "a0.0.log").exists(), 60, "actors")
+        wait_for(lambda: "updates" in log_path.read_text() and _updates(log_path) >= 2, 120, "model updates")
+        os.kill(pids_of(log_path.read_text(), "a0.0")[0], signal.SIGKILL)   # slot 0 runs mpc
+        wait_for(lambda: "restarting slot 0" in log_path.read_text(), 30, "the actor restart")
+        wait_for(lambda: len(list((run_dir / "checkpoints").glob("model-v*.json"))) >= 1, 120, "a checkpoint")
+        os.kill(pids_of(log_path.read_text(), "learner")[0], signal.SIGKILL)
+        assert launcher.wait(300) == 0, log_path.read_text()
+    finally:
+        kill_group(launcher) if launcher.poll() is None else None
+    text = log_path.read_text()
+    assert "the learner died (exit -9); restarting it (1/3)" in text
+    summary = launcher_summary(run_dir)
+    assert summary["lost"] == {} and summary["restarts"]["learner"] == 1
+    assert summary["learner"]["count/replay_rebuilt_chunks"] > 0, summary["learner"]
+    check_every_chunk_accounted(run_dir, allow_truncated=False)
+
+
+def _updates(log_path) -> int:
+    import re
+
+    found = re.findall(r"updates (\d+)", log_path.read_text())
+    return int(found[-1]) if found else 0
+
+
+class ActorStats:
+    """The latest stats of each actor, read off the bus by the test's own subscription."""
+
+    def __init__(self, bus: Bus):
+        self.subscription = bus.subscribe_dropping(bus.topics.stats("actor"), capacity=1024)
+        self.latest: dict[str, dict] = {}
+
+    def of(self, name: str) -> dict:
+        for received in self.subscription.drain():
+            try:
+                message = decode(received.payload)
+                self.latest[message.id] = message.metrics
+            except Exception:
+                pass
+        return self.latest.get(name, {})
+
+    def metric(self, name: str, key: str) -> float:
+        value = self.of(name).get(key)
+        return value if isinstance(value, (int, float)) else 0
+
+
+def test_mpc_actor_refuses_bad_model_weights_and_keeps_planning(tmp_path):
+    run_dir, log_path = tmp_path / "run", tmp_path / "launch.log"
+    port = free_port()
+    launcher = start_mbrl(run_dir, log_path, "--set", f"launch.port={port}", env_steps=1_000_000)
+    bus = None
+    try:
+        wait_for(lambda: "plan" in log_path.read_text(), 120, "the MPC actor to plan")
+        bus = Bus(BusConfig(connect=[f"tcp/127.0.0.1:{port}"]), "debug-mbrl")
+        stats = ActorStats(bus)
+        real = None
+        for reply in bus.query(bus.topics.latest("model"), timeout_s=5.0):
+            real = decode(reply.payload)
+        assert isinstance(real, Weights)
+        publisher = bus.publisher(bus.topics.weights("model"))
+        time.sleep(1.0)
+        # A wrong digest, and well-formed weights whose tensors do not fit the model config.
+        body = msgpack.unpackb(encode(real))
+        body["version"] = real.version + 1000
+        body["data"] = body["data"][:-1] + bytes([body["data"][-1] ^ 1])
+        publisher.put(msgpack.packb(body, use_bin_type=True))
+        import torch
+
+        from zforce.common.weights import to_message
+
+        publisher.put(encode(to_message("model", real.version + 1001, torch.nn.Linear(3, 3), real.config)))
+        wait_for(lambda: stats.metric("a0.0", "rejected/bad_digest") >= 1, 60, "the digest refusal")
+        wait_for(lambda: sum(v for k, v in stats.of("a0.0").items()
+                             if k.startswith("rejected/") and k != "rejected/bad_digest") >= 1, 60, "the shape refusal")
+        plans = stats.metric("a0.0", "mpc/plans")
+        wait_for(lambda: stats.metric("a0.0", "mpc/plans") > plans, 60, "planning to go on")
+        assert stats.metric("a0.0", "actor/policy_version") < real.version + 1000  # still its own weights
+        assert stop(launcher, 120) == 0, log_path.read_text()
+    finally:
+        if bus is not None:
+            bus.close()
+        kill_group(launcher) if launcher.poll() is None else None
