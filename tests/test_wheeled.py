@@ -141,10 +141,11 @@ def test_goals_are_fixed_per_seed_and_differ_across_seeds():
             env.close()
 
 
-def test_a_scripted_controller_collects_one_reward_per_three_goals():
-    env = make(goal_seed=0)
+@pytest.mark.parametrize("goal_seed", [0, 1, 2])
+def test_a_scripted_controller_collects_one_reward_per_three_goals(goal_seed):
+    env = make(goal_seed=goal_seed)
     try:
-        obs, _ = env.reset(seed=0)
+        obs, _ = env.reset(seed=goal_seed)
         unwrapped = env.unwrapped
         total, reached, steps, done = 0.0, 0, 0, False
         while not done:
