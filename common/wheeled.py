@@ -47,13 +47,14 @@ ENV_ID = "zforce/WheeledGoals-v0"
 MAX_EPISODE_STEPS = 950        # SeCTAR's MPC episode: 50 segments of 19 steps
 MODEL_PATH = Path(__file__).with_name("assets") / "wheeled.xml"
 
-PEN = 2.0                      # walls at x, y = +-PEN
+PEN = 2.0                      # the walls' inner faces at x, y = +-PEN (assets/wheeled.xml)
 GOAL_LIMIT = 1.6               # goals lie in [-GOAL_LIMIT, GOAL_LIMIT]^2: reachable by the car inside the walls
 GOAL_SPACING = 1.2             # from the previous goal (2 x REACH: a goal is never reached in passing with the last)
 GOAL_DISTINCT = 0.3            # between any two goals, so the marker's position names one goal
 FIRST_GOAL_CLEARANCE = 1.0     # the first goal from the start point (the origin)
 PARKED = np.array([5.0, 5.0])  # the marker's spot once every goal is reached: outside the pen and the view
 MATCH_TOLERANCE = 1e-6         # how close the marker must be to a goal (or PARKED) on a restore
+PARKED.setflags(write=False)
 
 # qpos / qvel layout (see assets/wheeled.xml): the car's x, y, z, heading, the two wheels, the marker's x, y.
 CAR = slice(0, 4)

@@ -83,7 +83,7 @@ def test_spaces_and_observation_layout():
         assert wheel.type[0] == mujoco.mjtGeom.mjGEOM_CYLINDER and wheel.size[0] == pytest.approx(0.1)
         walls = [model.geom(f"wall_{side}") for side in ("east", "west", "north", "south")]
         inner = sorted(abs(w.pos[i]) - w.size[i] for w, i in zip(walls, (0, 0, 1, 1)))
-        assert inner == pytest.approx([2.0] * 4)
+        assert inner == pytest.approx([wheeled.PEN] * 4) and wheeled.PEN == 2.0
         goal_geom = model.geom("goal")
         assert goal_geom.contype[0] == 0 and goal_geom.conaffinity[0] == 0
 
