@@ -22,7 +22,10 @@ from zforce.common.recording import read_log
 LOSS_KEYS = {
     "imitation": ["loss/obs_nll", "loss/act_nll", "loss/kl", "loss/aux_nll", "test/neg_elbo_per_step"],
     "ppo": ["loss/policy", "loss/value", "loss/entropy", "ppo/approx_kl"],
+    "mbrl": ["loss/neg_elbo_per_step", "loss/obs_nll", "loss/kl", "loss/aux_nll"],
 }
+# What MPC actors report about their plans (actors/behaviours/mpc.py), plotted against time.
+PLAN_KEYS = ("mpc/segment_predicted_return", "mpc/segment_real_return", "mpc/plan_ms_p50")
 
 
 def curves(path) -> dict:
@@ -32,7 +35,12 @@ def curves(path) -> dict:
     version_to_iteration: dict[int, int] = {}
     returns = collections.defaultdict(list)
     losses = collections.defaultdict(list)
+    by_behaviour = collections.defaultdict(list)   # behaviour -> [(seconds into the run, return)]
+    planning = collections.defaultdict(list)       # PLAN_KEYS -> [(seconds, value)]
+    first_ns = None
     for message in reader:
+        first_ns = message.log_time_ns if first_ns is None else first_ns
+        seconds = (message.log_time_ns - first_ns) / 1e9
         segment = message.key.split("/")[2] if message.key.count("/") >= 2 else ""
         if segment not in ("weights", "episodes", "stats"):
             continue
@@ -45,6 +53,12 @@ def curves(path) -> dict:
             version_to_iteration[body["version"]] = body["version"] if iteration is None else iteration
         elif segment == "episodes" and body.get("kind") == "episode":
             returns[body["policy_version"]].append(body["episode_return"])
+            by_behaviour[str(body.get("behaviour"))].append((seconds, body["episode_return"]))
+        elif segment == "stats" and body.get("role") == "actor":
+            for key in PLAN_KEYS:
+                value = body.get("metrics", {}).get(key)
+                if isinstance(value, (int, float)) and np.isfinite(value):
+                    planning[key].append((seconds, value))
         elif segment == "stats" and body.get("role") == "learner":
             metrics = body.get("metrics", {})
             x = metrics.get("learner/iteration", metrics.get("learner/updates"))
@@ -57,6 +71,7 @@ def curves(path) -> dict:
                     for v, r in returns.items())
     return {"label": method, "method": method, "env": config.get("env", {}).get("id", "?"),
             "returns": points, "losses": {k: sorted(set(v)) for k, v in losses.items()},
+            "returns_by_behaviour": dict(by_behaviour), "planning": dict(planning),
             "truncated": reader.truncated}
 
 
@@ -69,6 +84,8 @@ def plot(paths: list[str], out: Path, labels: list[str] | None = None) -> Path:
     runs = [curves(p) for p in paths]
     for run, label in zip(runs, labels or []):
         run["label"] = label
+    if any(r["method"] == "mbrl" for r in runs):
+        return _plot_mbrl(runs, out, plt)
     kind = "ppo" if all(r["method"] == "ppo" for r in runs) else "imitation"
     keys = [k for k in LOSS_KEYS[kind] if any(k in r["losses"] for r in runs)]
     columns = 1 + len(keys)
@@ -91,6 +108,49 @@ def plot(paths: list[str], out: Path, labels: list[str] | None = None) -> Path:
     for axis in axes:
         axis.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
+    figure.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(out, dpi=110)
+    plt.close(figure)
+    return out
+
+
+def _plot_mbrl(runs: list[dict], out: Path, plt) -> Path:
+    """Model-based runs, against seconds into the run: the episode return of each behaviour
+    (mpc, explore), the model's losses, the plans' predicted against real return of each
+    executed segment (the model's honesty) and the plan latency."""
+    keys = [k for k in LOSS_KEYS["mbrl"] if any(k in r["losses"] for r in runs)]
+    columns = 3 + len(keys)
+    figure, axes = plt.subplots(1, columns, figsize=(4.2 * columns, 3.4), squeeze=False)
+    axes = axes[0]
+    for run in runs:
+        for behaviour, points in sorted(run["returns_by_behaviour"].items()):
+            x, y = zip(*points)
+            axes[0].plot(x, y, ".", markersize=3, label=f"{run['label']} {behaviour}")
+        for axis, key in zip(axes[1:], keys):
+            if run["losses"].get(key):
+                x, y = zip(*run["losses"][key])
+                axis.plot(x, y, label=run["label"])
+        for key, style in (("mpc/segment_predicted_return", "--"), ("mpc/segment_real_return", "-")):
+            if run["planning"].get(key):
+                x, y = zip(*run["planning"][key])
+                axes[-2].plot(x, y, style, label=f"{run['label']} {key.split('_')[1]}")
+        if run["planning"].get("mpc/plan_ms_p50"):
+            x, y = zip(*run["planning"]["mpc/plan_ms_p50"])
+            axes[-1].plot(x, y, label=run["label"])
+    axes[0].set_title(f"episode return by behaviour ({runs[0]['env']})")
+    for axis, key in zip(axes[1:], keys):
+        axis.set_title(key)
+        axis.set_xlabel("model update")
+    axes[-2].set_title("plan: predicted vs real segment return")
+    axes[-1].set_title("plan latency p50 (ms)")
+    for axis in (axes[0], axes[-2], axes[-1]):
+        axis.set_xlabel("seconds")
+    for axis in axes:
+        axis.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    axes[-2].legend(fontsize=7)
     figure.tight_layout()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -51,7 +51,7 @@ def test_starts_round_trip_and_every_malformed_one_is_refused():
         decode(msgpack.packb(body, use_bin_type=True))
 
 
-@pytest.mark.parametrize("env_id", ["Reacher-v5", "HalfCheetah-v5"])
+@pytest.mark.parametrize("env_id", ["Reacher-v5", "HalfCheetah-v5", "zforce/WheeledGoals-v0"])
 def test_restoring_a_recorded_state_reproduces_the_recorded_next_observations(env_id):
     pool = EnvPool(EnvConfig(id=env_id, num_envs=1), 0, record_state=True)
     rng = np.random.default_rng(0)

@@ -1,0 +1,132 @@
+"""The ``mpc`` behaviour (paper, Algorithm 1, in the actor): k real steps per plan, the plan's
+latents executed in order, h driven by the real observations, weights adopted between plans."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from zforce.actors.behaviours.mpc import MPCBehaviour
+from zforce.common.config import EnvConfig, RunConfig, resolve
+from zforce.common.envs import EnvPool
+from zforce.common.imitation import NormalisedModel
+from zforce.common.model import ModelConfig
+from zforce.common.weights import to_message
+
+
+def config(**planner) -> RunConfig:
+    overrides = ["model.embed=16", "model.hidden=16", "model.latent=4", "model.mlp=16",
+                 "planner.candidates=32", "planner.horizon=6", "planner.execute=4"]
+    overrides += [f"planner.{k}={v!r}".replace("'", '"') for k, v in planner.items()]
+    return resolve({"env": {"id": "Reacher-v5", "num_envs": 2}}, overrides)
+
+
+def weights(cfg: RunConfig, pool: EnvPool, version: int = 0, seed: int = 0):
+    torch.manual_seed(seed)
+    model = NormalisedModel(ModelConfig.from_sizes(cfg.model, obs_dim=pool.spec.obs_shape[0],
+                                                   act_dim=pool.spec.act_shape[0], kind="latent"))
+    return to_message("model", version, model, model.model_config), model
+
+
+class Recording:
+    """Wraps the planner: every call's rows and plan."""
+
+    def __init__(self, planner):
+        self.planner, self.calls = planner, []
+
+    def plan(self, recurrent, reward_state=None, generator=None):
+        plan = self.planner.plan(recurrent, reward_state=reward_state, generator=generator)
+        self.calls.append((recurrent[0].shape[0], plan))
+        return plan
+
+    def __getattr__(self, name):
+        return getattr(self.planner, name)
+
+
+def build(cfg: RunConfig):
+    pool = EnvPool(cfg.env, 0, record_state=True)
+    message, _ = weights(cfg, pool)
+    behaviour = MPCBehaviour(message, cfg, pool.spec, seed=0)
+    behaviour.attach(pool, None)
+    behaviour.planner = Recording(behaviour.planner)
+    return behaviour, pool
+
+
+def test_plans_every_k_real_steps_executes_its_latents_in_order_and_real_obs_drive_h():
+    cfg = config()
+    behaviour, pool = build(cfg)
+    k = cfg.planner.execute
+    model = behaviour.model
+    for step in range(3 * k + 2):
+        before = behaviour.recurrent
+        actions, logp = behaviour.act(pool.obs)
+        assert logp is None and actions.shape == (2, *pool.spec.act_shape)
+        assert len(behaviour.planner.calls) == step // k + 1, step   # a plan at steps 0, k, 2k, ...
+        rows, plan = behaviour.planner.calls[-1]
+        assert rows == 2                                               # both envs in one batched plan
+        # The action is the decoder's mean for (h_{t-1}, z_t), z_t the plan's latent for this step.
+        z = plan.latents[:, step % k]
+        torch.testing.assert_close(behaviour.z, z)
+        recurrent = behaviour.recurrent if before is None else before
+        expected = model.imagine(recurrent, z=z).action.numpy()
+        np.testing.assert_allclose(actions, expected, rtol=1e-5, atol=1e-6)
+        next_obs, rewards, terminated, truncated, _ = pool.step(actions)
+        predicted = model.imagine(recurrent, z=z).recurrent
+        behaviour.observe(next_obs, terminated | truncated, rewards)
+        # h_t = f(o_t, h_{t-1}, z_t) with the REAL o_t: not the state the prediction would give.
+        real = model.observe(recurrent, torch.as_tensor(next_obs), z)
+        torch.testing.assert_close(behaviour.recurrent[0], real[0])
+        assert not torch.allclose(behaviour.recurrent[0], predicted[0])
+    segments = behaviour.metrics()
+    assert segments["mpc/plans"] == 4 and segments["mpc/plan_ms_p50"] > 0
+    assert segments["mpc/segment_real_return"] is not None and segments["mpc/segment_return_gap"] >= 0
+
+
+def test_new_weights_wait_for_the_plan_boundary_and_h_is_refiltered_under_them():
+    cfg = config()
+    behaviour, pool = build(cfg)
+    k = cfg.planner.execute
+    for _ in range(2):  # mid-segment
+        actions, _ = behaviour.act(pool.obs)
+        next_obs, rewards, term, trunc, _ = pool.step(actions)
+        behaviour.observe(next_obs, term | trunc, rewards)
+    new, new_model = weights(cfg, pool, version=5, seed=1)
+    assert behaviour.offer_weights(new) is False and behaviour.holds_weights  # held: mid-plan
+    for _ in range(k - 2):
+        assert behaviour.poll() is False
+        actions, _ = behaviour.act(pool.obs)
+        next_obs, rewards, term, trunc, _ = pool.step(actions)
+        behaviour.observe(next_obs, term | trunc, rewards)
+    assert behaviour.poll() is True and behaviour.version == 5   # at the boundary: adopted
+    # h is the new model's own: the episode's real observations and executed latents re-run.
+    steps = behaviour.history[0]
+    recurrent = new_model.start(steps[0][0][None])
+    for obs, z in steps[1:]:
+        recurrent = new_model.observe(recurrent, obs[None], z[None])
+    torch.testing.assert_close(behaviour.recurrent[0][:1], recurrent[0], rtol=1e-5, atol=1e-6)
+
+
+def test_bad_weights_are_refused_and_the_held_ones_stay():
+    from zforce.actors.adoption import WeightsRejected
+
+    cfg = config()
+    behaviour, pool = build(cfg)
+    good = behaviour.sha
+    message, _ = weights(cfg, pool, version=3)
+    wrong = dataclasses.replace(to_message("model", 4, torch.nn.Linear(2, 2), message.config))
+    with pytest.raises(WeightsRejected):
+        behaviour.offer_weights(wrong)
+    assert behaviour.sha == good and not behaviour.holds_weights
+
+
+@pytest.mark.parametrize("space", ["action"])
+def test_action_space_baseline_executes_the_planned_actions(space):
+    cfg = config(space=space)
+    behaviour, pool = build(cfg)
+    actions, _ = behaviour.act(pool.obs)
+    _, plan = behaviour.planner.calls[-1]
+    assert plan.latents is None
+    np.testing.assert_allclose(actions, plan.actions[:, 0].numpy(), rtol=1e-6)
