@@ -1,0 +1,139 @@
+"""Model-based RL at a fixed env-step budget: latent MPC and its variants against action-space
+MPC and model-free PPO, on HalfCheetah-v5 and zforce/WheeledGoals-v0 (paper, section 4.4).
+
+Each run is a real ``zforce launch`` of the task's mbrl preset (learner, recorder, one MPC and
+two exploration actors over Zenoh) or of the PPO preset with the same env-step budget; what is
+reported is read back from the run's MCAP log and summary.json:
+
+- ``return_mpc``: mean return of the MPC actors' last ``--last`` episodes (PPO: the last episodes
+  of its actors): how well the planner does with the model the run ended with;
+- ``gap``: the planner's mean |predicted - real| return of its executed k-step segments
+  (mpc/segment_return_gap in the MPC actors' final stats): the model's honesty where it plans;
+- wall-clock seconds, and the env steps each behaviour contributed.
+
+Variants (planner settings on the same preset): ``latent`` (random shooting over z from the
+sequential prior, the paper), ``latent-cem`` (4 rounds of CEM, same rollout budget),
+``latent-fixed-prior`` (z ~ N(0, I), SeCTAR), ``action`` (shooting over actions, z from the
+prior), ``ppo`` (the runtime's PPO on the task's reward).
+
+    python bench/mbrl.py                                # both tasks, 5 variants, seeds 0 1 2
+    python bench/mbrl.py --tasks HalfCheetah-v5 --env-steps 30000 --seeds 0
+    python bench/mbrl.py --quick                        # debug-mbrl sizes on Reacher-v5, seed 0
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "bench"))
+
+from _common import command, emit, machine, now_iso, portable  # noqa: E402
+from zforce.common.recording import read_log  # noqa: E402
+
+TASKS = {"HalfCheetah-v5": ("halfcheetah-mbrl", "halfcheetah-ppo"),
+         "zforce/WheeledGoals-v0": ("wheeled-mbrl", "halfcheetah-ppo")}
+VARIANTS = {
+    "latent": [],
+    "latent-cem": ["planner.method=\"cem\"", "planner.iterations=4"],
+    "latent-fixed-prior": ["planner.prior=\"fixed\""],
+    "action": ["planner.space=\"action\""],
+    "ppo": None,
+}
+
+
+def episodes(run_dir: Path) -> list[dict]:
+    out = []
+    for message in read_log(sorted(run_dir.glob("log-*.mcap")), topics=["zforce/*/episodes/*"]):
+        body = msgpack.unpackb(message.payload, raw=False)
+        out.append({"t": message.log_time_ns, "behaviour": body["behaviour"], "return": float(body["episode_return"])})
+    return sorted(out, key=lambda e: e["t"])
+
+
+def run_one(env_id: str, variant: str, env_steps: int, seed: int, out_dir: Path, last: int,
+            quick: bool) -> dict:
+    mbrl_preset, ppo_preset = ("debug-mbrl", "debug") if quick else TASKS[env_id]
+    name = f"{env_id.replace('/', '_')}-{variant}-s{seed}"
+    run_dir = out_dir / name
+    shutil.rmtree(run_dir, ignore_errors=True)
+    sets = ["seed=" + str(seed), "launch.max_wall_s=0"]
+    if variant == "ppo":
+        preset = ppo_preset
+        sets += [f'env.id="{env_id}"']
+    else:
+        preset = mbrl_preset
+        sets += VARIANTS[variant]
+    argv = [sys.executable, "-m", "zforce.deploy.cli", "launch", preset, "--run-dir", str(run_dir),
+            "--env-steps", str(env_steps)] + [a for s in sets for a in ("--set", s)]
+    print(f"[mbrl] {' '.join(argv[3:])}", file=sys.stderr, flush=True)
+    start = time.monotonic()
+    with open(out_dir / f"{name}.out", "w") as log:
+        result = subprocess.run(argv, cwd=REPO, stdout=log, stderr=subprocess.STDOUT, timeout=6 * 3600)
+    wall = time.monotonic() - start
+    summary = json.loads((run_dir / "summary.json").read_text()) if (run_dir / "summary.json").exists() else {}
+    if result.returncode != 0:
+        raise SystemExit(f"{name} failed (exit {result.returncode}); see {out_dir / (name + '.out')}")
+    played = episodes(run_dir)
+    scored = [e["return"] for e in played if e["behaviour"] == ("ppo" if variant == "ppo" else "mpc")]
+    gaps = [s["mpc/segment_return_gap"] for s in summary.get("actors", {}).values()
+            if isinstance(s.get("mpc/segment_return_gap"), (int, float))]
+    steps = summary.get("learner", {})
+    row = {"seed": seed, "return_last": float(np.mean(scored[-last:])) if scored else None,
+           "episodes_scored": len(scored), "gap": float(np.mean(gaps)) if gaps else None,
+           "wall_s": round(wall, 1), "env_steps_mpc": steps.get("mbrl/steps/mpc"),
+           "env_steps_explore": steps.get("mbrl/steps/explore"), "model_updates": steps.get("learner/updates"),
+           "lost": summary.get("lost"), "run_dir": portable(str(run_dir))}
+    print(f"[mbrl] {name}: return {row['return_last']} over {len(scored)} episodes, gap {row['gap']}, "
+          f"{wall:.0f} s", file=sys.stderr, flush=True)
+    return row
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="debug-mbrl sizes on Reacher-v5, 6k steps, seed 0")
+    parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=list(TASKS))
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--env-steps", type=int, default=100_000)
+    parser.add_argument("--last", type=int, default=5, help="score the last N episodes of each run")
+    parser.add_argument("--out", default=str(REPO / "bench" / "out" / "mbrl"))
+    parser.add_argument("--json", default="", help="also write the result line here")
+    args = parser.parse_args()
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tasks = ["Reacher-v5"] if args.quick else args.tasks
+    seeds = [0] if args.quick else args.seeds
+    budget = 6000 if args.quick else args.env_steps
+    results: dict = {}
+    for env_id in tasks:
+        for variant in args.variants:
+            runs = [run_one(env_id, variant, budget, seed, out_dir, args.last, args.quick) for seed in seeds]
+            finals = [r["return_last"] for r in runs if r["return_last"] is not None]
+            gaps = [r["gap"] for r in runs if r["gap"] is not None]
+            results.setdefault(env_id, {})[variant] = {
+                "runs": runs,
+                "return_mean": statistics.mean(finals) if finals else None,
+                "return_std": statistics.stdev(finals) if len(finals) > 1 else 0.0,
+                "gap_mean": statistics.mean(gaps) if gaps else None,
+                "wall_s_mean": statistics.mean(r["wall_s"] for r in runs),
+            }
+    line = {"bench": "mbrl", "quick": args.quick, "env_steps": budget, "seeds": seeds, "last": args.last,
+            "results": results, "command": command(), "machine": machine(), "date": now_iso()}
+    if args.json:
+        Path(args.json).write_text(json.dumps(line, indent=1))
+    emit(line)
+
+
+if __name__ == "__main__":
+    main()
