@@ -105,6 +105,28 @@ class Intake:
         """Decode, validate and queue one payload; never raises for bad input. ``key`` is the
         key it arrived on (live or in the log): its chunk must be the actor's the key names;
         ``attachment_error`` is the bus's verdict on its time-stamp attachment."""
+        message = self.validate(payload, key, attachment_error)
+        if message is None:
+            return None
+        if self.versions.skipped(message.policy_version):
+            # Made by weights a killed learner published after its last checkpoint: the PPO
+            # ratio is taken against the chunk's own log-probs, so the data is still usable.
+            self.counts["skipped_version_chunks"] += 1
+        elif message.policy_version > current_version:
+            self.counts["future_version_chunks"] += 1  # no learner of this run made it yet
+        self.queued_steps += message.steps
+        if self.behind(current_version, message.policy_version) > self.max_policy_lag:
+            self._drop(message, "stale")  # stale on arrival: drop_stale only rescans per version
+            return message
+        self.queue.append(message)
+        while self.queued_steps > self.capacity_steps:
+            self._drop(self.queue.popleft(), "overflow")
+        return message
+
+    def validate(self, payload: bytes, key: str | None = None, attachment_error: str = "") -> TrajectoryChunk | None:
+        """The checks of :meth:`offer` without its queue (for a method that keeps its own, as
+        mbrl's replay buffer): a valid chunk is marked seen and counted as received; a bad
+        payload is counted under ``rejected`` by reason and gives None."""
         try:
             message = decode_from_actor(payload, key, attachment_error, TrajectoryChunk, "traj", MAX_TRAJ_BYTES)
             check_chunk_against_space(message, self.spec.obs_shape, self.spec.act_shape)
@@ -123,21 +145,8 @@ class Intake:
                 log.warning("rejected trajectory payload: %s", exc)
             return None
         seen.add(message.seq)
-        if self.versions.skipped(message.policy_version):
-            # Made by weights a killed learner published after its last checkpoint: the PPO
-            # ratio is taken against the chunk's own log-probs, so the data is still usable.
-            self.counts["skipped_version_chunks"] += 1
-        elif message.policy_version > current_version:
-            self.counts["future_version_chunks"] += 1  # no learner of this run made it yet
         self.received_steps += message.steps
         self.received_chunks += 1
-        self.queued_steps += message.steps
-        if self.behind(current_version, message.policy_version) > self.max_policy_lag:
-            self._drop(message, "stale")  # stale on arrival: drop_stale only rescans per version
-            return message
-        self.queue.append(message)
-        while self.queued_steps > self.capacity_steps:
-            self._drop(self.queue.popleft(), "overflow")
         return message
 
     def _drop(self, chunk: TrajectoryChunk, outcome: str) -> None:

@@ -5,8 +5,9 @@ from __future__ import annotations
 
 from zforce.learner.imitation import ImitationMethod
 from zforce.learner.learner import PPOMethod
+from zforce.learner.mbrl import MBRLMethod
 
-METHODS: dict[str, type] = {"ppo": PPOMethod, **{kind: ImitationMethod for kind in ImitationMethod.KINDS}}
+METHODS: dict[str, type] = {"ppo": PPOMethod, "mbrl": MBRLMethod, **{kind: ImitationMethod for kind in ImitationMethod.KINDS}}
 
 
 def method_class(name: str) -> type:

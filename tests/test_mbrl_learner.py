@@ -1,0 +1,320 @@
+"""The mbrl learner method in one process: replay buffer, exploration reward, the method driven
+offline with chunks of a real Reacher-v5 rollout, and its resume from a checkpoint + MCAP log."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from zforce.common.config import ElboConfig, RunConfig, from_dict
+from zforce.common.imitation import NormalisedModel
+from zforce.common.model import ModelConfig
+from zforce.common.protocol import Starts, TrajectoryChunk, decode, encode
+from zforce.common.topics import Topics
+from zforce.learner.elbo import objective
+from zforce.learner.mbrl import MBRLMethod, exploration_rewards
+from zforce.learner.replay import ReplayBuffer
+
+OBS, ACT = 2, 1
+CHUNK = 10        # steps per chunk of the rollout
+OBS_DIM_REACHER = 10
+
+
+def toy_chunk(seq, t0, steps=5, episode=0, actor="a0.0", env_index=0) -> TrajectoryChunk:
+    """obs[t] = (episode, t0 + t): a window's contents say where they came from."""
+    t = np.arange(t0, t0 + steps + 1, dtype=np.float32)
+    return TrajectoryChunk(
+        actor=actor, seq=seq, env_index=env_index, episode=episode, t0=t0, policy_version=0, behaviour="mpc",
+        env_id="Fake-v0", obs=np.stack([np.full_like(t, episode), t], 1), actions=t[:-1, None] * 10,
+        rewards=t[:-1] * 100, terminated=np.zeros(steps, bool), truncated=np.zeros(steps, bool))
+
+
+# ------------------------------------------------------------------------ replay buffer
+def test_replay_joins_runs_in_t0_order_and_evicts_the_oldest_first():
+    buffer = ReplayBuffer(capacity_steps=25)
+    for seq, t0 in [(0, 0), (1, 10), (2, 5)]:   # t0 = 5 arrives after 10: joins the run it continues
+        buffer.add(toy_chunk(seq, t0))
+    buffer.add(toy_chunk(3, 0, episode=1))       # another episode: another run
+    runs = sorted([[c.t0 for c in run] for run in buffer.runs()])
+    assert runs == [[0], [0, 5], [10]] and buffer.steps == 20
+    window = buffer.sample(16, 8, np.random.default_rng(0))
+    for obs, actions, mask in zip(window.obs, window.actions, window.mask):
+        n = int(mask.sum())
+        t = obs[: n + 1, 1].numpy()
+        np.testing.assert_array_equal(np.diff(t), 1)        # consecutive steps of one episode
+        assert len(set(obs[:, 0].tolist())) == 1
+        np.testing.assert_array_equal(actions[:n, 0].numpy(), t[:-1] * 10)
+    buffer.add(toy_chunk(4, 30, episode=2))      # 25 steps: full
+    buffer.add(toy_chunk(5, 40, episode=2))      # the oldest (seq 0, t0 = 0) goes; 35 -> 40 is a gap
+    assert buffer.steps == 25 and [c.seq for c in buffer.chunks] == [1, 2, 3, 4, 5]
+    assert sorted([[c.t0 for c in run] for run in buffer.runs()]) == [[0], [5], [10], [30], [40]]
+    # Out of the middle of a run: the run splits in two.
+    middle = ReplayBuffer(capacity_steps=15)
+    for seq, t0 in [(0, 5), (1, 0), (2, 10)]:
+        middle.add(toy_chunk(seq, t0))
+    middle.add(toy_chunk(3, 0, episode=9))
+    assert sorted([[c.t0 for c in run] for run in middle.runs()]) == [[0], [0], [10]] and middle.evicted_chunks == 1
+
+
+def test_replay_pads_and_masks_short_runs():
+    buffer = ReplayBuffer(capacity_steps=100)
+    buffer.add(toy_chunk(0, 0, steps=3))
+    window = buffer.sample(4, 8, np.random.default_rng(0))
+    assert window.obs.shape == (4, 9, OBS) and window.actions.shape == (4, 8, ACT) and window.rewards.shape == (4, 8)
+    np.testing.assert_array_equal(window.mask.numpy(), np.repeat([[1, 1, 1, 0, 0, 0, 0, 0]], 4, 0))
+    np.testing.assert_array_equal(window.obs[0, :, 1].numpy(), [0, 1, 2, 3, 3, 3, 3, 3, 3])  # last obs repeated
+    assert float(window.actions[:, 3:].abs().sum()) == 0 and float(window.rewards[:, 3:].abs().sum()) == 0
+    np.testing.assert_array_equal(window.rewards[0, :3].numpy(), [0, 100, 200])
+
+
+def test_replay_fresh_share_touches_untrained_chunks_then_they_count_as_trained():
+    buffer = ReplayBuffer(capacity_steps=10_000)
+    for seq in range(40):                         # one long trained-on episode ...
+        buffer.add(toy_chunk(seq, 5 * seq), trained=True)
+    buffer.add(toy_chunk(99, 0, episode=7))       # ... and one fresh chunk
+    assert buffer.fresh_steps == 5
+    rng = np.random.default_rng(1)
+    window = buffer.sample(10, 8, rng, fresh_fraction=0.3)
+    assert window.fresh.tolist() == [True] * 3 + [False] * 7
+    assert (window.obs[:3, 0, 0] == 7).all()      # the fresh windows hold the fresh chunk's episode
+    assert buffer.fresh_steps == 0
+    again = buffer.sample(10, 8, rng, fresh_fraction=0.3)
+    assert not again.fresh.any()                  # nothing untrained left: all uniform
+    # Uniform windows cover the whole buffer, not only its newest part.
+    starts = [float(w[0, 1]) for w in buffer.sample(400, 8, rng).obs if float(w[0, 0]) == 0]
+    assert min(starts) < 20 and max(starts) > 170
+
+
+# ------------------------------------------------------------------------ exploration reward
+def test_exploration_reward_is_the_negative_per_step_objective():
+    torch.manual_seed(0)
+    model = NormalisedModel(ModelConfig(embed=8, hidden=8, latent=3, mlp=8, obs_dim=OBS, act_dim=ACT))
+    model.set_statistics({"obs_mean": np.array([1.0, 10.0]), "obs_std": np.array([1.0, 5.0]),
+                          "act_mean": np.array([50.0]), "act_std": np.array([30.0])})
+    config = ElboConfig(kl_start=0.3, kl_step=0.01, aux_weight=0.1)
+    chunks = [toy_chunk(s, 0, steps=6, episode=s) for s in range(3)]
+    iteration = 20
+    rewards = exploration_rewards(model, chunks, config, iteration, torch.Generator().manual_seed(5))
+    obs = torch.as_tensor(np.stack([c.obs for c in chunks]))
+    actions = torch.as_tensor(np.stack([c.actions for c in chunks]))
+    with torch.no_grad():
+        out = model(obs, actions, generator=torch.Generator().manual_seed(5))
+        elbo_loss, aux_loss, _ = objective(out, config, iteration)
+    weight = min(1.0, 0.3 + 0.01 * iteration)
+    expected = -(out.obs_nll + out.act_nll + weight * out.kl + config.aux_weight * out.aux_nll)
+    for row, reward in enumerate(rewards):
+        assert reward.shape == (6,) and reward.dtype == np.float32
+        np.testing.assert_allclose(reward, expected[row].numpy(), rtol=1e-5, atol=1e-5)
+    assert -sum(r.sum() for r in rewards) / len(chunks) == pytest.approx(float(elbo_loss + aux_loss), rel=1e-5)
+    assert float(out.kl.abs().sum()) > 0 and float(out.aux_nll.abs().sum()) > 0  # every term takes part
+    # A chunk of another length runs as its own batch; the scale multiplies.
+    mixed = exploration_rewards(model, chunks[:1] + [toy_chunk(9, 0, steps=4)], config, iteration,
+                                torch.Generator().manual_seed(5), scale=2.0)
+    alone = exploration_rewards(model, chunks[:1], config, iteration, torch.Generator().manual_seed(5))
+    np.testing.assert_allclose(mixed[0], 2 * alone[0], rtol=1e-5, atol=1e-5)
+    assert mixed[1].shape == (4,)
+
+
+# ------------------------------------------------------------------------ the method, offline
+def mbrl_config(name="mbrltest", **mbrl) -> RunConfig:
+    return from_dict(RunConfig, {
+        "name": name, "env": {"id": "Reacher-v5"},
+        "model": {"embed": 32, "hidden": 32, "latent": 8, "mlp": 32},
+        "elbo": {"lr": 3e-3, "chunk_length": 50},
+        "ppo": {"batch_steps": 100, "minibatch_size": 50, "epochs": 1, "hidden": [16]},
+        "learner": {"env_steps": 10**9, "checkpoint_every": 10},
+        "mbrl": {"seed_steps": 200, "batch_size": 8, "seq_len": 10, "model_updates_per_chunk": 2.0,
+                 "publish_every": 5, "starts_every": 5, "starts_per_message": 4, "starts_from_last": 8,
+                 "replay_steps": 5000, **mbrl}})
+
+
+def rollout_chunks(episodes=12, seed=0) -> list[TrajectoryChunk]:
+    """Chunks of a real Reacher-v5 rollout with random actions, with qpos/qvel per step; even
+    episodes from an MPC actor, odd ones from an exploration actor (with log-probs)."""
+    env = gym.make("Reacher-v5")
+    env.action_space.seed(seed)
+    chunks, seqs = [], {"m0.0": 0, "e0.0": 0}
+    for episode in range(episodes):
+        actor, behaviour = ("m0.0", "mpc") if episode % 2 == 0 else ("e0.0", "explore")
+        obs, _ = env.reset(seed=seed + episode)
+        data = env.unwrapped.data
+        rows = [(obs, data.qpos.copy(), data.qvel.copy())]
+        actions, rewards, done = [], [], False
+        while not done:
+            action = env.action_space.sample()
+            obs, reward, terminated, truncated, _ = env.step(action)
+            rows.append((obs, data.qpos.copy(), data.qvel.copy()))
+            actions.append(action)
+            rewards.append(reward)
+            done = terminated or truncated
+        for t0 in range(0, len(actions), CHUNK):
+            steps = min(CHUNK, len(actions) - t0)
+            part = rows[t0: t0 + steps + 1]
+            trunc = np.zeros(steps, bool)
+            trunc[-1] = t0 + steps == len(actions)
+            chunks.append(TrajectoryChunk(
+                actor=actor, seq=seqs[actor], env_index=0, episode=episode, t0=t0, policy_version=0,
+                behaviour=behaviour, env_id="Reacher-v5", obs=np.stack([r[0] for r in part]).astype(np.float32),
+                actions=np.stack(actions[t0: t0 + steps]).astype(np.float32),
+                rewards=np.asarray(rewards[t0: t0 + steps], np.float32), terminated=np.zeros(steps, bool),
+                truncated=trunc, logp=np.full(steps, -2.0, np.float32) if behaviour == "explore" else None,
+                qpos=np.stack([r[1] for r in part]), qvel=np.stack([r[2] for r in part])))
+            seqs[actor] += 1
+    env.close()
+    return chunks
+
+
+@pytest.fixture(scope="module")
+def rollout():
+    return rollout_chunks()
+
+
+class Capture:
+    """Stands in for the bus publisher of starts messages."""
+
+    def __init__(self):
+        self.payloads = []
+
+    def put(self, payload):
+        self.payloads.append(payload)
+
+
+def key_of(config, chunk):
+    return Topics(config.name).traj(chunk.actor)
+
+
+def feed(method, config, chunks, versions=None, steps_per_chunk=1, losses=None):
+    """Offer each chunk (explore chunks as made by the current policy) and step after it;
+    the versions after each step and the model loss of each update go to the lists given."""
+    for chunk in chunks:
+        chunk = dataclasses.replace(chunk, policy_version=method.policy_version) if chunk.logp is not None else chunk
+        assert method.offer(encode(chunk), key=key_of(config, chunk)) is not None
+        for _ in range(steps_per_chunk):
+            updates = method.model_updates
+            method.step()
+            if versions is not None:
+                versions.append(method.versions())
+            if losses is not None and method.model_updates > updates:
+                losses.append(method.metrics["loss/total"])
+
+
+def test_mbrl_method_trains_publishes_starts_and_books_every_chunk(tmp_path, rollout):
+    config = mbrl_config()
+    method = MBRLMethod(config, tmp_path)
+    capture = Capture()
+    method._starts_pub = capture
+    seed_chunks = config.mbrl.seed_steps // CHUNK
+    versions, losses = [], []
+    feed(method, config, rollout[: seed_chunks - 1], versions)
+    assert method.model_updates == 0 and not method.frozen       # seed phase: collect only
+    assert float(method.model.obs_std.sum()) == OBS_DIM_REACHER  # the initial normalisation (ones)
+    feed(method, config, rollout[seed_chunks - 1: seed_chunks], versions, losses=losses)
+    assert method.frozen and method.model_updates == 1
+
+    def seed_loss():  # the model's loss on the seed phase's data (fixed noise)
+        rewards = exploration_rewards(method.model, rollout[:seed_chunks], config.elbo, 0,
+                                      torch.Generator().manual_seed(0))
+        return -float(np.mean([r.sum() for r in rewards]))
+
+    before = seed_loss()
+    feed(method, config, rollout[seed_chunks:], versions, steps_per_chunk=3, losses=losses)
+    assert method.frozen and float(method.model.obs_std.sum()) != OBS_DIM_REACHER
+    # Two updates per arriving chunk (model_updates_per_chunk = 2), the seed phase's owed ones
+    # included (a step makes at most one: they are made up in steps without a chunk).
+    assert method.model_updates == 2 * len(rollout) and method.credit == 0
+    assert len(losses) == method.model_updates and seed_loss() < 0.85 * before, (before, seed_loss())
+    # Both streams rise, one by one, never back.
+    for stream in ("model", "policy"):
+        seen = [v[stream] for v in versions]
+        assert all(0 <= b - a <= 1 for a, b in zip(seen, seen[1:])) and seen[-1] >= 2, (stream, seen[-1])
+    assert method.model_version == method.model_updates // config.mbrl.publish_every
+    assert method.weights("model").version == method.model_version
+    assert method.weights("policy").config == method.policy.model_config
+    # Starts: only from MPC chunks, equal to the recorded state at (seq, t).
+    by_source = {(c.actor, c.seq): c for c in rollout}
+    messages = [decode(p) for p in capture.payloads]
+    assert len(messages) == method.starts_published == 1 + method.model_updates // config.mbrl.starts_every
+    assert [m.id for m in messages] == list(range(len(messages)))
+    for message in messages:
+        assert isinstance(message, Starts) and message.env_id == "Reacher-v5" and len(message.sources) == 4
+        for row, (actor, seq, t) in enumerate(message.sources):
+            chunk = by_source[(actor, seq)]
+            assert chunk.behaviour == "mpc" and 0 <= t < chunk.steps
+            np.testing.assert_array_equal(message.qpos[row], chunk.qpos[t])
+            np.testing.assert_array_equal(message.qvel[row], chunk.qvel[t])
+    # Every chunk booked once, as consumed; bad payloads are counted rejections.
+    forged = rollout[0]
+    assert method.offer(encode(forged), key=Topics(config.name).traj("evil")) is None
+    assert method.offer(encode(rollout[1]), key=key_of(config, rollout[1])) is None
+    wrong = dataclasses.replace(rollout[2], seq=10_000, obs=np.zeros((CHUNK + 1, 3), np.float32))
+    assert method.offer(encode(wrong), key=key_of(config, wrong)) is None
+    assert dict(method.intake.rejected) == {"impersonation": 1, "duplicate": 1, "wrong_obs_shape": 1}
+    book = method.ledger.to_json()
+    for actor in ("m0.0", "e0.0"):
+        expected = sorted(c.seq for c in rollout if c.actor == actor)
+        assert book[actor]["consumed"] == expected and not any(book[actor][o] for o in ("stale", "overflow", "pending"))
+    stats = method.stats()
+    total = sum(c.steps for c in rollout)
+    assert stats["learner/received_steps"] == total and stats["mbrl/replay_steps"] == total
+    assert stats["mbrl/steps/mpc"] + stats["mbrl/steps/explore"] == total and stats["mbrl/steps/mpc"] > 0
+    assert stats["learner/ppo_updates"] == method.policy_version and "loss/policy" in stats
+    assert np.isfinite(stats["mbrl/explore_reward"])
+
+
+def test_mbrl_resume_rebuilds_the_replay_buffer_from_the_log(tmp_path, rollout):
+    from zforce.common.recording import RunLog
+    from zforce.learner.journal import Journal
+    from zforce.learner.shell import open_method, write_checkpoint
+
+    config = mbrl_config()
+    log = RunLog(tmp_path)
+    for i, chunk in enumerate(rollout):
+        log.write(key_of(config, chunk), encode(chunk), log_time_ns=i + 1, publish_time_ns=i + 1)
+    log.write(Topics(config.name).traj("evil"), encode(rollout[0]), log_time_ns=10**6, publish_time_ns=10**6)
+    log.close()
+
+    # A learner that died before its first checkpoint: the resumed one books the whole log.
+    Journal(tmp_path, "0", None).close()
+    fresh = open_method(MBRLMethod, config, tmp_path, resume=True)
+    assert fresh.intake.counts["recovered_from_log"] == len(rollout) == fresh.intake.counts["replay_rebuilt_chunks"]
+    assert fresh.intake.rejected == {"impersonation": 1} and fresh.replay.steps == sum(c.steps for c in rollout)
+
+    # A learner that trained on the first half, checkpointed, and was killed.
+    first = MBRLMethod(config, tmp_path / "first")
+    half = len(rollout) // 2
+    feed(first, config, rollout[:half])
+    assert first.model_updates > 0
+    first.run_dir = tmp_path
+    write_checkpoint(first, tmp_path / "checkpoints", keep=3)
+    resumed = open_method(MBRLMethod, config, tmp_path, resume=True)
+    assert resumed.resumed_from == first.model_version and resumed.model_updates == first.model_updates
+    assert resumed.versions()["model"] > first.model_version and resumed.versions()["policy"] > first.policy_version
+    assert resumed.frozen and resumed.ppo_updates == first.ppo_updates
+    for key, value in first.model.state_dict().items():
+        torch.testing.assert_close(resumed.model.state_dict()[key], value)
+    for key, value in first.policy.state_dict().items():
+        torch.testing.assert_close(resumed.policy.state_dict()[key], value)
+    assert resumed.model_optimizer.state_dict()["state"][0]["exp_avg"].abs().sum() > 0
+    counts = resumed.intake.counts
+    assert counts["replay_rebuilt_chunks"] == len(rollout) and len(resumed.replay) == len(rollout)
+    assert counts["recovered_from_log"] == len(rollout) - half
+    # Only the chunks the checkpoint had not booked are booked now; the rest refill the buffer as trained on.
+    booked = {actor: outcomes["consumed"] for actor, outcomes in resumed.ledger.to_json().items()}
+    expected = {}
+    for chunk in rollout[half:]:
+        expected.setdefault(chunk.actor, []).append(chunk.seq)
+    assert booked == expected
+    assert resumed.replay.fresh_steps == sum(c.steps for c in rollout[half:])
+    assert resumed.intake.received_steps == sum(c.steps for c in rollout)
+    # A live copy of a chunk the checkpoint had booked is a duplicate, not booked again.
+    assert resumed.offer(encode(rollout[0]), key=key_of(config, rollout[0])) is None
+    assert resumed.intake.rejected["duplicate"] == 1
+    # It trains on from there: the owed updates of the recovered chunks.
+    before = resumed.model_updates
+    for _ in range(5):
+        resumed.step()
+    assert resumed.model_updates == before + 5
