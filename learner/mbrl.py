@@ -62,10 +62,10 @@ log = logging.getLogger(__name__)
 try:  # the bf16 training helper, where learner/elbo.py provides it
     from zforce.learner.elbo import precision_context
 except ImportError:  # pragma: no cover - until it lands
-    def precision_context(precision: str):
-        """Autocast to bfloat16 on the CPU for "bfloat16"; nothing for "float32"."""
+    def precision_context(precision: str, device="cpu"):
+        """Autocast to bfloat16 for "bfloat16" (weights and optimiser state stay fp32); nothing for "float32"."""
         if precision == "bfloat16":
-            return torch.autocast("cpu", dtype=torch.bfloat16)
+            return torch.autocast(torch.device(device).type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
 
@@ -232,7 +232,12 @@ class MBRLMethod(Method):
     def _freeze_normalisation(self) -> None:
         """The model's normalisation from the data of the seed phase, fixed for the run (it
         travels in the weights' buffers)."""
-        chunks = self.replay.chunks
+        chunks, steps = [], 0
+        for chunk in self.replay.chunks:  # oldest first: the first seed_steps that arrived
+            if steps >= self.config.mbrl.seed_steps:
+                break
+            chunks.append(chunk)
+            steps += chunk.steps
         obs = np.concatenate([c.obs for c in chunks]).astype(np.float64)
         actions = np.concatenate([c.actions for c in chunks]).astype(np.float64)
         self.model.set_statistics({"obs_mean": obs.mean(0), "obs_std": obs.std(0) + 1e-3,
@@ -248,7 +253,7 @@ class MBRLMethod(Method):
         obs, actions, rewards, mask = (t.to(self.device) for t in
                                        (window.obs, window.actions, window.rewards, window.mask))
         extra = {"rewards": rewards} if self.config.model.reward_head else {}
-        with precision_context(cfg.precision):
+        with precision_context(cfg.precision, self.device):
             out = self.model(obs, actions, generator=self.generator, **extra)
             elbo_loss, aux_loss, metrics = objective(out, self.config.elbo, self.model_updates, mask)
         self.model_optimizer.zero_grad(set_to_none=True)

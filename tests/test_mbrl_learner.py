@@ -257,6 +257,20 @@ def test_mbrl_method_trains_publishes_starts_and_books_every_chunk(tmp_path, rol
     for actor in ("m0.0", "e0.0"):
         expected = sorted(c.seq for c in rollout if c.actor == actor)
         assert book[actor]["consumed"] == expected and not any(book[actor][o] for o in ("stale", "overflow", "pending"))
+    # An explore chunk of a policy more than learner.max_policy_lag updates old trains the model, not pi_omega.
+    explore = next(c for c in rollout if c.behaviour == "explore")
+    old = dataclasses.replace(explore, seq=20_000, policy_version=0)
+    assert method.policy_version > config.learner.max_policy_lag
+    stale_before = method.intake.counts["ppo_stale_chunks"]
+    assert method.offer(encode(old), key=key_of(config, old)) is not None
+    assert method.intake.counts["ppo_stale_chunks"] == stale_before + 1
+    assert 20_000 not in [c.seq for c in method.ppo_queue]
+    assert method.ledger.to_json()["e0.0"]["consumed"][-1] == 20_000
+    method.replay = ReplayBuffer(config.mbrl.replay_steps)  # (the counts below are of the rollout)
+    for chunk in rollout:
+        method.replay.add(chunk)
+    method.intake.received_steps -= old.steps
+    method.behaviour_steps["explore"] -= old.steps
     stats = method.stats()
     total = sum(c.steps for c in rollout)
     assert stats["learner/received_steps"] == total and stats["mbrl/replay_steps"] == total
@@ -318,3 +332,13 @@ def test_mbrl_resume_rebuilds_the_replay_buffer_from_the_log(tmp_path, rollout):
     for _ in range(5):
         resumed.step()
     assert resumed.model_updates == before + 5
+
+
+@pytest.mark.skipif(not hasattr(__import__("zforce.learner.elbo").learner.elbo, "precision_context"),
+                    reason="bf16 training needs learner/elbo.py: precision_context (the model's bf16 work)")
+def test_mbrl_model_update_in_bfloat16(tmp_path, rollout):
+    config = mbrl_config(precision="bfloat16")
+    method = MBRLMethod(config, tmp_path)
+    feed(method, config, rollout[:30], steps_per_chunk=2)
+    assert method.model_updates > 0 and np.isfinite(method.metrics["loss/total"])
+    assert all(p.dtype == torch.float32 for p in method.model.parameters())  # fp32 master weights
