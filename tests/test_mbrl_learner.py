@@ -307,7 +307,9 @@ def test_mbrl_resume_rebuilds_the_replay_buffer_from_the_log(tmp_path, rollout):
     resumed = open_method(MBRLMethod, config, tmp_path, resume=True)
     assert resumed.resumed_from == first.model_version and resumed.model_updates == first.model_updates
     assert resumed.versions()["model"] > first.model_version and resumed.versions()["policy"] > first.policy_version
-    assert resumed.frozen and resumed.ppo_updates == first.ppo_updates
+    assert resumed.frozen and resumed.ppo_updates == first.ppo_updates >= 1
+    assert resumed.scaler.state() == first.scaler.state() and resumed.scaler.count > 1
+    assert resumed.policy_optimizer.state_dict()["state"][0]["exp_avg"].abs().sum() > 0
     for key, value in first.model.state_dict().items():
         torch.testing.assert_close(resumed.model.state_dict()[key], value)
     for key, value in first.policy.state_dict().items():
@@ -342,3 +344,24 @@ def test_mbrl_model_update_in_bfloat16(tmp_path, rollout):
     feed(method, config, rollout[:30], steps_per_chunk=2)
     assert method.model_updates > 0 and np.isfinite(method.metrics["loss/total"])
     assert all(p.dtype == torch.float32 for p in method.model.parameters())  # fp32 master weights
+
+
+def test_pi_omega_waits_for_the_model_and_explore_chunks_without_logp_train_the_model_only(tmp_path, rollout):
+    config = mbrl_config()
+    method = MBRLMethod(config, tmp_path)
+    explore = [c for c in rollout if c.behaviour == "explore"]
+    mpc = [c for c in rollout if c.behaviour == "mpc"]
+    feed(method, config, explore[:5])                     # 50 steps with log-probs: queued for PPO
+    assert method.step(idle_s=100.0) is None              # no model yet: no ELBO reward, no PPO update
+    assert method.ppo_updates == 0 and sum(c.steps for c in method.ppo_queue) == 50
+    bare = dataclasses.replace(explore[5], logp=None)
+    assert method.offer(encode(bare), key=key_of(config, bare)) is not None
+    assert method.intake.counts["explore_without_logp"] == 1 and len(method.ppo_queue) == 5
+    feed(method, config, mpc[:14])                        # the seed phase ends: the model trains
+    assert method.frozen and method.model_updates >= 1 and method.ppo_updates == 0
+    method.step(idle_s=0.0)
+    assert method.ppo_updates == 0                        # 50 < ppo.batch_steps queued, not idle
+    method.step(idle_s=100.0)                             # idle: the partial batch goes
+    assert method.ppo_updates == 1 and method.policy_version == 1 and not method.ppo_queue
+    assert method.intake.counts["ppo_steps"] == 50
+    assert method.ledger.to_json()["e0.0"]["consumed"] == [c.seq for c in explore[:6]]
