@@ -1,0 +1,148 @@
+"""The planner: Algorithm 1's candidate search over the fused rollout (planner/rollout.py).
+
+Each plan draws candidates for all N envs at once as one batch of N x m rows (row = env * m +
+candidate), rolls them out T = horizon steps, scores each by its summed predicted reward and
+keeps the best. ``method = cem | mppi`` spend the same m candidates as ``iterations`` rounds of
+m // iterations, refitting the sampling distribution between rounds; the plan returned is the
+best candidate evaluated in any round.
+
+What is searched over (``space``): in latent space the noise eps of z_t (z_t = eps_t under the
+fixed prior, mu(h) + sigma(h) eps_t under the sequential one); round one draws eps ~ N(0, I),
+so shooting is Algorithm 1 exactly. In action space the action sequences: round one uniform in
+the box act_mean +- 3 act_std (the model's action statistics), clipped to the env's bounds when
+given; later rounds Gaussian from the refit, clipped to the same box; z_t comes from the prior
+as in latent space, not searched.
+
+``Plan.rollouts`` counts one-step model evaluations per environment: rounds x candidates per
+round x horizon (m x T for shooting). Every variant spends the same at the same config.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+
+from zforce.planner.rewards import LearnedReward, Reward, learned_reward
+from zforce.planner.rollout import FusedRollout
+
+
+@dataclasses.dataclass
+class Plan:
+    """One plan for N envs; tensors on the planner's device, float32."""
+
+    latents: torch.Tensor | None   # (N, k, Z): the best candidate's z_1..z_k (None in action space)
+    actions: torch.Tensor          # (N, k, A) real units: to execute (action space) / decoded (latent)
+    rewards: torch.Tensor          # (N, T): the best candidate's predicted rewards
+    predicted_return: torch.Tensor  # (N,) = rewards[:, :k].sum(1)
+    rollouts: int                  # one-step model evaluations per env spent on this plan
+
+
+class Planner:
+    """MPC with a NormalisedModel of a LatentModel (real units); see the module docstring.
+
+    ``reward``: a planner/rewards.py Reward; None picks from ``config.reward`` ("learned": the
+    model's reward head; "task": an error, since the task's reward needs the env id).
+    ``action_bounds``: (low, high) arrays of the env's action space, used by space = action."""
+
+    def __init__(self, model, config, reward: Reward | None = None, device="cpu", action_bounds=None):
+        if reward is None:
+            if config.reward != "learned":
+                raise ValueError("planner.reward = 'task' needs the task's reward: "
+                                 "Planner(..., reward=task_reward(env_id, goals))")
+            reward = learned_reward()
+        self.config, self.reward, self.device = config, reward, torch.device(device)
+        self.action_bounds = action_bounds
+        self.rounds = 1 if config.method == "shooting" else config.iterations
+        self.per_round = config.candidates // self.rounds
+        self.rollout = FusedRollout(model, config.precision, device, config.space, config.prior,
+                                    learned=isinstance(reward, LearnedReward))
+        self._box(model)
+
+    def set_model(self, model) -> None:
+        """New weights were loaded: rebuild the fused (and bf16) weights and the action box."""
+        self.rollout.load(model)
+        self._box(model)
+
+    def _box(self, model) -> None:
+        mean = model.act_mean.detach().float().to(self.device)
+        half = 3 * model.act_std.detach().float().to(self.device)
+        low, high = mean - half, mean + half
+        if self.action_bounds is not None:
+            bound_low, bound_high = (torch.as_tensor(v, dtype=torch.float32, device=self.device).reshape(-1)
+                                     for v in self.action_bounds)
+            low, high = torch.maximum(low, bound_low), torch.minimum(high, bound_high)
+            high = torch.maximum(high, low)  # a box wholly outside the bounds collapses onto them
+        self.low, self.high = low, high
+
+    # ------------------------------------------------------------------------ planning
+    def _sample(self, shape, mean, std, round_index, generator):
+        """Candidates (N, m', T, D) for one round: the first from the search's prior, later
+        ones from the refit Gaussian (mean, std (N, 1, T, D))."""
+        latent = self.config.space == "latent"
+        if round_index == 0:
+            if latent:
+                return torch.randn(shape, generator=generator, device=self.device)
+            u = torch.rand(shape, generator=generator, device=self.device)
+            return self.low + (self.high - self.low) * u
+        x = mean + std * torch.randn(shape, generator=generator, device=self.device)
+        return x if latent else torch.maximum(torch.minimum(x, self.high), self.low)
+
+    def _refit(self, candidates, scores):
+        """The next round's (mean, std) from this round's candidates (N, m', T, D) and scores (N, m')."""
+        cfg = self.config
+        elites = min(cfg.elites, scores.shape[1])
+        top, index = scores.topk(elites, dim=1)
+        chosen = candidates.gather(1, index[:, :, None, None].expand(-1, -1, *candidates.shape[2:]))
+        if cfg.method == "cem":
+            weights = torch.full_like(top, 1.0 / elites)
+        else:  # mppi, as TD-MPC2: softmax over the elites' returns, temperature in units of their std
+            scale = top.std(1, keepdim=True).clamp_min(1e-6) * cfg.temperature
+            weights = torch.softmax((top - top[:, :1]) / scale, dim=1)
+        weights = weights[:, :, None, None]
+        mean = (weights * chosen).sum(1, keepdim=True)
+        std = (weights * (chosen - mean).square()).sum(1, keepdim=True).sqrt().clamp_min(cfg.min_std)
+        return mean, std
+
+    @torch.no_grad()
+    def plan(self, recurrent, reward_state=None, generator: torch.Generator | None = None) -> Plan:
+        """Plan for N envs from their real states ``recurrent`` (h, c), each (N, H);
+        ``reward_state`` (N, ...) the reward's state (``Reward.initial_state``; None: its default)."""
+        cfg, c = self.config, self.rollout.config
+        h, cell = (s.to(self.device, torch.float32) for s in recurrent)
+        n, m, steps = h.shape[0], self.per_round, cfg.horizon
+        latent = cfg.space == "latent"
+        dims = c.latent if latent else c.act_dim
+        h_rows, c_rows = h.repeat_interleave(m, 0), cell.repeat_interleave(m, 0)
+        if reward_state is None:  # the reward's own default (the wheeled task: goal 0)
+            reward_state = self.reward.initial_state(n)
+        state_rows = None if reward_state is None else reward_state.to(self.device).repeat_interleave(m, 0)
+        best_score = torch.full((n,), -torch.inf, device=self.device)
+        best_latents = torch.zeros(n, steps, c.latent, device=self.device)
+        best_actions = torch.zeros(n, steps, c.act_dim, device=self.device)
+        best_rewards = torch.zeros(n, steps, device=self.device)
+        mean = std = None
+        for round_index in range(self.rounds):
+            candidates = self._sample((n, m, steps, dims), mean, std, round_index, generator)
+            flat = candidates.reshape(n * m, steps, dims)
+            if latent:
+                eps, planned = flat, None
+            else:
+                eps = torch.randn(n * m, steps, c.latent, generator=generator, device=self.device)
+                planned = flat
+            result = self.rollout.run((h_rows, c_rows), eps, planned, self.reward, state_rows)
+            scores = result.returns.reshape(n, m)
+            score, index = scores.max(1)
+            rows = torch.arange(n, device=self.device) * m + index
+            better = score > best_score
+            best_score = torch.where(better, score, best_score)
+            best_latents[better] = result.latents[rows][better]
+            best_actions[better] = result.actions[rows][better]
+            best_rewards[better] = result.rewards[rows][better]
+            if round_index + 1 < self.rounds:
+                mean, std = self._refit(candidates, scores)
+        k = cfg.execute
+        return Plan(latents=best_latents[:, :k].clone() if latent else None,
+                    actions=best_actions[:, :k].clone(), rewards=best_rewards,
+                    predicted_return=best_rewards[:, :k].sum(1),
+                    rollouts=self.rounds * m * steps)

@@ -1,0 +1,219 @@
+"""The batched model rollout the planner scores candidates with: ``NormalisedModel.imagine``
+repeated T times, rewritten so that it runs at the machine's matmul bound.
+
+One step, per row (real units throughout, ``hz`` = [h_{t-1}, z_t])::
+
+    z_t     = mu(h_{t-1}) + sigma(h_{t-1}) * eps_t      (prior = "fixed": z_t = eps_t)
+    a_{t-1} = action decoder mean (hz)                  (space = "action": the planned action)
+    o_t     = observation decoder mean (a, hz)
+    r_t     = reward(o_t, a_{t-1})                      (learned: reward head mean (hz))
+    h_t     = LSTM cell(embed(o_t), z_t; h_{t-1}, c_{t-1})
+
+What makes it fast (all of it exact algebra on the model's weights, rebuilt by :meth:`load`):
+
+- Every first layer that reads h_{t-1} and z_t reads the one buffer ``hz``: the LSTM's W_hh and
+  the z part of W_ih are one (4H, H+Z) weight, the decoders' (and the reward head's) first
+  layers one (., H+Z) weight, so the sum over the h and z parts happens inside the matmul.
+  The prior's first layer reads the h half of the same buffer (z depends on it).
+- The second contributions accumulate into the same output buffer (``addmm_``, BLAS beta = 1):
+  embed(o_t) @ W_ih_embed into the gates, a_{t-1} @ W_obs_action into the decoder's hidden.
+- The normalisation is folded into the weights: the decoders' output layers emit real units,
+  the embedding and the decoder's action input take them.
+- Outputs nobody reads are not computed: only the prior keeps its log-variance; the decoders
+  keep their means; the action decoder is skipped when the actions are planned.
+- Gates are reordered to (i, f, o, g): one sigmoid over 3H columns, one tanh over H.
+- Buffers are allocated once per batch size. ``precision = bfloat16`` keeps bf16 copies of
+  the fused weights (AMX on recent x86) with the LSTM cell state, z, the rewards and the
+  returns in fp32.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+from torch.nn import functional as F
+
+from zforce.common.model import LatentModel
+from zforce.common.recurrence import LOG_VAR_CLAMP
+
+LEAK = 0.01  # nn.LeakyReLU's default slope, as the model's heads use
+
+
+@dataclasses.dataclass
+class RolloutResult:
+    """Per candidate row (B = N x m): the summed reward and what the plan reports of the best."""
+
+    returns: torch.Tensor        # (B,) fp32: sum of r_1..r_T
+    rewards: torch.Tensor        # (B, T) fp32
+    latents: torch.Tensor        # (B, T, Z) fp32: z_1..z_T
+    actions: torch.Tensor        # (B, T, A) fp32, real units: decoded (latent space) or planned
+
+
+def macs_per_step(config, space: str = "latent", prior: str = "sequential", learned: bool = False) -> int:
+    """Multiply-adds of one rollout step for one row, counted from the fused layers' shapes."""
+    c = config
+    hz = c.hidden + c.latent
+    macs = 4 * c.hidden * hz                                  # gates from [h, z]
+    macs += c.mlp * hz                                        # observation decoder hidden from [h, z]
+    macs += c.act_dim * c.mlp                                 # ... plus its action input
+    macs += c.obs_dim * c.mlp                                 # observation mean
+    macs += c.embed * c.obs_dim + 4 * c.hidden * c.embed      # embed(o_t), then into the gates
+    if prior == "sequential":
+        macs += c.mlp * c.hidden + 2 * c.latent * c.mlp       # prior: mean and log-variance
+    if space == "latent":
+        macs += c.mlp * hz + c.act_dim * c.mlp                # action decoder, mean only
+    if learned:
+        macs += c.mlp * hz + c.mlp                            # reward head, mean only
+    return macs
+
+
+def _mean_rows(linear: torch.nn.Linear, outputs: int):
+    """The mean half of a GaussianHead's output layer: (weight (outputs, in), bias)."""
+    return linear.weight[:outputs], linear.bias[:outputs]
+
+
+class FusedRollout:
+    """The rollout of :meth:`run` on one model's weights, fused (see the module docstring)."""
+
+    def __init__(self, model, precision: str = "float32", device="cpu", space: str = "latent",
+                 prior: str = "sequential", learned: bool = False):
+        self.device = torch.device(device)
+        self.dtype = torch.bfloat16 if precision == "bfloat16" else torch.float32
+        self.space, self.prior, self.learned = space, prior, learned
+        self._buffers: dict[tuple, dict] = {}
+        self.load(model)
+
+    # ----------------------------------------------------------------------- weights
+    @torch.no_grad()
+    def load(self, model) -> None:
+        """(Re)build the fused weights from a NormalisedModel of a LatentModel."""
+        inner = model.model
+        if not isinstance(inner, LatentModel):
+            raise ValueError(f"the planner needs the latent model, not {type(inner).__name__}")
+        c = inner.config
+        if c.obs != "state":
+            raise ValueError("the planner plans on state observations (obs = 'state'), not pixels")
+        if self.learned and getattr(inner, "reward_head", None) is None:
+            raise ValueError("planner.reward = 'learned' needs a model with a reward head (model.reward_head = true)")
+        self.config = c
+        H, Z, A, O, M = c.hidden, c.latent, c.act_dim, c.obs_dim, c.mlp
+        f32 = dict(dtype=torch.float32)
+        obs_mean, obs_std = model.obs_mean.to(**f32), model.obs_std.to(**f32)
+        act_mean, act_std = model.act_mean.to(**f32), model.act_std.to(**f32)
+        w = {}
+        # LSTM: gates reordered (i, f, g, o) -> (i, f, o, g); W_hh and W_ih's z part on [h, z].
+        order = torch.cat([torch.arange(0, 2 * H), torch.arange(3 * H, 4 * H), torch.arange(2 * H, 3 * H)])
+        w_ih_embed, w_ih_z = inner.cell.weight_ih.split([c.embed, Z], dim=1)
+        w["gates"] = torch.cat([inner.cell.weight_hh, w_ih_z], 1)[order]
+        w["gates_b"] = (inner.cell.bias_ih + inner.cell.bias_hh)[order]
+        w["gates_embed"] = w_ih_embed[order]
+        # Embedding of a real-unit o_t: W (o - mean) / std + b.
+        embed = inner.embed[0]
+        w["embed"] = embed.weight / obs_std
+        w["embed_b"] = embed.bias - w["embed"] @ obs_mean
+        # Prior on h: hidden, then mean and log-variance.
+        w["prior1"], w["prior1_b"] = inner.prior.net[0].weight, inner.prior.net[0].bias
+        w["prior2"], w["prior2_b"] = inner.prior.net[2].weight, inner.prior.net[2].bias
+        # Observation decoder: first layer over [a, h, z] split into the a part (real-unit a in)
+        # and the [h, z] part; output layer's mean rows in real units.
+        first = inner.obs_decoder.net[0]
+        w_a, w_hz = first.weight.split([A, H + Z], dim=1)
+        w["obs1"] = w_hz
+        w["obs1_act"] = w_a / act_std
+        w["obs1_b"] = first.bias - w["obs1_act"] @ act_mean
+        mean_w, mean_b = _mean_rows(inner.obs_decoder.net[2], O)
+        w["obs2"], w["obs2_b"] = mean_w * obs_std[:, None], mean_b * obs_std + obs_mean
+        # Action decoder (latent space): first layer on [h, z], mean rows in real units.
+        if self.space == "latent":
+            w["act1"], w["act1_b"] = inner.action_decoder.net[0].weight, inner.action_decoder.net[0].bias
+            mean_w, mean_b = _mean_rows(inner.action_decoder.net[2], A)
+            w["act2"], w["act2_b"] = mean_w * act_std[:, None], mean_b * act_std + act_mean
+        if self.learned:
+            head = inner.reward_head
+            w["rew1"], w["rew1_b"] = head.net[0].weight, head.net[0].bias
+            w["rew2"], w["rew2_b"] = _mean_rows(head.net[2], 1)
+        # Stored as (in, out) for x @ W, in the compute precision.
+        self.w = {k: (v.t() if v.dim() == 2 else v).contiguous().to(self.device, self.dtype) for k, v in w.items()}
+        self._buffers.clear()
+
+    # ----------------------------------------------------------------------- rollout
+    def _buffers_for(self, rows: int, steps: int) -> dict:
+        key = (rows, steps)
+        if key not in self._buffers:
+            c, dt, dev = self.config, self.dtype, self.device
+            H, Z, M = c.hidden, c.latent, c.mlp
+            new = lambda *shape, dtype=dt: torch.empty(*shape, dtype=dtype, device=dev)  # noqa: E731
+            self._buffers = {key: {
+                "hz": new(rows, H + Z), "cell": new(rows, H, dtype=torch.float32),
+                "tanh_c": new(rows, H, dtype=torch.float32), "gates": new(rows, 4 * H),
+                "prior1": new(rows, M), "prior2": new(rows, 2 * Z),
+                "act1": new(rows, M), "obs1": new(rows, M), "embed": new(rows, c.embed),
+                "rew1": new(rows, M),
+                "latents": new(rows, steps, Z, dtype=torch.float32),
+                "actions": new(rows, steps, c.act_dim, dtype=torch.float32),
+                "rewards": new(rows, steps, dtype=torch.float32),
+            }}
+        return self._buffers[key]
+
+    @torch.no_grad()
+    def run(self, recurrent, eps: torch.Tensor, planned: torch.Tensor | None = None,
+            reward=None, reward_state=None) -> RolloutResult:
+        """Roll B rows forward T steps. ``recurrent`` (h, c) (B, H) each; ``eps`` (B, T, Z) the
+        standard-normal noise of z_t; ``planned`` (B, T, A) real-unit actions (space = action);
+        ``reward`` a planner/rewards.py Reward (ignored when learned), ``reward_state`` its (B, ...)
+        state. The returned tensors are views of reused buffers: copy what you keep."""
+        w, c = self.w, self.config
+        H = c.hidden
+        rows, steps = eps.shape[:2]
+        b = self._buffers_for(rows, steps)
+        hz, cell, tanh_c, gates = b["hz"], b["cell"], b["tanh_c"], b["gates"]
+        h_part, z_part = hz[:, :H], hz[:, H:]
+        h_part.copy_(recurrent[0])
+        cell.copy_(recurrent[1])
+        gate_i, gate_f, gate_o, gate_g = gates[:, :H], gates[:, H:2 * H], gates[:, 2 * H:3 * H], gates[:, 3 * H:]
+        sigmoid_gates = gates[:, :3 * H]
+        for t in range(steps):
+            z_t = b["latents"][:, t]
+            if self.prior == "sequential":
+                torch.addmm(w["prior1_b"], h_part, w["prior1"], out=b["prior1"])
+                F.leaky_relu_(b["prior1"], LEAK)
+                torch.addmm(w["prior2_b"], b["prior1"], w["prior2"], out=b["prior2"])
+                mean, log_var = b["prior2"].chunk(2, dim=-1)
+                std = log_var.clamp_(-LOG_VAR_CLAMP, LOG_VAR_CLAMP).mul_(0.5).exp_()
+                torch.addcmul(mean, std, eps[:, t], out=z_t)
+            else:
+                z_t.copy_(eps[:, t])
+            z_part.copy_(z_t)
+            # Everything that reads [h_{t-1}, z_t], before h is overwritten.
+            torch.addmm(w["gates_b"], hz, w["gates"], out=gates)
+            torch.addmm(w["obs1_b"], hz, w["obs1"], out=b["obs1"])
+            if self.space == "latent":
+                torch.addmm(w["act1_b"], hz, w["act1"], out=b["act1"])
+                F.leaky_relu_(b["act1"], LEAK)
+                action = torch.addmm(w["act2_b"], b["act1"], w["act2"])
+                b["actions"][:, t].copy_(action)
+            else:
+                b["actions"][:, t].copy_(planned[:, t])
+                action = planned[:, t].to(self.dtype)
+            b["obs1"].addmm_(action, w["obs1_act"])
+            F.leaky_relu_(b["obs1"], LEAK)
+            obs = torch.addmm(w["obs2_b"], b["obs1"], w["obs2"])
+            if self.learned:
+                torch.addmm(w["rew1_b"], hz, w["rew1"], out=b["rew1"])
+                F.leaky_relu_(b["rew1"], LEAK)
+                b["rewards"][:, t].copy_(torch.addmm(w["rew2_b"], b["rew1"], w["rew2"])[:, 0])
+            else:
+                r, reward_state = reward.step(obs.float(), b["actions"][:, t], reward_state)
+                b["rewards"][:, t].copy_(r)
+            # h_t = f(o_t, h_{t-1}, z_t): the embedding's share accumulates into the gates.
+            torch.addmm(w["embed_b"], obs, w["embed"], out=b["embed"])
+            F.leaky_relu_(b["embed"], LEAK)
+            gates.addmm_(b["embed"], w["gates_embed"])
+            sigmoid_gates.sigmoid_()
+            gate_g.tanh_()
+            cell.mul_(gate_f).addcmul_(gate_i, gate_g)
+            torch.tanh(cell, out=tanh_c)
+            torch.mul(gate_o, tanh_c, out=h_part)
+        return RolloutResult(returns=b["rewards"].sum(1), rewards=b["rewards"], latents=b["latents"],
+                             actions=b["actions"])

@@ -1,0 +1,358 @@
+"""The planner (planner/): the fused rollout against ``imagine``, the search's choice on
+hand-made models whose candidate returns are known, refinement, budgets, bf16, the rewards
+against the environments' own."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from zforce.common.config import PlannerConfig
+from zforce.common.imitation import NormalisedModel
+from zforce.common.model import GaussianHead, LatentModel, ModelConfig
+from zforce.common.wheeled import REACH
+from zforce.planner import FusedRollout, Planner, Reward, learned_reward, require_task_reward, task_reward
+from zforce.planner.rewards import WheeledReward
+
+
+def random_model(obs_dim=5, act_dim=2, reward_head=False, seed=0, **sizes) -> NormalisedModel:
+    """A random small model with non-trivial normalisation statistics."""
+    torch.manual_seed(seed)
+    sizes = {"embed": 16, "hidden": 16, "latent": 6, "mlp": 16, **sizes}
+    model = NormalisedModel(ModelConfig(obs_dim=obs_dim, act_dim=act_dim, **sizes))
+    if reward_head:  # the contract of the reward head that the model gains (model.reward_head)
+        c = model.config
+        model.model.reward_head = GaussianHead(c.hidden + c.latent, c.mlp, 1)
+    with torch.no_grad():
+        model.obs_mean.normal_()
+        model.obs_std.uniform_(0.5, 2.0)
+        model.act_mean.normal_()
+        model.act_std.uniform_(0.5, 2.0)
+    return model
+
+
+def latent_readout_model(latent=3, obs_dim=3, act_dim=1) -> NormalisedModel:
+    """A hand-made model whose predicted o_t equals z_t (o_t[j] = z_t[j], j < obs_dim), whatever
+    h: the observation decoder's hidden pair (leaky(z), leaky(-z)) differenced. With the fixed
+    prior z_t = eps_t, so every candidate's return is known from its noise."""
+    config = ModelConfig(obs_dim=obs_dim, act_dim=act_dim, embed=4, hidden=4, latent=latent, mlp=2 * obs_dim)
+    model = NormalisedModel(config)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.zero_()
+        first, out = model.model.obs_decoder.net[0], model.model.obs_decoder.net[2]
+        offset = act_dim + config.hidden                         # decoder input: [a, h, z]
+        for j in range(obs_dim):
+            first.weight[2 * j, offset + j] = 1.0
+            first.weight[2 * j + 1, offset + j] = -1.0
+            out.weight[j, 2 * j] = 1.0 / 1.01                    # leaky(x) - leaky(-x) = 1.01 x
+            out.weight[j, 2 * j + 1] = -1.0 / 1.01
+    return model
+
+
+class ObsReward(Reward):
+    """reward = sign * sum(weights * o_t): the state is each row's sign (per env)."""
+
+    def __init__(self, weights):
+        self.weights = torch.as_tensor(weights, dtype=torch.float32)
+
+    def initial_state(self, n, sign=None, **_):
+        return torch.ones(n) if sign is None else torch.as_tensor(sign, dtype=torch.float32)
+
+    def step(self, obs, action, state):
+        sign = 1.0 if state is None else state
+        return sign * (obs[:, : len(self.weights)] * self.weights).sum(-1), state
+
+
+class Quadratic(Reward):
+    """reward = -|o_t - target|^2: a known optimum at o = target."""
+
+    def __init__(self, target):
+        self.target = torch.as_tensor(target, dtype=torch.float32)
+
+    def step(self, obs, action, state):
+        return -(obs[:, : len(self.target)] - self.target).square().sum(-1), state
+
+
+class Recording(Reward):
+    """Records what the rollout hands to the reward (for comparing with ``imagine``)."""
+
+    def __init__(self):
+        self.seen = []
+
+    def step(self, obs, action, state):
+        self.seen.append((obs.clone(), action.clone()))
+        return obs[:, 0], state
+
+
+def zero_state(model, n):
+    return model.model.initial_state(n)
+
+
+# ----------------------------------------------------------------------------------- rollout
+@pytest.mark.parametrize("space,prior", [("latent", "sequential"), ("latent", "fixed"), ("action", "sequential")])
+def test_rollout_equals_repeated_imagine(space, prior):
+    model = random_model()
+    rows, steps = 7, 5
+    generator = torch.Generator().manual_seed(1)
+    h, c = (0.5 * torch.randn(rows, 16, generator=generator) for _ in range(2))
+    eps = torch.randn(rows, steps, 6, generator=generator)
+    planned = torch.randn(rows, steps, 2, generator=generator) if space == "action" else None
+    reward = Recording()
+    result = FusedRollout(model, space=space, prior=prior).run((h, c), eps, planned, reward)
+    recurrent, worst = (h, c), 0.0
+    for t in range(steps):
+        if prior == "sequential":
+            mean, log_var = model.model.prior(recurrent[0])
+            z = mean + torch.exp(0.5 * log_var) * eps[:, t]
+        else:
+            z = eps[:, t]
+        step = model.imagine(recurrent, z=z, action=None if planned is None else planned[:, t])
+        obs, action = reward.seen[t]
+        expected_action = step.action if planned is None else planned[:, t]
+        for got, want in ((result.latents[:, t], z), (obs, step.obs), (action, expected_action),
+                          (result.actions[:, t], expected_action), (result.rewards[:, t], step.obs[:, 0])):
+            worst = max(worst, (got - want).abs().max().item())
+        recurrent = step.recurrent
+    assert worst < 1e-5
+    assert torch.allclose(result.returns, result.rewards.sum(1))
+
+
+def test_learned_reward_reads_the_head_on_h_and_z():
+    model = random_model(reward_head=True)
+    rows, steps = 4, 3
+    h, c = model.model.initial_state(rows)
+    eps = torch.randn(rows, steps, 6)
+    result = FusedRollout(model, learned=True).run((h, c), eps)
+    recurrent = (h, c)
+    for t in range(steps):
+        z = result.latents[:, t]
+        expected, _ = model.model.reward_head(torch.cat([recurrent[0], z], -1))
+        assert torch.allclose(result.rewards[:, t], expected[:, 0], atol=1e-5)
+        recurrent = model.imagine(recurrent, z=z).recurrent
+    planner = Planner(model, PlannerConfig(candidates=16, horizon=3, execute=2, reward="learned"))
+    assert planner.plan(model.model.initial_state(2)).rewards.shape == (2, 3)
+
+
+def test_refused_models_and_rewards():
+    with pytest.raises(ValueError, match="reward head"):
+        Planner(random_model(), PlannerConfig(reward="learned"))
+    with pytest.raises(ValueError, match="task_reward"):
+        Planner(random_model(), PlannerConfig(reward="task"))
+    baseline = NormalisedModel(ModelConfig(obs_dim=5, act_dim=2, kind="recurrent-decoder", embed=8, hidden=8, mlp=8))
+    with pytest.raises(ValueError, match="latent model"):
+        Planner(baseline, PlannerConfig(), reward=Recording())
+    assert task_reward("Nonexistent-v0") is None
+    with pytest.raises(ValueError, match="HalfCheetah-v5"):
+        require_task_reward("Nonexistent-v0")
+
+
+# ----------------------------------------------------------------------------------- choice
+def test_picks_the_best_of_known_candidates_per_env():
+    """o_t = z_t = eps_t, reward = sign * o_t[0]: each candidate's return is the sum of its
+    noise, known before planning; env 0 maximises it, env 1 minimises it (its own best)."""
+    model = latent_readout_model()
+    config = PlannerConfig(candidates=64, horizon=6, execute=4, prior="fixed")
+    reward = ObsReward([1.0])
+    planner = Planner(model, config, reward=reward)
+    n = 2
+    seed = 7
+    plan = planner.plan(zero_state(model, n), reward.initial_state(n, sign=[1.0, -1.0]),
+                        generator=torch.Generator().manual_seed(seed))
+    eps = torch.randn((n, 64, 6, 3), generator=torch.Generator().manual_seed(seed))  # the same draw
+    returns = eps[..., 0].sum(-1) * torch.tensor([[1.0], [-1.0]])
+    best = returns.argmax(1)
+    for env in range(n):
+        assert torch.allclose(plan.latents[env], eps[env, best[env], :4], atol=1e-6)
+        assert torch.allclose(plan.rewards.sum(1)[env], returns[env, best[env]], atol=1e-5)
+    assert best[0] != best[1]
+    assert plan.latents.shape == (n, 4, 3) and plan.actions.shape == (n, 4, 1) and plan.rewards.shape == (n, 6)
+    assert torch.allclose(plan.predicted_return, plan.rewards[:, :4].sum(1))
+    assert plan.rollouts == 64 * 6
+
+
+def test_refinement_beats_shooting_on_a_quadratic_at_equal_rollouts():
+    model = latent_readout_model(latent=4, obs_dim=4)
+    target = [1.5, -1.0, 2.0, 0.5]
+    base = dict(candidates=512, horizon=4, execute=4, prior="fixed")
+    scores = {}
+    for method, iterations in (("shooting", 1), ("cem", 4), ("mppi", 4)):
+        planner = Planner(model, PlannerConfig(method=method, iterations=iterations, elites=16, **base),
+                          reward=Quadratic(target))
+        assert planner.plan(zero_state(model, 1)).rollouts == 512 * 4
+        scores[method] = np.mean([planner.plan(zero_state(model, 1), generator=torch.Generator().manual_seed(s))
+                                  .rewards.sum().item() for s in range(5)])
+    # Shooting's best of 512 stays far from the optimum (0) in 16 dimensions; refinement closes in.
+    assert scores["cem"] > 0.5 * scores["shooting"], scores
+    assert scores["mppi"] > 0.5 * scores["shooting"], scores
+
+
+def count_rollouts(planner):
+    """Wrap the planner's rollout to count the one-step evaluations it really runs per env."""
+    counted = {"steps": 0}
+    run = planner.rollout.run
+
+    def counting(recurrent, eps, *args, **kwargs):
+        counted["steps"] += eps.shape[0] * eps.shape[1]
+        return run(recurrent, eps, *args, **kwargs)
+
+    planner.rollout.run = counting
+    return counted
+
+
+def test_every_variant_spends_the_same_rollouts():
+    model = random_model()
+    n, spent = 3, {}
+    for name, fields in {"latent": {}, "fixed prior": {"prior": "fixed"}, "action": {"space": "action"},
+                         "cem": {"method": "cem", "iterations": 3}, "mppi": {"method": "mppi", "iterations": 3},
+                         "action cem": {"space": "action", "method": "cem", "iterations": 3}}.items():
+        planner = Planner(model, PlannerConfig(candidates=96, horizon=5, execute=3, elites=8, **fields),
+                          reward=ObsReward([1.0]), action_bounds=(-np.ones(2), np.ones(2)))
+        counted = count_rollouts(planner)
+        plan = planner.plan(zero_state(model, n))
+        assert counted["steps"] == n * plan.rollouts
+        spent[name] = plan.rollouts
+        if fields.get("space") == "action":
+            assert plan.latents is None
+            assert (plan.actions.abs() <= 1 + 1e-6).all()  # inside the env's bounds
+    assert set(spent.values()) == {96 * 5}, spent
+
+
+def test_action_space_plans_the_actions_it_returns():
+    """Action space: o_t[0] = a_{t-1}[0] through a hand-set decoder; reward = o_t[0], so the best
+    sequence is the one with the largest actions, and the plan returns those actions."""
+    model = latent_readout_model(latent=1, obs_dim=1, act_dim=1)
+    with torch.no_grad():  # read the action (decoder input 0) instead of z
+        first = model.model.obs_decoder.net[0]
+        first.weight.zero_()
+        first.weight[0, 0], first.weight[1, 0] = 1.0, -1.0   # act_std 1: the box is +-3, clipped to +-1
+    planner = Planner(model, PlannerConfig(candidates=256, horizon=3, execute=3, space="action"),
+                      reward=ObsReward([1.0]), action_bounds=(np.array([-1.0]), np.array([1.0])))
+    plan = planner.plan(zero_state(model, 1), generator=torch.Generator().manual_seed(0))
+    assert torch.allclose(plan.rewards[0], plan.actions[0, :, 0], atol=1e-5)
+    assert plan.actions.min() > 0.8 and plan.actions.max() <= 1.0  # near the top of the clipped box
+
+
+def test_bf16_chooses_as_well_as_fp32():
+    model = latent_readout_model()
+    config = dict(candidates=256, horizon=8, execute=8, prior="fixed")
+    reward = ObsReward([1.0, 0.5])
+    plans = {precision: Planner(model, PlannerConfig(precision=precision, **config), reward=reward)
+             .plan(zero_state(model, 2), generator=torch.Generator().manual_seed(3))
+             for precision in ("float32", "bfloat16")}
+    # Score the bf16 choice in fp32 (its latents are exact: they are the noise under the fixed prior).
+    fp32 = FusedRollout(model, prior="fixed")
+    chosen = fp32.run(zero_state(model, 2), plans["bfloat16"].latents, reward=reward).returns
+    best = plans["float32"].predicted_return
+    assert (chosen >= best - 0.01 * best.abs()).all(), (chosen, best)
+    # On a random model the bf16 rollout tracks the fp32 one closely.
+    model = random_model(seed=2)
+    h, c = model.model.initial_state(64)
+    eps = torch.randn(64, 10, 6)
+    reward = Recording()
+    r32 = FusedRollout(model).run((h, c), eps, reward=reward).returns.clone()
+    r16 = FusedRollout(model, precision="bfloat16").run((h, c), eps, reward=reward).returns
+    assert torch.corrcoef(torch.stack([r32, r16]))[0, 1] > 0.99
+
+
+def test_set_model_rebuilds_the_fused_weights():
+    model = random_model(seed=0)
+    planner = Planner(model, PlannerConfig(candidates=8, horizon=3, execute=3), reward=Recording())
+    newer = random_model(seed=5)
+    planner.set_model(newer)
+    h, c = newer.model.initial_state(8)
+    eps = torch.randn(8, 3, 6)
+    got = planner.rollout.run((h, c), eps, reward=Recording()).returns.clone()
+    want = FusedRollout(newer).run((h, c), eps, reward=Recording()).returns
+    assert torch.allclose(got, want)
+
+
+# ----------------------------------------------------------------------------------- rewards
+def env_transitions(env_id, steps, seed=0):
+    env = gym.make(env_id)
+    env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(steps):
+        action = rng.uniform(env.action_space.low, env.action_space.high).astype(np.float32)
+        obs, reward, terminated, truncated, info = env.step(action)
+        out.append((obs, action, reward, info))
+        if terminated or truncated:
+            env.reset()
+    env.close()
+    return out
+
+
+def score(reward, transitions):
+    obs = torch.tensor(np.stack([t[0] for t in transitions]), dtype=torch.float32)
+    action = torch.tensor(np.stack([t[1] for t in transitions]))
+    return reward.step(obs, action, None)[0].numpy()
+
+
+def test_reacher_reward_is_the_envs():
+    transitions = env_transitions("Reacher-v5", 120)
+    np.testing.assert_allclose(score(task_reward("Reacher-v5"), transitions),
+                               [t[2] for t in transitions], atol=1e-5)
+
+
+def test_halfcheetah_reward_tracks_the_envs():
+    """The control cost is the env's; the forward term reads qvel[0] at the end of the step where
+    the env uses the step's mean velocity (x_after - x_before) / dt: close, not equal."""
+    transitions = env_transitions("HalfCheetah-v5", 400)
+    mine = score(task_reward("HalfCheetah-v5"), transitions)
+    theirs = np.array([t[2] for t in transitions])
+    ctrl = np.array([t[3]["reward_ctrl"] for t in transitions])
+    velocity = np.array([t[0][8] for t in transitions])
+    np.testing.assert_allclose(mine - velocity, ctrl, atol=1e-5)
+    assert np.corrcoef(mine, theirs)[0, 1] > 0.85
+    # Over a plan's horizon (20 steps) the sums agree much better than step by step.
+    windows = lambda x: x[: len(x) // 20 * 20].reshape(-1, 20).sum(1)  # noqa: E731
+    assert np.abs(windows(mine) - windows(theirs)).mean() < 0.25 * np.abs(windows(theirs)).mean() + 1.0
+
+
+def test_wheeled_reward_carries_the_goal_index():
+    goals = np.array([[1.0, 0.0], [2.0, 0.0], [3.0, 0.0], [4.0, 0.0]])
+    reward = task_reward("zforce/WheeledGoals-v0", goals=goals)
+    assert isinstance(reward, WheeledReward)
+    # Two candidates of one env: one drives through every goal, one stays put.
+    path = torch.tensor([[0.5, 0.0], [1.0, 0.0], [2.0, 0.1], [3.0, 0.0], [3.0, 0.0], [4.0, 0.0]])
+    state = reward.initial_state(1, goal_index=np.array([0])).repeat_interleave(2, 0)
+    total = torch.zeros(2)
+    for xy in path:
+        obs = torch.zeros(2, 4)
+        obs[0, :2] = xy
+        r, state = reward.step(obs, torch.zeros(2, 2), state)
+        total += r
+    assert state.tolist() == [4, 0]
+    assert total.tolist() == [1.0, 0.0]  # goal index 2 is the one rewarded
+    # Started at goal 2 the first candidate is rewarded at once when it gets there.
+    state = reward.initial_state(2, goal_index=[2, 3])
+    obs = torch.tensor([[3.0 + 0.9 * REACH, 0.0, 0.0, 0.0], [4.0, 0.0, 0.0, 0.0]])
+    r, state = reward.step(obs, torch.zeros(2, 2), state)
+    assert r.tolist() == [1.0, 0.0] and state.tolist() == [3, 4]
+    with pytest.raises(ValueError, match="goals"):
+        task_reward("zforce/WheeledGoals-v0")
+
+
+def test_wheeled_reward_is_the_envs_when_registered():
+    try:
+        env = gym.make("zforce/WheeledGoals-v0")
+    except gym.error.Error:
+        pytest.skip("zforce/WheeledGoals-v0 is not registered in this checkout")
+    goals = getattr(env.unwrapped, "goals", None)
+    if goals is None:
+        pytest.skip("the wheeled env exposes no goals attribute")
+    reward = task_reward("zforce/WheeledGoals-v0", goals=np.asarray(goals))
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    state = reward.initial_state(1)
+    for _ in range(200):
+        action = rng.uniform(env.action_space.low, env.action_space.high).astype(np.float32)
+        obs, env_reward, terminated, truncated, _ = env.step(action)
+        r, state = reward.step(torch.tensor(obs[None], dtype=torch.float32), torch.tensor(action[None]), state)
+        assert r.item() == pytest.approx(env_reward)
+        if terminated or truncated:
+            break
+    env.close()
