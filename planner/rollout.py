@@ -147,6 +147,7 @@ class FusedRollout:
             self._buffers = {key: {
                 "hz": new(rows, H + Z), "cell": new(rows, H, dtype=torch.float32),
                 "tanh_c": new(rows, H, dtype=torch.float32), "gates": new(rows, 4 * H),
+                "gates32": new(rows, 4 * H, dtype=torch.float32) if dt != torch.float32 else None,
                 "prior1": new(rows, M), "prior2": new(rows, 2 * Z),
                 "act1": new(rows, M), "obs1": new(rows, M), "embed": new(rows, c.embed),
                 "rew1": new(rows, M),
@@ -171,8 +172,11 @@ class FusedRollout:
         h_part, z_part = hz[:, :H], hz[:, H:]
         h_part.copy_(recurrent[0])
         cell.copy_(recurrent[1])
-        gate_i, gate_f, gate_o, gate_g = gates[:, :H], gates[:, H:2 * H], gates[:, 2 * H:3 * H], gates[:, 3 * H:]
-        sigmoid_gates = gates[:, :3 * H]
+        low = self.dtype != torch.float32
+        gates32 = b["gates32"] if low else gates     # the nonlinearities' fp32 operand
+        gate_i, gate_f, gate_o, gate_g = (gates32[:, :H], gates32[:, H:2 * H], gates32[:, 2 * H:3 * H],
+                                          gates32[:, 3 * H:])
+        sigmoid_gates = gates32[:, :3 * H]
         for t in range(steps):
             z_t = b["latents"][:, t]
             if self.prior == "sequential":
@@ -210,10 +214,17 @@ class FusedRollout:
             torch.addmm(w["embed_b"], obs, w["embed"], out=b["embed"])
             F.leaky_relu_(b["embed"], LEAK)
             gates.addmm_(b["embed"], w["gates_embed"])
+            if low:
+                # bf16's transcendental kernels are slower than fp32's and strided ones slower
+                # still: one conversion pass to a contiguous fp32 copy, then fp32 throughout.
+                gates32.copy_(gates)
             sigmoid_gates.sigmoid_()
             gate_g.tanh_()
             cell.mul_(gate_f).addcmul_(gate_i, gate_g)
             torch.tanh(cell, out=tanh_c)
-            torch.mul(gate_o, tanh_c, out=h_part)
+            if low:
+                h_part.copy_(tanh_c.mul_(gate_o))
+            else:
+                torch.mul(gate_o, tanh_c, out=h_part)
         return RolloutResult(returns=b["rewards"].sum(1), rewards=b["rewards"], latents=b["latents"],
                              actions=b["actions"])

@@ -1,0 +1,176 @@
+"""Plan latency: one plan (m = 2048 candidates, T_MPC = 20, one env) of the fused rollout
+(planner/rollout.py) at the presets' model sizes and at the authors', on one core and on all,
+in fp32 and bf16, each beside the machine's compute bound measured in the same run.
+
+For every configuration the script measures, taking turns plan by plan so that a slow spell
+of a shared machine hits them all alike:
+
+- the plan's wall time (median of ``--rounds``; min beside it), with the task reward of
+  HalfCheetah-v5 (obs 17, act 6) on a randomly initialised model;
+- the throughput (GFLOP/s) of the plan's dominant matmul, (m, H+Z) x (H+Z, 4H) (the LSTM gates
+  from [h, z]), in the same precision and thread count;
+- the plan's multiply-adds, counted from the fused layers' shapes (``macs_per_step``);
+
+so ``compute_bound_fraction`` = (2 x MACs / matmul GFLOP/s) / plan time: 1.0 would be a plan
+that runs every one of its multiply-adds at the speed of that one large matmul (the elementwise
+work, the sampling of the noise and the thin layers (obs 17, act 6) count against it).
+``bf16_speedup_vs_fp32``: fp32 plan time / bf16 plan time at the same sizes and threads.
+``bf16_choice_quality``: on the same candidates (the same noise), the fp32-scored return of the
+candidate the bf16 rollout picks over the fp32 pick's return (``ratio``), and the share of the
+best candidate's lead over the median candidate that the bf16 pick gives up (``lead_lost``),
+averaged over several start states.
+
+    python bench/plan_latency.py --out bench/results/plan_latency.json
+    python bench/plan_latency.py --quick
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _common import command, emit, machine, now_iso, progress  # noqa: E402
+from zforce.common.config import ModelSizes, PlannerConfig  # noqa: E402
+from zforce.common.imitation import NormalisedModel  # noqa: E402
+from zforce.common.model import ModelConfig  # noqa: E402
+from zforce.planner import FusedRollout, Planner, macs_per_step, task_reward  # noqa: E402
+
+SIZES = {"presets": {}, "authors": {"embed": 512, "hidden": 512, "latent": 256, "mlp": 256}}
+PRECISIONS = {"fp32": "float32", "bf16": "bfloat16"}
+ENV_ID, OBS_DIM, ACT_DIM = "HalfCheetah-v5", 17, 6
+
+
+def build_model(sizes: dict, seed: int = 0) -> NormalisedModel:
+    torch.manual_seed(seed)
+    fields = {**{k: getattr(ModelSizes(), k) for k in ("embed", "hidden", "latent", "mlp")}, **sizes}
+    return NormalisedModel(ModelConfig(obs_dim=OBS_DIM, act_dim=ACT_DIM, **fields))
+
+
+def sync(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def matmul_seconds(config: ModelConfig, rows: int, dtype, device: str, repeats: int = 5) -> float:
+    """Median seconds of the plan's dominant matmul, (rows, H+Z) x (H+Z, 4H), into a buffer."""
+    x = torch.randn(rows, config.hidden + config.latent, device=device).to(dtype)
+    w = torch.randn(config.hidden + config.latent, 4 * config.hidden, device=device).to(dtype)
+    out = torch.empty(rows, 4 * config.hidden, device=device, dtype=dtype)
+    for _ in range(3):
+        torch.mm(x, w, out=out)
+    times = []
+    for _ in range(repeats):
+        sync(device)
+        start = time.perf_counter()
+        for _ in range(10):
+            torch.mm(x, w, out=out)
+        sync(device)
+        times.append((time.perf_counter() - start) / 10)
+    return statistics.median(times)
+
+
+def choice_quality(model, config: PlannerConfig, device: str, states: int = 4) -> dict:
+    """fp32-scored return of the bf16 pick vs the fp32 pick, on the same noise, from ``states``
+    random start states."""
+    reward = task_reward(ENV_ID)
+    rollouts = {p: FusedRollout(model, precision=p, device=device) for p in ("float32", "bfloat16")}
+    generator = torch.Generator(device=device).manual_seed(0)
+    c = model.config
+    ratios, lost, same = [], [], 0
+    for _ in range(states):
+        h = 0.5 * torch.randn(1, c.hidden, generator=generator, device=device)
+        cell = 0.5 * torch.randn(1, c.hidden, generator=generator, device=device)
+        rows = (h.expand(config.candidates, -1), cell.expand(config.candidates, -1))
+        eps = torch.randn(config.candidates, config.horizon, c.latent, generator=generator, device=device)
+        scored = rollouts["float32"].run(rows, eps, reward=reward).returns.clone()
+        pick16 = int(rollouts["bfloat16"].run(rows, eps, reward=reward).returns.argmax())
+        pick32 = int(scored.argmax())
+        best, chosen, median = scored[pick32].item(), scored[pick16].item(), scored.median().item()
+        ratios.append(chosen / best if best != 0 else 1.0)
+        lost.append((best - chosen) / (best - median) if best > median else 0.0)
+        same += pick16 == pick32
+    return {"ratio": statistics.mean(ratios), "ratio_min": min(ratios), "lead_lost": statistics.mean(lost),
+            "same_pick": same, "states": states,
+            "note": "random-init model; HalfCheetah reward; ratio = fp32 return of bf16 pick / fp32 pick's"}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="m = 256, T = 5, 2 rounds: a smoke run")
+    parser.add_argument("--rounds", type=int, default=5, help="timed plans per configuration (median)")
+    parser.add_argument("--sizes", default="presets,authors")
+    parser.add_argument("--threads", default=f"1,{os.cpu_count()}", help="torch thread counts")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--out", type=Path, help="also write the JSON line to this file")
+    args = parser.parse_args()
+    candidates, horizon, rounds = (256, 5, 2) if args.quick else (2048, 20, args.rounds)
+    planner_config = {p: PlannerConfig(candidates=candidates, horizon=horizon, execute=horizon - 1 or 1,
+                                       precision=precision) for p, precision in PRECISIONS.items()}
+    threads = sorted({int(t) for t in args.threads.split(",") if t})
+    reward = task_reward(ENV_ID)
+    rows, fractions, speedups, quality = {}, {}, {}, {}
+    for size_name in args.sizes.split(","):
+        model = build_model(SIZES[size_name]).to(args.device)
+        config = model.config
+        macs = macs_per_step(config) * candidates * horizon
+        planners = {p: Planner(model, planner_config[p], reward=reward, device=args.device) for p in PRECISIONS}
+        for n_threads in threads:
+            torch.set_num_threads(n_threads)
+            state = model.model.initial_state(1, device=args.device)
+            times = {p: [] for p in PRECISIONS}
+            for p, planner in planners.items():
+                planner.plan(state)  # warm-up: buffers, oneDNN kernels
+            for _ in range(rounds):
+                for p, planner in planners.items():
+                    generator = torch.Generator(device=args.device).manual_seed(len(times[p]))
+                    sync(args.device)
+                    start = time.perf_counter()
+                    planner.plan(state, generator=generator)
+                    sync(args.device)
+                    times[p].append(time.perf_counter() - start)
+            for p in PRECISIONS:
+                dtype = torch.bfloat16 if p == "bf16" else torch.float32
+                matmul_flop = 2 * candidates * (config.hidden + config.latent) * 4 * config.hidden
+                gflops = matmul_flop / matmul_seconds(config, candidates, dtype, args.device) / 1e9
+                plan_s = statistics.median(times[p])
+                bound_s = 2 * macs / 1e9 / gflops
+                name = f"{size_name}-{p}-{n_threads}t"
+                rows[name] = {"plan_s": plan_s, "plan_s_min": min(times[p]), "matmul_gflops": gflops,
+                              "plan_gflop": 2 * macs / 1e9, "bound_s": bound_s, "fraction": bound_s / plan_s,
+                              "plan_gflops": 2 * macs / 1e9 / plan_s, "threads": n_threads}
+                fractions[name] = bound_s / plan_s
+                progress(f"{name}: plan {plan_s * 1e3:.1f} ms (min {min(times[p]) * 1e3:.1f}), "
+                         f"{2 * macs / 1e9:.1f} GFLOP, matmul {gflops:.0f} GFLOP/s -> bound {bound_s * 1e3:.1f} ms "
+                         f"({bound_s / plan_s:.2f} of it)")
+            key = f"{size_name}-{n_threads}t"
+            speedups[key] = rows[f"{size_name}-fp32-{n_threads}t"]["plan_s"] / rows[f"{size_name}-bf16-{n_threads}t"]["plan_s"]
+            progress(f"{key}: bf16 {speedups[key]:.2f}x faster than fp32")
+        torch.set_num_threads(max(threads))
+        quality[size_name] = choice_quality(model, planner_config["fp32"], args.device)
+        progress(f"{size_name}: bf16 choice quality {quality[size_name]}")
+    result = {
+        "bench": "plan_latency", "quick": args.quick, "candidates": candidates, "horizon": horizon, "envs": 1,
+        "rounds": rounds, "env_id": ENV_ID, "device": args.device,
+        "compute_bound_fraction": fractions, "bf16_speedup_vs_fp32": speedups, "bf16_choice_quality": quality,
+        "configs": rows, "sizes": {k: SIZES[k] or "ModelSizes defaults" for k in args.sizes.split(",")},
+        "bound": "the plan's multiply-adds at the measured GFLOP/s of its (m, H+Z) x (H+Z, 4H) matmul",
+        "targets": {"fp32_fraction": 0.85, "bf16_fraction": 0.8, "bf16_speedup": 3.5, "choice_within": 0.01},
+        "command": command(), "machine": machine(), "date": now_iso(),
+    }
+    if args.out:
+        args.out.write_text(json.dumps(result, default=str) + "\n")
+    emit(result)
+
+
+if __name__ == "__main__":
+    main()
