@@ -38,6 +38,9 @@ from zforce.common.model import LatentModel
 from zforce.common.recurrence import LOG_VAR_CLAMP
 
 LEAK = 0.01  # nn.LeakyReLU's default slope, as the model's heads use
+# oneDNN's fused linear + pointwise op (what torch.compile emits on CPU); absent in builds without it.
+_ONEDNN_LINEAR = getattr(getattr(torch.ops, "mkldnn", None), "_linear_pointwise", None) \
+    if torch.backends.mkldnn.is_available() else None
 
 
 @dataclasses.dataclass
@@ -135,7 +138,26 @@ class FusedRollout:
             w["rew2"], w["rew2_b"] = _mean_rows(head.net[2], 1)
         # Stored as (in, out) for x @ W, in the compute precision.
         self.w = {k: (v.t() if v.dim() == 2 else v).contiguous().to(self.device, self.dtype) for k, v in w.items()}
+        # bf16 on CPU: oneDNN's linear with the bias and the leaky ReLU fused into the matmul
+        # (the op inductor emits) for the layers that feed nothing else, so neither the bias
+        # broadcast nor the activation costs a pass over the output; it takes (out, in) weights.
+        self.gates_bias32 = w["gates_b"].to(self.device, torch.float32).contiguous()
+        self.onednn = {}
+        if self.dtype == torch.bfloat16 and self.device.type == "cpu" and _ONEDNN_LINEAR is not None:
+            self.onednn = {k: w[k].contiguous().to(self.device, self.dtype)
+                           for k in ("prior1", "prior2", "act1", "act2", "obs2", "embed", "rew1", "rew2") if k in w}
         self._buffers.clear()
+
+    def _linear(self, x: torch.Tensor, name: str, leaky: bool, out: torch.Tensor | None = None) -> torch.Tensor:
+        """x @ W + b, then leaky ReLU if ``leaky``: fused in oneDNN where it is set up, else
+        addmm (into ``out``) and an in-place activation."""
+        weight = self.onednn.get(name)
+        if weight is not None:
+            return _ONEDNN_LINEAR(x, weight, self.w[name + "_b"], "leaky_relu" if leaky else "none",
+                                  [LEAK] if leaky else [], "")
+        y = torch.addmm(self.w[name + "_b"], x, self.w[name], out=out) if out is not None else \
+            torch.addmm(self.w[name + "_b"], x, self.w[name])
+        return F.leaky_relu_(y, LEAK) if leaky else y
 
     # ----------------------------------------------------------------------- rollout
     def _buffers_for(self, rows: int, steps: int) -> dict:
@@ -180,44 +202,39 @@ class FusedRollout:
         for t in range(steps):
             z_t = b["latents"][:, t]
             if self.prior == "sequential":
-                torch.addmm(w["prior1_b"], h_part, w["prior1"], out=b["prior1"])
-                F.leaky_relu_(b["prior1"], LEAK)
-                torch.addmm(w["prior2_b"], b["prior1"], w["prior2"], out=b["prior2"])
-                mean, log_var = b["prior2"].chunk(2, dim=-1)
+                hidden = self._linear(h_part, "prior1", True, b["prior1"])
+                mean, log_var = self._linear(hidden, "prior2", False, b["prior2"]).chunk(2, dim=-1)
                 std = log_var.clamp_(-LOG_VAR_CLAMP, LOG_VAR_CLAMP).mul_(0.5).exp_()
                 torch.addcmul(mean, std, eps[:, t], out=z_t)
             else:
                 z_t.copy_(eps[:, t])
             z_part.copy_(z_t)
             # Everything that reads [h_{t-1}, z_t], before h is overwritten.
-            torch.addmm(w["gates_b"], hz, w["gates"], out=gates)
+            if low:  # the bias joins in the conversion pass below
+                torch.mm(hz, w["gates"], out=gates)
+            else:
+                torch.addmm(w["gates_b"], hz, w["gates"], out=gates)
             torch.addmm(w["obs1_b"], hz, w["obs1"], out=b["obs1"])
             if self.space == "latent":
-                torch.addmm(w["act1_b"], hz, w["act1"], out=b["act1"])
-                F.leaky_relu_(b["act1"], LEAK)
-                action = torch.addmm(w["act2_b"], b["act1"], w["act2"])
+                action = self._linear(self._linear(hz, "act1", True, b["act1"]), "act2", False)
                 b["actions"][:, t].copy_(action)
             else:
                 b["actions"][:, t].copy_(planned[:, t])
                 action = planned[:, t].to(self.dtype)
             b["obs1"].addmm_(action, w["obs1_act"])
             F.leaky_relu_(b["obs1"], LEAK)
-            obs = torch.addmm(w["obs2_b"], b["obs1"], w["obs2"])
+            obs = self._linear(b["obs1"], "obs2", False)
             if self.learned:
-                torch.addmm(w["rew1_b"], hz, w["rew1"], out=b["rew1"])
-                F.leaky_relu_(b["rew1"], LEAK)
-                b["rewards"][:, t].copy_(torch.addmm(w["rew2_b"], b["rew1"], w["rew2"])[:, 0])
+                b["rewards"][:, t].copy_(self._linear(self._linear(hz, "rew1", True, b["rew1"]), "rew2", False)[:, 0])
             else:
                 r, reward_state = reward.step(obs.float(), b["actions"][:, t], reward_state)
                 b["rewards"][:, t].copy_(r)
             # h_t = f(o_t, h_{t-1}, z_t): the embedding's share accumulates into the gates.
-            torch.addmm(w["embed_b"], obs, w["embed"], out=b["embed"])
-            F.leaky_relu_(b["embed"], LEAK)
-            gates.addmm_(b["embed"], w["gates_embed"])
+            gates.addmm_(self._linear(obs, "embed", True, b["embed"]), w["gates_embed"])
             if low:
                 # bf16's transcendental kernels are slower than fp32's and strided ones slower
                 # still: one conversion pass to a contiguous fp32 copy, then fp32 throughout.
-                gates32.copy_(gates)
+                torch.add(gates, self.gates_bias32, out=gates32)
             sigmoid_gates.sigmoid_()
             gate_g.tanh_()
             cell.mul_(gate_f).addcmul_(gate_i, gate_g)
