@@ -13,7 +13,10 @@ of a shared machine hits them all alike:
 
 so ``compute_bound_fraction`` = (2 x MACs / matmul GFLOP/s) / plan time: 1.0 would be a plan
 that runs every one of its multiply-adds at the speed of that one large matmul (the elementwise
-work, the sampling of the noise and the thin layers (obs 17, act 6) count against it).
+work, the sampling of the noise and the thin layers (obs 17, act 6) count against it). Beside
+it, ``lstm_nonlinearity_s``: the LSTM's sigmoid and tanh alone over the plan (fp32, the same
+threads), which no matmul tuning removes; with AMX bf16 matmuls it is of the order of the whole
+matmul bound, so ``bound_with_nonlinearity_fraction`` says how close the rest of the plan is.
 ``bf16_speedup_vs_fp32``: fp32 plan time / bf16 plan time at the same sizes and threads.
 ``bf16_choice_quality``: on the same candidates (the same noise), the fp32-scored return of the
 candidate the bf16 rollout picks over the fp32 pick's return (``ratio``), and the share of the
@@ -76,6 +79,31 @@ def matmul_seconds(config: ModelConfig, rows: int, dtype, device: str, repeats: 
             torch.mm(x, w, out=out)
         sync(device)
         times.append((time.perf_counter() - start) / 10)
+    return statistics.median(times)
+
+
+def nonlinearity_seconds(config: ModelConfig, rows: int, steps: int, device: str, repeats: int = 5) -> float:
+    """Median seconds of the LSTM's transcendentals alone over a plan, in fp32: sigmoid over
+    (rows, 3H) and tanh over (rows, H) twice, per step. No matmul tuning removes this part."""
+    gates = torch.randn(rows, 4 * config.hidden, device=device)
+    cell = torch.randn(rows, config.hidden, device=device)
+    out = torch.empty_like(cell)
+    hidden = config.hidden
+
+    def one_step():
+        gates[:, : 3 * hidden].sigmoid_()
+        gates[:, 3 * hidden:].tanh_()
+        torch.tanh(cell, out=out)
+
+    one_step()
+    times = []
+    for _ in range(repeats):
+        sync(device)
+        start = time.perf_counter()
+        for _ in range(steps):
+            one_step()
+        sync(device)
+        times.append(time.perf_counter() - start)
     return statistics.median(times)
 
 
@@ -143,15 +171,18 @@ def main() -> None:
                 matmul_flop = 2 * candidates * (config.hidden + config.latent) * 4 * config.hidden
                 gflops = matmul_flop / matmul_seconds(config, candidates, dtype, args.device) / 1e9
                 plan_s = statistics.median(times[p])
+                nonlinear_s = nonlinearity_seconds(config, candidates, horizon, args.device)
                 bound_s = 2 * macs / 1e9 / gflops
                 name = f"{size_name}-{p}-{n_threads}t"
                 rows[name] = {"plan_s": plan_s, "plan_s_min": min(times[p]), "matmul_gflops": gflops,
                               "plan_gflop": 2 * macs / 1e9, "bound_s": bound_s, "fraction": bound_s / plan_s,
-                              "plan_gflops": 2 * macs / 1e9 / plan_s, "threads": n_threads}
+                              "plan_gflops": 2 * macs / 1e9 / plan_s, "threads": n_threads,
+                              "lstm_nonlinearity_s": nonlinear_s,
+                              "bound_with_nonlinearity_fraction": (bound_s + nonlinear_s) / plan_s}
                 fractions[name] = bound_s / plan_s
                 progress(f"{name}: plan {plan_s * 1e3:.1f} ms (min {min(times[p]) * 1e3:.1f}), "
                          f"{2 * macs / 1e9:.1f} GFLOP, matmul {gflops:.0f} GFLOP/s -> bound {bound_s * 1e3:.1f} ms "
-                         f"({bound_s / plan_s:.2f} of it)")
+                         f"({bound_s / plan_s:.2f} of it); the LSTM's sigmoid/tanh alone {nonlinear_s * 1e3:.1f} ms")
             key = f"{size_name}-{n_threads}t"
             speedups[key] = rows[f"{size_name}-fp32-{n_threads}t"]["plan_s"] / rows[f"{size_name}-bf16-{n_threads}t"]["plan_s"]
             progress(f"{key}: bf16 {speedups[key]:.2f}x faster than fp32")

@@ -141,7 +141,6 @@ class FusedRollout:
         # bf16 on CPU: oneDNN's linear with the bias and the leaky ReLU fused into the matmul
         # (the op inductor emits) for the layers that feed nothing else, so neither the bias
         # broadcast nor the activation costs a pass over the output; it takes (out, in) weights.
-        self.gates_bias32 = w["gates_b"].to(self.device, torch.float32).contiguous()
         self.onednn = {}
         if self.dtype == torch.bfloat16 and self.device.type == "cpu" and _ONEDNN_LINEAR is not None:
             self.onednn = {k: w[k].contiguous().to(self.device, self.dtype)
@@ -199,21 +198,22 @@ class FusedRollout:
         gate_i, gate_f, gate_o, gate_g = (gates32[:, :H], gates32[:, H:2 * H], gates32[:, 2 * H:3 * H],
                                           gates32[:, 3 * H:])
         sigmoid_gates = gates32[:, :3 * H]
+        # Arithmetic that mixes bf16 and fp32 operands takes a slow unvectorised path: cast once.
+        eps_low = eps.to(self.dtype) if low and self.prior == "sequential" else None
         for t in range(steps):
             z_t = b["latents"][:, t]
             if self.prior == "sequential":
                 hidden = self._linear(h_part, "prior1", True, b["prior1"])
                 mean, log_var = self._linear(hidden, "prior2", False, b["prior2"]).chunk(2, dim=-1)
                 std = log_var.clamp_(-LOG_VAR_CLAMP, LOG_VAR_CLAMP).mul_(0.5).exp_()
-                torch.addcmul(mean, std, eps[:, t], out=z_t)
+                if low:  # in bf16, then kept: z_t as the model saw it
+                    z_t.copy_(torch.addcmul(mean, std, eps_low[:, t], out=z_part))
+                else:
+                    z_part.copy_(torch.addcmul(mean, std, eps[:, t], out=z_t))
             else:
-                z_t.copy_(eps[:, t])
-            z_part.copy_(z_t)
+                z_part.copy_(z_t.copy_(eps[:, t]))
             # Everything that reads [h_{t-1}, z_t], before h is overwritten.
-            if low:  # the bias joins in the conversion pass below
-                torch.mm(hz, w["gates"], out=gates)
-            else:
-                torch.addmm(w["gates_b"], hz, w["gates"], out=gates)
+            torch.addmm(w["gates_b"], hz, w["gates"], out=gates)
             torch.addmm(w["obs1_b"], hz, w["obs1"], out=b["obs1"])
             if self.space == "latent":
                 action = self._linear(self._linear(hz, "act1", True, b["act1"]), "act2", False)
@@ -234,7 +234,7 @@ class FusedRollout:
             if low:
                 # bf16's transcendental kernels are slower than fp32's and strided ones slower
                 # still: one conversion pass to a contiguous fp32 copy, then fp32 throughout.
-                torch.add(gates, self.gates_bias32, out=gates32)
+                gates32.copy_(gates)   # a plain cast is vectorised; mixed-dtype arithmetic is not
             sigmoid_gates.sigmoid_()
             gate_g.tanh_()
             cell.mul_(gate_f).addcmul_(gate_i, gate_g)
