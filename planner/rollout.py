@@ -43,6 +43,14 @@ _ONEDNN_LINEAR = getattr(getattr(torch.ops, "mkldnn", None), "_linear_pointwise"
     if torch.backends.mkldnn.is_available() else None
 
 
+def _onednn_bf16() -> bool:
+    """Whether oneDNN runs bf16 natively here (AVX512-BF16 or AMX); else the plain path."""
+    try:
+        return _ONEDNN_LINEAR is not None and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
 @dataclasses.dataclass
 class RolloutResult:
     """Per candidate row (B = N x m): the summed reward and what the plan reports of the best."""
@@ -141,11 +149,27 @@ class FusedRollout:
         # bf16 on CPU: oneDNN's linear with the bias and the leaky ReLU fused into the matmul
         # (the op inductor emits) for the layers that feed nothing else, so neither the bias
         # broadcast nor the activation costs a pass over the output; it takes (out, in) weights.
+        # fp32: a column of ones leads the [h, z] buffer and the first layers' biases lead their
+        # weights, so those matmuls add their own bias (no broadcast copy into the output, no
+        # read of it back); bf16 keeps K aligned for AMX and has oneDNN's fused bias instead.
+        self.ones = 1 if self.dtype == torch.float32 else 0
+        if self.ones:
+            for name in ("gates", "obs1", "act1", "rew1", "prior1"):
+                if name in self.w:
+                    self.w[name + "_aug"] = torch.cat([self.w[name + "_b"][None], self.w[name]], 0).contiguous()
         self.onednn = {}
-        if self.dtype == torch.bfloat16 and self.device.type == "cpu" and _ONEDNN_LINEAR is not None:
+        if self.dtype == torch.bfloat16 and self.device.type == "cpu" and _onednn_bf16():
             self.onednn = {k: w[k].contiguous().to(self.device, self.dtype)
-                           for k in ("prior1", "prior2", "act1", "act2", "obs2", "embed", "rew1", "rew2") if k in w}
+                           for k in ("prior2", "act1", "act2", "obs2", "embed", "rew1", "rew2") if k in w}
+            # (not prior1: it reads the h half of the [h, z] rows, a strided input oneDNN copies)
         self._buffers.clear()
+
+    def _first(self, full: torch.Tensor, name: str, width: int, leaky: bool, out: torch.Tensor) -> torch.Tensor:
+        """A first layer on the buffer's [h, z] (its first ``width`` columns after the ones)."""
+        if self.ones:
+            y = torch.mm(full[:, : 1 + width], self.w[name + "_aug"], out=out)
+            return F.leaky_relu_(y, LEAK) if leaky else y
+        return self._linear(full[:, :width], name, leaky, out)
 
     def _linear(self, x: torch.Tensor, name: str, leaky: bool, out: torch.Tensor | None = None) -> torch.Tensor:
         """x @ W + b, then leaky ReLU if ``leaky``: fused in oneDNN where it is set up, else
@@ -166,7 +190,7 @@ class FusedRollout:
             H, Z, M = c.hidden, c.latent, c.mlp
             new = lambda *shape, dtype=dt: torch.empty(*shape, dtype=dtype, device=dev)  # noqa: E731
             self._buffers = {key: {
-                "hz": new(rows, H + Z), "cell": new(rows, H, dtype=torch.float32),
+                "hz": new(rows, self.ones + H + Z), "cell": new(rows, H, dtype=torch.float32),
                 "tanh_c": new(rows, H, dtype=torch.float32), "gates": new(rows, 4 * H),
                 "gates32": new(rows, 4 * H, dtype=torch.float32) if dt != torch.float32 else None,
                 "prior1": new(rows, M), "prior2": new(rows, 2 * Z),
@@ -189,8 +213,12 @@ class FusedRollout:
         H = c.hidden
         rows, steps = eps.shape[:2]
         b = self._buffers_for(rows, steps)
-        hz, cell, tanh_c, gates = b["hz"], b["cell"], b["tanh_c"], b["gates"]
+        full, cell, tanh_c, gates = b["hz"], b["cell"], b["tanh_c"], b["gates"]
+        if self.ones:
+            full[:, 0] = 1.0
+        hz = full[:, self.ones:]
         h_part, z_part = hz[:, :H], hz[:, H:]
+        width = H + c.latent
         h_part.copy_(recurrent[0])
         cell.copy_(recurrent[1])
         low = self.dtype != torch.float32
@@ -198,25 +226,22 @@ class FusedRollout:
         gate_i, gate_f, gate_o, gate_g = (gates32[:, :H], gates32[:, H:2 * H], gates32[:, 2 * H:3 * H],
                                           gates32[:, 3 * H:])
         sigmoid_gates = gates32[:, :3 * H]
-        # Arithmetic that mixes bf16 and fp32 operands takes a slow unvectorised path: cast once.
-        eps_low = eps.to(self.dtype) if low and self.prior == "sequential" else None
         for t in range(steps):
             z_t = b["latents"][:, t]
             if self.prior == "sequential":
-                hidden = self._linear(h_part, "prior1", True, b["prior1"])
-                mean, log_var = self._linear(hidden, "prior2", False, b["prior2"]).chunk(2, dim=-1)
+                hidden = self._first(full, "prior1", H, True, b["prior1"])
+                prior = self._linear(hidden, "prior2", False, b["prior2"])
+                # z_t in fp32 (bf16 elementwise kernels are slow here): one cast of (B, 2Z).
+                mean, log_var = (prior.float() if low else prior).chunk(2, dim=-1)
                 std = log_var.clamp_(-LOG_VAR_CLAMP, LOG_VAR_CLAMP).mul_(0.5).exp_()
-                if low:  # in bf16, then kept: z_t as the model saw it
-                    z_t.copy_(torch.addcmul(mean, std, eps_low[:, t], out=z_part))
-                else:
-                    z_part.copy_(torch.addcmul(mean, std, eps[:, t], out=z_t))
+                z_part.copy_(torch.addcmul(mean, std, eps[:, t], out=z_t))
             else:
                 z_part.copy_(z_t.copy_(eps[:, t]))
             # Everything that reads [h_{t-1}, z_t], before h is overwritten.
-            torch.addmm(w["gates_b"], hz, w["gates"], out=gates)
-            torch.addmm(w["obs1_b"], hz, w["obs1"], out=b["obs1"])
+            self._first(full, "gates", width, False, gates)
+            self._first(full, "obs1", width, False, b["obs1"])
             if self.space == "latent":
-                action = self._linear(self._linear(hz, "act1", True, b["act1"]), "act2", False)
+                action = self._linear(self._first(full, "act1", width, True, b["act1"]), "act2", False)
                 b["actions"][:, t].copy_(action)
             else:
                 b["actions"][:, t].copy_(planned[:, t])
@@ -225,7 +250,7 @@ class FusedRollout:
             F.leaky_relu_(b["obs1"], LEAK)
             obs = self._linear(b["obs1"], "obs2", False)
             if self.learned:
-                b["rewards"][:, t].copy_(self._linear(self._linear(hz, "rew1", True, b["rew1"]), "rew2", False)[:, 0])
+                b["rewards"][:, t].copy_(self._linear(self._first(full, "rew1", width, True, b["rew1"]), "rew2", False)[:, 0])
             else:
                 r, reward_state = reward.step(obs.float(), b["actions"][:, t], reward_state)
                 b["rewards"][:, t].copy_(r)

@@ -253,8 +253,12 @@ def test_bf16_chooses_as_well_as_fp32():
     eps = torch.randn(64, 10, 6)
     reward = Recording()
     r32 = FusedRollout(model).run((h, c), eps, reward=reward).returns.clone()
-    r16 = FusedRollout(model, precision="bfloat16").run((h, c), eps, reward=reward).returns
+    bf16 = FusedRollout(model, precision="bfloat16")
+    r16 = bf16.run((h, c), eps, reward=reward).returns.clone()
     assert torch.corrcoef(torch.stack([r32, r16]))[0, 1] > 0.99
+    bf16.onednn = {}  # the plain path, as on a CPU without native bf16 in oneDNN
+    plain = bf16.run((h, c), eps, reward=reward).returns
+    assert torch.corrcoef(torch.stack([r32, plain]))[0, 1] > 0.99
 
 
 def test_set_model_rebuilds_the_fused_weights():
