@@ -176,6 +176,10 @@ class Actor:
         self.seq += 1
 
     def step(self) -> None:
+        if not self.behaviour.ready():
+            self.poll_weights()
+            time.sleep(0.005)
+            return
         self.poll_weights()
         obs = self.pool.obs if self.behaviour.acts_on == "obs" else self.pool.state_obs
         actions, logp = self.behaviour.act(obs)

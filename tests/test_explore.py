@@ -145,3 +145,18 @@ def test_explore_refuses_bad_starts_and_keeps_the_good_one():
     assert metrics["rejected/starts_wrong_env"] == 1 and metrics["rejected/starts_bad_shape"] == 1
     assert metrics["rejected/starts_wrong_kind"] == 1 and metrics["rejected/starts_malformed"] == 1
     assert metrics["rejected/starts_bad_attachment"] == 1
+
+
+def test_explore_waits_for_starts_once_it_played_its_seed_share():
+    pool = EnvPool(EnvConfig(id="Reacher-v5", num_envs=2), 0, record_state=True)
+    policy = GaussianPolicy(pool.spec.state_shape[0], pool.spec.act_shape[0], [16])
+    behaviour = ExploreBehaviour(PolicyBehaviour("ppo", policy, 0, False, "policy"), 5, seed=0, seed_steps=6)
+    bus = FakeBus()
+    behaviour.attach(pool, bus)
+    for _ in range(3):
+        assert behaviour.ready()
+        behaviour.observe(pool.obs, np.zeros(2, bool), np.zeros(2))
+    assert not behaviour.ready()   # 6 plain steps played: wait for the learner's start states
+    model = pool.envs[0].unwrapped.model
+    bus.subscription.items.append(received(encode(starts(nq=model.nq, nv=model.nv))))
+    assert behaviour.ready() and len(behaviour.restores()) == 0  # segments of 3 < 5 steps: not yet

@@ -18,7 +18,7 @@ from tests.helpers import (check_every_chunk_accounted, free_port, kill_group, l
                            start_zforce, stop, wait_for)
 
 
-def start_mbrl(run_dir, log_path, *extra: str, env_steps: int = 4000):
+def start_mbrl(run_dir, log_path, *extra: str, env_steps: int = 8000):
     return start_zforce("launch", "debug-mbrl", "--run-dir", str(run_dir), "--env-steps", str(env_steps),
                         *extra, log_path=log_path)
 
@@ -60,8 +60,15 @@ def test_debug_mbrl_runs_the_whole_loop_and_loses_nothing(tmp_path):
     offered = {tuple(q) for message in starts for q in message.qpos}
     restored = [c for c in by_behaviour["explore"] if c.t0 == 0 and tuple(c.qpos[0]) in offered]
     assert restored, "no exploration episode began at a start state"
-    # Exploration segments: mbrl.explore_len steps from a start, cut truncated.
-    assert all(c.steps == 10 and c.truncated[-1] for c in restored if not c.terminated[-1])
+    # Exploration segments: mbrl.explore_len (10) steps from a start, cut truncated; only the
+    # chunks open when the actor stopped are shorter (cut, neither flag set).
+    assert all(c.steps == 10 and c.truncated[-1] for c in restored if c.truncated[-1] or c.terminated[-1])
+    assert all(c.steps <= 10 for c in restored)
+    assert sum(c.steps == 10 for c in restored) >= 0.9 * len(restored)
+    # Before the first starts each explore actor plays at most its seed share of plain episodes.
+    first_restore = min(c.time_ns for c in restored)
+    plain = sum(c.steps for c in by_behaviour["explore"] if c.time_ns < first_restore)
+    assert plain <= 400 + 2 * 25, plain  # mbrl.seed_steps, plus the chunks open at the switch
     # Both weight streams rise monotonically as published.
     for stream in ("model", "policy"):
         versions = [m.version for key, m in messages(run_dir, "weights") if key.endswith(f"/{stream}")]

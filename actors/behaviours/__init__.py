@@ -7,6 +7,7 @@ The actor loop (``actors/actor.py``) is the only caller, and calls a behaviour l
     behaviour.attach(pool, bus)                   # e.g. read the task's goals, subscribe to starts
     subscribe to weights/<behaviour.weights_stream> unless it is None
     loop:
+        if not behaviour.ready(): poll weights, wait a moment, go on (no env step)
         behaviour.poll()                          # held weights may be loaded now -> True
         for each weights message on the stream:
             behaviour.offer_weights(message)      # True: loaded now; False: already held, or
@@ -67,6 +68,10 @@ class Behaviour(Protocol):
     def restores(self) -> list[tuple[int, np.ndarray, np.ndarray]]:
         """After ``observe``: the envs to start over from a MuJoCo state, as (index, qpos, qvel)."""
 
+    def ready(self) -> bool:
+        """Whether to step now; False: the actor waits (an explore actor that played its seed
+        share waits for the learner's first start states)."""
+
     def metrics(self) -> dict:
         """Its own metrics for the actor's stats message (names with a ``<behaviour>/`` prefix)."""
 
@@ -107,6 +112,9 @@ class BaseBehaviour:
 
     def restores(self) -> list[tuple[int, np.ndarray, np.ndarray]]:
         return []
+
+    def ready(self) -> bool:
+        return True
 
     def metrics(self) -> dict:
         return {}

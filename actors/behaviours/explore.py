@@ -6,8 +6,10 @@ plays from start states the learner picks from recent MPC trajectories (``starts
 ``Starts``): each env restores a random state of the newest starts message, plays
 ``mbrl.explore_len`` steps, and starts over from another. Until the first starts message comes
 it plays ordinary episodes from the env's own resets (Algorithm 2's first line: data from the
-randomly initialised pi_omega). Every chunk records qpos/qvel, so that a restored state and the
-steps after it can be checked against the log.
+randomly initialised pi_omega), for at most ``mbrl.seed_steps`` env steps; then it waits for
+them, so that exploration is what Algorithm 2 makes it (from MPC states) and not a flood of
+episodes that outruns the planner. Every chunk records qpos/qvel, so that a restored state and
+the steps after it can be checked against the log.
 
 Starts messages are checked where they arrive: kind, environment, state sizes; a bad one is
 counted under ``rejected/starts_<reason>`` and the newest good one stays in use.
@@ -29,10 +31,12 @@ log = logging.getLogger(__name__)
 class ExploreBehaviour(PolicyBehaviour):
     record_state = True
 
-    def __init__(self, policy_behaviour: PolicyBehaviour, explore_len: int, seed: int):
+    def __init__(self, policy_behaviour: PolicyBehaviour, explore_len: int, seed: int, seed_steps: int = 0):
         super().__init__("explore", policy_behaviour.policy, seed, deterministic=False, weights_stream="policy")
         self.version, self.sha = policy_behaviour.version, policy_behaviour.sha
         self.explore_len = explore_len
+        self.seed_steps = seed_steps    # plain env steps before the first starts (0: no limit)
+        self.plain_steps = 0
         self.rng = np.random.default_rng(seed)
         self.starts: Starts | None = None
         self.subscription = None
@@ -72,7 +76,14 @@ class ExploreBehaviour(PolicyBehaviour):
             self.starts = message
             self.counts["starts_messages"] += 1
 
+    def ready(self) -> bool:
+        if self.starts is None and self.subscription is not None:
+            self._take_starts()
+        return self.starts is not None or not self.seed_steps or self.plain_steps < self.seed_steps
+
     def observe(self, next_obs: np.ndarray, done: np.ndarray, rewards: np.ndarray) -> None:
+        if self.starts is None:
+            self.plain_steps += len(done)
         self.segment_steps += 1
         self.segment_steps[done] = 0  # a natural episode end also begins a new segment
 
@@ -101,4 +112,4 @@ class ExploreBehaviour(PolicyBehaviour):
 @register("explore")
 def explore_behaviour(config, spec, seed: int, fetch) -> ExploreBehaviour:
     policy = _check_obs(PolicyBehaviour.from_learner(fetch("policy"), config.actor.device, seed), spec)
-    return ExploreBehaviour(policy, config.mbrl.explore_len, seed)
+    return ExploreBehaviour(policy, config.mbrl.explore_len, seed, seed_steps=config.mbrl.seed_steps)

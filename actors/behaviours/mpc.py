@@ -85,7 +85,8 @@ class MPCBehaviour(BaseBehaviour):
                                  f"with model.reward_head = true")
         else:
             self.reward = learned_reward()
-        self.planner = Planner(self.model, self.config.planner, reward=self.reward, device=self.device)
+        self.planner = Planner(self.model, self.config.planner, reward=self.reward, device=self.device,
+                               action_bounds=(self.spec.act_low, self.spec.act_high))
         self.step_in_plan = np.full(n, self.k, np.int64)   # k: needs a plan
         self.latents = None            # (N, k, Z) the executed plans' latents
         self.actions = None            # (N, k, A) their actions (space = action: executed)
