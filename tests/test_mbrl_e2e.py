@@ -4,6 +4,7 @@ actors, the mbrl learner, the recorder, the launcher (paper, Algorithm 2, distri
 from __future__ import annotations
 
 import os
+import re
 import signal
 import time
 
@@ -103,8 +104,6 @@ def test_mpc_actor_killed_mid_plan_and_learner_killed_the_run_completes(tmp_path
 
 
 def _updates(log_path) -> int:
-    import re
-
     found = re.findall(r"updates (\d+)", log_path.read_text())
     return int(found[-1]) if found else 0
 
@@ -136,7 +135,7 @@ def test_mpc_actor_refuses_bad_model_weights_and_keeps_planning(tmp_path):
     launcher = start_mbrl(run_dir, log_path, "--set", f"launch.port={port}", env_steps=1_000_000)
     bus = None
     try:
-        wait_for(lambda: "plan" in log_path.read_text(), 120, "the MPC actor to plan")
+        wait_for(lambda: re.search(r"plan \d+ ms", log_path.read_text()), 120, "the MPC actor to plan")
         bus = Bus(BusConfig(connect=[f"tcp/127.0.0.1:{port}"]), "debug-mbrl")
         stats = ActorStats(bus)
         real = None
