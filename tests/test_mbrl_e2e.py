@@ -16,7 +16,7 @@ from zforce.common.config import BusConfig
 from zforce.common.protocol import Weights, decode, encode
 from zforce.common.recording import read_log
 from tests.helpers import (check_every_chunk_accounted, free_port, kill_group, launcher_summary, pids_of,
-                           start_zforce, stop, wait_for)
+                           run_zforce, start_zforce, stop, wait_for)
 
 
 def start_mbrl(run_dir, log_path, *extra: str, env_steps: int = 8000):
@@ -78,6 +78,15 @@ def test_debug_mbrl_runs_the_whole_loop_and_loses_nothing(tmp_path):
     assert learner["learner/updates"] > 0 and learner["mbrl/starts_published"] >= 1
     mpc_stats = [s for s in summary["actors"].values() if s.get("mpc/plans")]
     assert mpc_stats and mpc_stats[0]["mpc/plan_ms_p50"] > 0
+    # zforce plot shows it per behaviour, with the model's losses and the plans' honesty.
+    from zforce.deploy.plot import curves
+
+    drawn = curves(run_dir)
+    assert set(drawn["returns_by_behaviour"]) == {"mpc", "explore"}
+    assert drawn["planning"]["mpc/segment_real_return"] and drawn["losses"]["loss/neg_elbo_per_step"]
+    plotted = run_zforce("plot", str(run_dir), "--out", str(tmp_path / "curves.png"))
+    assert plotted.returncode == 0, plotted.stderr
+    assert (tmp_path / "curves.png").stat().st_size > 10_000
 
 
 def test_mpc_actor_killed_mid_plan_and_learner_killed_the_run_completes(tmp_path):
