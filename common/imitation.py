@@ -192,8 +192,11 @@ class NormalisedModel(nn.Module):
     def normalise_actions(self, actions: torch.Tensor) -> torch.Tensor:
         return (actions - self.act_mean) / self.act_std
 
-    def forward(self, obs, actions, state=None, generator=None) -> ModelOutput:
-        return self.model(self.normalise_obs(obs), self.normalise_actions(actions), state=state, generator=generator)
+    def forward(self, obs, actions, state=None, generator=None, rewards=None) -> ModelOutput:
+        """The inner model's forward on normalised observations and actions; ``rewards`` (B, T)
+        pass through un-normalised: the reward head learns and predicts the task's real units."""
+        return self.model(self.normalise_obs(obs), self.normalise_actions(actions), state=state, generator=generator,
+                          rewards=rewards)
 
     @torch.no_grad()
     def start(self, obs: torch.Tensor):
@@ -212,7 +215,8 @@ class NormalisedModel(nn.Module):
     @torch.no_grad()
     def imagine(self, recurrent, z=None, action: torch.Tensor | None = None, generator=None) -> Imagined:
         """The inner model's one-step ``imagine`` (common/model.py) in real units: ``action``
-        and the returned action and observation are denormalised (frames: [0, 255] floats)."""
+        and the returned action and observation are denormalised (frames: [0, 255] floats); the
+        reward head's ``reward`` is in real units already and passes through as it is."""
         step = self.model.imagine(recurrent, z=z, action=None if action is None else self.normalise_actions(action),
                                   generator=generator)
         return dataclasses.replace(step, action=step.action * self.act_std + self.act_mean,

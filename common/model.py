@@ -179,6 +179,13 @@ class ModelOutput:
     kl: torch.Tensor
     aux_nll: torch.Tensor
     state: tuple[torch.Tensor, torch.Tensor]  # forward LSTM (h, c) after the last step, (B, H)
+    # -log p(r_t | h_{t-1}, z_t) of the reward head; zeros when the model has no head or the
+    # call gave no rewards (None here means zeros: the baselines never set it).
+    reward_nll: torch.Tensor | None = None
+
+    def __post_init__(self):
+        if self.reward_nll is None:
+            self.reward_nll = torch.zeros_like(self.act_nll)
 
 
 class LatentModel(nn.Module):
@@ -201,6 +208,9 @@ class LatentModel(nn.Module):
         self.action_decoder = GaussianHead(c.hidden + c.latent, c.mlp, c.act_dim)
         self.obs_decoder = obs_decoder(c, c.act_dim + c.hidden + c.latent)
         self.aux = GaussianHead(c.latent, c.mlp, c.hidden)
+        # p(r_t | h_{t-1}, z_t), reading what the action decoder reads. Only built when asked
+        # for, so weights of a model without one keep loading into a config without one.
+        self.reward_head = GaussianHead(c.hidden + c.latent, c.mlp, 1) if c.reward_head else None
         for name, param in self.backward_lstm.named_parameters():
             if "weight_hh" in name:
                 nn.init.orthogonal_(param)
@@ -227,11 +237,14 @@ class LatentModel(nn.Module):
         return out.flip(1)                                                 # (B, T, H)
 
     def forward(self, obs: torch.Tensor, actions: torch.Tensor, state=None,
-                generator: torch.Generator | None = None, fused: bool = True) -> ModelOutput:
+                generator: torch.Generator | None = None, fused: bool = True,
+                rewards: torch.Tensor | None = None) -> ModelOutput:
         """obs (B, T+1, obs_dim), actions (B, T, act_dim); ``state`` carries the forward LSTM
         across consecutive chunks of one episode (pass it detached). ``fused``: the time loop
         as one autograd node with a hand-written backward (common/recurrence.py); False runs
-        the same maths as a plain autograd loop (the reference it is tested against)."""
+        the same maths as a plain autograd loop (the reference it is tested against).
+        ``rewards`` (B, T): r_t, the reward of a_{t-1} (a chunk's ``rewards[t - 1]``); with a
+        reward head, ``reward_nll`` is its -log p(r_t | h_{t-1}, z_t), else zeros."""
         batch, steps = actions.shape[:2]
         c = self.config
         # A chunk that continues an episode starts from the previous chunk's final state, which
@@ -260,12 +273,17 @@ class LatentModel(nn.Module):
         # Auxiliary cost p(b_t | z_t). The target is detached; the path through z_t's
         # posterior is cut in learner/elbo.py: backpropagate().
         aux_mean, aux_log_var = self.aux(z_aux)
+        reward_nll = None
+        if self.reward_head is not None and rewards is not None:
+            reward_mean, reward_log_var = self.reward_head(hz)
+            reward_nll = gaussian_nll(rewards.unsqueeze(-1), reward_mean, reward_log_var)
         return ModelOutput(
             obs_nll=observation_nll(obs[:, 1:], obs_mean, obs_log_var),
             act_nll=gaussian_nll(actions, act_mean, act_log_var),
             kl=gaussian_kl(post_mean, post_log_var, prior_mean, prior_log_var),
             aux_nll=gaussian_nll(b.detach(), aux_mean, aux_log_var),
             state=(h, cell_state),
+            reward_nll=reward_nll,
         )
 
     def _reference_recurrence(self, h, cell_state, b, w_latent, gates_in, noise):
@@ -321,15 +339,17 @@ class LatentModel(nn.Module):
         z_t (given, or from the prior with ``generator``), a_{t-1} the action decoder's mean
         for (h_{t-1}, z_t), o_t the observation decoder's mean for (a, h_{t-1}, z_t) where a is
         ``action`` if given (an open-loop test on recorded actions) else the decoded one, and
-        h_t = f(o_t, h_{t-1}, z_t) advanced with that predicted o_t. The planner calls it on
-        (N envs x m candidates) rows at once; nothing loops over the batch."""
+        h_t = f(o_t, h_{t-1}, z_t) advanced with that predicted o_t, and with a reward head
+        r_t its mean for (h_{t-1}, z_t). The planner calls it on (N envs x m candidates) rows
+        at once; nothing loops over the batch."""
         h, _ = recurrent                                                   # (B, H)
         if z is None:
             z = self.prior_sample(h, generator)                            # (B, Z)
         hz = torch.cat([h, z], -1)
         decoded, _ = self.action_decoder(hz)                               # (B, A)
         obs, _ = self.obs_decoder(torch.cat([decoded if action is None else action, hz], -1))  # (B, *obs)
-        return Imagined(action=decoded, obs=obs, z=z, recurrent=self.observe(recurrent, obs, z))
+        reward = None if self.reward_head is None else self.reward_head(hz)[0].squeeze(-1)  # (B,)
+        return Imagined(action=decoded, obs=obs, z=z, recurrent=self.observe(recurrent, obs, z), reward=reward)
 
 
 @dataclasses.dataclass
@@ -340,6 +360,7 @@ class Imagined:
     obs: torch.Tensor                            # (B, *obs_shape): the predicted o_t (mean)
     z: torch.Tensor | None                       # (B, Z) z_t, None for the baselines
     recurrent: tuple[torch.Tensor, torch.Tensor]  # (h_t, c_t), each (B, H), after the predicted o_t
+    reward: torch.Tensor | None = None           # (B,) the reward head's mean r_t; None without a head
 
 
 class RecurrentBaseline(nn.Module):
@@ -359,7 +380,8 @@ class RecurrentBaseline(nn.Module):
         self.obs_decoder = obs_decoder(c, c.hidden + c.act_dim) if c.kind == "recurrent-decoder" else None
 
     def forward(self, obs: torch.Tensor, actions: torch.Tensor, state=None,
-                generator: torch.Generator | None = None) -> ModelOutput:
+                generator: torch.Generator | None = None, rewards: torch.Tensor | None = None) -> ModelOutput:
+        """As :meth:`LatentModel.forward`; ``rewards`` is accepted and ignored (no reward head)."""
         lstm_state = None if state is None else tuple(s.unsqueeze(0) for s in state)
         h, (h_n, c_n) = self.lstm(self.embed(obs[:, :-1]), lstm_state)    # h_t for t = 0..T-1
         act_mean, act_log_var = self.action_decoder(h)

@@ -1,6 +1,7 @@
 """The training objective of the latent model (Ke et al. 2019, eq. 4), in one place.
 
     loss = sum_t [ -log p(o_t | a_{t-1}, h_{t-1}, z_t) - log p(a_{t-1} | h_{t-1}, z_t)
+                   [ - log p(r_t | h_{t-1}, z_t)     with a reward head (issue 9) ]
                    + beta * (-log p(b_t | z_t))
                    + w_kl(i) * KL(q(z_t | h_{t-1}, b_t) || p(z_t | h_{t-1})) ]
 
@@ -38,7 +39,8 @@ def objective(out: ModelOutput, config: ElboConfig, iteration: int,
     if mask is None:
         mask = torch.ones_like(out.act_nll)
     batch = out.act_nll.shape[0]
-    elbo_loss = ((out.obs_nll + out.act_nll + weight * out.kl) * mask).sum() / batch
+    # The reward head's term (zeros without one) is part of the likelihood, weight 1.
+    elbo_loss = ((out.obs_nll + out.act_nll + out.reward_nll + weight * out.kl) * mask).sum() / batch
     aux_loss = config.aux_weight * (out.aux_nll * mask).sum() / batch
     loss = elbo_loss + aux_loss
     steps = mask.sum().clamp(min=1)
@@ -49,6 +51,7 @@ def objective(out: ModelOutput, config: ElboConfig, iteration: int,
             "loss/act_nll": ((out.act_nll * mask).sum() / steps).item(),
             "loss/kl": ((out.kl * mask).sum() / steps).item(),
             "loss/aux_nll": ((out.aux_nll * mask).sum() / steps).item(),
+            "loss/reward_nll": ((out.reward_nll * mask).sum() / steps).item(),
             # The negative ELBO per step (no auxiliary term, full KL weight).
             "loss/neg_elbo_per_step": (((out.obs_nll + out.act_nll + out.kl) * mask).sum() / steps).item(),
             "schedule/kl_weight": weight,
@@ -89,16 +92,20 @@ def backpropagate(model: torch.nn.Module, elbo_loss: torch.Tensor, aux_loss: tor
 
 def train_on_sequences(model: torch.nn.Module, optimizer: torch.optim.Optimizer, obs: torch.Tensor,
                        actions: torch.Tensor, config: ElboConfig, iteration: int,
-                       mask: torch.Tensor | None = None, generator: torch.Generator | None = None) -> tuple[int, list[dict]]:
-    """Train on a batch of whole sequences, obs (B, T+1, ...), actions (B, T, ...), as
-    consecutive chunks of ``config.chunk_length`` with the forward state carried, detached.
+                       mask: torch.Tensor | None = None, generator: torch.Generator | None = None,
+                       rewards: torch.Tensor | None = None) -> tuple[int, list[dict]]:
+    """Train on a batch of whole sequences, obs (B, T+1, ...), actions (B, T, ...), rewards
+    (B, T) or None (for a model with a reward head), as consecutive chunks of
+    ``config.chunk_length`` with the forward state carried, detached.
     Returns (iterations after, metrics per chunk)."""
     steps = actions.shape[1]
     state = None
     history = []
     for start in range(0, steps, config.chunk_length):
         end = min(start + config.chunk_length, steps)
-        out = model(obs[:, start: end + 1], actions[:, start:end], state=state, generator=generator)
+        chunk_rewards = None if rewards is None else rewards[:, start:end]
+        out = model(obs[:, start: end + 1], actions[:, start:end], state=state, generator=generator,
+                    rewards=chunk_rewards)
         elbo_loss, aux_loss, metrics = objective(out, config, iteration, None if mask is None else mask[:, start:end])
         optimizer.zero_grad(set_to_none=True)
         backpropagate(model, elbo_loss, aux_loss)

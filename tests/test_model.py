@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
@@ -474,3 +476,139 @@ def test_model_sizes_come_from_the_run_configs_model_table():
     with pytest.raises(ConfigError, match="unknown key imitate.hidden"):
         resolve({"imitate": {"hidden": 12}})
     assert load("reacher-imitate-pixels").model.conv_channels == [32, 64, 128, 256]
+
+
+# ------------------------------------------------------------------ the learned reward head
+REWARD = dict(SMALL, reward_head=True)
+
+
+def _reward_data(seed: int, batch: int = 16, steps: int = 12):
+    """Random observations and actions; r_t (the reward of a_{t-1}, reaching o_t) a simple
+    function of the observations: o_{t-1}[0] - 0.5 o_t[1]."""
+    obs, actions = _batch(seed=seed, batch=batch, steps=steps)
+    return obs, actions, obs[:, :-1, 0] - 0.5 * obs[:, 1:, 1]
+
+
+def test_reward_head_learns_a_reward_of_the_observations():
+    torch.manual_seed(0)
+    model = LatentModel(ModelConfig(**REWARD))
+    optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
+    config = ElboConfig(chunk_length=12)
+    iteration = 0
+    for i in range(300):
+        obs, actions, rewards = _reward_data(seed=i)
+        iteration, _ = train_on_sequences(model, optimizer, obs, actions, config, iteration,
+                                          generator=torch.Generator().manual_seed(i), rewards=rewards)
+    obs, actions, rewards = _reward_data(seed=10_000, batch=64)   # held out
+    with torch.no_grad():
+        out = model(obs, actions, generator=torch.Generator().manual_seed(0), rewards=rewards)
+    learned = out.reward_nll.mean().item()
+    # The best constant Gaussian predictor's NLL is 0.5 (log 2 pi var + 1).
+    constant = 0.5 * (math.log(2 * math.pi * rewards.var().item()) + 1)
+    assert learned < constant - 1.5, (learned, constant)   # measured: -1.23 vs 1.54
+
+
+def test_reward_nll_is_the_heads_gaussian_nll_and_zero_without_rewards_or_head():
+    torch.manual_seed(0)
+    model = LatentModel(ModelConfig(**REWARD))
+    obs, actions, rewards = _reward_data(seed=1, batch=3, steps=9)
+    seen = []  # the action decoder's input [h_{t-1}, z_t], which the reward head reads too
+    hook = model.action_decoder.register_forward_pre_hook(lambda module, args: seen.append(args[0].detach()))
+    with torch.no_grad():
+        out = model(obs, actions, generator=torch.Generator().manual_seed(3), rewards=rewards)
+        mean, log_var = model.reward_head(seen[0])
+        torch.testing.assert_close(out.reward_nll, gaussian_nll(rewards[..., None], mean, log_var))
+        assert out.reward_nll.shape == (3, 9)
+        assert not out.reward_nll.eq(0).any()
+        no_rewards = model(obs, actions, generator=torch.Generator().manual_seed(3))
+        assert no_rewards.reward_nll.eq(0).all() and no_rewards.reward_nll.shape == (3, 9)
+        headless = LatentModel(ModelConfig(**SMALL))(obs, actions, rewards=rewards)
+        assert headless.reward_nll.eq(0).all()
+        for kind in ("recurrent-policy", "recurrent-decoder"):
+            assert build_model(ModelConfig(**SMALL, kind=kind))(obs, actions, rewards=rewards).reward_nll.eq(0).all()
+    hook.remove()
+
+
+def test_weights_without_a_reward_head_load_into_a_config_without_one():
+    torch.manual_seed(0)
+    old_config = {k: v for k, v in ModelConfig(**SMALL).to_dict().items() if k != "reward_head"}
+    model = LatentModel(ModelConfig(**old_config))   # a config written before the field existed
+    assert model.reward_head is None
+    assert not any(name.startswith("reward_head") for name in model.state_dict())
+    again = LatentModel(ModelConfig(**SMALL))
+    again.load_state_dict(bytes_to_state(state_to_bytes(model.state_dict())))   # strict
+    with_head = LatentModel(ModelConfig(**REWARD))
+    # A headed model's weights are the headless ones plus the head, and they do not load into
+    # a headless config (nor the other way), so a config mismatch is never silent.
+    extra = set(with_head.state_dict()) - set(model.state_dict())
+    assert extra and all(name.startswith("reward_head.") for name in extra)
+    with pytest.raises(RuntimeError, match="reward_head"):
+        with_head.load_state_dict(model.state_dict())
+    with pytest.raises(RuntimeError, match="reward_head"):
+        model.load_state_dict(with_head.state_dict())
+
+
+def test_imagine_returns_the_reward_heads_mean():
+    from zforce.common.imitation import NormalisedModel
+
+    torch.manual_seed(0)
+    model = LatentModel(ModelConfig(**REWARD))
+    obs, _ = _batch(batch=6)
+    recurrent = model.start(obs[:, 0])
+    step = model.imagine(recurrent, generator=torch.Generator().manual_seed(7))
+    hz = torch.cat([recurrent[0], step.z], -1)
+    assert step.reward.shape == (6,)
+    torch.testing.assert_close(step.reward, model.reward_head(hz)[0][:, 0])
+    assert LatentModel(ModelConfig(**SMALL)).imagine(recurrent).reward is None
+    # NormalisedModel: rewards stay in real units both ways.
+    wrapper = NormalisedModel(ModelConfig(**REWARD))
+    g = torch.Generator().manual_seed(1)
+    wrapper.set_statistics({"obs_mean": torch.randn(5, generator=g), "obs_std": torch.rand(5, generator=g) + 0.5,
+                            "act_mean": torch.randn(2, generator=g), "act_std": torch.rand(2, generator=g) + 0.5})
+    recurrent = wrapper.start(obs[:, 0])
+    real = wrapper.imagine(recurrent, generator=torch.Generator().manual_seed(2))
+    inner = wrapper.model.imagine(recurrent, generator=torch.Generator().manual_seed(2))
+    torch.testing.assert_close(real.reward, inner.reward)
+    obs, actions, rewards = _reward_data(seed=2, batch=3, steps=9)
+    with torch.no_grad():
+        outer = wrapper(obs, actions, generator=torch.Generator().manual_seed(4), rewards=rewards)
+        direct = wrapper.model(wrapper.normalise_obs(obs), wrapper.normalise_actions(actions),
+                               generator=torch.Generator().manual_seed(4), rewards=rewards)
+    torch.testing.assert_close(outer.reward_nll, direct.reward_nll)
+
+
+def test_objective_counts_the_reward_term_once_in_the_elbo_part():
+    from zforce.common.model import ModelOutput
+
+    g = torch.Generator().manual_seed(0)
+    terms = {name: torch.rand(4, 6, generator=g).requires_grad_()
+             for name in ("obs_nll", "act_nll", "kl", "aux_nll", "reward_nll")}
+    mask = (torch.rand(4, 6, generator=g) > 0.3).float()
+    out = ModelOutput(**terms, state=(torch.zeros(4, 3), torch.zeros(4, 3)))
+    config = ElboConfig()
+    elbo_loss, aux_loss, metrics = objective(out, config, 0, mask)
+    without = objective(ModelOutput(**{**terms, "reward_nll": None}, state=out.state), config, 0, mask)
+    # Exactly once, weight 1, in the ELBO part, masked; none of it in the auxiliary part.
+    torch.testing.assert_close(elbo_loss - without[0], (terms["reward_nll"] * mask).sum() / 4)
+    torch.testing.assert_close(aux_loss, without[1])
+    (elbo_loss + aux_loss).backward()
+    torch.testing.assert_close(terms["reward_nll"].grad, mask / 4)
+    assert metrics["loss/total"] == pytest.approx((elbo_loss + aux_loss).item())
+    assert metrics["loss/reward_nll"] == pytest.approx(((terms["reward_nll"] * mask).sum() / mask.sum()).item())
+    assert without[2]["loss/reward_nll"] == 0.0
+
+
+def test_train_on_sequences_gives_each_chunk_its_rewards():
+    torch.manual_seed(0)
+    model = LatentModel(ModelConfig(**REWARD))
+    optimizer = torch.optim.SGD(model.parameters(), lr=0.0)   # the weights stay: compare passes
+    obs, actions, rewards = _reward_data(seed=3, batch=2, steps=10)
+    calls = []
+    original = model.forward
+    model.forward = lambda *args, **kwargs: calls.append(kwargs.get("rewards")) or original(*args, **kwargs)
+    _, history = train_on_sequences(model, optimizer, obs, actions, ElboConfig(chunk_length=4), 0,
+                                    generator=torch.Generator().manual_seed(0), rewards=rewards)
+    assert len(calls) == 3
+    for got, (start, end) in zip(calls, [(0, 4), (4, 8), (8, 10)]):
+        torch.testing.assert_close(got, rewards[:, start:end])
+    assert all(m["loss/reward_nll"] != 0 for m in history)
