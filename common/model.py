@@ -67,6 +67,12 @@ class ModelConfig(ModelSizes):
         return (self.image_size, self.image_size, 3) if self.obs == "pixels" else (self.obs_dim,)
 
 
+def full_precision(*tensors: torch.Tensor) -> list[torch.Tensor]:
+    """bf16/fp16 tensors (autocast's outputs) cast to fp32, others as they are: the losses are
+    summed over many steps and must not be in bf16 (learner/elbo.py: precision_context)."""
+    return [t.float() if t.dtype in (torch.bfloat16, torch.float16) else t for t in tensors]
+
+
 def gaussian_nll(x: torch.Tensor, mean: torch.Tensor, log_var: torch.Tensor) -> torch.Tensor:
     """-log N(x; mean, exp(log_var)), summed over the last dim."""
     return 0.5 * (LOG_2PI + log_var + (x - mean).square() * torch.exp(-log_var)).sum(-1)
@@ -267,21 +273,22 @@ class LatentModel(nn.Module):
             h_prev, z, post_mean, post_log_var, h, cell_state = self._reference_recurrence(
                 h, cell_state, b, w_latent, gates_in, noise)
             hz, z_aux = torch.cat([h_prev, z], -1), z
-        prior_mean, prior_log_var = self.prior(h_prev)
-        act_mean, act_log_var = self.action_decoder(hz)
-        obs_mean, obs_log_var = self.obs_decoder(torch.cat([actions, hz], -1))
+        prior_mean, prior_log_var = full_precision(*self.prior(h_prev))
+        act_mean, act_log_var = full_precision(*self.action_decoder(hz))
+        obs_mean, obs_log_var = full_precision(*self.obs_decoder(torch.cat([actions, hz], -1)))
         # Auxiliary cost p(b_t | z_t). The target is detached; the path through z_t's
         # posterior is cut in learner/elbo.py: backpropagate().
-        aux_mean, aux_log_var = self.aux(z_aux)
+        aux_mean, aux_log_var = full_precision(*self.aux(z_aux))
+        b_target, = full_precision(b.detach())
         reward_nll = None
         if self.reward_head is not None and rewards is not None:
-            reward_mean, reward_log_var = self.reward_head(hz)
+            reward_mean, reward_log_var = full_precision(*self.reward_head(hz))
             reward_nll = gaussian_nll(rewards.unsqueeze(-1), reward_mean, reward_log_var)
         return ModelOutput(
             obs_nll=observation_nll(obs[:, 1:], obs_mean, obs_log_var),
             act_nll=gaussian_nll(actions, act_mean, act_log_var),
             kl=gaussian_kl(post_mean, post_log_var, prior_mean, prior_log_var),
-            aux_nll=gaussian_nll(b.detach(), aux_mean, aux_log_var),
+            aux_nll=gaussian_nll(b_target, aux_mean, aux_log_var),
             state=(h, cell_state),
             reward_nll=reward_nll,
         )
@@ -384,15 +391,16 @@ class RecurrentBaseline(nn.Module):
         """As :meth:`LatentModel.forward`; ``rewards`` is accepted and ignored (no reward head)."""
         lstm_state = None if state is None else tuple(s.unsqueeze(0) for s in state)
         h, (h_n, c_n) = self.lstm(self.embed(obs[:, :-1]), lstm_state)    # h_t for t = 0..T-1
-        act_mean, act_log_var = self.action_decoder(h)
+        act_mean, act_log_var = full_precision(*self.action_decoder(h))
         zeros = actions.new_zeros(actions.shape[:2])
         if self.obs_decoder is not None:
-            obs_mean, obs_log_var = self.obs_decoder(torch.cat([h, actions], -1))
+            obs_mean, obs_log_var = full_precision(*self.obs_decoder(torch.cat([h, actions], -1)))
             obs_nll = observation_nll(obs[:, 1:], obs_mean, obs_log_var)
         else:
             obs_nll = zeros
         # The state after the chunk must have seen o_T too, as the latent model's does.
         _, (h_n, c_n) = self.lstm(self.embed(obs[:, -1:]), (h_n, c_n))
+        h_n, c_n = full_precision(h_n, c_n)   # the carried state stays fp32 under autocast
         return ModelOutput(obs_nll=obs_nll, act_nll=gaussian_nll(actions, act_mean, act_log_var),
                            kl=zeros, aux_nll=zeros, state=(h_n[0], c_n[0]))
 

@@ -48,12 +48,17 @@ class PosteriorRecurrence(torch.autograd.Function):
     (h_prev, hz, z_aux, mean, log_var, h_T, c_T); shapes in :func:`posterior_recurrence`."""
 
     @staticmethod
-    def forward(ctx, h0, c0, b, w_pb, w_post, bias_post, w_hh, w_lat, w_out, b_out, gates_in, eps):
+    def forward(ctx, h0, c0, b, w_pb, w_post, bias_post, w_hh, w_lat, w_out, b_out, gates_in, eps,
+                matmul_dtype=None):
         batch, steps, hidden = b.shape
         mlp, latent = w_pb.shape[0], w_lat.shape[1]
         new = dict(dtype=h0.dtype, device=h0.device)
         training = any(ctx.needs_input_grad)
-        post_in = torch.nn.functional.linear(b, w_pb, bias_post)   # b_t part, (B, T, mlp)
+        low = ctx.matmul_dtype = matmul_dtype
+        if low is None:
+            post_in = torch.nn.functional.linear(b, w_pb, bias_post)   # b_t part, (B, T, mlp)
+        else:
+            post_in = torch.nn.functional.linear(b.to(low), w_pb.to(low)).float().add_(bias_post)
         hzs = torch.empty(steps + 1, batch, hidden + latent, **new)  # [h_{t-1}, z_t]; h_T last
         hid = torch.empty(steps, batch, mlp, **new)           # posterior hidden layer
         act = torch.empty(steps, batch, 4 * hidden, **new)    # gate activations i, f, g, o
@@ -66,6 +71,10 @@ class PosteriorRecurrence(torch.autograd.Function):
         hs, zs = hzs[:, :, :hidden], hzs[:, :, hidden:]
         w_post_t, w_out_t = w_post.t(), w_out.t()
         w_hz_t = torch.cat([w_hh, w_lat], 1).t()
+        if low is not None:
+            # The gates' product is the loop's largest; its operands round to ``low`` and the
+            # sum with G lands in fp32 (the smaller posterior products gain nothing from bf16).
+            w_hz_t, gates_low = w_hz_t.to(low), torch.empty(batch, 4 * hidden, dtype=low, device=h0.device)
         gate_i, gate_f, gate_g, gate_o = act.unflatten(-1, (4, hidden)).unbind(2)
         step_lists = [post_in.unbind(1), gates_in.unbind(1), eps.unbind(1), hid.unbind(0), act.unbind(0),
                       act[:, :, :2 * hidden].unbind(0), post.unbind(0), post[:, :, :latent].unbind(0),
@@ -91,7 +100,10 @@ class PosteriorRecurrence(torch.autograd.Function):
             torch.clamp(raw_lv_t, -LOG_VAR_CLAMP, LOG_VAR_CLAMP, out=lv_t)
             mul(lv_t, 0.5, out=std_t).exp_()
             addcmul(mean_t, std_t, eps_t, out=z_t)
-            addmm(g_in_t, hz_t, w_hz_t, out=act_t)
+            if low is None:
+                addmm(g_in_t, hz_t, w_hz_t, out=act_t)
+            else:
+                torch.add(g_in_t, torch.mm(hz_t.to(low), w_hz_t, out=gates_low), out=act_t)
             if_t.sigmoid_()
             g.tanh_()
             o.sigmoid_()
@@ -162,6 +174,9 @@ class PosteriorRecurrence(torch.autograd.Function):
         d_z_3 = d_hz[:, hidden:].view(channels, batch, latent)
         dh_from_gates, dh_2d = d_hz[:, :hidden], dh.view(rows, hidden)
         w_hz = torch.cat([w_hh, w_lat], 1)                            # (4H, H + Z)
+        low = ctx.matmul_dtype
+        if low is not None:
+            w_hz, d_hz_low = w_hz.to(low), torch.empty(rows, hidden + latent, dtype=low, device=hid.device)
         pre_steps = [d_pre_rows[t * batch:(t + channels) * batch] for t in range(steps)]
         gate_steps = [d_gate_rows[t * batch:(t + channels) * batch] for t in range(steps)]
         step_lists = [pre_steps, gate_steps, d_act[:, :, :3].unbind(0), d_act[:, :, 3].unbind(0),
@@ -177,7 +192,10 @@ class PosteriorRecurrence(torch.autograd.Function):
             mul(dct_wide, d_ifg, out=gates4[:, :, :3])
             mul(dh, d_o, out=gates4[:, :, 3])
             mul(dct, f, out=dc)
-            addmm(g_in_t.view(rows, hidden + latent), gates_t, w_hz, out=d_hz)   # [dh, dz]
+            if low is None:
+                addmm(g_in_t.view(rows, hidden + latent), gates_t, w_hz, out=d_hz)   # [dh, dz]
+            else:
+                torch.add(g_in_t.view(rows, hidden + latent), mm(gates_t.to(low), w_hz, out=d_hz_low), out=d_hz)
             torch.add(g_post_t[:, :, :latent], d_z_3, out=post_t[:, :, :latent])
             addcmul(g_post_t[:, :, latent:], d_z_3, dlv_dz_t, out=post_t[:, :, latent:])
             mm(post_t.view(rows, 2 * latent), w_out, out=d_hid)
@@ -192,24 +210,30 @@ class PosteriorRecurrence(torch.autograd.Function):
         d_pre_flat, d_gates_flat = d_pre.view(flat, mlp), d_gates.view(flat, 4 * hidden)
         d_post_flat = d_post[:, total].reshape(flat, 2 * latent)
         needs = ctx.needs_input_grad
-        grad = [None] * 12
+
+        def product(x, y):
+            """x @ y: the products over all B*T rows, in ``low`` when set (8x faster in bf16
+            on AMX), the result in fp32."""
+            return torch.matmul(x, y) if low is None else torch.matmul(x.to(low), y.to(low)).float()
+
+        grad = [None] * 13
         if needs[0]:
             grad[0] = dh[total]
         if needs[1]:
             grad[1] = dc[total]
         if needs[2]:
-            grad[2] = torch.matmul(d_pre_elbo, w_pb).transpose(0, 1)
+            grad[2] = product(d_pre_elbo, w_pb).transpose(0, 1)
         if needs[3]:
-            grad[3] = d_pre_flat.t().mm(b.transpose(0, 1).reshape(flat, hidden))
+            grad[3] = product(d_pre_flat.t(), b.transpose(0, 1).reshape(flat, hidden))
         if needs[4]:
-            grad[4] = d_pre_flat.t().mm(hzs[:-1, :, :hidden].reshape(flat, hidden))
+            grad[4] = product(d_pre_flat.t(), hzs[:-1, :, :hidden].reshape(flat, hidden))
         if needs[5]:
             grad[5] = d_pre_flat.sum(0)
         if needs[6] or needs[7]:
-            d_w_hz = d_gates_flat.t().mm(hzs[:-1].reshape(flat, hidden + latent))
+            d_w_hz = product(d_gates_flat.t(), hzs[:-1].reshape(flat, hidden + latent))
             grad[6], grad[7] = d_w_hz[:, :hidden], d_w_hz[:, hidden:]
         if needs[8]:
-            grad[8] = d_post_flat.t().mm(hid.view(flat, mlp))
+            grad[8] = product(d_post_flat.t(), hid.view(flat, mlp))
         if needs[9]:
             grad[9] = d_post_flat.sum(0)
         if needs[10]:
@@ -224,7 +248,20 @@ def posterior_recurrence(h0, c0, b, w_pb, w_post, bias_post, w_hh, w_lat, w_out,
     gates' o_t part with both biases; eps (B, T, Z) standard normal noise. Returns h_prev (B, T, H),
     hz = [h_prev, z] (B, T, H + Z), z_aux (B, T, Z: z again, for the auxiliary head), mean and
     log_var (B, T, Z), h_T and c_T (B, H)."""
-    return PosteriorRecurrence.apply(h0, c0, b, w_pb, w_post, bias_post, w_hh, w_lat, w_out, b_out, gates_in, eps)
+    args = (h0, c0, b, w_pb, w_post, bias_post, w_hh, w_lat, w_out, b_out, gates_in, eps)
+    device = h0.device.type
+    if torch.is_autocast_enabled(device):
+        # Under autocast (learner/elbo.py: precision_context) the inputs arrive mixed (b and
+        # gates_in in bf16 from the batched products, the weights fp32), and autocast does not
+        # reach the loop's out= products. So the node takes everything in fp32 and rounds to
+        # autocast's dtype only the operands of its large products (the gates' product in the
+        # loop, the products over all B*T rows); the cell state, h, the posterior sample and
+        # every sum stay fp32. The casts are autograd ops: each input's gradient returns in
+        # its own dtype.
+        low = torch.get_autocast_dtype(device)
+        with torch.autocast(device, enabled=False):
+            return PosteriorRecurrence.apply(*(a.float() for a in args), low)
+    return PosteriorRecurrence.apply(*args)
 
 
 def _is_recurrence(node) -> bool:

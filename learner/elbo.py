@@ -20,11 +20,31 @@ carried across and detached (truncated backpropagation; one optimiser step per c
 
 from __future__ import annotations
 
+import contextlib
+
 import torch
 
 from zforce.common.config import ElboConfig
 from zforce.common.model import ModelOutput
 from zforce.common.recurrence import aux_cut_nodes
+
+
+PRECISIONS = ("float32", "bfloat16")
+
+
+def precision_context(precision: str, device="cpu") -> contextlib.AbstractContextManager:
+    """The context to run a model's forward and :func:`objective` in (not the backward, not the
+    optimiser step): ``"float32"`` -> nothing; ``"bfloat16"`` -> ``torch.autocast`` to bf16
+    on ``device``'s type, so that the batched products (both LSTMs' input projections, the
+    backward LSTM, every MLP head) run in bf16 (AMX on CPUs that have it) while the weights,
+    their gradients and the optimiser state stay fp32 (autocast casts per use; the casts'
+    backward returns fp32 gradients). The fused recurrence's time loop and every loss term
+    stay fp32 (common/recurrence.py: posterior_recurrence; common/model.py: full_precision)."""
+    if precision == "float32":
+        return contextlib.nullcontext()
+    if precision == "bfloat16":
+        return torch.autocast(device_type=torch.device(device).type, dtype=torch.bfloat16)
+    raise ValueError(f"precision {precision!r}: expected one of {PRECISIONS}")
 
 
 def kl_weight(config: ElboConfig, iteration: int) -> float:

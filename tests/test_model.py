@@ -612,3 +612,72 @@ def test_train_on_sequences_gives_each_chunk_its_rewards():
     for got, (start, end) in zip(calls, [(0, 4), (4, 8), (8, 10)]):
         torch.testing.assert_close(got, rewards[:, start:end])
     assert all(m["loss/reward_nll"] != 0 for m in history)
+
+
+# ------------------------------------------------------------------ bf16 training (autocast)
+def _loss_and_grads(model, obs, actions, rewards, precision: str):
+    from zforce.learner.elbo import precision_context
+
+    model.zero_grad(set_to_none=True)
+    with precision_context(precision):
+        out = model(obs, actions, generator=torch.Generator().manual_seed(5), rewards=rewards)
+        elbo_loss, aux_loss, metrics = objective(out, ElboConfig(), 0)
+    backpropagate(model, elbo_loss, aux_loss)
+    return out, metrics, {name: p.grad.clone() for name, p in model.named_parameters() if p.grad is not None}
+
+
+def test_bf16_autocast_loss_and_gradients_match_fp32():
+    """One batch through forward + objective under precision_context("bfloat16") and under
+    "float32": the loss within 2 %, the gradient (all parameters as one vector, and each
+    parameter group large enough to matter) close in direction, and the master weights, their
+    gradients and the loss terms fp32."""
+    torch.manual_seed(0)
+    config = ModelConfig(obs_dim=7, act_dim=3, embed=64, hidden=64, latent=16, mlp=64, reward_head=True)
+    model = LatentModel(config)
+    g = torch.Generator().manual_seed(1)
+    obs, actions = torch.randn(8, 41, 7, generator=g), torch.randn(8, 40, 3, generator=g)
+    rewards = obs[:, 1:, 0]
+    out32, m32, g32 = _loss_and_grads(model, obs, actions, rewards, "float32")
+    out16, m16, g16 = _loss_and_grads(model, obs, actions, rewards, "bfloat16")
+    assert m16["loss/total"] != m32["loss/total"]   # autocast did change the arithmetic
+    assert abs(m16["loss/total"] - m32["loss/total"]) < 0.02 * abs(m32["loss/total"]), (m16, m32)
+    assert all(t.dtype == torch.float32 for t in (out16.obs_nll, out16.kl, out16.aux_nll, out16.reward_nll,
+                                                  *out16.state))
+    assert g16.keys() == g32.keys()
+    assert all(p.dtype == torch.float32 for p in model.parameters())
+    assert all(grad.dtype == torch.float32 for grad in g16.values())
+    flat = lambda grads: torch.cat([grads[name].flatten().double() for name in sorted(grads)])
+    assert torch.nn.functional.cosine_similarity(flat(g16), flat(g32), 0).item() > 0.99
+    for name in g32:   # every weight of the recurrence, the LSTMs and the heads
+        if g32[name].numel() >= 256:
+            cosine = torch.nn.functional.cosine_similarity(g16[name].flatten().double(),
+                                                           g32[name].flatten().double(), 0).item()
+            assert cosine > 0.98, (name, cosine)
+
+
+def test_bf16_recurrence_rounds_only_its_products_and_keeps_the_cut():
+    """The fused node under autocast: its outputs fp32 and close to the fp32 node's, and the
+    one-pass auxiliary cut still equal to the two-pass reference (both under autocast)."""
+    from zforce.learner.elbo import precision_context
+
+    torch.manual_seed(0)
+    model = LatentModel(ModelConfig(**{**SMALL, "hidden": 48, "mlp": 48}))
+    obs, actions = _batch(batch=6, steps=20)
+    grads = {}
+    for two_pass in (False, True):
+        model.zero_grad(set_to_none=True)
+        with precision_context("bfloat16"):
+            out = model(obs, actions, generator=torch.Generator().manual_seed(2), fused=not two_pass)
+            elbo_loss, aux_loss, _ = objective(out, ElboConfig(), 0)
+        if not two_pass:   # the casts around the node leave the one-pass cut possible
+            from zforce.common.recurrence import aux_cut_nodes
+            assert aux_cut_nodes(elbo_loss, aux_loss, model.backward_parameters())
+        backpropagate(model, elbo_loss, aux_loss, two_pass=two_pass)
+        grads[two_pass] = torch.cat([p.grad.flatten().double() for p in model.parameters()])
+        assert out.state[0].dtype == torch.float32
+    # The reference loop under autocast rounds every product, the node only its large ones.
+    assert torch.nn.functional.cosine_similarity(grads[False], grads[True], 0).item() > 0.99
+    with pytest.raises(ValueError, match="precision"):
+        precision_context("float16")
+    with precision_context("float32"):
+        assert not torch.is_autocast_enabled("cpu")
