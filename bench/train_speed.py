@@ -18,6 +18,15 @@ recurrences impose even if every MLP head cost nothing in both models: the laten
 LSTMs (backward, and a forward cell that also takes z) where the baseline has one, so it is
 2 + Z / (E + H), above 2 at any sizes with shared embedding and hidden widths.
 
+bf16 (issue 9): ``latent-bf16`` and ``recurrent-decoder-bf16`` are the same steps with forward
+and objective under ``precision_context("bfloat16")`` (learner/elbo.py: autocast; the weights,
+their gradients and Adam's state stay fp32; on CPUs with AMX the bf16 products run on its
+tiles); ``bf16_speedup_vs_fp32`` is each model's fp32 step time over its bf16 one, measured in
+the same run. So that the speedup is shown not to cost learning, ``learning`` trains the latent
+model from the same seed for a fixed number of steps in each precision on a fixed synthetic
+dataset (a stable linear system driven by a noisy tanh policy, HalfCheetah's shapes) and
+reports the test loss of each, evaluated in fp32 on held-out episodes.
+
 The models take turns step by step and each rate comes from the median step, so that a slow
 spell of a shared machine hits them all alike. ``latent-autograd-loop`` is the straightforward
 version of the same maths (a per-step autograd loop, the cut as a second backward pass).
@@ -25,11 +34,13 @@ version of the same maths (a per-step autograd loop, the cut as a second backwar
     python bench/train_speed.py                  # B=32, T=250 (the paper's chunk), the presets' sizes
     python bench/train_speed.py --sizes authors  # the authors' HalfCheetah sizes (512/512/256/256)
     python bench/train_speed.py --quick
+    python bench/train_speed.py --learn-steps 0     # timing only
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import statistics
 import sys
 import time
@@ -43,7 +54,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import command, emit, machine, now_iso  # noqa: E402
 from zforce.common.model import ModelConfig, build_model  # noqa: E402
 from zforce.common.config import ElboConfig  # noqa: E402
-from zforce.learner.elbo import backpropagate, objective  # noqa: E402
+from zforce.learner.elbo import backpropagate, objective, precision_context  # noqa: E402
 
 
 def matmul_weights(model: torch.nn.Module) -> int:
@@ -71,8 +82,10 @@ class Trainer:
     """One model, its optimiser and a fixed random batch; ``step()`` is one training step:
     forward + objective + backward (with the auxiliary cut) + clipping + Adam."""
 
-    def __init__(self, kind: str, config: ModelConfig, batch: int, steps: int, seed: int, fused: bool = True):
+    def __init__(self, kind: str, config: ModelConfig, batch: int, steps: int, seed: int, fused: bool = True,
+                 precision: str = "float32"):
         torch.manual_seed(seed)
+        self.precision = precision
         self.model = build_model(ModelConfig(**{**config.to_dict(), "kind": kind}))
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=1e-4, fused=True)
         self.generator = torch.Generator().manual_seed(seed)
@@ -86,8 +99,9 @@ class Trainer:
     def step(self) -> float:
         """Seconds for one training step."""
         start = time.perf_counter()
-        out = self.model(self.obs, self.actions, generator=self.generator, **self.kwargs)
-        elbo_loss, aux_loss, _ = objective(out, self.elbo, self.iteration)
+        with precision_context(self.precision):
+            out = self.model(self.obs, self.actions, generator=self.generator, **self.kwargs)
+            elbo_loss, aux_loss, _ = objective(out, self.elbo, self.iteration)
         self.optimizer.zero_grad(set_to_none=True)
         backpropagate(self.model, elbo_loss, aux_loss)
         torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.elbo.grad_clip)
@@ -108,6 +122,77 @@ def measure(trainers: dict[str, Trainer], rounds: int) -> dict[str, float]:
     return {name: trainers[name].timesteps / statistics.median(t) for name, t in times.items()}
 
 
+def synthetic_episodes(count: int, steps: int, obs_dim: int, act_dim: int, seed: int):
+    """A fixed, learnable dataset: x_{t+1} = A x_t + B a_t + noise with A a rotation scaled
+    to 0.97 (stable, oscillating), a_t = tanh(K x_t) + noise; the system from seed 0 always,
+    the episodes' starts and noise from ``seed``. Returns obs (N, T+1, obs_dim), actions (N, T, act_dim)."""
+    system = torch.Generator().manual_seed(0)
+    a_matrix = 0.97 * torch.linalg.qr(torch.randn(obs_dim, obs_dim, generator=system))[0]
+    b_matrix = 0.3 * torch.randn(obs_dim, act_dim, generator=system)
+    k_matrix = 0.5 * torch.randn(act_dim, obs_dim, generator=system)
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(count, obs_dim, generator=g)
+    obs, actions = [x], []
+    for _ in range(steps):
+        a = torch.tanh(x @ k_matrix.T) + 0.1 * torch.randn(count, act_dim, generator=g)
+        x = x @ a_matrix.T + a @ b_matrix.T + 0.05 * torch.randn(count, obs_dim, generator=g)
+        obs.append(x)
+        actions.append(a)
+    return torch.stack(obs, 1), torch.stack(actions, 1)
+
+
+def test_loss(model: torch.nn.Module, obs: torch.Tensor, actions: torch.Tensor, elbo: ElboConfig, iteration: int) -> dict:
+    """The objective on held-out episodes, in fp32, with a fixed noise draw: per-step values."""
+    with torch.no_grad():
+        out = model(obs, actions, generator=torch.Generator().manual_seed(1))
+        _, _, metrics = objective(out, elbo, iteration)
+    return {"loss_per_step": metrics["loss/total"] / actions.shape[1],
+            "neg_elbo_per_step": metrics["loss/neg_elbo_per_step"],
+            "obs_nll": metrics["loss/obs_nll"], "act_nll": metrics["loss/act_nll"], "kl": metrics["loss/kl"]}
+
+
+def learning(config: ModelConfig, precisions: tuple[str, ...], iterations: int, batch: int, steps: int,
+             seeds: int) -> dict:
+    """Train the latent model ``iterations`` steps from each seed in each precision on the same
+    fixed dataset and, per seed, the same batches; the test loss of each (evaluated in fp32)
+    and its wall-clock. The spread over seeds is the yardstick for the gap between precisions."""
+    train = synthetic_episodes(256, steps, config.obs_dim, config.act_dim, seed=1)
+    test = synthetic_episodes(64, steps, config.obs_dim, config.act_dim, seed=2)
+    elbo = ElboConfig()
+    result = {precision: {"per_seed": []} for precision in precisions}
+    for seed, precision in itertools.product(range(seeds), precisions):
+        trainer = Trainer("latent", config, batch, steps, seed, precision=precision)
+        optimizer = torch.optim.Adam(trainer.model.parameters(), lr=elbo.lr, fused=True)
+        trainer.optimizer = optimizer
+        picks = torch.Generator().manual_seed(seed)
+        initial = test_loss(trainer.model, *test, elbo, 0)
+        start = time.perf_counter()
+        for _ in range(iterations):
+            rows = torch.randint(0, train[0].shape[0], (batch,), generator=picks)
+            trainer.obs, trainer.actions = train[0][rows], train[1][rows]
+            trainer.step()
+        run = {"seed": seed, "test": test_loss(trainer.model, *test, elbo, iterations),
+               "test_at_start": initial, "train_seconds": time.perf_counter() - start}
+        result[precision]["per_seed"].append(run)
+        print(f"[train_speed] learning {precision} seed {seed}: test loss per step {initial['loss_per_step']:.3f} -> "
+              f"{run['test']['loss_per_step']:.3f} after {iterations} steps ({run['train_seconds']:.0f} s)",
+              file=sys.stderr, flush=True)
+    for precision in precisions:
+        losses = [run["test"]["loss_per_step"] for run in result[precision]["per_seed"]]
+        result[precision]["test_loss_per_step_mean"] = statistics.mean(losses)
+        result[precision]["test_loss_per_step_spread"] = max(losses) - min(losses)
+    return {"iterations": iterations, "batch": batch, "steps": steps, "lr": elbo.lr, "seeds": seeds,
+            "dataset": "synthetic linear system (bench/train_speed.py: synthetic_episodes), 256 train / 64 test episodes",
+            "evaluated_in": "float32", **result}
+
+
+def has_amx_bf16() -> bool:
+    try:
+        return "amx_bf16" in Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+
+
 # Model sizes: this project's defaults (the presets'), and the authors' HalfCheetah model
 # (../shared/REFERENCE.md: embedding 512, LSTM 512, z 256, MLP 256).
 SIZES = {"default": {}, "authors": {"embed": 512, "hidden": 512, "latent": 256, "mlp": 256}}
@@ -119,6 +204,9 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch threads (the learner's default is 1)")
     parser.add_argument("--sizes", choices=sorted(SIZES), default="default")
     parser.add_argument("--rounds", type=int, default=7, help="timed steps per model (median)")
+    parser.add_argument("--learn-steps", type=int, default=200,
+                        help="training steps of the fp32-vs-bf16 learning comparison (0: skip it)")
+    parser.add_argument("--learn-seeds", type=int, default=2, help="seeds of the learning comparison")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     config = ModelConfig(obs_dim=17, act_dim=6, **SIZES[args.sizes])  # HalfCheetah-v5 state/action
@@ -129,6 +217,8 @@ def main() -> None:
     # The straightforward version: the same maths as a per-step autograd loop, and the cut as a
     # second backward pass (LatentModel.forward(fused=False); learner/elbo.py: backpropagate).
     trainers["latent-autograd-loop"] = Trainer("latent", config, batch, steps, seed, fused=False)
+    for kind in ("latent", "recurrent-decoder"):
+        trainers[f"{kind}-bf16"] = Trainer(kind, config, batch, steps, seed, precision="bfloat16")
     results = measure(trainers, rounds)
     for name, rate in results.items():
         print(f"[train_speed] {name}: {rate:,.0f} timesteps/s", file=sys.stderr, flush=True)
@@ -140,6 +230,12 @@ def main() -> None:
     # second channel: one more with each loop weight.
     flop_ratio_cut = (3 * flops["latent"] + loop_weights(config)) / (3 * flops["recurrent-decoder"])
     floor = recurrence_floor(config)
+    bf16_speedup = {kind: results[f"{kind}-bf16"] / results[kind] for kind in ("latent", "recurrent-decoder")}
+    print(f"[train_speed] bf16 / fp32: latent {bf16_speedup['latent']:.2f}x faster, recurrent-decoder "
+          f"{bf16_speedup['recurrent-decoder']:.2f}x (amx_bf16: {has_amx_bf16()})", file=sys.stderr, flush=True)
+    learn_steps = 5 if args.quick else args.learn_steps
+    learned = (learning(config, ("float32", "bfloat16"), learn_steps, 16, 50 if args.quick else 100,
+                        1 if args.quick else args.learn_seeds) if learn_steps else None)
     print(f"[train_speed] latent / recurrent-decoder: {ratio:.2f}x slower (autograd loop: "
           f"{slowdown['latent-autograd-loop']:.2f}x); {flop_ratio:.2f}x the multiply-adds per timestep "
           f"({flop_ratio_cut:.2f}x with the cut's second channel; {floor:.3f}x from the LSTMs alone)",
@@ -153,6 +249,10 @@ def main() -> None:
         "time_per_flop_vs_baseline": ratio / flop_ratio, "flop_ratio_with_cut": flop_ratio_cut,
         "time_per_flop_with_cut_vs_baseline": ratio / flop_ratio_cut,
         "flop_ratio_floor_lstms_alone": floor,
+        "bf16_speedup_vs_fp32": bf16_speedup, "amx_bf16": has_amx_bf16(),
+        "bf16": "torch.autocast bf16 around forward + objective (learner/elbo.py: precision_context); "
+                "fp32 master weights, gradients and Adam state; the recurrence's cell state and the losses fp32",
+        "learning": learned,
         "sizes": config.to_dict(), "batch": batch, "steps": steps, "rounds": rounds,
         "timing": "median step time, the models taking turns step by step", "threads": args.threads,
         "command": command(), "machine": machine(), "date": now_iso(),
