@@ -19,6 +19,10 @@ the loop, and the prior, both decoders and the auxiliary model run on all steps 
 The loop itself is one autograd node with a hand-written backward through time
 (common/recurrence.py), which also carries the auxiliary cost's gradient cut; ``fused=False``
 runs it as a plain autograd loop instead, the reference the node is tested against.
+
+With ``reward_head`` in the config, p(r_t | h_{t-1}, z_t) is learned with the rest (its NLL
+is ``ModelOutput.reward_nll``) and ``imagine`` returns its mean (issue 9: the planner's
+learned reward).
 """
 
 from __future__ import annotations

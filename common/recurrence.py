@@ -26,6 +26,12 @@ through ``z_aux``, and the ELBO never through it) and the backward runs a second
 stacked along the batch that carries ``z_aux``'s gradient alone: every input gets the total,
 the backward states ``b`` get the total less that channel, i.e. the ELBO's gradient only. One
 backward pass then equals the reference's two (the auxiliary cost's gradient taken apart).
+
+bf16 (``matmul_dtype``, set by :func:`posterior_recurrence` under autocast): the operands of the
+node's large products -- the gates' product in both loops and the products over all B*T rows
+(b's projection, the weight gradients, b's gradient) -- round to bf16 and the results land in
+fp32; everything else, h and the cell state included, stays fp32. The posterior's per-step
+products (B x H x mlp) are no faster in bf16 at the batch sizes used (measured), so they do not.
 """
 
 from __future__ import annotations
