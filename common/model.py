@@ -19,6 +19,10 @@ the loop, and the prior, both decoders and the auxiliary model run on all steps 
 The loop itself is one autograd node with a hand-written backward through time
 (common/recurrence.py), which also carries the auxiliary cost's gradient cut; ``fused=False``
 runs it as a plain autograd loop instead, the reference the node is tested against.
+
+With ``reward_head`` in the config, p(r_t | h_{t-1}, z_t) is learned with the rest (its NLL
+is ``ModelOutput.reward_nll``) and ``imagine`` returns its mean (issue 9: the planner's
+learned reward).
 """
 
 from __future__ import annotations
@@ -65,6 +69,12 @@ class ModelConfig(ModelSizes):
     @property
     def obs_shape(self) -> tuple:
         return (self.image_size, self.image_size, 3) if self.obs == "pixels" else (self.obs_dim,)
+
+
+def full_precision(*tensors: torch.Tensor) -> list[torch.Tensor]:
+    """bf16/fp16 tensors (autocast's outputs) cast to fp32, others as they are: the losses are
+    summed over many steps and must not be in bf16 (learner/elbo.py: precision_context)."""
+    return [t.float() if t.dtype in (torch.bfloat16, torch.float16) else t for t in tensors]
 
 
 def gaussian_nll(x: torch.Tensor, mean: torch.Tensor, log_var: torch.Tensor) -> torch.Tensor:
@@ -179,6 +189,13 @@ class ModelOutput:
     kl: torch.Tensor
     aux_nll: torch.Tensor
     state: tuple[torch.Tensor, torch.Tensor]  # forward LSTM (h, c) after the last step, (B, H)
+    # -log p(r_t | h_{t-1}, z_t) of the reward head; zeros when the model has no head or the
+    # call gave no rewards (None here means zeros: the baselines never set it).
+    reward_nll: torch.Tensor | None = None
+
+    def __post_init__(self):
+        if self.reward_nll is None:
+            self.reward_nll = torch.zeros_like(self.act_nll)
 
 
 class LatentModel(nn.Module):
@@ -201,6 +218,9 @@ class LatentModel(nn.Module):
         self.action_decoder = GaussianHead(c.hidden + c.latent, c.mlp, c.act_dim)
         self.obs_decoder = obs_decoder(c, c.act_dim + c.hidden + c.latent)
         self.aux = GaussianHead(c.latent, c.mlp, c.hidden)
+        # p(r_t | h_{t-1}, z_t), reading what the action decoder reads. Only built when asked
+        # for, so weights of a model without one keep loading into a config without one.
+        self.reward_head = GaussianHead(c.hidden + c.latent, c.mlp, 1) if c.reward_head else None
         for name, param in self.backward_lstm.named_parameters():
             if "weight_hh" in name:
                 nn.init.orthogonal_(param)
@@ -227,11 +247,14 @@ class LatentModel(nn.Module):
         return out.flip(1)                                                 # (B, T, H)
 
     def forward(self, obs: torch.Tensor, actions: torch.Tensor, state=None,
-                generator: torch.Generator | None = None, fused: bool = True) -> ModelOutput:
+                generator: torch.Generator | None = None, fused: bool = True,
+                rewards: torch.Tensor | None = None) -> ModelOutput:
         """obs (B, T+1, obs_dim), actions (B, T, act_dim); ``state`` carries the forward LSTM
         across consecutive chunks of one episode (pass it detached). ``fused``: the time loop
         as one autograd node with a hand-written backward (common/recurrence.py); False runs
-        the same maths as a plain autograd loop (the reference it is tested against)."""
+        the same maths as a plain autograd loop (the reference it is tested against).
+        ``rewards`` (B, T): r_t, the reward of a_{t-1} (a chunk's ``rewards[t - 1]``); with a
+        reward head, ``reward_nll`` is its -log p(r_t | h_{t-1}, z_t), else zeros."""
         batch, steps = actions.shape[:2]
         c = self.config
         # A chunk that continues an episode starts from the previous chunk's final state, which
@@ -254,18 +277,24 @@ class LatentModel(nn.Module):
             h_prev, z, post_mean, post_log_var, h, cell_state = self._reference_recurrence(
                 h, cell_state, b, w_latent, gates_in, noise)
             hz, z_aux = torch.cat([h_prev, z], -1), z
-        prior_mean, prior_log_var = self.prior(h_prev)
-        act_mean, act_log_var = self.action_decoder(hz)
-        obs_mean, obs_log_var = self.obs_decoder(torch.cat([actions, hz], -1))
+        prior_mean, prior_log_var = full_precision(*self.prior(h_prev))
+        act_mean, act_log_var = full_precision(*self.action_decoder(hz))
+        obs_mean, obs_log_var = full_precision(*self.obs_decoder(torch.cat([actions, hz], -1)))
         # Auxiliary cost p(b_t | z_t). The target is detached; the path through z_t's
         # posterior is cut in learner/elbo.py: backpropagate().
-        aux_mean, aux_log_var = self.aux(z_aux)
+        aux_mean, aux_log_var = full_precision(*self.aux(z_aux))
+        b_target, = full_precision(b.detach())
+        reward_nll = None
+        if self.reward_head is not None and rewards is not None:
+            reward_mean, reward_log_var = full_precision(*self.reward_head(hz))
+            reward_nll = gaussian_nll(rewards.unsqueeze(-1), reward_mean, reward_log_var)
         return ModelOutput(
             obs_nll=observation_nll(obs[:, 1:], obs_mean, obs_log_var),
             act_nll=gaussian_nll(actions, act_mean, act_log_var),
             kl=gaussian_kl(post_mean, post_log_var, prior_mean, prior_log_var),
-            aux_nll=gaussian_nll(b.detach(), aux_mean, aux_log_var),
+            aux_nll=gaussian_nll(b_target, aux_mean, aux_log_var),
             state=(h, cell_state),
+            reward_nll=reward_nll,
         )
 
     def _reference_recurrence(self, h, cell_state, b, w_latent, gates_in, noise):
@@ -321,15 +350,17 @@ class LatentModel(nn.Module):
         z_t (given, or from the prior with ``generator``), a_{t-1} the action decoder's mean
         for (h_{t-1}, z_t), o_t the observation decoder's mean for (a, h_{t-1}, z_t) where a is
         ``action`` if given (an open-loop test on recorded actions) else the decoded one, and
-        h_t = f(o_t, h_{t-1}, z_t) advanced with that predicted o_t. The planner calls it on
-        (N envs x m candidates) rows at once; nothing loops over the batch."""
+        h_t = f(o_t, h_{t-1}, z_t) advanced with that predicted o_t, and with a reward head
+        r_t its mean for (h_{t-1}, z_t). The planner calls it on (N envs x m candidates) rows
+        at once; nothing loops over the batch."""
         h, _ = recurrent                                                   # (B, H)
         if z is None:
             z = self.prior_sample(h, generator)                            # (B, Z)
         hz = torch.cat([h, z], -1)
         decoded, _ = self.action_decoder(hz)                               # (B, A)
         obs, _ = self.obs_decoder(torch.cat([decoded if action is None else action, hz], -1))  # (B, *obs)
-        return Imagined(action=decoded, obs=obs, z=z, recurrent=self.observe(recurrent, obs, z))
+        reward = None if self.reward_head is None else self.reward_head(hz)[0].squeeze(-1)  # (B,)
+        return Imagined(action=decoded, obs=obs, z=z, recurrent=self.observe(recurrent, obs, z), reward=reward)
 
 
 @dataclasses.dataclass
@@ -340,6 +371,7 @@ class Imagined:
     obs: torch.Tensor                            # (B, *obs_shape): the predicted o_t (mean)
     z: torch.Tensor | None                       # (B, Z) z_t, None for the baselines
     recurrent: tuple[torch.Tensor, torch.Tensor]  # (h_t, c_t), each (B, H), after the predicted o_t
+    reward: torch.Tensor | None = None           # (B,) the reward head's mean r_t; None without a head
 
 
 class RecurrentBaseline(nn.Module):
@@ -359,18 +391,20 @@ class RecurrentBaseline(nn.Module):
         self.obs_decoder = obs_decoder(c, c.hidden + c.act_dim) if c.kind == "recurrent-decoder" else None
 
     def forward(self, obs: torch.Tensor, actions: torch.Tensor, state=None,
-                generator: torch.Generator | None = None) -> ModelOutput:
+                generator: torch.Generator | None = None, rewards: torch.Tensor | None = None) -> ModelOutput:
+        """As :meth:`LatentModel.forward`; ``rewards`` is accepted and ignored (no reward head)."""
         lstm_state = None if state is None else tuple(s.unsqueeze(0) for s in state)
         h, (h_n, c_n) = self.lstm(self.embed(obs[:, :-1]), lstm_state)    # h_t for t = 0..T-1
-        act_mean, act_log_var = self.action_decoder(h)
+        act_mean, act_log_var = full_precision(*self.action_decoder(h))
         zeros = actions.new_zeros(actions.shape[:2])
         if self.obs_decoder is not None:
-            obs_mean, obs_log_var = self.obs_decoder(torch.cat([h, actions], -1))
+            obs_mean, obs_log_var = full_precision(*self.obs_decoder(torch.cat([h, actions], -1)))
             obs_nll = observation_nll(obs[:, 1:], obs_mean, obs_log_var)
         else:
             obs_nll = zeros
         # The state after the chunk must have seen o_T too, as the latent model's does.
         _, (h_n, c_n) = self.lstm(self.embed(obs[:, -1:]), (h_n, c_n))
+        h_n, c_n = full_precision(h_n, c_n)   # the carried state stays fp32 under autocast
         return ModelOutput(obs_nll=obs_nll, act_nll=gaussian_nll(actions, act_mean, act_log_var),
                            kl=zeros, aux_nll=zeros, state=(h_n[0], c_n[0]))
 

@@ -1,6 +1,7 @@
 """The training objective of the latent model (Ke et al. 2019, eq. 4), in one place.
 
     loss = sum_t [ -log p(o_t | a_{t-1}, h_{t-1}, z_t) - log p(a_{t-1} | h_{t-1}, z_t)
+                   [ - log p(r_t | h_{t-1}, z_t)     with a reward head (issue 9) ]
                    + beta * (-log p(b_t | z_t))
                    + w_kl(i) * KL(q(z_t | h_{t-1}, b_t) || p(z_t | h_{t-1})) ]
 
@@ -19,11 +20,31 @@ carried across and detached (truncated backpropagation; one optimiser step per c
 
 from __future__ import annotations
 
+import contextlib
+
 import torch
 
 from zforce.common.config import ElboConfig
 from zforce.common.model import ModelOutput
 from zforce.common.recurrence import aux_cut_nodes
+
+
+PRECISIONS = ("float32", "bfloat16")
+
+
+def precision_context(precision: str, device="cpu") -> contextlib.AbstractContextManager:
+    """The context to run a model's forward and :func:`objective` in (not the backward, not the
+    optimiser step): ``"float32"`` -> nothing; ``"bfloat16"`` -> ``torch.autocast`` to bf16
+    on ``device``'s type, so that the batched products (both LSTMs' input projections, the
+    backward LSTM, every MLP head) run in bf16 (AMX on CPUs that have it) while the weights,
+    their gradients and the optimiser state stay fp32 (autocast casts per use; the casts'
+    backward returns fp32 gradients). The fused recurrence's time loop and every loss term
+    stay fp32 (common/recurrence.py: posterior_recurrence; common/model.py: full_precision)."""
+    if precision == "float32":
+        return contextlib.nullcontext()
+    if precision == "bfloat16":
+        return torch.autocast(device_type=torch.device(device).type, dtype=torch.bfloat16)
+    raise ValueError(f"precision {precision!r}: expected one of {PRECISIONS}")
 
 
 def kl_weight(config: ElboConfig, iteration: int) -> float:
@@ -38,7 +59,8 @@ def objective(out: ModelOutput, config: ElboConfig, iteration: int,
     if mask is None:
         mask = torch.ones_like(out.act_nll)
     batch = out.act_nll.shape[0]
-    elbo_loss = ((out.obs_nll + out.act_nll + weight * out.kl) * mask).sum() / batch
+    # The reward head's term (zeros without one) is part of the likelihood, weight 1.
+    elbo_loss = ((out.obs_nll + out.act_nll + out.reward_nll + weight * out.kl) * mask).sum() / batch
     aux_loss = config.aux_weight * (out.aux_nll * mask).sum() / batch
     loss = elbo_loss + aux_loss
     steps = mask.sum().clamp(min=1)
@@ -49,6 +71,7 @@ def objective(out: ModelOutput, config: ElboConfig, iteration: int,
             "loss/act_nll": ((out.act_nll * mask).sum() / steps).item(),
             "loss/kl": ((out.kl * mask).sum() / steps).item(),
             "loss/aux_nll": ((out.aux_nll * mask).sum() / steps).item(),
+            "loss/reward_nll": ((out.reward_nll * mask).sum() / steps).item(),
             # The negative ELBO per step (no auxiliary term, full KL weight).
             "loss/neg_elbo_per_step": (((out.obs_nll + out.act_nll + out.kl) * mask).sum() / steps).item(),
             "schedule/kl_weight": weight,
@@ -89,16 +112,20 @@ def backpropagate(model: torch.nn.Module, elbo_loss: torch.Tensor, aux_loss: tor
 
 def train_on_sequences(model: torch.nn.Module, optimizer: torch.optim.Optimizer, obs: torch.Tensor,
                        actions: torch.Tensor, config: ElboConfig, iteration: int,
-                       mask: torch.Tensor | None = None, generator: torch.Generator | None = None) -> tuple[int, list[dict]]:
-    """Train on a batch of whole sequences, obs (B, T+1, ...), actions (B, T, ...), as
-    consecutive chunks of ``config.chunk_length`` with the forward state carried, detached.
+                       mask: torch.Tensor | None = None, generator: torch.Generator | None = None,
+                       rewards: torch.Tensor | None = None) -> tuple[int, list[dict]]:
+    """Train on a batch of whole sequences, obs (B, T+1, ...), actions (B, T, ...), rewards
+    (B, T) or None (for a model with a reward head), as consecutive chunks of
+    ``config.chunk_length`` with the forward state carried, detached.
     Returns (iterations after, metrics per chunk)."""
     steps = actions.shape[1]
     state = None
     history = []
     for start in range(0, steps, config.chunk_length):
         end = min(start + config.chunk_length, steps)
-        out = model(obs[:, start: end + 1], actions[:, start:end], state=state, generator=generator)
+        chunk_rewards = None if rewards is None else rewards[:, start:end]
+        out = model(obs[:, start: end + 1], actions[:, start:end], state=state, generator=generator,
+                    rewards=chunk_rewards)
         elbo_loss, aux_loss, metrics = objective(out, config, iteration, None if mask is None else mask[:, start:end])
         optimizer.zero_grad(set_to_none=True)
         backpropagate(model, elbo_loss, aux_loss)
