@@ -125,6 +125,10 @@ def restore_training(meta: dict, states: dict, model: NormalisedModel, optimizer
     the reason when it is for another model (method, sizes) or another dataset split."""
     name = Path(meta["file"]).with_suffix(".json").name
     saved = meta.get("model_config", {}).get("model", {})
+    try:  # fields added since the checkpoint was written take their defaults (model.reward_head)
+        saved = json.loads(json.dumps(ModelConfig(**saved).to_dict()))
+    except (TypeError, ValueError):
+        pass  # not a model config of this version: the comparison below names what differs
     wanted = json.loads(json.dumps(model.model_config["model"]))  # as JSON holds it
     if saved != wanted:
         differ = sorted(k for k in set(saved) | set(wanted) if saved.get(k) != wanted.get(k))

@@ -322,3 +322,24 @@ def test_imitation_learner_killed_and_resumed_finishes_with_versions_rising(data
                          "--set", "learner.method=recurrent-policy")
     assert refused.returncode == 1
     assert "kind='latent'" in refused.stderr and "kind='recurrent-policy'" in refused.stderr
+
+
+def test_a_checkpoint_from_before_the_reward_head_passes_the_config_check():
+    """Checkpoints written before ``model.reward_head`` existed lack the key: it takes its
+    default (False) instead of refusing the resume as another model."""
+    import numpy as np
+    import torch
+
+    from zforce.common.imitation import NormalisedModel
+    from zforce.common.model import ModelConfig
+    from zforce.learner.imitation import restore_training
+
+    model = NormalisedModel(ModelConfig(obs_dim=3, act_dim=2, embed=8, hidden=8, latent=4, mlp=8))
+    old = {k: v for k, v in model.model_config["model"].items() if k != "reward_head"}
+    meta = {"file": "model-v000001.safetensors", "model_config": {"kind": "imitation", "model": old}}
+    optimizer = torch.optim.Adam(model.parameters())
+    with pytest.raises(SystemExit, match="holds no optimizer"):  # past the model check
+        restore_training(meta, {}, model, optimizer, np.random.default_rng(0), torch.Generator(), "x")
+    meta["model_config"]["model"] = dict(old, hidden=16)
+    with pytest.raises(SystemExit, match="hidden=16"):
+        restore_training(meta, {}, model, optimizer, np.random.default_rng(0), torch.Generator(), "x")
