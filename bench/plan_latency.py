@@ -184,7 +184,8 @@ def main() -> None:
                          f"{2 * macs / 1e9:.1f} GFLOP, matmul {gflops:.0f} GFLOP/s -> bound {bound_s * 1e3:.1f} ms "
                          f"({bound_s / plan_s:.2f} of it); the LSTM's sigmoid/tanh alone {nonlinear_s * 1e3:.1f} ms")
             key = f"{size_name}-{n_threads}t"
-            speedups[key] = rows[f"{size_name}-fp32-{n_threads}t"]["plan_s"] / rows[f"{size_name}-bf16-{n_threads}t"]["plan_s"]
+            fp32_s, bf16_s = (rows[f"{size_name}-{p}-{n_threads}t"]["plan_s"] for p in ("fp32", "bf16"))
+            speedups[key] = fp32_s / bf16_s
             progress(f"{key}: bf16 {speedups[key]:.2f}x faster than fp32")
         torch.set_num_threads(max(threads))
         quality[size_name] = choice_quality(model, planner_config["fp32"], args.device)

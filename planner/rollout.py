@@ -108,10 +108,9 @@ class FusedRollout:
         if self.learned and getattr(inner, "reward_head", None) is None:
             raise ValueError("planner.reward = 'learned' needs a model with a reward head (model.reward_head = true)")
         self.config = c
-        H, Z, A, O, M = c.hidden, c.latent, c.act_dim, c.obs_dim, c.mlp
-        f32 = dict(dtype=torch.float32)
-        obs_mean, obs_std = model.obs_mean.to(**f32), model.obs_std.to(**f32)
-        act_mean, act_std = model.act_mean.to(**f32), model.act_std.to(**f32)
+        H, Z, A, O = c.hidden, c.latent, c.act_dim, c.obs_dim
+        obs_mean, obs_std = model.obs_mean.float(), model.obs_std.float()
+        act_mean, act_std = model.act_mean.float(), model.act_std.float()
         w = {}
         # LSTM: gates reordered (i, f, g, o) -> (i, f, o, g); W_hh and W_ih's z part on [h, z].
         order = torch.cat([torch.arange(0, 2 * H), torch.arange(3 * H, 4 * H), torch.arange(2 * H, 3 * H)])
@@ -250,7 +249,8 @@ class FusedRollout:
             F.leaky_relu_(b["obs1"], LEAK)
             obs = self._linear(b["obs1"], "obs2", False)
             if self.learned:
-                b["rewards"][:, t].copy_(self._linear(self._first(full, "rew1", width, True, b["rew1"]), "rew2", False)[:, 0])
+                hidden = self._first(full, "rew1", width, True, b["rew1"])
+                b["rewards"][:, t].copy_(self._linear(hidden, "rew2", False)[:, 0])
             else:
                 r, reward_state = reward.step(obs.float(), b["actions"][:, t], reward_state)
                 b["rewards"][:, t].copy_(r)

@@ -11,9 +11,9 @@ import torch
 
 from zforce.common.config import PlannerConfig
 from zforce.common.imitation import NormalisedModel
-from zforce.common.model import GaussianHead, LatentModel, ModelConfig
+from zforce.common.model import GaussianHead, ModelConfig
 from zforce.common.wheeled import REACH
-from zforce.planner import FusedRollout, Planner, Reward, learned_reward, require_task_reward, task_reward
+from zforce.planner import FusedRollout, Planner, Reward, require_task_reward, task_reward
 from zforce.planner.rewards import WheeledReward
 
 
