@@ -173,6 +173,25 @@ def test_picks_the_best_of_known_candidates_per_env():
     assert plan.rollouts == 64 * 6
 
 
+def test_envs_plan_from_their_own_states():
+    """N envs with different h in one batch: each env's plan is the best of its own candidates
+    rolled out from its own state, as a rollout of that env alone finds."""
+    model = random_model(seed=3)
+    n, m, steps = 3, 32, 4
+    config = PlannerConfig(candidates=m, horizon=steps, execute=2)
+    reward = ObsReward([1.0, -1.0])
+    generator = torch.Generator().manual_seed(11)
+    h, c = (torch.randn(n, 16, generator=generator) for _ in range(2))
+    plan = Planner(model, config, reward=reward).plan((h, c), generator=torch.Generator().manual_seed(5))
+    eps = torch.randn((n, m, steps, 6), generator=torch.Generator().manual_seed(5))
+    alone = FusedRollout(model)
+    for env in range(n):
+        result = alone.run((h[env].expand(m, -1), c[env].expand(m, -1)), eps[env], reward=reward)
+        best = int(result.returns.argmax())
+        assert torch.allclose(plan.latents[env], result.latents[best, :2], atol=1e-5)
+        assert torch.allclose(plan.rewards[env], result.rewards[best], atol=1e-5)
+
+
 def test_refinement_beats_shooting_on_a_quadratic_at_equal_rollouts():
     model = latent_readout_model(latent=4, obs_dim=4)
     target = [1.5, -1.0, 2.0, 0.5]
