@@ -176,6 +176,8 @@ class Actor:
         self.seq += 1
 
     def step(self) -> None:
+        for index, qpos, qvel in self.behaviour.restores():
+            self.restore(index, qpos, qvel)
         if not self.behaviour.ready():
             self.poll_weights()
             time.sleep(0.005)
@@ -208,8 +210,6 @@ class Actor:
                 b.start(next_obs[i], self._sim_state(self.pool.sim_states, i))
         self.env_steps += self.pool.num_envs
         self.steps_this_version += self.pool.num_envs
-        for index, qpos, qvel in self.behaviour.restores():
-            self.restore(index, qpos, qvel)
 
     def restore(self, index: int, qpos: np.ndarray, qvel: np.ndarray) -> None:
         """Start env ``index`` over from a MuJoCo state (exploration from a state an MPC actor

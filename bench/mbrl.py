@@ -5,10 +5,14 @@ Each run is a real ``zforce launch`` of the task's mbrl preset (learner, recorde
 two exploration actors over Zenoh) or of the PPO preset with the same env-step budget; what is
 reported is read back from the run's MCAP log and summary.json:
 
-- ``return_mpc``: mean return of the MPC actors' last ``--last`` episodes (PPO: the last episodes
-  of its actors): how well the planner does with the model the run ended with;
+- ``reward_per_step``: the real reward per env step the planner earned over its last 100
+  executed k-step segments (``mpc/segment_real_return`` / k in the MPC actor's final stats):
+  how well it plans with the models of the run's end. At these budgets an MPC actor finishes
+  few 1000-step episodes (a plan for 4 envs takes about a second on this CPU), so segments,
+  not episodes, are what is scored; for PPO, the return per step of its last ``--last``
+  episodes. Beside it, ``return_last``: the mean return of the last finished episodes (MPC or PPO);
 - ``gap``: the planner's mean |predicted - real| return of its executed k-step segments
-  (mpc/segment_return_gap in the MPC actors' final stats): the model's honesty where it plans;
+  (``mpc/segment_return_gap``): the model's honesty where it plans;
 - wall-clock seconds, and the env steps each behaviour contributed.
 
 Variants (planner settings on the same preset): ``latent`` (random shooting over z from the
@@ -16,7 +20,7 @@ sequential prior, the paper), ``latent-cem`` (4 rounds of CEM, same rollout budg
 ``latent-fixed-prior`` (z ~ N(0, I), SeCTAR), ``action`` (shooting over actions, z from the
 prior), ``ppo`` (the runtime's PPO on the task's reward).
 
-    python bench/mbrl.py                                # both tasks, 5 variants, seeds 0 1 2
+    python bench/mbrl.py                                # both tasks, 5 variants, seeds 0 1 2, 20k steps
     python bench/mbrl.py --tasks HalfCheetah-v5 --env-steps 30000 --seeds 0
     python bench/mbrl.py --quick                        # debug-mbrl sizes on Reacher-v5, seed 0
 """
@@ -57,7 +61,8 @@ def episodes(run_dir: Path) -> list[dict]:
     out = []
     for message in read_log(sorted(run_dir.glob("log-*.mcap")), topics=["zforce/*/episodes/*"]):
         body = msgpack.unpackb(message.payload, raw=False)
-        out.append({"t": message.log_time_ns, "behaviour": body["behaviour"], "return": float(body["episode_return"])})
+        out.append({"t": message.log_time_ns, "behaviour": body["behaviour"], "return": float(body["episode_return"]),
+                    "length": int(body["length"])})
     return sorted(out, key=lambda e: e["t"])
 
 
@@ -84,17 +89,23 @@ def run_one(env_id: str, variant: str, env_steps: int, seed: int, out_dir: Path,
     summary = json.loads((run_dir / "summary.json").read_text()) if (run_dir / "summary.json").exists() else {}
     if result.returncode != 0:
         raise SystemExit(f"{name} failed (exit {result.returncode}); see {out_dir / (name + '.out')}")
-    played = episodes(run_dir)
-    scored = [e["return"] for e in played if e["behaviour"] == ("ppo" if variant == "ppo" else "mpc")]
-    gaps = [s["mpc/segment_return_gap"] for s in summary.get("actors", {}).values()
-            if isinstance(s.get("mpc/segment_return_gap"), (int, float))]
+    played = [e for e in episodes(run_dir) if e["behaviour"] == ("ppo" if variant == "ppo" else "mpc")]
+    planners = [s for s in summary.get("actors", {}).values() if isinstance(s.get("mpc/segment_real_return"), (int, float))]
+    gaps = [s["mpc/segment_return_gap"] for s in planners]
+    config = json.loads((run_dir / "config.json").read_text())
+    if variant == "ppo":
+        per_step = float(np.mean([e["return"] / max(e["length"], 1) for e in played[-last:]])) if played else None
+    else:
+        per_step = float(np.mean([s["mpc/segment_real_return"] for s in planners])) / config["planner"]["execute"] if planners else None
     steps = summary.get("learner", {})
-    row = {"seed": seed, "return_last": float(np.mean(scored[-last:])) if scored else None,
-           "episodes_scored": len(scored), "gap": float(np.mean(gaps)) if gaps else None,
+    row = {"seed": seed, "reward_per_step": per_step,
+           "return_last": float(np.mean([e["return"] for e in played[-last:]])) if played else None,
+           "episodes_finished": len(played), "gap": float(np.mean(gaps)) if gaps else None,
            "wall_s": round(wall, 1), "env_steps_mpc": steps.get("mbrl/steps/mpc"),
            "env_steps_explore": steps.get("mbrl/steps/explore"), "model_updates": steps.get("learner/updates"),
            "lost": summary.get("lost"), "run_dir": portable(str(run_dir))}
-    print(f"[mbrl] {name}: return {row['return_last']} over {len(scored)} episodes, gap {row['gap']}, "
+    print(f"[mbrl] {name}: reward/step {row['reward_per_step']}, return {row['return_last']} over "
+          f"{len(played)} episodes, gap {row['gap']}, "
           f"{wall:.0f} s", file=sys.stderr, flush=True)
     return row
 
@@ -105,7 +116,7 @@ def main() -> None:
     parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=list(TASKS))
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("--env-steps", type=int, default=100_000)
+    parser.add_argument("--env-steps", type=int, default=20_000)
     parser.add_argument("--last", type=int, default=5, help="score the last N episodes of each run")
     parser.add_argument("--out", default=str(REPO / "bench" / "out" / "mbrl"))
     parser.add_argument("--json", default="", help="also write the result line here")
@@ -119,12 +130,12 @@ def main() -> None:
     for env_id in tasks:
         for variant in args.variants:
             runs = [run_one(env_id, variant, budget, seed, out_dir, args.last, args.quick) for seed in seeds]
-            finals = [r["return_last"] for r in runs if r["return_last"] is not None]
+            finals = [r["reward_per_step"] for r in runs if r["reward_per_step"] is not None]
             gaps = [r["gap"] for r in runs if r["gap"] is not None]
             results.setdefault(env_id, {})[variant] = {
                 "runs": runs,
-                "return_mean": statistics.mean(finals) if finals else None,
-                "return_std": statistics.stdev(finals) if len(finals) > 1 else 0.0,
+                "reward_per_step_mean": statistics.mean(finals) if finals else None,
+                "reward_per_step_std": statistics.stdev(finals) if len(finals) > 1 else 0.0,
                 "gap_mean": statistics.mean(gaps) if gaps else None,
                 "wall_s_mean": statistics.mean(r["wall_s"] for r in runs),
             }

@@ -111,17 +111,26 @@ def test_explore_plays_its_own_episodes_until_starts_come_then_segments_of_explo
     for _ in range(7):
         behaviour.observe(pool.obs, done, np.zeros(2))
         assert behaviour.restores() == []  # no starts message yet: plain episodes
-    message = starts(count=4, nq=pool.envs[0].unwrapped.model.nq, nv=pool.envs[0].unwrapped.model.nv)
+    model = pool.envs[0].unwrapped.model
+    message = starts(count=6, nq=model.nq, nv=model.nv)
     bus.subscription.items.append(received(encode(message)))
     first = behaviour.restores()  # both envs are past explore_len steps: both start over now
-    assert [i for i, _, _ in first] == [0, 1]
-    states = {tuple(q) for q in message.qpos}
-    assert all(tuple(qpos) in states for _, qpos, _ in first)
+    assert [i for i, _, _ in first] == [0, 1] and behaviour.ready()
+    used = [tuple(qpos) for _, qpos, _ in first]
     for step in range(1, 11):
         behaviour.observe(pool.obs, done, np.zeros(2))
         restored = behaviour.restores()
         assert (len(restored) == 2) == (step % 5 == 0), step  # exactly every explore_len steps
-    assert behaviour.metrics()["explore/restores"] == 6
+        used += [tuple(qpos) for _, qpos, _ in restored]
+    assert sorted(used) == sorted(tuple(q) for q in message.qpos)  # each state once
+    for _ in range(5):
+        behaviour.observe(pool.obs, done, np.zeros(2))
+    assert behaviour.restores() == [] and not behaviour.ready()   # none left: wait for the next
+    bus.subscription.items.append(received(encode(starts(count=1, nq=model.nq, nv=model.nv, id=1))))
+    assert len(behaviour.restores()) == 1 and not behaviour.ready()  # one state for two envs
+    bus.subscription.items.append(received(encode(starts(count=3, nq=model.nq, nv=model.nv, id=2))))
+    assert len(behaviour.restores()) == 1 and behaviour.ready()
+    assert behaviour.metrics()["explore/restores"] == 8
 
 
 def test_explore_refuses_bad_starts_and_keeps_the_good_one():
@@ -140,6 +149,9 @@ def test_explore_refuses_bad_starts_and_keeps_the_good_one():
     behaviour.observe(pool.obs, np.zeros(1, bool), np.zeros(1))
     restored = behaviour.restores()
     assert len(restored) == 1 and tuple(restored[0][1]) in {tuple(q) for q in good.qpos}
+    # a refused message never replaced the good one: its other state is still there to use
+    behaviour.observe(pool.obs, np.zeros(1, bool), np.zeros(1))
+    assert len(behaviour.restores()) == 1
     metrics = behaviour.metrics()
     assert metrics["explore/starts_id"] == 7 and metrics["explore/starts_messages"] == 1
     assert metrics["rejected/starts_wrong_env"] == 1 and metrics["rejected/starts_bad_shape"] == 1

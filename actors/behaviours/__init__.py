@@ -7,6 +7,8 @@ The actor loop (``actors/actor.py``) is the only caller, and calls a behaviour l
     behaviour.attach(pool, bus)                   # e.g. read the task's goals, subscribe to starts
     subscribe to weights/<behaviour.weights_stream> unless it is None
     loop:
+        for env i, qpos, qvel in behaviour.restores():   # exploration: start over from a state
+            env i's open chunk ends truncated, its episode is summarised, pool.restore(i, ...)
         if not behaviour.ready(): poll weights, wait a moment, go on (no env step)
         behaviour.poll()                          # held weights may be loaded now -> True
         for each weights message on the stream:
@@ -16,8 +18,6 @@ The actor loop (``actors/actor.py``) is the only caller, and calls a behaviour l
         actions, logp = behaviour.act(obs)        # (N, *act), (N,) or None
         next_obs, rewards, terminated, truncated, ... = pool.step(actions)
         behaviour.observe(next_obs, terminated | truncated, rewards)
-        for env i, qpos, qvel in behaviour.restores():   # exploration: start over from a state
-            env i's open chunk ends truncated, its episode is summarised, pool.restore(i, ...)
         chunks and episode summaries are stamped with behaviour.name and behaviour.version
         behaviour.metrics() joins the actor's stats
         on-policy pacing (actor.steps_per_version) waits for a newer version only while
@@ -66,7 +66,7 @@ class Behaviour(Protocol):
         a new episode where ``done`` (N,) bool, and the step's rewards (N,)."""
 
     def restores(self) -> list[tuple[int, np.ndarray, np.ndarray]]:
-        """After ``observe``: the envs to start over from a MuJoCo state, as (index, qpos, qvel)."""
+        """Before each step: the envs to start over from a MuJoCo state, as (index, qpos, qvel)."""
 
     def ready(self) -> bool:
         """Whether to step now; False: the actor waits (an explore actor that played its seed

@@ -7,8 +7,13 @@ plays from start states the learner picks from recent MPC trajectories (``starts
 ``mbrl.explore_len`` steps, and starts over from another. Until the first starts message comes
 it plays ordinary episodes from the env's own resets (Algorithm 2's first line: data from the
 randomly initialised pi_omega), for at most ``mbrl.seed_steps`` env steps; then it waits for
-them, so that exploration is what Algorithm 2 makes it (from MPC states) and not a flood of
-episodes that outruns the planner. Every chunk records qpos/qvel, so that a restored state and
+them. Each state of a starts message is used once (in a random order); an env whose segment is
+over when every state has been used waits for the next message. So exploration is what
+Algorithm 2 makes it, a fixed amount from each batch of MPC states (``mbrl.starts_per_message``
+x ``mbrl.explore_len`` steps per message per actor), paced by the learner's model updates
+(a message every ``mbrl.starts_every``), and not a flood of episodes that outruns the planner
+and the learner (on two cores it did: 30k of a 30k-step budget in 12 s, the planner's share
+under 1k). Every chunk records qpos/qvel, so that a restored state and
 the steps after it can be checked against the log.
 
 Starts messages are checked where they arrive: kind, environment, state sizes; a bad one is
@@ -41,6 +46,8 @@ class ExploreBehaviour(PolicyBehaviour):
         self.starts: Starts | None = None
         self.subscription = None
         self.segment_steps: np.ndarray | None = None
+        self.unused: list[int] = []              # states of the newest message not played from yet
+        self.waiting: np.ndarray | None = None   # per env: its segment is over, no state left
         self.sizes: tuple[int, int] | None = None
         self.env_id = ""
         self.counts = {"restores": 0, "starts_messages": 0}
@@ -48,6 +55,7 @@ class ExploreBehaviour(PolicyBehaviour):
 
     def attach(self, pool, bus) -> None:
         self.segment_steps = np.zeros(pool.num_envs, np.int64)
+        self.waiting = np.zeros(pool.num_envs, bool)
         self.env_id = pool.spec.env_id
         model = getattr(pool.envs[0].unwrapped, "model", None)
         if model is None:
@@ -74,12 +82,18 @@ class ExploreBehaviour(PolicyBehaviour):
                 log.warning("refused a starts message: %s", exc)
                 continue
             self.starts = message
+            self.unused = list(self.rng.permutation(len(message.sources)))
             self.counts["starts_messages"] += 1
 
     def ready(self) -> bool:
-        if self.starts is None and self.subscription is not None:
-            self._take_starts()
-        return self.starts is not None or not self.seed_steps or self.plain_steps < self.seed_steps
+        """Called after ``restores``: False while an env waits for a start state, or (before the
+        first starts) once the seed share is played."""
+        if self.starts is None:
+            if self.subscription is not None:
+                self._take_starts()
+            if self.starts is None:
+                return not self.seed_steps or self.plain_steps < self.seed_steps
+        return not self.waiting.any()
 
     def observe(self, next_obs: np.ndarray, done: np.ndarray, rewards: np.ndarray) -> None:
         if self.starts is None:
@@ -88,17 +102,22 @@ class ExploreBehaviour(PolicyBehaviour):
         self.segment_steps[done] = 0  # a natural episode end also begins a new segment
 
     def restores(self) -> list[tuple[int, np.ndarray, np.ndarray]]:
-        """Envs whose segment is over (or that have never started from a start state) restore a
-        random state of the newest starts message."""
+        """Before each step: envs whose segment is over (or that never started from a start
+        state) take the next unused state of the newest starts message; with none left they
+        wait (``ready`` is False) for the next message."""
         if self.subscription is not None:
             self._take_starts()
         if self.starts is None:
             return []
         out = []
-        for index in np.flatnonzero(self.segment_steps >= self.explore_len):
-            pick = int(self.rng.integers(len(self.starts.sources)))
+        for index in np.flatnonzero((self.segment_steps >= self.explore_len) | self.waiting):
+            if not self.unused:
+                self.waiting[index] = True
+                continue
+            pick = int(self.unused.pop())
             out.append((int(index), self.starts.qpos[pick], self.starts.qvel[pick]))
             self.segment_steps[index] = 0
+            self.waiting[index] = False
             self.counts["restores"] += 1
         return out
 
