@@ -202,11 +202,17 @@ class WheeledGoalsEnv(MujocoEnv, _gym_utils.EzPickle):
         return {"goal_index": self.goal_index}
 
 
+# The same task with the goal index in the observation (a one-hot appended), as an id of its
+# own: a run's config names an env by id only (env.id).
+ENV_ID_GOAL_IN_OBS = "zforce/WheeledGoalsIndexed-v0"
+
+
 def _register() -> None:
-    """Register ENV_ID once (this module may be imported again, e.g. under another name)."""
-    if ENV_ID not in gym.registry:
-        gym.register(id=ENV_ID, entry_point="zforce.common.wheeled:WheeledGoalsEnv",
-                     max_episode_steps=MAX_EPISODE_STEPS)
+    """Register both ids once (this module may be imported again, e.g. under another name)."""
+    for env_id, kwargs in ((ENV_ID, {}), (ENV_ID_GOAL_IN_OBS, {"goal_in_obs": True})):
+        if env_id not in gym.registry:
+            gym.register(id=env_id, entry_point="zforce.common.wheeled:WheeledGoalsEnv",
+                         max_episode_steps=MAX_EPISODE_STEPS, kwargs=kwargs)
 
 
 _register()

@@ -97,6 +97,7 @@ TASKS = {
     "HalfCheetah-v5": lambda goals: HalfCheetahReward(),
     "Reacher-v5": lambda goals: ReacherReward(),
     "zforce/WheeledGoals-v0": WheeledReward,
+    "zforce/WheeledGoalsIndexed-v0": WheeledReward,   # the same task, goal one-hot in obs[9:]
 }
 
 

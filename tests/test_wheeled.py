@@ -273,3 +273,17 @@ def test_rgb_frames_render_from_above_the_pen():
         assert np.abs(still.astype(int) - moved.astype(int)).sum() > 0   # the car is in view and moved
     finally:
         env.close()
+
+
+def test_the_indexed_id_appends_the_goal_one_hot_and_plans_with_the_same_reward():
+    import gymnasium as gym
+
+    from zforce.common.wheeled import ENV_ID_GOAL_IN_OBS
+    from zforce.planner import task_reward
+
+    env = gym.make(ENV_ID_GOAL_IN_OBS)
+    obs, _ = env.reset(seed=0)
+    n_goals = env.unwrapped.n_goals
+    assert obs.shape == (9 + n_goals + 1,) and obs[9] == 1.0 and obs[9:].sum() == 1.0
+    assert task_reward(ENV_ID_GOAL_IN_OBS, goals=env.unwrapped.goals) is not None
+    env.close()
