@@ -200,6 +200,18 @@ class Intake:
         self.counts["consumed_chunks"] += len(chunks)
         self.counts["consumed_steps"] += sum(c.steps for c in chunks)
 
+    def metrics(self, budget_steps: int) -> dict:
+        """The intake's part of a learner's stats: what arrived, what was refused and why,
+        the counters, and the budget it is measured against."""
+        return {
+            "learner/received_steps": self.received_steps,
+            "learner/received_chunks": self.received_chunks,
+            "learner/rejected": sum(self.rejected.values()),
+            "learner/budget": f"{budget_steps:,} env steps received",
+            **{f"rejected/{k}": v for k, v in self.rejected.items()},
+            **{f"count/{k}": v for k, v in self.counts.items()},
+        }
+
     def close(self) -> None:
         for chunk in self.queue:
             self.ledger.mark(chunk, "pending")

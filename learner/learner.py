@@ -204,14 +204,9 @@ class PPOMethod(Method):
         intake, counts = self.intake, self.intake.counts
         return {
             "learner/updates": self.updates,
-            "learner/received_steps": intake.received_steps,
-            "learner/received_chunks": intake.received_chunks,
+            **intake.metrics(self.config.learner.env_steps),
             "learner/queued_steps": intake.queued_steps,
-            "learner/rejected": sum(intake.rejected.values()),
             "learner/dropped": sum(v for k, v in counts.items() if k.startswith("dropped_") and not k.endswith("steps")),
-            "learner/budget": f"{self.config.learner.env_steps:,} env steps received",
-            **{f"rejected/{k}": v for k, v in intake.rejected.items()},
-            **{f"count/{k}": v for k, v in counts.items()},
             **self.metrics,
         }
 

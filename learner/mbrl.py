@@ -460,22 +460,16 @@ class MBRLMethod(Method):
 
     # -------------------------------------------------------------------------- reporting, stopping
     def stats(self) -> dict:
-        intake, counts = self.intake, self.intake.counts
         return {
             "learner/updates": self.model_updates,
             "learner/ppo_updates": self.ppo_updates,
-            "learner/received_steps": intake.received_steps,
-            "learner/received_chunks": intake.received_chunks,
-            "learner/rejected": sum(intake.rejected.values()),
-            "learner/budget": f"{self.config.learner.env_steps:,} env steps received",
+            **self.intake.metrics(self.config.learner.env_steps),
             **{f"mbrl/steps/{b}": n for b, n in self.behaviour_steps.items()},
             "mbrl/replay_steps": self.replay.steps, "mbrl/replay_chunks": len(self.replay),
             "mbrl/replay_fresh_steps": self.replay.fresh_steps,
             "mbrl/ppo_queued_steps": sum(c.steps for c in self.ppo_queue),
             "mbrl/starts_published": self.starts_published, "mbrl/seeded": self.frozen,
             "mbrl/model_version": self.model_version, "mbrl/policy_version": self.policy_version,
-            **{f"rejected/{k}": v for k, v in intake.rejected.items()},
-            **{f"count/{k}": v for k, v in counts.items()},
             **self.metrics,
         }
 
