@@ -110,6 +110,51 @@ def run_one(env_id: str, variant: str, env_steps: int, seed: int, out_dir: Path,
     return row
 
 
+def random_reward_per_step(env_id: str, episodes: int = 5, seed: int = 0) -> float:
+    """The uniform-random policy's reward per step on ``env_id`` (the baseline row)."""
+    import gymnasium as gym
+
+    import zforce.common.envs  # noqa: F401  (registers the wheeled task)
+
+    env = gym.make(env_id)
+    env.action_space.seed(seed)
+    total, steps = 0.0, 0
+    for episode in range(episodes):
+        env.reset(seed=seed + episode)
+        done = False
+        while not done:
+            _, reward, terminated, truncated, _ = env.step(env.action_space.sample())
+            total, steps, done = total + reward, steps + 1, terminated or truncated
+    env.close()
+    return total / steps
+
+
+def table(path: str) -> str:
+    """The README's table from a saved result line (the random baseline is measured here if
+    the line lacks it: seeded, 5 episodes)."""
+    line = json.loads(Path(path).read_text())
+    out = ["| task | variant | real reward per step (mean ± std over seeds) | per seed | |predicted - real| per 19-step segment | MPC / explore env steps | model updates | wall per run |",
+           "|---|---|---|---|---|---|---|---|"]
+    for env_id, variants in line["results"].items():
+        for variant, result in variants.items():
+            runs = result["runs"]
+            per_seed = " / ".join("–" if r["reward_per_step"] is None else f"{r['reward_per_step']:.3f}" for r in runs)
+            mean = result["reward_per_step_mean"]
+            gap = result["gap_mean"]
+            steps = "–" if variant == "ppo" else " / ".join(
+                f"{statistics.mean(r[k] or 0 for r in runs):,.0f}" for k in ("env_steps_mpc", "env_steps_explore"))
+            updates = "–" if variant == "ppo" else f"{statistics.mean(r['model_updates'] or 0 for r in runs):.0f}"
+            walls = [r["wall_s"] for r in runs]
+            score = "–" if mean is None else f"**{mean:.3f} ± {result['reward_per_step_std']:.3f}**"
+            gap_text = "–" if gap is None else f"{gap:.2f}"
+            out.append(f"| {env_id} | {variant} | {score} | {per_seed} | {gap_text} | {steps} | {updates} | "
+                       f"{min(walls):.0f}–{max(walls):.0f} s |")
+        baseline = line.get("baseline_random_reward_per_step", {}).get(env_id)
+        baseline = random_reward_per_step(env_id) if baseline is None else baseline
+        out.append(f"| {env_id} | uniform-random policy | {baseline:.3f} | | | | | |")
+    return "\n".join(out)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="debug-mbrl sizes on Reacher-v5, 6k steps, seed 0")
@@ -120,7 +165,11 @@ def main() -> None:
     parser.add_argument("--last", type=int, default=5, help="score the last N episodes of each run")
     parser.add_argument("--out", default=str(REPO / "bench" / "out" / "mbrl"))
     parser.add_argument("--json", default="", help="also write the result line here")
+    parser.add_argument("--table", default="", help="print the README table of a saved result line and exit")
     args = parser.parse_args()
+    if args.table:
+        print(table(args.table))
+        return
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     tasks = ["Reacher-v5"] if args.quick else args.tasks
@@ -140,7 +189,8 @@ def main() -> None:
                 "wall_s_mean": statistics.mean(r["wall_s"] for r in runs),
             }
     line = {"bench": "mbrl", "quick": args.quick, "env_steps": budget, "seeds": seeds, "last": args.last,
-            "results": results, "command": command(), "machine": machine(), "date": now_iso()}
+            "results": results,
+            "baseline_random_reward_per_step": {env_id: random_reward_per_step(env_id) for env_id in tasks}, "command": command(), "machine": machine(), "date": now_iso()}
     if args.json:
         Path(args.json).write_text(json.dumps(line, indent=1))
     emit(line)
