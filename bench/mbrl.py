@@ -66,6 +66,26 @@ def episodes(run_dir: Path) -> list[dict]:
     return sorted(out, key=lambda e: e["t"])
 
 
+def goals_reached(run_dir: Path) -> int | None:
+    """The wheeled task: the highest goal index any MPC episode reached, read from the marker
+    position in the recorded qpos (common/wheeled.py keeps the task state there)."""
+    from zforce.common.protocol import decode
+    from zforce.common.wheeled import MARKER, make_goals
+
+    config = json.loads((run_dir / "config.json").read_text())
+    if not config["env"]["id"].startswith("zforce/WheeledGoals"):
+        return None
+    goals = make_goals(0, 10)  # the env's defaults (goal_seed 0, 10 goals)
+    best = 0
+    for message in read_log(sorted(run_dir.glob("log-*.mcap")), topics=["zforce/*/traj/*"]):
+        chunk = decode(message.payload)
+        if chunk.behaviour == "mpc" and chunk.qpos is not None:
+            marker = chunk.qpos[-1][MARKER]
+            distance = ((goals - marker) ** 2).sum(1)
+            best = max(best, int(distance.argmin()) if distance.min() < 1e-6 else len(goals))
+    return best
+
+
 def run_one(env_id: str, variant: str, env_steps: int, seed: int, out_dir: Path, last: int,
             quick: bool) -> dict:
     mbrl_preset, ppo_preset = ("debug-mbrl", "debug") if quick else TASKS[env_id]
@@ -101,6 +121,7 @@ def run_one(env_id: str, variant: str, env_steps: int, seed: int, out_dir: Path,
     row = {"seed": seed, "reward_per_step": per_step,
            "return_last": float(np.mean([e["return"] for e in played[-last:]])) if played else None,
            "episodes_finished": len(played), "gap": float(np.mean(gaps)) if gaps else None,
+           "goal_index_reached": goals_reached(run_dir),
            "wall_s": round(wall, 1), "env_steps_mpc": steps.get("mbrl/steps/mpc"),
            "env_steps_explore": steps.get("mbrl/steps/explore"), "model_updates": steps.get("learner/updates"),
            "lost": summary.get("lost"), "run_dir": portable(str(run_dir))}
