@@ -204,6 +204,9 @@ def test_recorder_killed_mid_run_leaves_a_log_readable_up_to_the_cut(tmp_path):
         # A dead recorder is restarted (its log goes on in the next file), and the run goes on.
         wait_for(lambda: len(pids_of(log_path.read_text(), "recorder")) == 2, 60, "the recorder's restart")
         wait_for(lambda: (run_dir / "log-001.mcap").exists(), 60, "the restarted recorder's file")
+        # Stop only once the learner has trained: a launch that trained nothing exits 1, rightly
+        # (the kill can land within the first second, before the first update).
+        wait_for(lambda: re.search(r"updates [1-9]", log_path.read_text()), 90, "an update")
         assert launcher.poll() is None, log_path.read_text()
         assert stop(launcher, 120) == 0, log_path.read_text()
     finally:

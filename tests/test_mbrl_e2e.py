@@ -147,10 +147,15 @@ def test_mpc_actor_refuses_bad_model_weights_and_keeps_planning(tmp_path):
         wait_for(lambda: re.search(r"plan \d+ ms", log_path.read_text()), 120, "the MPC actor to plan")
         bus = Bus(BusConfig(connect=[f"tcp/127.0.0.1:{port}"]), "debug-mbrl")
         stats = ActorStats(bus)
-        real = None
-        for reply in bus.query(bus.topics.latest("model"), timeout_s=5.0):
-            real = decode(reply.payload)
-        assert isinstance(real, Weights)
+        def latest_model():
+            # A session that just joined may not have the route to the queryable yet: ask again.
+            for reply in bus.query(bus.topics.latest("model"), timeout_s=2.0):
+                message = decode(reply.payload)
+                if isinstance(message, Weights):
+                    return message
+            return None
+
+        real = wait_for(latest_model, 30, "the learner's latest model weights")
         publisher = bus.publisher(bus.topics.weights("model"))
         time.sleep(1.0)
         # A wrong digest, and well-formed weights whose tensors do not fit the model config.
