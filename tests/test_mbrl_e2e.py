@@ -179,3 +179,19 @@ def test_mpc_actor_refuses_bad_model_weights_and_keeps_planning(tmp_path):
         if bus is not None:
             bus.close()
         kill_group(launcher) if launcher.poll() is None else None
+
+
+def test_the_loop_plans_with_the_learned_reward_head(tmp_path):
+    """planner.reward = "learned": the learner trains the model's reward head with the ELBO and
+    the MPC actor scores its candidates with it (no reward function of the observations)."""
+    run_dir, log_path = tmp_path / "run", tmp_path / "launch.log"
+    launcher = start_mbrl(run_dir, log_path, "--set", "model.reward_head=true", "--set", 'planner.reward="learned"',
+                          env_steps=4000)
+    try:
+        assert launcher.wait(240) == 0, log_path.read_text()
+    finally:
+        kill_group(launcher) if launcher.poll() is None else None
+    summary = launcher_summary(run_dir)
+    assert summary["lost"] == {} and summary["learner"]["loss/reward_nll"] is not None
+    planner = [s for s in summary["actors"].values() if s.get("mpc/plans")]
+    assert planner and planner[0]["mpc/segment_predicted_return"] is not None
