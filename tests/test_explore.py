@@ -143,6 +143,7 @@ def test_explore_refuses_bad_starts_and_keeps_the_good_one():
         received(encode(starts(nq=nq, nv=nv, env_id="HalfCheetah-v5"))),   # another env's states
         received(encode(starts(nq=nq + 1, nv=nv))),                          # wrong sizes
         received(encode(Stats(role="learner", id="0", metrics={}))),         # wrong kind
+        received(encode(Starts(**{**good.__dict__, "qvel": good.qvel * 1e30}))),  # no simulation visits it
         received(b"\x00garbage"),
         received(encode(good), attachment_error="bad_attachment"),
     ]
@@ -156,7 +157,7 @@ def test_explore_refuses_bad_starts_and_keeps_the_good_one():
     assert metrics["explore/starts_id"] == 7 and metrics["explore/starts_messages"] == 1
     assert metrics["rejected/starts_wrong_env"] == 1 and metrics["rejected/starts_bad_shape"] == 1
     assert metrics["rejected/starts_wrong_kind"] == 1 and metrics["rejected/starts_malformed"] == 1
-    assert metrics["rejected/starts_bad_attachment"] == 1
+    assert metrics["rejected/starts_bad_attachment"] == 1 and metrics["rejected/starts_out_of_range"] == 1
 
 
 def test_explore_waits_for_starts_once_it_played_its_seed_share():

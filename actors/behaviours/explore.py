@@ -32,6 +32,8 @@ from zforce.common.protocol import ProtocolError, Starts, decode
 
 log = logging.getLogger(__name__)
 
+MAX_STATE = 1e4   # |qpos|, |qvel| of a start state: far beyond what the MuJoCo tasks reach
+
 
 class ExploreBehaviour(PolicyBehaviour):
     record_state = True
@@ -76,6 +78,10 @@ class ExploreBehaviour(PolicyBehaviour):
                 if (message.qpos.shape[1], message.qvel.shape[1]) != self.sizes:
                     raise ProtocolError("bad_shape", f"states of sizes {message.qpos.shape[1]}/"
                                                      f"{message.qvel.shape[1]}, the env has {self.sizes}")
+                # Finite is not enough: a state no simulation visits (a velocity of 1e30) makes
+                # MuJoCo unstable, and every chunk after it would be refused by the learner.
+                if max(np.abs(message.qpos).max(), np.abs(message.qvel).max()) > MAX_STATE:
+                    raise ProtocolError("out_of_range", f"a state value beyond {MAX_STATE:g}")
             except ProtocolError as exc:
                 name = f"starts_{exc.reason}"
                 self.rejected[name] = self.rejected.get(name, 0) + 1
