@@ -17,7 +17,8 @@ reported is read back from the run's MCAP log and summary.json:
 
 Variants (planner settings on the same preset): ``latent`` (random shooting over z from the
 sequential prior, the paper), ``latent-cem`` (4 rounds of CEM, same rollout budget),
-``latent-fixed-prior`` (z ~ N(0, I), SeCTAR), ``action`` (shooting over actions, z from the
+``latent-fixed-prior`` (z ~ N(0, I), SeCTAR), ``latent-context`` (each plan from h re-run over
+the last 50 real steps only, the windows the model trains on; ``planner.context``), ``action`` (shooting over actions, z from the
 prior), ``ppo`` (the runtime's PPO on the task's reward).
 
     python bench/mbrl.py                                # both tasks, 5 variants, seeds 0 1 2, 20k steps
@@ -52,6 +53,8 @@ VARIANTS = {
     "latent": [],
     "latent-cem": ["planner.method=\"cem\"", "planner.iterations=4"],
     "latent-fixed-prior": ["planner.prior=\"fixed\""],
+    # plans from h re-run over the last mbrl.seq_len real steps only (planner.context)
+    "latent-context": ["planner.context=50"],
     "action": ["planner.space=\"action\""],
     "ppo": None,
 }

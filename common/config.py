@@ -164,6 +164,10 @@ class PlannerConfig:
     elites: int = 64                # cem: the best candidates refitted each round
     temperature: float = 0.5        # mppi: softmax temperature over returns (in units of their std)
     min_std: float = 0.05           # cem / mppi: the sampling std never shrinks below this
+    # The real history a plan starts from: 0, the whole episode so far (the paper: h after every
+    # real observation); L > 0, h re-run from the initial state over the last L real steps only,
+    # as the model is trained on windows (mbrl.seq_len) that start from the initial state.
+    context: int = 0
     # task: the environment's reward written as a function of predicted observations
     # (planner/rewards.py); learned: the model's reward head (model.reward_head = true).
     reward: str = choice("task", "learned", doc="what scores a candidate")
@@ -174,6 +178,8 @@ class PlannerConfig:
             raise ConfigError("planner.execute: need candidates >= 1, horizon >= 1 and 1 <= execute <= horizon")
         if not (self.iterations >= 1 and self.candidates // self.iterations >= max(2, min(self.elites, 2))):
             raise ConfigError("planner.iterations: >= 1, with at least 2 candidates per round")
+        if self.context < 0:
+            raise ConfigError("planner.context: >= 0 (0: the whole episode)")
         if not (self.elites >= 1 and self.temperature > 0 and self.min_std >= 0):
             raise ConfigError("planner.elites: elites >= 1, temperature > 0, min_std >= 0")
 

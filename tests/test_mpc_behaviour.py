@@ -130,3 +130,24 @@ def test_action_space_baseline_executes_the_planned_actions(space):
     _, plan = behaviour.planner.calls[-1]
     assert plan.latents is None
     np.testing.assert_allclose(actions, plan.actions[:, 0].numpy(), rtol=1e-6)
+
+
+def test_with_a_context_each_plan_starts_from_the_last_real_steps_only():
+    cfg = config(context=3)
+    behaviour, pool = build(cfg)
+    k = cfg.planner.execute
+    for _ in range(2 * k):
+        actions, _ = behaviour.act(pool.obs)
+        next_obs, rewards, term, trunc, _ = pool.step(actions)
+        behaviour.observe(next_obs, term | trunc, rewards)
+    model = behaviour.model
+    steps = behaviour.history[0][-4:]   # the plan about to be made reads the last 3 real steps
+    expected = model.start(steps[0][0][None])
+    for obs, z in steps[1:]:
+        expected = model.observe(expected, obs[None], z[None])
+    full = behaviour.recurrent[0][:1].clone()
+    behaviour.act(pool.obs)   # plans now
+    torch.testing.assert_close(behaviour.planner.calls[-1][1].latents.shape[1], k)
+    windowed = behaviour.recurrent[0][:1]
+    torch.testing.assert_close(windowed, expected[0], rtol=1e-5, atol=1e-6)
+    assert not torch.allclose(windowed, full)   # not the whole episode's state

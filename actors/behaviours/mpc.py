@@ -132,8 +132,25 @@ class MPCBehaviour(BaseBehaviour):
         return torch.cat([r[0] for r in rows]), torch.cat([r[1] for r in rows])
 
     # ------------------------------------------------------------------ acting
+    @torch.no_grad()
+    def _windowed(self, rows: np.ndarray):
+        """(h, c) of ``rows`` re-run from the initial state over their last ``planner.context``
+        real steps (observations and executed latents): the state a model trained on windows
+        of that length from the initial state knows."""
+        context = self.config.planner.context
+        out = []
+        for i in rows:
+            steps = self.history[i][-(context + 1):]
+            recurrent = self.model.start(steps[0][0][None])
+            for obs, z in steps[1:]:
+                recurrent = self.model.observe(recurrent, obs[None], z[None])
+            out.append(recurrent)
+        return torch.cat([r[0] for r in out]), torch.cat([r[1] for r in out])
+
     def _plan(self, rows: np.ndarray) -> None:
         index = torch.as_tensor(rows, device=self.device)
+        if self.config.planner.context:
+            self.recurrent[0][index], self.recurrent[1][index] = self._windowed(rows)
         recurrent = (self.recurrent[0][index], self.recurrent[1][index])
         # The task's own state that the reward carries along each candidate (the wheeled task's
         # goal index), read from the real envs.
