@@ -171,18 +171,24 @@ def test_killed_learner_is_restarted_with_resume_and_the_run_completes(tmp_path)
     check_every_chunk_accounted(run_dir)
 
 
-@pytest.mark.parametrize("kill_at", [2000, 7000], ids=["mid-run", "just-before-the-end"])
-def test_killed_recorder_is_restarted_and_the_run_completes_with_nothing_lost(tmp_path, kill_at):
-    # just-before-the-end: the run reaches its budget while the new recorder is still starting;
-    # the actors must not leave (taking the history it needs) before it is up.
+@pytest.mark.parametrize("when", ["mid-run", "stopped-while-it-restarts"])
+def test_killed_recorder_is_restarted_and_the_run_completes_with_nothing_lost(tmp_path, when):
+    # stopped-while-it-restarts: the run is told to stop (Ctrl-C) while the new recorder is still
+    # starting; the actors must not leave (taking the history it needs) before it is up.
     run_dir, log_path = tmp_path / "run", tmp_path / "launch.log"
+    budget = 10_000 if when == "mid-run" else 1_000_000
     launcher = start_debug(run_dir, log_path, "--set", "recorder.flush_interval_s=0.2",
-                           "--set", "launch.progress_interval_s=0.1", env_steps=10_000)
+                           "--set", "launch.progress_interval_s=0.1", env_steps=budget)
     try:
         pid = wait_for(lambda: pids_of(log_path.read_text(), "recorder"), 60, "the recorder to start")[0]
-        wait_for(lambda: learner_received(log_path) >= kill_at, 90, "the run to be under way", interval=0.02)
+        wait_for(lambda: learner_received(log_path) >= 2000, 90, "the run to be under way", interval=0.02)
         os.kill(pid, signal.SIGKILL)
-        assert launcher.wait(240) == 0, log_path.read_text()
+        if when == "mid-run":
+            assert launcher.wait(240) == 0, log_path.read_text()
+        else:
+            wait_for(lambda: "starting the recorder as instance 1-" in log_path.read_text(), 30,
+                     "the recorder's restart", interval=0.01)
+            assert stop(launcher, 240) == 0, log_path.read_text()
     finally:
         kill_group(launcher) if launcher.poll() is None else None
     assert "the recorder died (exit -9); restarting it (1/3)" in log_path.read_text()
