@@ -57,7 +57,7 @@ class MPCBehaviour(BaseBehaviour):
         self.generator = torch.Generator(device=self.device).manual_seed(seed)
         self.version, self.sha = -1, ""
         self._load(weights, checked_state(weights, self.model))
-        self.planner: Planner | None = None
+        self.planner = None           # a zforce.planner.Planner, built in attach
         self.pool = None
         self.recurrent = None
         self.z = None
@@ -115,42 +115,30 @@ class MPCBehaviour(BaseBehaviour):
         self.held = None
         self._load(weights, state)
         self.planner.set_model(self.model)
-        self.recurrent = self._refilter() if self.recurrent is not None else None
+        # h under the new model: each env's episode so far run through it again.
+        self.recurrent = self._rerun(range(len(self.history))) if self.recurrent is not None else None
         return True
 
     @torch.no_grad()
-    def _refilter(self):
-        """Each env's (h, c) under the new model: its episode's real observations and the
-        latents it executed, run through the forward LSTM again."""
-        rows = []
-        for steps in self.history:
-            obs0 = steps[0][0][None]
-            recurrent = self.model.start(obs0)
-            for obs, z in steps[1:]:
-                recurrent = self.model.observe(recurrent, obs[None], z[None])
-            rows.append(recurrent)
-        return torch.cat([r[0] for r in rows]), torch.cat([r[1] for r in rows])
-
-    # ------------------------------------------------------------------ acting
-    @torch.no_grad()
-    def _windowed(self, rows: np.ndarray):
-        """(h, c) of ``rows`` re-run from the initial state over their last ``planner.context``
-        real steps (observations and executed latents): the state a model trained on windows
-        of that length from the initial state knows."""
-        context = self.config.planner.context
+    def _rerun(self, rows, context: int = 0):
+        """(h, c) of the envs ``rows`` re-run through the current model from the initial state
+        over their real history (observations and the latents they executed): the whole
+        episode so far, or its last ``context`` steps."""
         out = []
         for i in rows:
-            steps = self.history[i][-(context + 1):]
+            steps = self.history[i][-(context + 1):] if context else self.history[i]
             recurrent = self.model.start(steps[0][0][None])
             for obs, z in steps[1:]:
                 recurrent = self.model.observe(recurrent, obs[None], z[None])
             out.append(recurrent)
         return torch.cat([r[0] for r in out]), torch.cat([r[1] for r in out])
 
+    # ------------------------------------------------------------------ acting
     def _plan(self, rows: np.ndarray) -> None:
         index = torch.as_tensor(rows, device=self.device)
         if self.config.planner.context:
-            self.recurrent[0][index], self.recurrent[1][index] = self._windowed(rows)
+            # The state a model trained on windows of that length from the initial state knows.
+            self.recurrent[0][index], self.recurrent[1][index] = self._rerun(rows, self.config.planner.context)
         recurrent = (self.recurrent[0][index], self.recurrent[1][index])
         # The task's own state that the reward carries along each candidate (the wheeled task's
         # goal index), read from the real envs.
