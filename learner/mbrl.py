@@ -28,7 +28,6 @@ run's MCAP log: every chunk there goes into the buffer; those above the checkpoi
 from __future__ import annotations
 
 import collections
-import contextlib
 import dataclasses
 import json
 import logging
@@ -52,21 +51,12 @@ from zforce.common.recording import read_log
 from zforce.common.topics import Topics
 from zforce.common.weights import load_optimizer, optimizer_tensors, to_message
 from zforce.learner import ppo
-from zforce.learner.elbo import backpropagate, kl_weight, objective
+from zforce.learner.elbo import backpropagate, kl_weight, objective, precision_context
 from zforce.learner.intake import Intake, Ledger, VersionMap
 from zforce.learner.replay import ReplayBuffer
 from zforce.learner.shell import Method
 
 log = logging.getLogger(__name__)
-
-try:  # the bf16 training helper, where learner/elbo.py provides it
-    from zforce.learner.elbo import precision_context
-except ImportError:  # pragma: no cover - until it lands
-    def precision_context(precision: str, device="cpu"):
-        """Autocast to bfloat16 for "bfloat16" (weights and optimiser state stay fp32); nothing for "float32"."""
-        if precision == "bfloat16":
-            return torch.autocast(torch.device(device).type, dtype=torch.bfloat16)
-        return contextlib.nullcontext()
 
 
 # ------------------------------------------------------------------------ exploration reward

@@ -336,8 +336,6 @@ def test_mbrl_resume_rebuilds_the_replay_buffer_from_the_log(tmp_path, rollout):
     assert resumed.model_updates == before + 5
 
 
-@pytest.mark.skipif(not hasattr(__import__("zforce.learner.elbo").learner.elbo, "precision_context"),
-                    reason="bf16 training needs learner/elbo.py: precision_context (the model's bf16 work)")
 def test_mbrl_model_update_in_bfloat16(tmp_path, rollout):
     config = mbrl_config(precision="bfloat16")
     method = MBRLMethod(config, tmp_path)
