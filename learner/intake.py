@@ -123,28 +123,33 @@ class Intake:
             self._drop(self.queue.popleft(), "overflow")
         return message
 
+    def check(self, payload: bytes, key: str | None = None, attachment_error: str = "") -> TrajectoryChunk:
+        """Every check a chunk passes (sender, decoding, shapes, env, logp where needed, not
+        seen before), counting and marking nothing; ProtocolError with the reason otherwise."""
+        message = decode_from_actor(payload, key, attachment_error, TrajectoryChunk, "traj", MAX_TRAJ_BYTES)
+        check_chunk_against_space(message, self.spec.obs_shape, self.spec.act_shape)
+        if message.env_id != self.spec.env_id:
+            raise ProtocolError("wrong_env", f"{message.env_id} != {self.spec.env_id}")
+        if self.need_logp and message.logp is None:
+            # PPO's ratio needs the behaviour's log-probabilities (a random actor's
+            # chunks have none): refused and counted, not queued.
+            raise ProtocolError("missing_logp", f"{message.behaviour} chunk without logp; PPO needs it")
+        if message.seq in self.ledger.seen.get(message.actor, ()):
+            raise ProtocolError("duplicate", f"{message.actor} seq {message.seq}")
+        return message
+
     def validate(self, payload: bytes, key: str | None = None, attachment_error: str = "") -> TrajectoryChunk | None:
         """The checks of :meth:`offer` without its queue (for a method that keeps its own, as
         mbrl's replay buffer): a valid chunk is marked seen and counted as received; a bad
         payload is counted under ``rejected`` by reason and gives None."""
         try:
-            message = decode_from_actor(payload, key, attachment_error, TrajectoryChunk, "traj", MAX_TRAJ_BYTES)
-            check_chunk_against_space(message, self.spec.obs_shape, self.spec.act_shape)
-            if message.env_id != self.spec.env_id:
-                raise ProtocolError("wrong_env", f"{message.env_id} != {self.spec.env_id}")
-            if self.need_logp and message.logp is None:
-                # PPO's ratio needs the behaviour's log-probabilities (a random actor's
-                # chunks have none): refused and counted, not queued.
-                raise ProtocolError("missing_logp", f"{message.behaviour} chunk without logp; PPO needs it")
-            seen = self.ledger.seen.setdefault(message.actor, set())
-            if message.seq in seen:
-                raise ProtocolError("duplicate", f"{message.actor} seq {message.seq}")
+            message = self.check(payload, key, attachment_error)
         except ProtocolError as exc:
             self.rejected[exc.reason] += 1
             if sum(self.rejected.values()) <= 20 or self.rejected[exc.reason] == 1:
                 log.warning("rejected trajectory payload: %s", exc)
             return None
-        seen.add(message.seq)
+        self.ledger.seen.setdefault(message.actor, set()).add(message.seq)
         self.received_steps += message.steps
         self.received_chunks += 1
         return message

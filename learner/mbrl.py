@@ -45,8 +45,7 @@ from zforce.common.imitation import NormalisedModel
 from zforce.common.model import ModelConfig
 from zforce.common.policy import GaussianPolicy
 from zforce.common.process import StopFlag, drain_until_quiet
-from zforce.common.protocol import (MAX_TRAJ_BYTES, ProtocolError, Starts, TrajectoryChunk, Weights,
-                                    check_chunk_against_space, decode_from_actor, encode, peek)
+from zforce.common.protocol import ProtocolError, Starts, TrajectoryChunk, Weights, encode, peek
 from zforce.common.recording import read_log
 from zforce.common.topics import Topics
 from zforce.common.weights import load_optimizer, optimizer_tensors, to_message
@@ -433,19 +432,13 @@ class MBRLMethod(Method):
         return rebuilt
 
     def _booked_before(self, payload: bytes, key: str) -> TrajectoryChunk | None:
-        """A chunk an earlier incarnation booked, checked as live data is (sender, shapes, env)
-        but not counted again; None for a payload that fails or a second copy."""
+        """A chunk an earlier incarnation booked, checked as live data is (Intake.check) but
+        not counted again; None for a payload that fails or a second copy."""
         try:
-            chunk = decode_from_actor(payload, key, "", TrajectoryChunk, "traj", MAX_TRAJ_BYTES)
-            check_chunk_against_space(chunk, self.spec.obs_shape, self.spec.act_shape)
-            if chunk.env_id != self.spec.env_id:
-                raise ProtocolError("wrong_env", chunk.env_id)
+            chunk = self.intake.check(payload, key)
         except ProtocolError:
             return None  # refused and counted when it first came
-        seen = self.intake.ledger.seen.setdefault(chunk.actor, set())
-        if chunk.seq in seen:
-            return None
-        seen.add(chunk.seq)
+        self.intake.ledger.seen.setdefault(chunk.actor, set()).add(chunk.seq)
         return chunk
 
     # -------------------------------------------------------------------------- reporting, stopping
