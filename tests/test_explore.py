@@ -172,4 +172,4 @@ def test_explore_waits_for_starts_once_it_played_its_seed_share():
     assert not behaviour.ready()   # 6 plain steps played: wait for the learner's start states
     model = pool.envs[0].unwrapped.model
     bus.subscription.items.append(received(encode(starts(nq=model.nq, nv=model.nv))))
-    assert behaviour.ready() and len(behaviour.restores()) == 0  # segments of 3 < 5 steps: not yet
+    assert len(behaviour.restores()) == 0 and behaviour.ready()  # segments of 3 < 5 steps: not yet

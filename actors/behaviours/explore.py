@@ -92,13 +92,10 @@ class ExploreBehaviour(PolicyBehaviour):
             self.counts["starts_messages"] += 1
 
     def ready(self) -> bool:
-        """Called after ``restores``: False while an env waits for a start state, or (before the
-        first starts) once the seed share is played."""
+        """Called after ``restores`` (which took in any new starts message): False while an env
+        waits for a start state, or (before the first starts) once the seed share is played."""
         if self.starts is None:
-            if self.subscription is not None:
-                self._take_starts()
-            if self.starts is None:
-                return not self.seed_steps or self.plain_steps < self.seed_steps
+            return not self.seed_steps or self.plain_steps < self.seed_steps
         return not self.waiting.any()
 
     def observe(self, next_obs: np.ndarray, done: np.ndarray, rewards: np.ndarray) -> None:
