@@ -71,8 +71,9 @@ def test_debug_mbrl_runs_the_whole_loop_and_loses_nothing(tmp_path):
     plain = sum(c.steps for c in by_behaviour["explore"] if c.time_ns < first_restore)
     assert plain <= 400 + 2 * 25, plain  # mbrl.seed_steps, plus the chunks open at the switch
     # Both weight streams rise monotonically as published.
+    weights = messages(run_dir, "weights")
     for stream in ("model", "policy"):
-        versions = [m.version for key, m in messages(run_dir, "weights") if key.endswith(f"/{stream}")]
+        versions = [m.version for key, m in weights if key.endswith(f"/{stream}")]
         assert len(versions) >= 2 and versions == sorted(versions), (stream, versions)
     learner = summary["learner"]
     assert learner["learner/updates"] > 0 and learner["mbrl/starts_published"] >= 1

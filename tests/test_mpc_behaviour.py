@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from zforce.actors.behaviours.mpc import MPCBehaviour
-from zforce.common.config import EnvConfig, RunConfig, resolve
+from zforce.common.config import RunConfig, resolve
 from zforce.common.envs import EnvPool
 from zforce.common.imitation import NormalisedModel
 from zforce.common.model import ModelConfig
