@@ -9,9 +9,12 @@ get them back, under our own timeouts and retries:
 
     actor:    history = ChunkHistory(recovery_s, max_bytes); history.add(seq, payload, stamp)
               bus.serve_many(topics.history(name), history.replies)       # ?from=A&to=B
-    recorder: fetch(bus, topics.history(name), missing_seqs) -> replies (payload + stamp)
+    receiver: seen = SeenChunks(...); seen.add(actor, seq) per chunk that came
+              refetch(bus, topics, actor, seen.gaps(actor)) -> the chunks found, as Received
 
-Bounded by age (``bus.recovery_s``) and bytes (``bus.history_mib``), like the Zenoh cache.
+Bounded by age (``bus.recovery_s``) and bytes (``bus.history_mib``), like the Zenoh cache. The
+receivers are the recorder (deploy/recorder.py) and the learner (learner/refill.py): both keep a
+:class:`SeenChunks`, so each knows the seqs it lacks and counts what no history holds any more.
 """
 
 from __future__ import annotations
@@ -19,9 +22,16 @@ from __future__ import annotations
 import collections
 import threading
 import time
-from typing import Iterator
+from typing import TYPE_CHECKING, Iterator
+
+from zforce.common.protocol import peek
+
+if TYPE_CHECKING:
+    from zforce.common.bus import Bus, Received
+    from zforce.common.topics import Topics
 
 MAX_RANGE = 4096  # seqs per request: a query cannot ask an actor to send without bound
+MAX_GAPS = 16 * MAX_RANGE  # seqs one gaps() call lists: a forged "published" count cannot make it loop
 
 
 class ChunkHistory:
@@ -80,3 +90,116 @@ def ranges(seqs: list[int], limit: int = MAX_RANGE) -> list[tuple[int, int]]:
         else:
             out.append((seq, seq))
     return out
+
+
+class SeenChunks:
+    """Every (actor, seq) a receiver has, and the seqs missing among them.
+
+    Zenoh's miss detection only sees gaps after a publisher's first sample that reached us, so
+    a receiver that was stopped before an actor's first chunk arrived would never hear of the
+    chunks it missed. An actor numbers its chunks 0, 1, 2, ...: a seq below the highest one
+    seen that never came is missing too. Recovered chunks arrive late, so a seq only counts once
+    a higher one has been known for ``grace_s`` (``final=True``: at once).
+    """
+
+    def __init__(self, initial: set[tuple[str, int]], grace_s: float = 10.0):
+        self.grace_s = grace_s
+        self._seqs: dict[str, set[int]] = collections.defaultdict(set)
+        self._top: dict[str, int] = {}
+        self._low: dict[str, int] = collections.defaultdict(int)  # every seq below it is present
+        self._marks: dict[str, collections.deque] = collections.defaultdict(collections.deque)
+        for actor, seq in initial:
+            self.add(actor, seq)
+
+    def __len__(self) -> int:
+        return sum(len(seqs) for seqs in self._seqs.values())
+
+    def published(self, actor: str, chunks: int) -> None:
+        """An actor's stats say it published ``chunks``: its seqs up to chunks - 1 are due, also
+        those after the last one that reached us (a tail no later seq would reveal)."""
+        if chunks > 0:
+            self._seqs[actor]  # an actor none of whose chunks came is due too
+            self._top[actor] = max(chunks - 1, self._top.get(actor, -1))
+
+    def through(self, actor: str, seq: int) -> None:
+        """Every seq of ``actor`` up to ``seq`` is accounted for elsewhere (a learner's
+        checkpoint resolved them): none of them is missing."""
+        if seq >= 0:
+            self._seqs[actor]
+            self._low[actor] = max(self._low[actor], seq + 1)
+            self._top[actor] = max(seq, self._top.get(actor, -1))
+
+    def gaps(self, actor: str, limit: int = MAX_GAPS) -> list[int]:
+        """The seqs of ``actor`` below its highest known one that never came (the first ``limit``)."""
+        seqs, low = self._seqs.get(actor, set()), self._low.get(actor, 0)
+        while low in seqs:
+            low += 1
+        out = []
+        for seq in range(low, self._top.get(actor, -1) + 1):
+            if seq not in seqs:
+                out.append(seq)
+                if len(out) >= limit:
+                    break
+        return out
+
+    def actors(self) -> list[str]:
+        return list(self._seqs)
+
+    def counts(self) -> dict[str, int]:
+        """Actor -> distinct chunks recorded (an actor's stop waits for its own to reach its seq)."""
+        return {actor: len(seqs) for actor, seqs in self._seqs.items()}
+
+    def add(self, actor: str, seq: int) -> bool:
+        """False when (actor, seq) came before (or lies below a ``through``)."""
+        seqs = self._seqs[actor]
+        if seq in seqs or seq < self._low[actor]:
+            return False
+        seqs.add(seq)
+        self._top[actor] = max(seq, self._top.get(actor, -1))
+        return True
+
+    def missing(self, final: bool = False) -> dict[str, int]:
+        """Actor -> seqs below its settled highest seq that never came."""
+        now = time.monotonic()
+        out = {}
+        for actor, seqs in self._seqs.items():
+            marks = self._marks[actor]
+            marks.append((now, self._top[actor]))
+            while len(marks) > 1 and marks[1][0] <= now - self.grace_s:
+                marks.popleft()  # keep the newest mark that is old enough, and younger ones
+            settled = self._top[actor] if final else (marks[0][1] if marks[0][0] <= now - self.grace_s else -1)
+            low = self._low[actor]
+            while low in seqs:
+                low += 1
+            self._low[actor] = low
+            if settled >= low:
+                out[actor] = settled - low + 1 - sum(1 for seq in seqs if low < seq <= settled)
+        return out
+
+
+REFETCH_TIMEOUT_S = 5.0  # one request; an actor answers at once with what its history holds
+REFETCH_RANGES = 16      # requests per actor per round (a long run of gaps is one request)
+
+
+def refetch(bus: "Bus", topics: "Topics", actor: str, seqs: list[int], timeout_s: float = REFETCH_TIMEOUT_S,
+            max_requests: int = REFETCH_RANGES) -> tuple[list["Received"], int]:
+    """Ask ``actor``'s chunk history for ``seqs``: the chunks that came back, as Received on the
+    actor's traj key with their original time stamps, and how many replies were refused (not
+    that actor's chunk, or no seq). Stops at the first request nothing answers (out of its
+    history, or a hung actor: one wait per round, not one per range)."""
+    from zforce.common.bus import Received
+
+    found, bad = [], 0
+    for first, last in ranges(seqs)[:max_requests]:
+        replies = bus.query(f"{topics.history(actor)}?from={first};to={last}", timeout_s=timeout_s,
+                            every_reply=True)
+        if not replies:
+            break
+        for received in replies:
+            header = peek(received.payload)
+            if header is None or header.actor != actor or header.seq is None:
+                bad += 1
+            elif first <= header.seq <= last:
+                found.append(Received(topics.traj(actor), received.payload, received.publish_time_ns,
+                                      received.receive_time_ns, received.attachment_error))
+    return found, bad

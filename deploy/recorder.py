@@ -29,10 +29,10 @@ from pathlib import Path
 import msgpack
 import zenoh
 
-from zforce.common.bus import Bus, Received
+from zforce.common.bus import Bus
 from zforce.common.config import RunConfig, to_dict
 from zforce.common.process import StopFlag, drain_until_quiet
-from zforce.common.history import ranges
+from zforce.common.history import SeenChunks, refetch as refetch_from
 from zforce.common.protocol import ProtocolError, Stats, decode, encode, peek
 from zforce.common.recording import RunLog, read_log
 from zforce.common.topics import split
@@ -57,80 +57,7 @@ def recorded_chunks(run_dir: Path, stem: str = "log") -> set[tuple[str, int]]:
     return seen
 
 
-class SeenChunks:
-    """Every (actor, seq) recorded in this folder, and the seqs missing among them.
-
-    Zenoh's miss detection only sees gaps after a publisher's first sample that reached us, so
-    a recorder that was stopped before an actor's first chunk arrived would never hear of the
-    chunks it missed. An actor numbers its chunks 0, 1, 2, ...: a seq below the highest one
-    seen that never came is missing too. Recovered chunks arrive late, so a seq only counts once
-    a higher one has been known for ``grace_s`` (``final=True``: at once).
-    """
-
-    def __init__(self, initial: set[tuple[str, int]], grace_s: float = 10.0):
-        self.grace_s = grace_s
-        self._seqs: dict[str, set[int]] = collections.defaultdict(set)
-        self._top: dict[str, int] = {}
-        self._low: dict[str, int] = collections.defaultdict(int)  # every seq below it is present
-        self._marks: dict[str, collections.deque] = collections.defaultdict(collections.deque)
-        for actor, seq in initial:
-            self.add(actor, seq)
-
-    def __len__(self) -> int:
-        return sum(len(seqs) for seqs in self._seqs.values())
-
-    def published(self, actor: str, chunks: int) -> None:
-        """An actor's stats say it published ``chunks``: its seqs up to chunks - 1 are due, also
-        those after the last one that reached us (a tail no later seq would reveal)."""
-        if chunks > 0:
-            self._seqs[actor]  # an actor none of whose chunks came is due too
-            self._top[actor] = max(chunks - 1, self._top.get(actor, -1))
-
-    def gaps(self, actor: str) -> list[int]:
-        """The seqs of ``actor`` below its highest known one that were never recorded."""
-        seqs, low = self._seqs.get(actor, set()), self._low.get(actor, 0)
-        while low in seqs:
-            low += 1
-        return [seq for seq in range(low, self._top.get(actor, -1) + 1) if seq not in seqs]
-
-    def actors(self) -> list[str]:
-        return list(self._seqs)
-
-    def counts(self) -> dict[str, int]:
-        """Actor -> distinct chunks recorded (an actor's stop waits for its own to reach its seq)."""
-        return {actor: len(seqs) for actor, seqs in self._seqs.items()}
-
-    def add(self, actor: str, seq: int) -> bool:
-        """False when (actor, seq) was recorded before."""
-        seqs = self._seqs[actor]
-        if seq in seqs:
-            return False
-        seqs.add(seq)
-        self._top[actor] = max(seq, self._top.get(actor, -1))
-        return True
-
-    def missing(self, final: bool = False) -> dict[str, int]:
-        """Actor -> seqs below its settled highest seq that were never recorded."""
-        now = time.monotonic()
-        out = {}
-        for actor, seqs in self._seqs.items():
-            marks = self._marks[actor]
-            marks.append((now, self._top[actor]))
-            while len(marks) > 1 and marks[1][0] <= now - self.grace_s:
-                marks.popleft()  # keep the newest mark that is old enough, and younger ones
-            settled = self._top[actor] if final else (marks[0][1] if marks[0][0] <= now - self.grace_s else -1)
-            low = self._low[actor]
-            while low in seqs:
-                low += 1
-            self._low[actor] = low
-            if settled >= low:
-                out[actor] = settled - low + 1 - sum(1 for seq in seqs if low < seq <= settled)
-        return out
-
-
 REFETCH_EVERY_S = 2.0    # how often missing chunks are asked for again
-REFETCH_TIMEOUT_S = 5.0  # one request; an actor answers at once with what its history holds
-REFETCH_RANGES = 16      # requests per actor per round (a long run of gaps is one request)
 MAX_ACTOR_COUNTS = 256  # per-actor chunk counts in one stats message (the protocol caps it at 512 metrics)
 
 
@@ -235,22 +162,13 @@ def run_recorder(config: RunConfig, run_dir: Path, recorder_id: str = "0") -> in
             if due:
                 log.info("recorder: asking %s's history for %d missing chunks (seq %d..%d)", actor, len(due),
                          due[0], due[-1])
-            for first, last in ranges(due)[:REFETCH_RANGES]:
-                replies = bus.query(f"{topics.history(actor)}?from={first};to={last}",
-                                    timeout_s=REFETCH_TIMEOUT_S, every_reply=True)
-                if not replies:
-                    break  # out of its history, or not answering (hung): no more waits on it this round
-                for received in replies:
-                    header = peek(received.payload)
-                    if header is None or header.actor != actor or header.seq is None:
-                        rejected["bad_refetch"] += 1
-                        continue
-                    if not first <= header.seq <= last:
-                        continue
-                    before = len(seen)
-                    write(Received(topics.traj(actor), received.payload, received.publish_time_ns,
-                                   received.receive_time_ns, received.attachment_error))
-                    got += len(seen) - before
+            found, bad = refetch_from(bus, topics, actor, due)
+            if bad:
+                rejected["bad_refetch"] += bad
+            for received in found:
+                before = len(seen)
+                write(received)
+                got += len(seen) - before
         return got
 
     def lost(final: bool = False) -> dict[str, int]:

@@ -34,13 +34,14 @@ import torch
 
 from zforce.common.bus import Bus, Received
 from zforce.common.config import RunConfig
-from zforce.common.process import StopFlag
+from zforce.common.process import StopFlag, drain_until_quiet
 from zforce.common.protocol import Stats, Weights, encode
 from zforce.common.weights import (CheckpointError, load_checkpoint, note_published,
                                    save_checkpoint, version_after)
 from zforce.learner.intake import Ledger
 from zforce.learner.journal import FOLDER as JOURNAL_FOLDER
 from zforce.learner.journal import Journal, WriteFailed, journal_paths, merge_journals
+from zforce.learner.refill import Refill
 
 log = logging.getLogger(__name__)
 
@@ -60,6 +61,9 @@ class Method(Protocol):
     checkpoint_name: str          # checkpoints/<name>-v<version of streams[0]>.safetensors
     inputs: tuple[str, ...] = ()  # what it takes from the bus: "traj" (traj/**), "episodes" (episodes/**)
     resumed_from: int | None = None  # the checkpoint version it was restored from
+    # Per actor, the seq through which earlier incarnations resolved every chunk (a restored
+    # checkpoint's last_seq): the shell's gap bookkeeping (learner/refill.py) starts above it.
+    resolved_before: dict[str, int] = {}
 
     @property
     def done(self) -> bool:
@@ -261,9 +265,19 @@ def _run(cls, config: RunConfig, run_dir: Path, learner_id: str, resume: bool) -
         subscriptions = []
         # Data subscriptions recover what they missed while this learner was paused or slow from
         # the publishers' history (bus.recovery_s); what is gone beyond it goes out as lost/*.
+        # Chunks also by seq (learner/refill.py): from the actors' own history, then the log.
+        refill = None
         if "traj" in method.inputs:
+            offer_traj = method.offer_traj
+            if method.ledger is not None:
+                refill = Refill(bus, run_dir, method.offer_traj, method.ledger.seen, method.resolved_before)
+
+                def offer_traj(received: Received) -> None:
+                    refill.note(received)
+                    method.offer_traj(received)
+
             subscriptions.append((bus.subscribe(bus.topics.traj(), capacity=config.learner.queue_chunks,
-                                                recover=True), method.offer_traj))
+                                                recover=True), offer_traj))
         if "episodes" in method.inputs:
             subscriptions.append((bus.subscribe(bus.topics.episodes(), capacity=4096, recover=True),
                                   method.offer_episode))
@@ -285,7 +299,10 @@ def _run(cls, config: RunConfig, run_dir: Path, learner_id: str, resume: bool) -
             if len(versions) > 1:
                 metrics.update({f"learner/version/{s}": v for s, v in versions.items()})
             for subscription, _ in subscriptions:
-                metrics.update({f"lost/learner/{key.split('/', 2)[2]}": n for key, n in subscription.misses().items()})
+                metrics.update({f"lost/learner/{key.split('/', 2)[2]}": n for key, n in subscription.misses().items()
+                                if refill is None or not key.startswith(bus.topics.traj(""))})
+            if refill is not None:  # chunks: the seq bookkeeping is exact (Zenoh's count is not, once refilled)
+                metrics.update({**refill.lost(final), **refill.metrics()})
             stats_pub.put(encode(Stats(role="learner", id=learner_id, metrics=metrics)))
 
         def drain(limit: int = 4096) -> int:
@@ -316,6 +333,8 @@ def _run(cls, config: RunConfig, run_dir: Path, learner_id: str, resume: bool) -
                     write_checkpoint(method, checkpoints, config.learner.keep_checkpoints, journal)
             elif got == 0:
                 time.sleep(0.002)
+            if refill is not None and refill.round():
+                last_activity = time.monotonic()
             now = time.monotonic()
             if journal is not None and now - last_journal >= JOURNAL_INTERVAL_S:
                 journal.write(method.ledger)
@@ -324,6 +343,9 @@ def _run(cls, config: RunConfig, run_dir: Path, learner_id: str, resume: bool) -
                 was_done = method.done
                 publish_stats()
                 last_stats = now
+        if refill is not None:  # what is still on its way first, then what never came, from the log
+            drain_until_quiet(drain)
+            refill.final()
         method.finish(drain)
         publish_moved()
         write_checkpoint(method, checkpoints, config.learner.keep_checkpoints, journal)

@@ -323,7 +323,7 @@ def test_history_is_sized_by_time_and_bounded_by_memory():
 
 
 def test_seen_chunks_counts_gaps_once_settled():
-    from zforce.deploy.recorder import SeenChunks
+    from zforce.common.history import SeenChunks
 
     seen = SeenChunks({("a", 0), ("a", 1)}, grace_s=0.2)
     assert not seen.add("a", 1) and seen.add("a", 5) and seen.add("b", 3)
