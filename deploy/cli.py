@@ -6,7 +6,9 @@ import argparse
 import json
 import logging
 import os
+import re
 import sys
+import zlib
 from pathlib import Path
 
 from zforce.common.config import ConfigError, RunConfig, dumps_toml
@@ -90,12 +92,32 @@ def cmd_launch(args) -> int:
 
 
 def cmd_learner(args) -> int:
-    from zforce.learner.shell import run
+    from zforce.learner.shell import has_learner_trace, run
 
     config = _resolve(args)
     _check_env(config)
+    run_dir = _run_dir(config)
+    # A container restarted in place runs the same command again: it must resume, not start over.
+    resume = args.resume or (args.resume_existing and has_learner_trace(run_dir))
     # The shell runs the method learner.method names (registry: learner/methods.py).
-    return run(config, _run_dir(config), learner_id=args.instance, resume=args.resume)
+    return run(config, run_dir, learner_id=args.instance, resume=resume)
+
+
+# An actor's name is a key-expression segment (traj/<name>, stats/actor/<name>): no '/', '*',
+# '$', '?', '#'. Pod names (DNS labels and subdomains: a-z, 0-9, '-', '.') fit.
+ACTOR_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,252}")
+
+
+def actor_name(name: str | None, new_incarnation: bool) -> str:
+    """The incarnation's name: ``name`` (with ``.<random hex>`` for ``--new-incarnation``), or a
+    random one. Raises ConfigError for a name that cannot be a key segment."""
+    if name is None:
+        return f"x{os.getpid()}.{os.urandom(3).hex()}"
+    full = f"{name}.{os.urandom(4).hex()}" if new_incarnation else name
+    if not ACTOR_NAME.fullmatch(full):
+        raise ConfigError(f"--name {name!r}: letters, digits, '.', '_' and '-' only, starting with a letter "
+                          f"or digit, at most 253 characters in all (it is a key-expression segment)")
+    return full
 
 
 def cmd_actor(args) -> int:
@@ -103,8 +125,14 @@ def cmd_actor(args) -> int:
 
     config = _resolve(args)
     _check_env(config)
-    name = args.name or f"x{os.getpid()}.{os.urandom(3).hex()}"
-    return run_actor(config, name, config.seed if args.seed is None else args.seed)
+    name = actor_name(args.name, args.new_incarnation)
+    seed = args.seed
+    if seed is None:
+        # A fixed name keeps the config's seed (reproducible); a random suffix gives each
+        # incarnation its own, so that replicas started from one command do not all step alike.
+        seed = config.seed if not args.new_incarnation else (config.seed * 1_000_003 + zlib.crc32(name.encode()))
+    log.info("actor %s, seed %d", name, seed)
+    return run_actor(config, name, seed)
 
 
 def cmd_record(args) -> int:
@@ -152,6 +180,16 @@ def cmd_trace(args) -> int:
     return 0
 
 
+def cmd_watch(args) -> int:
+    from zforce.deploy.watch import run_watch
+
+    if args.interval <= 0 or (args.for_s is not None and args.for_s <= 0):
+        raise ConfigError("--interval and --for: seconds > 0")
+    if args.run is not None and not re.fullmatch(r"[A-Za-z0-9_-]+", args.run):
+        raise ConfigError(f"--run {args.run!r}: a run name is letters, digits, '-' and '_' only")
+    return run_watch(args.connect, args.run, args.interval, args.for_s, args.once)
+
+
 def cmd_replay(args) -> int:
     from zforce.deploy.replay import replay
 
@@ -178,12 +216,19 @@ def build_parser() -> argparse.ArgumentParser:
                         "before its first, from the initial weights; refused in a folder no learner ran in)")
     p.add_argument("--instance", default="0", metavar="ID",
                    help="this incarnation's id: its stats go out on stats/learner/<ID> (default 0)")
+    p.add_argument("--resume-existing", action="store_true",
+                   help="--resume when the run folder holds an earlier learner's checkpoints or journal, "
+                        "start afresh otherwise (a container that restarts the learner in place)")
     p.set_defaults(func=cmd_learner)
 
     p = sub.add_parser("actor", help="run one actor process alone")
     _config_args(p)
     p.add_argument("--name", help="this incarnation's name, unique in the run (default: random)")
-    p.add_argument("--seed", type=int, help="environment and policy seed (default: the config's)")
+    p.add_argument("--new-incarnation", action="store_true",
+                   help="append .<random hex> to --name at every start: a container restarted in place "
+                        "(same pod name) is a new incarnation, so no (actor, seq) repeats")
+    p.add_argument("--seed", type=int, help="environment and policy seed (default: the config's; with "
+                                             "--new-incarnation, one derived from it and the name)")
     p.set_defaults(func=cmd_actor)
 
     p = sub.add_parser("record", help="run the recorder alone: every key of the run to MCAP")
@@ -197,6 +242,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="endpoint to listen on (default tcp/0.0.0.0:7447)")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="other routers")
     p.set_defaults(func=cmd_router)
+
+    p = sub.add_parser("watch", help="print a run's progress line (as launch does) from any machine on its bus")
+    p.add_argument("--connect", action="append", required=True, metavar="ENDPOINT",
+                   help="the run's router or launcher, e.g. tcp/10.0.0.1:7447 (repeatable)")
+    p.add_argument("--run", help="the run's name (default: the one run on the bus)")
+    p.add_argument("--interval", type=float, default=2.0, metavar="S", help="seconds between lines (default 2)")
+    until = p.add_mutually_exclusive_group()
+    until.add_argument("--once", action="store_true", help="listen one interval, print one line, exit")
+    until.add_argument("--for", dest="for_s", type=float, metavar="S", help="print lines for S seconds, then exit")
+    p.set_defaults(func=cmd_watch)
 
     p = sub.add_parser("inspect", help="channels, counts, time range and sequence gaps of an MCAP log")
     p.add_argument("file", help="an .mcap file or a run folder")

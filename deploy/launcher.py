@@ -46,7 +46,7 @@ from zforce.common.bus import Bus
 from zforce.common.config import BusConfig, RunConfig, dumps_toml, to_dict
 from zforce.common.files import atomic_write_text
 from zforce.deploy.processes import log_tail, signal_group, spawn_role, stop_processes
-from zforce.deploy.watch import RunView
+from zforce.deploy.watch import RunView, progress_line
 
 log = logging.getLogger(__name__)
 
@@ -295,36 +295,8 @@ class Launcher:
         return False
 
     def progress(self, elapsed: float) -> str:
-        actors = self.view.actors()
-        steps = sum(s.get("actor/env_steps", 0) for s in actors.values())
-        rate = sum(s.get("rate/env_steps_per_s", 0) for name, s in actors.items() if name in self.children)
-        ls = self.view.stats_of("learner")
-        returns = self.view.returns
-        mean_return = sum(returns) / len(returns) if returns else float("nan")
-        live = sum(1 for c in self.children.values() if c.role == "actor")
-        return (f"[{elapsed:7.1f}s] env steps {steps:,} ({rate:,.0f}/s) | learner received "
-                f"{ls.get('learner/received_steps', 0):,} | episodes {self.view.episodes} | return "
-                f"{mean_return:.2f} | updates {ls.get('learner/updates', 0)} | weights v{ls.get('learner/version', 0)}"
-                f" | rejected {ls.get('learner/rejected', 0)} dropped {ls.get('learner/dropped', 0)}"
-                f" | actors {live}/{self.config.launch.actors}"
-                f" | recorded {self.view.stats_of('recorder').get('recorder/messages', 0)}"
-                + self._model_based_progress(actors, ls))
-
-    def _model_based_progress(self, actors: dict, ls: dict) -> str:
-        """The model-based loop's part of the progress line: returns per behaviour, the model's
-        loss, plan latency and the planner's predicted-vs-real return gap (its honesty)."""
-        if len(self.view.returns_by) < 2 and "loss/neg_elbo_per_step" not in ls:
-            return ""
-        parts = [" ".join(f"{name} {sum(r) / len(r):.2f}" for name, r in sorted(self.view.returns_by.items()) if r)]
-        if ls.get("loss/neg_elbo_per_step") is not None:
-            parts.append(f"model -elbo/step {ls['loss/neg_elbo_per_step']:.3f}")
-        planning = [s for s in actors.values() if s.get("mpc/plan_ms_p50") is not None]
-        if planning:
-            parts.append(f"plan {max(s['mpc/plan_ms_p50'] for s in planning):.0f} ms")
-            gaps = [s["mpc/segment_return_gap"] for s in planning if s.get("mpc/segment_return_gap") is not None]
-            if gaps:
-                parts.append(f"gap {sum(gaps) / len(gaps):.3f}")
-        return " | returns " + " | ".join(p for p in parts if p)
+        live = {c.name for c in self.children.values() if c.role == "actor"}
+        return progress_line(self.view, elapsed, live, self.config.launch.actors)
 
     # ---------------------------------------------------------------------------- main loop
     def run(self) -> int:

@@ -1,4 +1,6 @@
-"""What the launcher reads off the bus, validated: stats per incarnation, episode summaries, losses.
+"""What the launcher reads off the bus, validated (:class:`RunView`); the progress line it prints
+(:func:`progress_line`); and ``zforce watch`` (:func:`run_watch`), which prints that line from
+any machine that may read the run's bus.
 
 The launcher decides when a run stops and what its exit code says from these messages, and
 anyone on the bus can publish them, so nothing here trusts a payload:
@@ -15,18 +17,33 @@ anyone on the bus can publish them, so nothing here trusts a payload:
 - ``lost/<what>`` metrics (data gone beyond recovery, ints >= 0) are each incarnation's current
   count: the latest value of each key counts (a recorder's count can fall again when a late
   recovery fills a gap it had counted), and a later message without a key does not drop it.
+
+``zforce watch`` started none of the run's processes, so it counts the incarnations whose
+liveliness tokens it sees (``alive/<role>/<id>``): each token that appears is expected, the
+newest learner's and recorder's token makes that one current. It is a client that only
+subscribes: it declares no publisher, token or queryable, and its subscriptions are rings, so a
+slow or stopped watcher can never hold up a sender.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
+import sys
+import time
 from collections import Counter
 from typing import Callable
 
-from zforce.common.bus import Received
+import zenoh
+
+from zforce.common.bus import Bus, Received
+from zforce.common.config import BusConfig
+from zforce.common.process import StopFlag
 from zforce.common.protocol import ProtocolError, Stats, check_episode, decode
-from zforce.common.topics import split
+from zforce.common.topics import ANY_RUN, Topics, split
+
+log = logging.getLogger(__name__)
 
 MAX_COUNT = 1 << 53      # the largest count a float still holds exactly; above it a value is junk
 MAX_RATE = 1e12
@@ -65,6 +82,9 @@ READ: dict[str, Callable[[object], bool]] = {
     # The model-based loop's progress (mpc behaviour, mbrl learner): shown, never acted on.
     "mpc/plan_ms_p50": _finite_or_none, "mpc/segment_return_gap": _finite_or_none,
     "loss/neg_elbo_per_step": _finite_or_none,
+    # PPO's policy lag (in versions) and losses: shown in the progress line, never acted on.
+    "lag/mean": _finite_or_none, "lag/max": _finite_or_none,
+    "loss/policy": _finite_or_none, "loss/value": _finite_or_none,
 }
 LOST = "lost/"
 RECORDED = "recorder/chunks/"   # recorder/chunks/<actor>: distinct chunks of that actor in the log
@@ -208,3 +228,161 @@ class RunView:
         out.update({f"launcher/rejected_stats/{k}": v for k, v in sorted(self.rejected.items())})
         out.update({f"launcher/rejected_episodes/{k}": v for k, v in sorted(self.rejected_episodes.items())})
         return out
+
+
+# ---------------------------------------------------------------------------------- the progress line
+def progress_line(view: RunView, elapsed: float, live_actors: set[str], expected_actors: int | None = None) -> str:
+    """One line of a run's progress: ``zforce launch`` prints it every ``launch.progress_interval_s``,
+    ``zforce watch`` every ``--interval``. ``live_actors``: the actor incarnations running now
+    (their rates add up; every incarnation's steps count); ``expected_actors``: how many the
+    launcher runs (None where nobody knows: a cluster scales them)."""
+    actors = view.actors()
+    steps = sum(s.get("actor/env_steps", 0) for s in actors.values())
+    rate = sum(s.get("rate/env_steps_per_s", 0) for name, s in actors.items() if name in live_actors)
+    ls = view.stats_of("learner")
+    returns = view.returns
+    mean_return = sum(returns) / len(returns) if returns else float("nan")
+    count = f"{len(live_actors)}/{expected_actors}" if expected_actors else f"{len(live_actors)}"
+    lost = sum(view.lost().values())
+    return (f"[{elapsed:7.1f}s] env steps {steps:,} ({rate:,.0f}/s) | learner received "
+            f"{ls.get('learner/received_steps', 0):,} | episodes {view.episodes} | return "
+            f"{mean_return:.2f} | updates {ls.get('learner/updates', 0)} | weights v{ls.get('learner/version', 0)}"
+            + _lag_and_losses(ls)
+            + f" | rejected {ls.get('learner/rejected', 0)} dropped {ls.get('learner/dropped', 0)}"
+            f" | actors {count} | recorded {view.stats_of('recorder').get('recorder/messages', 0)} | lost {lost:,}"
+            + _model_based_progress(view, actors, ls))
+
+
+def _lag_and_losses(ls: dict) -> str:
+    """PPO's policy lag over the last batch (versions behind) and its losses, once it trained."""
+    out = ""
+    if ls.get("lag/mean") is not None and ls.get("lag/max") is not None:
+        out += f" | lag {ls['lag/mean']:.2f} max {ls['lag/max']:.0f}"
+    if ls.get("loss/policy") is not None and ls.get("loss/value") is not None:
+        out += f" | loss policy {ls['loss/policy']:.4f} value {ls['loss/value']:.4f}"
+    return out
+
+
+def _model_based_progress(view: RunView, actors: dict, ls: dict) -> str:
+    """The model-based loop's part of the progress line: returns per behaviour, the model's
+    loss, plan latency and the planner's predicted-vs-real return gap (its honesty)."""
+    if len(view.returns_by) < 2 and "loss/neg_elbo_per_step" not in ls:
+        return ""
+    parts = [" ".join(f"{name} {sum(r) / len(r):.2f}" for name, r in sorted(view.returns_by.items()) if r)]
+    if ls.get("loss/neg_elbo_per_step") is not None:
+        parts.append(f"model -elbo/step {ls['loss/neg_elbo_per_step']:.3f}")
+    planning = [s for s in actors.values() if s.get("mpc/plan_ms_p50") is not None]
+    if planning:
+        parts.append(f"plan {max(s['mpc/plan_ms_p50'] for s in planning):.0f} ms")
+        gaps = [s["mpc/segment_return_gap"] for s in planning if s.get("mpc/segment_return_gap") is not None]
+        if gaps:
+            parts.append(f"gap {sum(gaps) / len(gaps):.3f}")
+    return " | returns " + " | ".join(p for p in parts if p)
+
+
+# ---------------------------------------------------------------------------------- zforce watch
+class WatchError(Exception):
+    """Why ``zforce watch`` cannot show a run (no bus, no run, several runs); one line for the user."""
+
+
+class Watcher:
+    """A run seen from outside: a :class:`RunView` fed from subscriptions only, counting the
+    incarnations whose liveliness tokens are (or were) on the bus."""
+
+    def __init__(self, bus: Bus, run: str):
+        self.topics = Topics(run)
+        self.view = RunView(time.monotonic)
+        self.live: set[tuple[str, str]] = set()   # (role, id) whose token is there now
+        # Rings: a watcher that falls behind loses its own oldest samples, never slows a sender.
+        self.stats_sub = bus.subscribe(self.topics.stats(), capacity=4096, ring=True)
+        self.episode_sub = bus.subscribe(self.topics.episodes(), capacity=65536, ring=True)
+        self.alive_sub = bus.watch_liveliness(self.topics.alive())
+
+    def poll(self) -> None:
+        # Tokens first: a new incarnation's first stats in the same poll then count.
+        while (sample := self.alive_sub.try_recv()) is not None:
+            self.take_token(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+        for received in self.stats_sub.drain(10_000):
+            self.view.take_stats(received)
+        for received in self.episode_sub.drain(10_000):
+            self.view.take_episode(received)
+
+    def take_token(self, key: str, present: bool) -> None:
+        parts = split(key)
+        if parts is None or parts[1] != "alive" or len(parts[2]) != 2 or parts[2][0] not in ROLES:
+            return  # not a role's token (a router's, a test's): nothing to count
+        role, id = parts[2]
+        if present:
+            self.view.expect(role, id)  # the newest learner/recorder token becomes the current one
+            self.live.add((role, id))
+        else:
+            self.live.discard((role, id))
+
+    def heard(self) -> bool:
+        return bool(self.live) or any(s.received for s in self.view.sources.values())
+
+    def line(self, elapsed: float) -> str:
+        return progress_line(self.view, elapsed, {id for role, id in self.live if role == "actor"})
+
+
+def find_run(bus: Bus, deadline: float | None, stop: StopFlag) -> str | None:
+    """The one run whose processes hold tokens on this bus; None when stopped or past
+    ``deadline`` with none seen; :class:`WatchError` when there are several."""
+    while not stop:
+        runs = sorted({parts[0] for key in bus.alive(ANY_RUN.alive(), timeout_s=1.0)
+                       if (parts := split(key)) is not None and parts[1] == "alive"})
+        if len(runs) > 1:
+            raise WatchError(f"several runs on this bus ({', '.join(runs)}): choose one with --run")
+        if runs:
+            return runs[0]
+        if deadline is not None and time.monotonic() >= deadline:
+            return None
+        time.sleep(0.5)
+    return None
+
+
+def run_watch(connect: list[str], run: str | None = None, interval_s: float = 2.0,
+              for_s: float | None = None, once: bool = False) -> int:
+    """``zforce watch``: print the run's progress line every ``interval_s`` (``once``: one line
+    after ``interval_s`` of listening; ``for_s``: for that long), as a read-only client of
+    ``connect``. 0 when it heard the run, 1 when it heard nothing of it or could not connect."""
+    try:
+        bus = Bus(BusConfig(mode="client", connect=list(connect)), run or "*")
+    except zenoh.ZError as exc:
+        reason = str(exc).split("  at ")[0]  # Zenoh appends the Rust source location
+        print(f"zforce watch: cannot connect to {', '.join(connect)}: {reason}", file=sys.stderr)
+        return 1
+    stop = StopFlag()
+    started = time.monotonic()
+    end = started + (interval_s if once else for_s) if once or for_s else None
+    try:
+        if run is None:
+            run = find_run(bus, end, stop)
+            if run is None:
+                print(f"zforce watch: no run on {', '.join(connect)} (no process of a run holds a "
+                      f"liveliness token there)", file=sys.stderr)
+                return 1
+        watcher = Watcher(bus, run)
+        print(f"zforce watch: run {run} on {', '.join(connect)}", flush=True)
+        if once:
+            end = time.monotonic() + interval_s  # a full interval of listening once the run is found
+        last = time.monotonic()
+        printed = False
+        while not stop and (end is None or time.monotonic() < end):
+            time.sleep(min(0.1, interval_s))
+            watcher.poll()
+            if not once and time.monotonic() - last >= interval_s:
+                print(watcher.line(time.monotonic() - started), flush=True)
+                last, printed = time.monotonic(), True
+        watcher.poll()
+        if not watcher.heard():
+            print(f"zforce watch: heard nothing of run {run} on {', '.join(connect)}", file=sys.stderr)
+            return 1
+        if not printed or time.monotonic() - last > min(0.5, interval_s / 2):
+            print(watcher.line(time.monotonic() - started), flush=True)  # where the run stands at the end
+        return 0
+    except WatchError as exc:
+        print(f"zforce watch: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        bus.close()
