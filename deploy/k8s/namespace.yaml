@@ -1,0 +1,5 @@
+apiVersion: v1
+kind: Namespace
+metadata:
+  name: zforce
+  labels: {app.kubernetes.io/name: zforce}
