@@ -99,7 +99,7 @@ def test_every_container_command_line_is_accepted_by_the_cli(where, argv, capsys
     if args.command == "actor":
         assert cli.actor_name(args.name, args.new_incarnation).startswith(args.name or "")
     if args.command in ROLES:  # every role on the bus over TLS, through the router
-        assert args.tls == "/certs", where
+        assert "--tls" in argv and argv[argv.index("--tls") + 1] == "/certs", where
         if args.command == "router":
             assert args.listen == ["tls/0.0.0.0:7447"], where
         else:
