@@ -57,6 +57,8 @@ DISK_EXIT = 3          # what a role exits with when its disk is full or not wri
 DISK_ERRNOS = ("[Errno 28]", "[Errno 30]", "[Errno 122]")  # ENOSPC, EROFS, EDQUOT
 RECORDER_UP_S = 60.0  # how long the stop waits for a restarted recorder's token
 HANG_GRACE_S = 2.0     # a token gone this long while the process runs: it is hung, not exiting
+ACTORS_STOP_S = 120.0  # the actors' stop: their flush wait (actor.flush_timeout_s) and a recorder restart
+RECORDER_FRESH_S = 3.0  # the recorder's stats (every second) are this recent: it is up, not paused
 STATS_SILENT_S = 20.0  # no stats from a live child for this long: warn (it may be hung or starved)
 
 
@@ -241,10 +243,11 @@ class Launcher:
                 self.updates_first = updates
             self.updates_last = max(self.updates_last, updates)
 
-    def _check_hung(self) -> None:
-        """Kill a child whose token is gone while its process runs; the exit path restarts it."""
+    def _check_hung(self, children: list[Child] | None = None) -> None:
+        """Kill a child (of ``children``, default all) whose token is gone while its process
+        runs; the exit path restarts it."""
         now = time.monotonic()
-        for child in self.children.values():
+        for child in list(self.children.values()) if children is None else children:
             if child.process.poll() is not None:
                 continue
             if child.gone_since is not None and now - child.gone_since >= HANG_GRACE_S:
@@ -333,7 +336,7 @@ class Launcher:
             self._fail(EXIT_DISK, disk_message(exc, f"into the run folder {self.run_dir}"))
         finally:
             self._recorder_up_before_the_actors_stop()
-            self._stop([c for c in self.children.values() if c.role == "actor"])
+            self._stop_actors()
             roles = [c for c in self.children.values() if c.role != "actor"]
             self._stop([c for c in roles if c.role == "learner"])
             self._stop([c for c in roles if c.role == "record"])
@@ -350,18 +353,60 @@ class Launcher:
         """A recorder restarted just before the end is still importing when the actors are told
         to stop; an actor that sees no recorder leaves at once, and with it the history the new
         recorder would fetch what it missed from. So the actors stop only once it is up (or has
-        died, or RECORDER_UP_S passed)."""
-        recorder = next((c for c in self.children.values() if c.role == "record"), None)
-        if recorder is None or self.config.actor.flush_timeout_s <= 0:
+        died past its restarts, or RECORDER_UP_S passed since its last start). A recorder that
+        hangs or dies meanwhile is killed and restarted as during the run (``_keep_the_recorder``)."""
+        if self.config.actor.flush_timeout_s <= 0:
             return
-        deadline = time.monotonic() + RECORDER_UP_S
-        while recorder.process.poll() is None and time.monotonic() < deadline:
-            if self.bus.alive(recorder.token, timeout_s=0.5):
+        recorder, deadline = None, 0.0
+        while True:
+            current = next((c for c in self.children.values() if c.role == "record"), None)
+            if current is None:
+                return  # gone past its restarts: the failure is said already
+            if current is not recorder:
+                recorder, deadline = current, time.monotonic() + RECORDER_UP_S
+            self._keep_the_recorder()
+            # Up: its token is there and its stats are fresh (a SIGSTOPped recorder keeps its
+            # token until Zenoh's lease runs out, but says nothing).
+            source = self.view.sources.get(("recorder", recorder.instance))
+            fresh = source is not None and source.last_monotonic and \
+                time.monotonic() - source.last_monotonic < RECORDER_FRESH_S
+            if fresh and recorder.gone_since is None and self.bus.alive(recorder.token, timeout_s=0.5):
                 return
-            self._watch()
-        if recorder.process.poll() is None:
-            print(f"zforce: warning: {recorder.label} did not come up within {RECORDER_UP_S:.0f} s; "
-                  "stopping the actors anyway", flush=True)
+            if time.monotonic() >= deadline:
+                print(f"zforce: warning: {recorder.label} did not come up within {RECORDER_UP_S:.0f} s; "
+                      "stopping the actors anyway", flush=True)
+                return
+            time.sleep(0.1)
+
+    def _keep_the_recorder(self) -> None:
+        """While the run stops: the actors' stop waits for the recorder to have their chunks, so
+        a recorder that hangs (its token gone, HANG_GRACE_S) is killed, and one that dies is
+        restarted within launch.max_restarts, as during the run; without it a SIGSTOPped
+        recorder held every actor for actor.flush_timeout_s and the chunks it had not written
+        were lost with it."""
+        self._watch()
+        for child in [c for c in self.children.values() if c.role == "record"]:
+            self._check_hung([child])
+            code = child.process.poll()
+            if code is not None:
+                self._on_exit(child, code)
+
+    def _stop_actors(self) -> None:
+        """SIGINT every actor and wait for them (each waits, up to actor.flush_timeout_s, for the
+        recorder to have its chunks) while keeping the recorder alive; SIGKILL what is left."""
+        actors = [c for c in self.children.values() if c.role == "actor"]
+        for child in actors:
+            signal_group(child.process, signal.SIGINT)
+        deadline = time.monotonic() + ACTORS_STOP_S
+        while any(c.process.poll() is None for c in actors) and time.monotonic() < deadline:
+            self._keep_the_recorder()
+            time.sleep(0.1)
+        for child in actors:
+            if child.process.poll() is None:
+                log.error("%s did not stop in %.0f s: killing it", child.label, ACTORS_STOP_S)
+                signal_group(child.process, signal.SIGKILL)
+                child.process.wait()
+            self.exit_codes[child.label] = child.process.returncode
 
     def _finish(self) -> None:
         """The exit code and summary.json, once every child has stopped."""

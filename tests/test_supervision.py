@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import signal
 import struct
 import subprocess
@@ -171,10 +172,13 @@ def test_killed_learner_is_restarted_with_resume_and_the_run_completes(tmp_path)
     check_every_chunk_accounted(run_dir)
 
 
-@pytest.mark.parametrize("when", ["mid-run", "stopped-while-it-restarts"])
+@pytest.mark.parametrize("when", ["mid-run", "stopped-while-it-restarts", "hung-at-the-stop"])
 def test_killed_recorder_is_restarted_and_the_run_completes_with_nothing_lost(tmp_path, when):
     # stopped-while-it-restarts: the run is told to stop (Ctrl-C) while the new recorder is still
     # starting; the actors must not leave (taking the history it needs) before it is up.
+    # hung-at-the-stop: the recorder is SIGSTOPped and the run told to stop at once: the stop
+    # must see it hung (its token outlives it by Zenoh's lease, its stats do not), kill and
+    # restart it, and only then stop the actors.
     run_dir, log_path = tmp_path / "run", tmp_path / "launch.log"
     budget = 10_000 if when == "mid-run" else 1_000_000
     launcher = start_debug(run_dir, log_path, "--set", "recorder.flush_interval_s=0.2",
@@ -182,10 +186,17 @@ def test_killed_recorder_is_restarted_and_the_run_completes_with_nothing_lost(tm
     try:
         pid = wait_for(lambda: pids_of(log_path.read_text(), "recorder"), 60, "the recorder to start")[0]
         wait_for(lambda: learner_received(log_path) >= 2000, 90, "the run to be under way", interval=0.02)
-        os.kill(pid, signal.SIGKILL)
+        if when == "hung-at-the-stop":
+            os.kill(pid, signal.SIGSTOP)
+            assert stop(launcher, 240) == 0, log_path.read_text()
+            text = log_path.read_text()
+            assert re.search(r"recorder/0-\S+ stopped answering .*: killing it", text), text
+            assert text.index("stopped answering") < text.index("starting the recorder as instance 1-")
+        else:
+            os.kill(pid, signal.SIGKILL)
         if when == "mid-run":
             assert launcher.wait(240) == 0, log_path.read_text()
-        else:
+        elif when == "stopped-while-it-restarts":
             wait_for(lambda: "starting the recorder as instance 1-" in log_path.read_text(), 30,
                      "the recorder's restart", interval=0.01)
             assert stop(launcher, 240) == 0, log_path.read_text()
