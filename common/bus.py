@@ -23,15 +23,17 @@ import dataclasses
 import json
 import logging
 import math
+import re
 import struct
 import threading
 import time
+from pathlib import Path
 from typing import Callable, Iterable, Iterator
 
 import zenoh
 import zenoh.ext as zenoh_ext
 
-from zforce.common.config import BusConfig
+from zforce.common.config import BusConfig, ConfigError
 from zforce.common.topics import Topics, kind_of
 
 log = logging.getLogger(__name__)
@@ -51,7 +53,90 @@ class Received:
     attachment_error: str = ""
 
 
-def zenoh_config(bus: BusConfig) -> zenoh.Config:
+TLS_ROLES = ("router", "learner", "recorder", "actor")  # the certificates `zforce certs` makes
+
+
+class BusSecurityError(ConfigError):
+    """A TLS or usrpwd file that is missing, unreadable or wrong; the message names the file."""
+
+
+class BusOpenError(RuntimeError):
+    """The session could not be opened: no router at the endpoint, or it refused this process."""
+
+
+def _read(path: Path, what: str) -> bytes:
+    try:
+        return path.read_bytes()
+    except FileNotFoundError:
+        raise BusSecurityError(f"{path}: no such file ({what}; `zforce certs --out DIR` makes them)") from None
+    except OSError as exc:
+        raise BusSecurityError(f"{path}: cannot read {what}: {exc.strerror or exc}") from None
+
+
+def _certificate(path: Path, what: str):
+    from cryptography import x509
+
+    pem = _read(path, what)
+    try:
+        return x509.load_pem_x509_certificate(pem)
+    except ValueError:
+        raise BusSecurityError(f"{path}: not a PEM certificate ({what})") from None
+
+
+def certificate_common_name(path: Path) -> str:
+    from cryptography.x509.oid import NameOID
+
+    names = _certificate(Path(path), "a certificate").subject.get_attributes_for_oid(NameOID.COMMON_NAME)
+    return str(names[0].value) if names else ""
+
+
+def tls_files(tls_dir: str, role: str) -> tuple[Path, Path, Path]:
+    """``(ca.pem, <role>.pem, <role>.key)`` in ``tls_dir``, checked before Zenoh sees them: each
+    readable and PEM, the certificate's CN the role, signed by ca.pem, the key its own."""
+    from cryptography.exceptions import InvalidSignature
+    from cryptography.hazmat.primitives import serialization
+
+    if not role:
+        raise BusSecurityError("bus.tls_role: empty; which certificate in bus.tls_dir does this process use?")
+    folder = Path(tls_dir)
+    if not folder.is_dir():
+        raise BusSecurityError(f"{folder}: bus.tls_dir is not a folder (`zforce certs --out {folder}` makes one)")
+    ca_path, cert_path, key_path = folder / "ca.pem", folder / f"{role}.pem", folder / f"{role}.key"
+    ca = _certificate(ca_path, "the run's CA certificate")
+    cert = _certificate(cert_path, f"the {role} certificate")
+    key_pem = _read(key_path, f"the {role} private key")
+    try:
+        key = serialization.load_pem_private_key(key_pem, password=None)
+    except (ValueError, TypeError):
+        raise BusSecurityError(f"{key_path}: not an unencrypted PEM private key") from None
+    name = certificate_common_name(cert_path)
+    if name != role:
+        raise BusSecurityError(f"{cert_path}: its common name is {name!r}, not {role!r}")
+    try:
+        cert.verify_directly_issued_by(ca)
+    except (ValueError, TypeError, InvalidSignature):
+        raise BusSecurityError(f"{cert_path}: not signed by {ca_path} (certificates of another run?)") from None
+    spki = serialization.PublicFormat.SubjectPublicKeyInfo
+    if (key.public_key().public_bytes(serialization.Encoding.DER, spki)
+            != cert.public_key().public_bytes(serialization.Encoding.DER, spki)):
+        raise BusSecurityError(f"{key_path}: not the private key of {cert_path}")
+    if key_path.stat().st_mode & 0o077:
+        log.warning("%s is readable by other users (chmod 600 it)", key_path)
+    return ca_path, cert_path, key_path
+
+
+def usrpwd_login(path: str) -> tuple[str, str]:
+    """The ``user:password`` on the one line of a client's usrpwd file."""
+    lines = [line.strip() for line in _read(Path(path), "the user:password file").decode(
+        "utf-8", "replace").splitlines() if line.strip()]
+    if len(lines) != 1 or ":" not in lines[0] or lines[0].startswith(":") or lines[0].endswith(":"):
+        raise BusSecurityError(f"{path}: expected one line user:password (the router's file lists many)")
+    user, password = lines[0].split(":", 1)
+    return user, password
+
+
+def zenoh_config(bus: BusConfig, access_control: dict | None = None) -> zenoh.Config:
+    """The session's Zenoh config; ``access_control`` (a router's ACL, deploy/security.py)."""
     config = zenoh.Config()
     config.insert_json5("mode", json.dumps(bus.mode))
     config.insert_json5("scouting/multicast/enabled", json.dumps(bus.multicast_scouting))
@@ -63,6 +148,22 @@ def zenoh_config(bus: BusConfig) -> zenoh.Config:
         config.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
     config.insert_json5("connect/endpoints", json.dumps(bus.connect))
     config.insert_json5("transport/shared_memory/enabled", json.dumps(bus.shared_memory))
+    if bus.tls_dir:
+        ca, cert, key = tls_files(bus.tls_dir, bus.tls_role)
+        # The same certificate for both sides of every link: a router also connects to routers.
+        tls = {"root_ca_certificate": str(ca), "enable_mtls": True,
+               "listen_certificate": str(cert), "listen_private_key": str(key),
+               "connect_certificate": str(cert), "connect_private_key": str(key)}
+        config.insert_json5("transport/link/tls", json.dumps(tls))
+    if bus.usrpwd_file:
+        if bus.mode == "router":
+            _read(Path(bus.usrpwd_file), "the router's user:password file")
+            config.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(bus.usrpwd_file))
+        else:
+            user, password = usrpwd_login(bus.usrpwd_file)
+            config.insert_json5("transport/auth/usrpwd", json.dumps({"user": user, "password": password}))
+    if access_control is not None:
+        config.insert_json5("access_control", json.dumps(access_control))
     return config
 
 
@@ -280,11 +381,20 @@ class Publisher:
 class Bus:
     """One Zenoh session for one process, scoped to one run's key prefix."""
 
-    def __init__(self, config: BusConfig, run: str):
+    def __init__(self, config: BusConfig, run: str, access_control: dict | None = None):
         self.config = config
         self.run = run
         self.topics = Topics(run)
-        self.session = zenoh.open(zenoh_config(config))
+        zconfig = zenoh_config(config, access_control)
+        try:
+            self.session = zenoh.open(zconfig)
+        except zenoh.ZError as exc:
+            reason = re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(exc)).strip()  # Zenoh's source locations
+            if "listen" in reason.lower():
+                raise BusOpenError(f"cannot listen on {', '.join(config.listen)}: {reason}") from None
+            hint = (" (is the router up, and does it accept this process's certificate or password?)"
+                    if config.tls_dir or config.usrpwd_file else " (is the router up?)")
+            raise BusOpenError(f"cannot join {', '.join(config.connect) or 'the bus'}: {reason}{hint}") from None
         self._keep: list = []
 
     def publisher(self, key: str, *, reliable: bool = True) -> Publisher:

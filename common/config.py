@@ -45,10 +45,30 @@ class BusConfig:
     # but never more than history_mib of memory (counted in samples of its first put's size).
     history_rate_hz: float = 250.0
     history_mib: int = 256
+    # Security (docs/architecture.md, "Security"): a folder from `zforce certs` ("" = plain TCP).
+    # With it every link is mutual TLS (tls/<host>:<port> endpoints only) and the process shows
+    # the router the certificate tls_role names (DIR/<tls_role>.pem + .key); each CLI role sets
+    # it (router, learner, recorder, actor, or actor-<name>).
+    tls_dir: str = ""
+    tls_role: str = ""
+    # The lighter alternative: Zenoh user/password. For the router, a file of user:password
+    # lines (who may connect); for any other role, a file whose one line is its own user:password.
+    usrpwd_file: str = ""
 
     def __post_init__(self):
         if not (self.recovery_s > 0 and self.history_rate_hz > 0 and self.history_mib >= 1):
             raise ConfigError("bus.recovery_s: recovery_s and history_rate_hz must be > 0, history_mib >= 1")
+        secured = "bus.tls_dir" if self.tls_dir else "bus.usrpwd_file" if self.usrpwd_file else ""
+        if secured and self.mode == "peer":
+            # Peers mesh directly with each other, around the router and its access control.
+            raise ConfigError(f"bus.mode: with {secured} a process is the router or one of its clients "
+                              f"(--mode client, which --tls sets), not a peer")
+        if self.tls_dir:
+            for key, endpoints in (("bus.listen", self.listen), ("bus.connect", self.connect)):
+                plain = [e for e in endpoints if not e.startswith("tls/")]
+                if plain:
+                    raise ConfigError(f"{key}: {plain[0]!r} is not a TLS endpoint but bus.tls_dir is set: "
+                                      f"use tls/<host>:<port> (plain TCP is refused, never a silent downgrade)")
 
 
 @dataclass

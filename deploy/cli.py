@@ -9,7 +9,7 @@ import os
 import sys
 from pathlib import Path
 
-from zforce.common.config import ConfigError, RunConfig, dumps_toml
+from zforce.common.config import BusConfig, ConfigError, RunConfig, dumps_toml
 from zforce.deploy.configs import load
 
 log = logging.getLogger("zforce")
@@ -26,9 +26,32 @@ def _config_args(parser: argparse.ArgumentParser, bus: bool = True) -> None:
         parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                             help="Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
         parser.add_argument("--mode", choices=["peer", "client", "router"], help="Zenoh session mode")
+        _security_args(parser)
 
 
-def _resolve(args, extra: list[str] = ()) -> RunConfig:
+def _security_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--tls", metavar="DIR",
+                        help="mutual TLS with the certificates in DIR (`zforce certs`): tls/ endpoints only, "
+                             "this role's certificate; implies --mode client (sets bus.tls_dir)")
+    parser.add_argument("--usrpwd", metavar="FILE",
+                        help="Zenoh user/password: FILE holds this process's user:password line (a router's: "
+                             "every user's); implies --mode client (sets bus.usrpwd_file)")
+
+
+def _security_overrides(args) -> list[str]:
+    out = []
+    if getattr(args, "tls", None):
+        out.append(f"bus.tls_dir={json.dumps(str(Path(args.tls).resolve()))}")
+    if getattr(args, "usrpwd", None):
+        out.append(f"bus.usrpwd_file={json.dumps(str(Path(args.usrpwd).resolve()))}")
+    if out and not getattr(args, "mode", None):
+        out.append('bus.mode="client"')  # a secured process joins through the router, never as a peer
+    return out
+
+
+def _resolve(args, extra: list[str] = (), role: str = "") -> RunConfig:
+    """The run's config from the arguments; ``role`` names the certificate this process shows
+    when bus.tls_dir is set and bus.tls_role is not (each role command passes its own)."""
     overrides = list(args.overrides) + list(extra)
     if getattr(args, "connect", None):
         overrides.append(f"bus.connect={json.dumps(args.connect)}")
@@ -38,7 +61,10 @@ def _resolve(args, extra: list[str] = ()) -> RunConfig:
         overrides.append(f"bus.mode={json.dumps(args.mode)}")
     if getattr(args, "run_dir", None):
         overrides.append(f"run_dir={json.dumps(args.run_dir)}")
-    return load(args.config, overrides)
+    config = load(args.config, overrides + _security_overrides(args))
+    if config.bus.tls_dir and not config.bus.tls_role:
+        config.bus.tls_role = role
+    return config
 
 
 def _check_env(config: RunConfig) -> None:
@@ -80,6 +106,8 @@ def cmd_launch(args) -> int:
             # A second run here would append its log to the first one's: two runs in one record.
             raise SystemExit(f"zforce: run folder {run_dir} already holds a run ({', '.join(used)}): pass --resume "
                              f"to continue it, or choose another --run-dir")
+        if args.tls is not None:
+            extra += _launch_tls(args.tls, run_dir, args.resume)
         config = load(args.config, list(args.overrides) + extra + [f"run_dir={json.dumps(str(run_dir))}"])
         print("zforce: resolved config\n" + dumps_toml(config), flush=True)
         try:
@@ -89,10 +117,22 @@ def cmd_launch(args) -> int:
             return 3
 
 
+def _launch_tls(tls_dir: str, run_dir: Path, resume: bool) -> list[str]:
+    """``launch --tls [DIR]``: the overrides that secure the run's bus; without DIR, a fresh set of
+    certificates for this machine in ``<run_dir>/certs`` (kept, and reused by ``--resume``)."""
+    from zforce.deploy.security import make_certs
+
+    folder = Path(tls_dir) if tls_dir else run_dir / "certs"
+    if not tls_dir and not (resume and (folder / "ca.pem").exists()):
+        make_certs(folder)
+        print(f"zforce: made a CA and role certificates for this machine in {folder}", flush=True)
+    return [f"bus.tls_dir={json.dumps(str(folder.resolve()))}", 'bus.mode="client"']
+
+
 def cmd_learner(args) -> int:
     from zforce.learner.shell import run
 
-    config = _resolve(args)
+    config = _resolve(args, role="learner")
     _check_env(config)
     # The shell runs the method learner.method names (registry: learner/methods.py).
     return run(config, _run_dir(config), learner_id=args.instance, resume=args.resume)
@@ -101,7 +141,7 @@ def cmd_learner(args) -> int:
 def cmd_actor(args) -> int:
     from zforce.actors.actor import run_actor
 
-    config = _resolve(args)
+    config = _resolve(args, role="actor")
     _check_env(config)
     name = args.name or f"x{os.getpid()}.{os.urandom(3).hex()}"
     return run_actor(config, name, config.seed if args.seed is None else args.seed)
@@ -110,14 +150,29 @@ def cmd_actor(args) -> int:
 def cmd_record(args) -> int:
     from zforce.deploy.recorder import run_recorder
 
-    config = _resolve(args)
+    config = _resolve(args, role="recorder")
     return run_recorder(config, _run_dir(config), recorder_id=args.instance)
 
 
 def cmd_router(args) -> int:
     from zforce.deploy.router import run_router
 
-    return run_router(args.listen or ["tcp/0.0.0.0:7447"], args.connect)
+    scheme = "tls" if args.tls else "tcp"
+    return run_router(BusConfig(mode="router", listen=args.listen or [f"{scheme}/0.0.0.0:7447"], connect=args.connect,
+                                tls_dir=str(Path(args.tls).resolve()) if args.tls else "",
+                                tls_role="router" if args.tls else "",
+                                usrpwd_file=str(Path(args.usrpwd).resolve()) if args.usrpwd else ""))
+
+
+def cmd_certs(args) -> int:
+    from zforce.deploy.security import make_certs
+
+    hosts = args.hosts.split(",")
+    actors = [a for a in args.actors.split(",") if a] if args.actors else []
+    written = make_certs(Path(args.out), hosts, actors)
+    print(f"zforce certs: a CA and {(len(written) - 1) // 2} role certificates for {', '.join(hosts)} in {args.out} "
+          f"(keys readable by you only; the CA's key was not kept)")
+    return 0
 
 
 def cmd_inspect(args) -> int:
@@ -169,6 +224,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--env-steps", type=int, help="stop after the learner has received this many env steps")
     p.add_argument("--actors", type=int, help="number of actor processes")
     p.add_argument("--resume", action="store_true", help="the learner resumes from the run folder's checkpoint")
+    p.add_argument("--tls", nargs="?", const="", metavar="DIR",
+                   help="secure the run's bus: the launcher is a TLS router with access control, every role its "
+                        "client with its own certificate from DIR (default: a fresh set in <run-dir>/certs)")
     p.set_defaults(func=cmd_launch)
 
     p = sub.add_parser("learner", help="run the learner role alone")
@@ -196,7 +254,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                    help="endpoint to listen on (default tcp/0.0.0.0:7447)")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="other routers")
+    p.add_argument("--tls", metavar="DIR", help="mutual TLS with DIR's router certificate, and access control by "
+                                                "role from DIR's certificates (default listen tls/0.0.0.0:7447)")
+    p.add_argument("--usrpwd", metavar="FILE", help="admit only the users of FILE (user:password lines), "
+                                                    "with access control by user name (= role)")
     p.set_defaults(func=cmd_router)
+
+    p = sub.add_parser("certs", help="make a run's CA and one TLS certificate per role (router, learner, recorder, actor)")
+    p.add_argument("--out", required=True, metavar="DIR", help="an empty folder for ca.pem, <role>.pem and <role>.key")
+    p.add_argument("--hosts", default="localhost,127.0.0.1", metavar="H1,H2",
+                   help="host names and IP addresses the processes are reached at (default localhost,127.0.0.1)")
+    p.add_argument("--actors", metavar="N1,N2",
+                   help="also a certificate actor-<N> per actor name, which may publish under its own name only")
+    p.set_defaults(func=cmd_certs)
 
     p = sub.add_parser("inspect", help="channels, counts, time range and sequence gaps of an MCAP log")
     p.add_argument("file", help="an .mcap file or a run folder")
@@ -242,20 +312,31 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run", help="republish under this run name instead of the recorded one")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
-    p.add_argument("--mode", choices=["peer", "client"], default="peer")
+    p.add_argument("--mode", choices=["peer", "client"], help="Zenoh session mode (default peer; client with --tls)")
+    _security_args(p)
+    p.add_argument("--tls-role", default="actor", metavar="ROLE",
+                   help="with --tls, the certificate to publish with (default actor: traj, episodes, actor stats)")
     p.set_defaults(func=cmd_replay)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
+    from zforce.common.bus import BusOpenError, BusSecurityError
+
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     try:
         return args.func(args)
+    except BusSecurityError as exc:
+        print(f"zforce: {exc}", file=sys.stderr)
+        return 2
     except ConfigError as exc:
         print(f"zforce: bad config: {exc}", file=sys.stderr)
         return 2
+    except BusOpenError as exc:
+        print(f"zforce: {exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -6,6 +6,11 @@ launcher because it is the one process that lives as long as the run: with the l
 hub (as before), a dead learner took the endpoint with it and a restarted one had nothing to
 join through.
 
+With ``bus.tls_dir`` (``zforce launch --tls``) the launcher's session is instead a TLS router on
+``tls/127.0.0.1:<port>`` enforcing the access control of deploy/security.py, and every child is
+its client with its own role's certificate (``--set bus.tls_role=...``): no child talks to
+another except through the router's ACL.
+
 Start order: learner, recorder (it must be subscribed before any data flows), then the actors.
 Stop order: actors (they flush unfinished chunks), learner (drains, checkpoints, writes its
 ledger), recorder (drains, closes the MCAP file). Children run in their own process group, so a
@@ -42,7 +47,7 @@ from pathlib import Path
 
 import zenoh
 
-from zforce.common.bus import Bus
+from zforce.common.bus import Bus, BusOpenError
 from zforce.common.config import BusConfig, RunConfig, dumps_toml, to_dict
 from zforce.common.files import atomic_write_text
 from zforce.deploy.processes import log_tail, signal_group, spawn_role, stop_processes
@@ -189,14 +194,16 @@ class Launcher:
     def _spawn_learner(self, resume: bool) -> Child:
         instance = self._instance("learner")
         print(f"zforce: starting the learner as instance {instance}" + (" (--resume)" if resume else ""), flush=True)
-        extra = ["--connect", self.endpoint, "--instance", instance] + (["--resume"] if resume else [])
+        extra = ["--connect", self.endpoint, "--instance", instance, *self._tls("learner")] + (
+            ["--resume"] if resume else [])
         return self._spawn("learner", "learner", extra, self.bus.topics.alive("learner", instance),
                            instance=instance)
 
     def _spawn_recorder(self) -> Child:
         instance = self._instance("recorder")
         print(f"zforce: starting the recorder as instance {instance}", flush=True)
-        return self._spawn("record", "recorder", ["--connect", self.endpoint, "--instance", instance],
+        return self._spawn("record", "recorder", ["--connect", self.endpoint, "--instance", instance,
+                                                  *self._tls("recorder")],
                            self.bus.topics.alive("recorder", instance), instance=instance)
 
     def _spawn_actor(self, slot: int) -> Child:
@@ -204,12 +211,16 @@ class Launcher:
         name = f"a{slot}.{incarnation}"
         seed = self.config.seed * 1_000_003 + slot * 7919 + incarnation * 104_729
         self.view.expect("actor", name)
-        extra = ["--connect", self.endpoint, "--name", name, "--seed", str(seed)]
+        extra = ["--connect", self.endpoint, "--name", name, "--seed", str(seed), *self._tls("actor")]
         behaviours = self.config.launch.behaviours
         if behaviours:  # slot i runs behaviours[i % len]: e.g. MPC and exploration actors side by side
             extra += ["--set", f'actor.behaviour="{behaviours[slot % len(behaviours)]}"']
         return self._spawn("actor", name, extra, self.bus.topics.alive("actor", name), slot=slot,
                            incarnation=incarnation)
+
+    def _tls(self, role: str) -> list[str]:
+        """A child's certificate (the run's config.toml already says bus.tls_dir and mode client)."""
+        return ["--set", f'bus.tls_role="{role}"'] if self.config.bus.tls_dir else []
 
     def _log_path(self, child: Child) -> Path:
         return self.run_dir / "logs" / f"{child.name}.log"
@@ -333,13 +344,21 @@ class Launcher:
         atomic_write_text(self.run_dir / "config.toml", dumps_toml(cfg))
         atomic_write_text(self.run_dir / "config.json", json.dumps(to_dict(cfg), indent=1))
         port = cfg.launch.port or free_port()
-        self.endpoint = f"tcp/127.0.0.1:{port}"
-        print(f"zforce: run {cfg.name} in {self.run_dir} (bus {self.endpoint})", flush=True)
+        secured = bool(cfg.bus.tls_dir)
+        self.endpoint = f"{'tls' if secured else 'tcp'}/127.0.0.1:{port}"
+        print(f"zforce: run {cfg.name} in {self.run_dir} (bus {self.endpoint}"
+              + (f", mutual TLS with {cfg.bus.tls_dir} and access control" if secured else "") + ")", flush=True)
         try:
-            self.bus = Bus(BusConfig(mode="peer", listen=[self.endpoint]), cfg.name)
-        except zenoh.ZError as exc:  # most often launch.port is taken
-            raise SystemExit(f"zforce: cannot listen on {self.endpoint} ({exc}): is launch.port = {port} "
-                             f"in use? Choose another, or 0 for a free one") from None
+            if secured:
+                from zforce.deploy.router import router_access_control
+
+                hub = BusConfig(mode="router", listen=[self.endpoint], tls_dir=cfg.bus.tls_dir, tls_role="router")
+                self.bus = Bus(hub, cfg.name, router_access_control(hub))
+            else:
+                self.bus = Bus(BusConfig(mode="peer", listen=[self.endpoint]), cfg.name)
+        except BusOpenError as exc:  # most often launch.port is taken
+            raise SystemExit(f"zforce: {exc}: is launch.port = {port} in use? Choose another, or 0 for a "
+                             f"free one") from None
         self.stats_sub = self.bus.subscribe(self.bus.topics.stats(), capacity=4096, ring=True)
         self.episode_sub = self.bus.subscribe(self.bus.topics.episodes(), capacity=65536)
         self.alive_sub = self.bus.watch_liveliness(self.bus.topics.alive())

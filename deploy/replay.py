@@ -50,6 +50,16 @@ def _check_args(args) -> str | None:
     return None
 
 
+def replay_bus(args) -> BusConfig:
+    """The replaying session: a peer by default; with --tls or --usrpwd a client of the router,
+    publishing as ``--tls-role`` (the ACL lets it put only what that role may)."""
+    secured = bool(args.tls or args.usrpwd)
+    return BusConfig(mode=args.mode or ("client" if secured else "peer"), connect=args.connect, listen=args.listen,
+                     tls_dir=str(Path(args.tls).resolve()) if args.tls else "",
+                     tls_role=args.tls_role if args.tls else "",
+                     usrpwd_file=str(Path(args.usrpwd).resolve()) if args.usrpwd else "")
+
+
 def _wait_for_connection(bus: Bus, timeout_s: float) -> bool:
     """Wait until the session is connected to some router or peer (an endpoint given with
     --connect may take a moment, or be down)."""
@@ -77,7 +87,7 @@ def replay(args) -> int:
     start_ns = first + int(args.start * 1e9) if args.start is not None else None
     end_ns = first + int(args.end * 1e9) if args.end is not None else None
     reader = read_log(args.file, topics=args.topic or None, start_ns=start_ns, end_ns=end_ns)
-    bus = Bus(BusConfig(mode=args.mode, connect=args.connect, listen=args.listen), "replay")
+    bus = Bus(replay_bus(args), "replay")
     publishers: dict = {}
     sent = 0
     try:
