@@ -97,67 +97,112 @@ def allowed(acl: dict, name: str, flow: str, message: str, key: str) -> bool:
 
 R = "zforce/r1"
 ADV_PUB = "@adv/pub/0123456789abcdef/7/_"  # an advanced publisher's internals: <key>/@adv/pub/<zid>/<eid>/_
+def _ops(text: str) -> list[tuple[str, str, str]]:
+    """``flow message key`` lines (keys under run r1; ``$ADV`` an advanced publisher's suffix)."""
+    lines = [line.split() for line in text.splitlines()]
+    return [(flow, message, f"{R}/{key.replace('$ADV', ADV_PUB)}") for flow, message, key in filter(None, lines)]
+
+
 # What a real run does through the router, per role (from common/bus.py, zenoh_ext's key layout
 # and the roles' code; a traced `zforce launch --tls` run showed no other denial).
 NEEDED = {
-    "actor": [
-        ("ingress", "put", f"{R}/traj/a0.1"), ("ingress", "put", f"{R}/traj/a0.1/{ADV_PUB}"),
-        ("ingress", "put", f"{R}/episodes/a0.1"), ("ingress", "put", f"{R}/stats/actor/a0.1"),
-        ("ingress", "declare_queryable", f"{R}/traj/a0.1/{ADV_PUB}"),
-        ("ingress", "declare_queryable", f"{R}/history/traj/a0.1"),
-        ("ingress", "reply", f"{R}/traj/a0.1"), ("ingress", "reply", f"{R}/history/traj/a0.1"),
-        ("ingress", "liveliness_token", f"{R}/alive/actor/a0.1"),
-        ("ingress", "liveliness_token", f"{R}/episodes/a0.1/{ADV_PUB}"),
-        ("ingress", "declare_subscriber", f"{R}/weights/policy"), ("ingress", "declare_subscriber", f"{R}/starts"),
-        ("ingress", "declare_subscriber", f"{R}/stats/recorder/**"),
-        ("ingress", "query", f"{R}/weights/policy/latest"), ("ingress", "liveliness_query", f"{R}/alive/recorder/**"),
-        ("egress", "put", f"{R}/weights/policy"), ("egress", "put", f"{R}/starts"),
-        ("egress", "reply", f"{R}/weights/model/latest"), ("egress", "query", f"{R}/traj/**/@adv/**"),
-        ("egress", "query", f"{R}/history/traj/a0.1"), ("egress", "declare_subscriber", f"{R}/**"),
-        ("egress", "liveliness_token", f"{R}/alive/recorder/0-ab"),
-    ],
-    "learner": [
-        ("ingress", "put", f"{R}/weights/policy"), ("ingress", "put", f"{R}/weights/policy/{ADV_PUB}"),
-        ("ingress", "put", f"{R}/starts"), ("ingress", "put", f"{R}/stats/learner/0-ab"),
-        ("ingress", "declare_queryable", f"{R}/weights/policy/latest"),
-        ("ingress", "declare_queryable", f"{R}/weights/policy/{ADV_PUB}"),
-        ("ingress", "reply", f"{R}/weights/policy/latest"),
-        ("ingress", "declare_subscriber", f"{R}/traj/**"), ("ingress", "declare_subscriber", f"{R}/traj/**/@adv/pub/**"),
-        ("ingress", "declare_liveliness_subscriber", f"{R}/traj/**/@adv/pub/**"),
-        ("ingress", "liveliness_token", f"{R}/episodes/**/@adv/sub/0123456789abcdef/3/_"),
-        ("ingress", "query", f"{R}/traj/**/@adv/**"), ("ingress", "query", f"{R}/history/traj/a0.1"),
-        ("ingress", "liveliness_query", f"{R}/alive/actor/**"), ("ingress", "declare_subscriber", f"{R}/stats/actor/**"),
-        ("egress", "put", f"{R}/traj/a0.1"), ("egress", "reply", f"{R}/history/traj/a0.1"),
-        ("egress", "query", f"{R}/weights/policy/{ADV_PUB}"),
-    ],
-    "recorder": [
-        ("ingress", "declare_subscriber", f"{R}/**"), ("ingress", "declare_subscriber", f"{R}/weights/**/@adv/pub/**"),
-        ("ingress", "query", f"{R}/history/traj/a0.1"), ("ingress", "query", f"{R}/starts/@adv/**"),
-        ("ingress", "put", f"{R}/stats/recorder/0-ab"), ("ingress", "liveliness_token", f"{R}/alive/recorder/0-ab"),
-        ("ingress", "liveliness_token", f"{R}/traj/**/@adv/sub/0123456789abcdef/3/_"),
-        ("egress", "put", f"{R}/traj/a0.1"), ("egress", "put", f"{R}/stats/learner/0-ab"),
-        ("egress", "reply", f"{R}/traj/a0.1"),
-    ],
+    "actor": _ops("""
+        ingress put traj/a0.1
+        ingress put traj/a0.1/$ADV
+        ingress put episodes/a0.1
+        ingress put stats/actor/a0.1
+        ingress declare_queryable traj/a0.1/$ADV
+        ingress declare_queryable history/traj/a0.1
+        ingress reply traj/a0.1
+        ingress reply history/traj/a0.1
+        ingress liveliness_token alive/actor/a0.1
+        ingress liveliness_token episodes/a0.1/$ADV
+        ingress declare_subscriber weights/policy
+        ingress declare_subscriber starts
+        ingress declare_subscriber stats/recorder/**
+        ingress query weights/policy/latest
+        ingress liveliness_query alive/recorder/**
+        egress put weights/policy
+        egress put starts
+        egress reply weights/model/latest
+        egress query traj/**/@adv/**
+        egress query history/traj/a0.1
+        egress declare_subscriber **
+        egress liveliness_token alive/recorder/0-ab
+    """),
+    "learner": _ops("""
+        ingress put weights/policy
+        ingress put weights/policy/$ADV
+        ingress put starts
+        ingress put stats/learner/0-ab
+        ingress declare_queryable weights/policy/latest
+        ingress declare_queryable weights/policy/$ADV
+        ingress reply weights/policy/latest
+        ingress declare_subscriber traj/**
+        ingress declare_subscriber traj/**/@adv/pub/**
+        ingress declare_liveliness_subscriber traj/**/@adv/pub/**
+        ingress liveliness_token episodes/**/@adv/sub/0123456789abcdef/3/_
+        ingress query traj/**/@adv/**
+        ingress query history/traj/a0.1
+        ingress liveliness_query alive/actor/**
+        ingress declare_subscriber stats/actor/**
+        egress put traj/a0.1
+        egress reply history/traj/a0.1
+        egress query weights/policy/$ADV
+    """),
+    "recorder": _ops("""
+        ingress declare_subscriber **
+        ingress declare_subscriber weights/**/@adv/pub/**
+        ingress query history/traj/a0.1
+        ingress query starts/@adv/**
+        ingress put stats/recorder/0-ab
+        ingress liveliness_token alive/recorder/0-ab
+        ingress liveliness_token traj/**/@adv/sub/0123456789abcdef/3/_
+        egress put traj/a0.1
+        egress put stats/learner/0-ab
+        egress reply traj/a0.1
+    """),
 }
 # The abuses the ACL exists for.
 DENIED = {
-    "actor": [
-        ("ingress", "put", f"{R}/weights/policy"), ("ingress", "put", f"{R}/stats/learner/0"),
-        ("ingress", "put", f"{R}/starts"), ("ingress", "put", f"{R}/weights/policy/{ADV_PUB}"),
-        ("ingress", "declare_queryable", f"{R}/weights/policy/latest"), ("ingress", "reply", f"{R}/weights/policy/latest"),
-        ("ingress", "put", f"{R}/stats/recorder/0"), ("ingress", "declare_subscriber", f"{R}/traj/**"),
-        ("ingress", "declare_subscriber", f"{R}/**"), ("ingress", "query", f"{R}/history/traj/**"),
-        ("egress", "put", f"{R}/traj/a0.2"),
-    ],
-    "actor-b0": [("ingress", "put", f"{R}/traj/b1"), ("ingress", "put", f"{R}/stats/actor/b1"),
-                 ("ingress", "liveliness_token", f"{R}/alive/actor/b1"), ("ingress", "reply", f"{R}/history/traj/b1")],
-    "learner": [("ingress", "put", f"{R}/traj/a0.1"), ("ingress", "put", f"{R}/stats/actor/a0.1"),
-                ("ingress", "reply", f"{R}/history/traj/a0.1")],
-    "recorder": [("ingress", "put", f"{R}/weights/policy"), ("ingress", "put", f"{R}/traj/a0.1"),
-                 ("ingress", "put", f"{R}/stats/learner/0"), ("ingress", "reply", f"{R}/weights/policy/latest"),
-                 ("ingress", "declare_queryable", f"{R}/weights/policy/latest")],
-    "router": [("ingress", "put", f"{R}/weights/policy")],        # no rules: a second router is no role
-    "intruder": [("ingress", "put", f"{R}/stats/actor/x")],       # a CN that is no role
+    "actor": _ops("""
+        ingress put weights/policy
+        ingress put stats/learner/0
+        ingress put starts
+        ingress put weights/policy/$ADV
+        ingress declare_queryable weights/policy/latest
+        ingress reply weights/policy/latest
+        ingress put stats/recorder/0
+        ingress declare_subscriber traj/**
+        ingress declare_subscriber **
+        ingress query history/traj/**
+        egress put traj/a0.2
+    """),
+    "actor-b0": _ops("""
+        ingress put traj/b1
+        ingress put stats/actor/b1
+        ingress liveliness_token alive/actor/b1
+        ingress reply history/traj/b1
+    """),
+    "learner": _ops("""
+        ingress put traj/a0.1
+        ingress put stats/actor/a0.1
+        ingress reply history/traj/a0.1
+    """),
+    "recorder": _ops("""
+        ingress put weights/policy
+        ingress put traj/a0.1
+        ingress put stats/learner/0
+        ingress reply weights/policy/latest
+        ingress declare_queryable weights/policy/latest
+    """),
+    # No rules: a second router is no role; nor is a CN that names none.
+    "router": _ops("""
+        ingress put weights/policy
+    """),
+    "intruder": _ops("""
+        ingress put stats/actor/x
+    """),
 }
 
 
