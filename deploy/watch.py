@@ -342,12 +342,13 @@ def find_run(bus: Bus, deadline: float | None, stop: StopFlag) -> str | None:
 
 
 def run_watch(connect: list[str], run: str | None = None, interval_s: float = 2.0,
-              for_s: float | None = None, once: bool = False) -> int:
+              for_s: float | None = None, once: bool = False, tls_dir: str = "") -> int:
     """``zforce watch``: print the run's progress line every ``interval_s`` (``once``: one line
     after ``interval_s`` of listening; ``for_s``: for that long), as a read-only client of
     ``connect``. 0 when it heard the run, 1 when it heard nothing of it or could not connect."""
     try:
-        bus = Bus(BusConfig(mode="client", connect=list(connect)), run or "*")
+        bus = Bus(BusConfig(mode="client", connect=list(connect), tls_dir=tls_dir,
+                            tls_role="recorder" if tls_dir else ""), run or "*")
     except zenoh.ZError as exc:
         reason = str(exc).split("  at ")[0]  # Zenoh appends the Rust source location
         print(f"zforce watch: cannot connect to {', '.join(connect)}: {reason}", file=sys.stderr)

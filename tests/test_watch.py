@@ -96,7 +96,7 @@ def test_watch_prints_the_run_from_tokens_and_stats_and_puts_nothing_on_the_bus(
 def test_watch_without_a_run_or_a_bus_says_so():
     nobody = f"tcp/127.0.0.1:{free_port()}"
     result = run_zforce("watch", "--connect", nobody, "--once", timeout=60)
-    assert result.returncode == 1 and "cannot connect to" in result.stderr, result.stderr
+    assert result.returncode == 1 and f"cannot join {nobody}" in result.stderr, result.stderr
     hub = Bus(BusConfig(mode="peer", listen=[nobody]), RUN)
     try:
         result = run_zforce("watch", "--connect", nobody, "--once", "--interval", "1", timeout=60)
