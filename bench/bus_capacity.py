@@ -25,6 +25,7 @@ the target's size). ``ratio`` = zforce MB/s / raw MB/s at the same K and case. T
 the router, learner and recorder: past K = 2 the figure shows the CPU, not the network.
 
     python bench/bus_capacity.py --out bench/results/bus_capacity.json
+    python bench/bus_capacity.py --security tls --cases state,mb --out bench/results/bus_capacity-tls.json
     python bench/bus_capacity.py --quick           # K = 1, 2; state and mb; 4 s each
 """
 
@@ -74,7 +75,13 @@ def _payload(case: str, seq: int, name: str) -> bytes:
 
 
 # ----------------------------------------------------------------------------- workers
-def worker_pub(endpoint: str, case: str, name: str, duration: float) -> None:
+def _bus_config(endpoint: str, tls_dir: str, role: str):
+    from zforce.common.config import BusConfig
+
+    return BusConfig(mode="client", connect=[endpoint], tls_dir=tls_dir, tls_role=role if tls_dir else "")
+
+
+def worker_pub(endpoint: str, case: str, name: str, duration: float, tls_dir: str = "") -> None:
     """Put valid chunks through zforce's Bus for ``duration`` s, as actor ``name`` does."""
     import msgpack
 
@@ -82,7 +89,7 @@ def worker_pub(endpoint: str, case: str, name: str, duration: float) -> None:
     from zforce.common.config import BusConfig
     from zforce.common.protocol import Stats, encode
 
-    bus = Bus(BusConfig(mode="client", connect=[endpoint]), RUN)
+    bus = Bus(_bus_config(endpoint, tls_dir, "actor"), RUN)
     template = msgpack.unpackb(_payload(case, 0, name), raw=False)
     traj = bus.publisher(bus.topics.traj(name))
     stats = bus.publisher(bus.topics.stats("actor", name), reliable=False)
@@ -110,22 +117,23 @@ def worker_pub(endpoint: str, case: str, name: str, duration: float) -> None:
                       "put_p99_ms": 1e3 * latencies[int(len(latencies) * 0.99)] if latencies else None}), flush=True)
 
 
-def _raw_session(endpoint: str):
+def _raw_session(endpoint: str, tls_dir: str, role: str):
+    """A plain zenoh session with the transport settings zforce's Bus uses (shared memory,
+    TLS), so that the only difference to the figure is zforce's own layer."""
     import zenoh
 
-    config = zenoh.Config()
-    config.insert_json5("mode", '"client"')
-    config.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    config.insert_json5("scouting/multicast/enabled", "false")
-    return zenoh.open(config)
+    from zforce.common.bus import zenoh_config
+
+    return zenoh.open(zenoh_config(_bus_config(endpoint, tls_dir, role)))
 
 
-def worker_rawpub(endpoint: str, case: str, name: str, duration: float) -> None:
+def worker_rawpub(endpoint: str, case: str, name: str, duration: float, tls_dir: str = "") -> None:
     import zenoh
 
-    session = _raw_session(endpoint)
+    session = _raw_session(endpoint, tls_dir, "actor")
     payload = _payload(case, 0, name)
-    publisher = session.declare_publisher(f"raw/{RUN}/{name}", congestion_control=zenoh.CongestionControl.BLOCK,
+    # On an actor's own traj key: the TLS router's ACL lets the actor certificate put there.
+    publisher = session.declare_publisher(f"zforce/{RUN}/traj/{name}", congestion_control=zenoh.CongestionControl.BLOCK,
                                           reliability=zenoh.Reliability.RELIABLE)
     time.sleep(1.0)
     n, start = 0, time.monotonic()
@@ -138,9 +146,9 @@ def worker_rawpub(endpoint: str, case: str, name: str, duration: float) -> None:
     print(json.dumps({"name": name, "chunks": n, "bytes": n * len(payload), "seconds": elapsed}), flush=True)
 
 
-def worker_rawsub(endpoint: str, out: str, key: str = f"raw/{RUN}/**") -> None:
+def worker_rawsub(endpoint: str, out: str, key: str, tls_dir: str = "") -> None:
     """Count every sample under ``key`` until SIGINT; write per-publisher counts to ``out``."""
-    session = _raw_session(endpoint)
+    session = _raw_session(endpoint, tls_dir, "recorder")
     counts: dict[str, list] = {}
     stop = []
     signal.signal(signal.SIGINT, lambda *_: stop.append(1))
@@ -162,7 +170,7 @@ def worker_rawsub(endpoint: str, out: str, key: str = f"raw/{RUN}/**") -> None:
     Path(out).write_text(json.dumps(counts))
 
 
-def worker_intake(endpoint: str, case: str, out: str) -> None:
+def worker_intake(endpoint: str, case: str, out: str, tls_dir: str = "") -> None:
     """The learner's intake (learner/intake.py: decode, validate against the env's spec, identity,
     duplicates, ledger, bounded queue) on a recovering subscription, as the learner shell runs
     it, in its own process; until SIGINT, then (actor -> seqs booked, rejections) to ``out``.
@@ -175,7 +183,7 @@ def worker_intake(endpoint: str, case: str, out: str) -> None:
     obs, size, steps = CASES[case]
     spec = env_spec(EnvConfig(id=ENV_ID, obs=obs, image_size=size))
     intake = Intake(spec, max_policy_lag=1 << 30, capacity_steps=64 * steps, need_logp=False)
-    bus = Bus(BusConfig(mode="client", connect=[endpoint]), RUN)
+    bus = Bus(_bus_config(endpoint, tls_dir, "learner"), RUN)
     subscription = bus.subscribe(bus.topics.traj(), capacity=4096, recover=True)
     bus.token(bus.topics.alive("learner", "bench"))
     stop = []
@@ -204,10 +212,25 @@ def _wait_file(path: Path, timeout: float) -> None:
         time.sleep(0.1)
 
 
-def _publishers(procs: Procs, kind: str, endpoint: str, case: str, k: int, duration: float, tag: str) -> list[dict]:
+def _tls_args(tls_dir: str) -> list[str]:
+    return ["--tls", tls_dir] if tls_dir else []
+
+
+def _router(procs: Procs, tls_dir: str) -> str:
+    """A ``zforce router`` on a free port (with ``tls_dir``: mutual TLS and the role ACL); its endpoint."""
+    endpoint = f"{'tls' if tls_dir else 'tcp'}/127.0.0.1:{free_port()}"
+    procs.start("router", "router", "--listen", endpoint, *_tls_args(tls_dir))
+    _wait_log(procs.log_dir / "router.log", "listening on", 60)
+    time.sleep(0.5)
+    return endpoint
+
+
+def _publishers(procs: Procs, kind: str, endpoint: str, case: str, k: int, duration: float, tag: str,
+                tls_dir: str = "") -> list[dict]:
     names = [f"p{i}{tag}" for i in range(k)]
     children = [procs.start_python(name, [__file__, "--worker", kind, "--endpoint", endpoint, "--case", case,
-                                          "--name", name, "--duration", str(duration)]) for name in names]
+                                          "--name", name, "--duration", str(duration), *_tls_args(tls_dir)])
+                for name in names]
     for child in children:
         child.wait(duration + 120)
     results = []
@@ -230,33 +253,33 @@ def _aggregate(results: list[dict]) -> dict:
     return out
 
 
-def measure_zforce(root: Path, case: str, k: int, duration: float, consumers=("intake", "recorder")) -> dict:
+def measure_zforce(root: Path, case: str, k: int, duration: float, consumers=("intake", "recorder"),
+                   tls_dir: str = "") -> dict:
     from zforce.common.protocol import peek
     from zforce.common.recording import read_log
 
     run_dir = root / f"zforce-{case}-{k}"
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
     with Procs(run_dir / "logs") as procs:
-        procs.start("router", "router", "--listen", endpoint)
-        time.sleep(1.0)
+        endpoint = _router(procs, tls_dir)
         sink_path = run_dir / "intake.json"
         stopping = []
         if "intake" in consumers:
             stopping.append(procs.start_python("intake", [__file__, "--worker", "intake", "--endpoint", endpoint,
-                                                          "--case", case, "--out", str(sink_path)]))
+                                                          "--case", case, "--out", str(sink_path),
+                                                          *_tls_args(tls_dir)]))
         if "recorder" in consumers:
             stopping.append(procs.start("recorder", "record", "debug", "--run-dir", str(run_dir), "--connect",
-                                        endpoint, "--mode", "client", "--set", f"name={RUN}"))
+                                        endpoint, "--mode", "client", "--set", f"name={RUN}",
+                                        *_tls_args(tls_dir)))
             _wait_log(procs.log_dir / "recorder.log", "recorder up", 120)
         if "intake" in consumers:
             _wait_file(Path(str(sink_path) + ".ready"), 120)
         if "count" in consumers:  # plain zenoh counting what zforce's publishers put: their own cost
             stopping.append(procs.start_python("count", [__file__, "--worker", "rawsub", "--endpoint", endpoint,
                                                          "--out", str(run_dir / "count.json"), "--key",
-                                                         f"zforce/{RUN}/traj/**"]))
+                                                         f"zforce/{RUN}/traj/**", *_tls_args(tls_dir)]))
             _wait_file(run_dir / "count.json.ready", 60)
-        results = _publishers(procs, "pub", endpoint, case, k, duration, "")
+        results = _publishers(procs, "pub", endpoint, case, k, duration, "", tls_dir)
         time.sleep(3.0)  # what is in flight lands
         for process in stopping:  # the learner first: the recorder stops last
             process.send_signal(signal.SIGINT)
@@ -289,17 +312,16 @@ def _wait_log(path: Path, needle: str, timeout: float) -> None:
     raise RuntimeError(f"timed out waiting for {needle!r} in {path}: {path.read_text(errors='replace')[-2000:]}")
 
 
-def measure_raw(root: Path, case: str, k: int, duration: float) -> dict:
+def measure_raw(root: Path, case: str, k: int, duration: float, tls_dir: str = "") -> dict:
     run_dir = root / f"raw-{case}-{k}"
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
     counts_path = run_dir / "counts.json"
     with Procs(run_dir / "logs") as procs:
-        procs.start("router", "router", "--listen", endpoint)
-        time.sleep(1.0)
+        endpoint = _router(procs, tls_dir)
         sub = procs.start_python("rawsub", [__file__, "--worker", "rawsub", "--endpoint", endpoint,
-                                            "--out", str(counts_path)])
+                                            "--out", str(counts_path), "--key", f"zforce/{RUN}/traj/**",
+                                            *_tls_args(tls_dir)])
         _wait_file(Path(str(counts_path) + ".ready"), 60)
-        results = _publishers(procs, "rawpub", endpoint, case, k, duration, "r")
+        results = _publishers(procs, "rawpub", endpoint, case, k, duration, "r", tls_dir)
         time.sleep(1.0)
         sub.send_signal(signal.SIGINT)
         sub.wait(60)
@@ -324,38 +346,52 @@ def main() -> int:
     parser.add_argument("--endpoint", help=argparse.SUPPRESS)
     parser.add_argument("--case", help=argparse.SUPPRESS)
     parser.add_argument("--name", help=argparse.SUPPRESS)
-    parser.add_argument("--key", default=f"raw/{RUN}/**", help=argparse.SUPPRESS)
+    parser.add_argument("--key", default=f"zforce/{RUN}/traj/**", help=argparse.SUPPRESS)
+    parser.add_argument("--tls", default="", help=argparse.SUPPRESS)
+    parser.add_argument("--security", choices=["plain", "tls", "both"], default="plain",
+                        help="tls: mutual TLS and the router's role ACL (certificates from zforce certs)")
     args = parser.parse_args()
     if args.worker == "pub":
-        worker_pub(args.endpoint, args.case, args.name, args.duration)
+        worker_pub(args.endpoint, args.case, args.name, args.duration, args.tls)
         return 0
     if args.worker == "rawpub":
-        worker_rawpub(args.endpoint, args.case, args.name, args.duration)
+        worker_rawpub(args.endpoint, args.case, args.name, args.duration, args.tls)
         return 0
     if args.worker == "intake":
-        worker_intake(args.endpoint, args.case, str(args.out))
+        worker_intake(args.endpoint, args.case, str(args.out), args.tls)
         return 0
     if args.worker == "rawsub":
-        worker_rawsub(args.endpoint, str(args.out), args.key)
+        worker_rawsub(args.endpoint, str(args.out), args.key, args.tls)
         return 0
     cases = ["state", "mb"] if args.quick else args.cases.split(",")
     ks = [1, 2] if args.quick else [int(k) for k in args.publishers.split(",")]
     duration = 4.0 if args.quick else args.duration
     root = Path(tempfile.mkdtemp(prefix="bus-capacity-"))
     rows = {}
-    for case in cases:
-        for k in ks:
-            # Raw and zforce take turns, so that a slow spell of the machine hits both alike.
-            raw = measure_raw(root, case, k, duration)
-            zf = measure_zforce(root, case, k, duration, tuple(args.consumers.split(",")))
-            ratio = zf["mb_per_s"] / raw["mb_per_s"] if raw["mb_per_s"] else None
-            rows[f"{case}-{k}"] = {"case": case, "publishers": k, "zforce": zf, "raw": raw, "ratio": ratio}
-            progress(f"{case} K={k}: zforce {zf['mb_per_s']:.1f} MB/s ({zf['chunks_per_s']:.0f} chunks/s, "
-                     f"put p99 {zf['put_p99_ms']:.1f} ms, lost log {zf['lost_in_log']} learner {zf['lost_at_learner']})"
-                     f" | raw {raw['mb_per_s']:.1f} MB/s (lost {raw['lost']}) | ratio {ratio:.2f}")
+    securities = ["plain", "tls"] if args.security == "both" else [args.security]
+    tls_dir = ""
+    if "tls" in securities:
+        from zforce.deploy.security import make_certs
+
+        tls_dir = str(root / "certs")
+        make_certs(Path(tls_dir), hosts=["127.0.0.1", "localhost"])
+    for security in securities:
+        certs = tls_dir if security == "tls" else ""
+        for case in cases:
+            for k in ks:
+                # Raw and zforce take turns, so that a slow spell of the machine hits both alike.
+                raw = measure_raw(root / security, case, k, duration, certs)
+                zf = measure_zforce(root / security, case, k, duration, tuple(args.consumers.split(",")), certs)
+                ratio = zf["mb_per_s"] / raw["mb_per_s"] if raw["mb_per_s"] else None
+                name = f"{case}-{k}" + ("-tls" if certs else "")
+                rows[name] = {"case": case, "publishers": k, "tls": bool(certs), "zforce": zf, "raw": raw,
+                              "ratio": ratio}
+                progress(f"{name}: zforce {zf['mb_per_s']:.1f} MB/s ({zf['chunks_per_s']:.0f} chunks/s, put p99 "
+                         f"{zf['put_p99_ms']:.1f} ms, lost log {zf['lost_in_log']} intake {zf['lost_at_learner']}) | "
+                         f"raw {raw['mb_per_s']:.1f} MB/s (lost {raw['lost']}) | ratio {ratio:.2f}")
     result = {"bench": "bus_capacity", "quick": args.quick, "duration_s": duration, "rows": rows,
               "target": {"case": "mb", "ratio": 0.5, "lost": 0},
-              "tls": False, "command": command(), "machine": machine(), "date": now_iso(),
+              "consumers": args.consumers, "command": command(), "machine": machine(), "date": now_iso(),
               "run_folder": str(root) if args.keep else None}
     if not args.keep:
         import shutil

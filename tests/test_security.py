@@ -380,7 +380,7 @@ def test_launch_tls_runs_and_a_forged_learner_stop_is_not_seen(tmp_path):
     port = free_port()
     log_path = tmp_path / "launch.log"
     launcher = start_zforce("launch", "debug", "--tls", "--run-dir", str(run_dir), "--set", f"launch.port={port}",
-                            log_path=log_path)
+                            "--env-steps", "10000", log_path=log_path)
     intruder = None
     try:
         instance = wait_for(lambda: instance_of(log_path.read_text(), "learner"), 60, "the learner's instance id")
@@ -389,9 +389,11 @@ def test_launch_tls_runs_and_a_forged_learner_stop_is_not_seen(tmp_path):
                        "debug")
         done = encode(Stats(role="learner", id=instance, metrics={"learner/done": True, "learner/updates": 1}))
         key = f"zforce/debug/stats/learner/{instance}"
-        # zforce watch reads the secured bus with the recorder's certificate (read-only).
+        # zforce watch reads the secured bus with the recorder's certificate (read-only), once
+        # the run is under way (its stats flowing).
+        wait_for(lambda: "| weights v" in log_path.read_text(), 90, "the run's first progress line")
         watch = run_zforce("watch", "--tls", str(run_dir / "certs"), "--connect", endpoint, "--run", "debug",
-                           "--once", "--interval", "2", timeout=60)
+                           "--once", "--interval", "3", timeout=60)
         assert watch.returncode == 0 and "| weights v" in watch.stdout, watch.stdout + watch.stderr
         while launcher.poll() is None:
             intruder.session.put(key, done)
