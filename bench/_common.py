@@ -80,8 +80,10 @@ def command() -> str:
     return shlex.join(["python", portable(sys.argv[0]), *(portable(a) for a in sys.argv[1:])])
 
 
-def emit(result: dict) -> None:
-    """The benchmark's result: one JSON object, the last line on stdout."""
+def emit(result: dict, out: Path | None = None) -> None:
+    """The benchmark's result: one JSON object, the last line on stdout (and the file ``out``)."""
+    if out is not None:
+        Path(out).write_text(json.dumps(result, default=str) + "\n")
     sys.stdout.flush()
     print(json.dumps(result, default=str), flush=True)
 

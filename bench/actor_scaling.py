@@ -2,8 +2,8 @@
 and across a host boundary (two network namespaces joined by a veth pair).
 
 Every process is real (``python -m zforce.deploy.cli ...``). Host A (a network namespace this
-script creates, 10.232.X.1) runs ``zforce router``, ``zforce learner`` and ``zforce record``;
-the N actors run on host A too (``one-host``) or on host B (10.232.X.2, ``two-hosts``), where
+script creates, 10.231.X.1) runs ``zforce router``, ``zforce learner`` and ``zforce record``;
+the N actors run on host A too (``one-host``) or on host B (10.231.X.2, ``two-hosts``), where
 they reach A only through the veth pair and the router, as actors on a second machine do. The
 preset is ``halfcheetah-ppo`` (8 envs per actor, chunks of 64 steps; the PPO policy of
 version 0 acts) with ``actor.steps_per_version = 0`` (no waiting for new weights) and the
@@ -26,8 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import random
-import secrets
+import shutil
 import signal
 import subprocess
 import sys
@@ -40,6 +39,7 @@ import msgpack
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench._common import command, emit, machine, now_iso, progress  # noqa: E402
+from tests.test_multihost import Hosts  # noqa: E402  (the namespace pair the multi-host tests use)
 
 REPO = Path(__file__).resolve().parent.parent
 PRESET = "halfcheetah-ppo"
@@ -48,41 +48,19 @@ SETS = ["actor.behaviour=ppo", "actor.steps_per_version=0", "learner.torch_threa
         "ppo.batch_steps=100000000", "learner.idle_update_s=1e9", "learner.max_policy_lag=1000000000"]
 
 
-def ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
-    result = subprocess.run(["ip", *args], capture_output=True, text=True, timeout=30)
-    if check and result.returncode != 0:
-        raise RuntimeError(f"ip {' '.join(args)}: {result.stderr.strip()}")
-    return result
-
-
-class Namespaces:
-    """Host A and host B: two network namespaces and a veth pair between them; removed on exit."""
-
-    def __init__(self):
-        suffix = secrets.token_hex(3)
-        subnet = random.randrange(0, 256)
-        self.ns = {"A": f"zsa-{suffix}", "B": f"zsb-{suffix}"}
-        self.dev = {"A": f"zsa{suffix}", "B": f"zsb{suffix}"}
-        self.addr = {"A": f"10.232.{subnet}.1", "B": f"10.232.{subnet}.2"}
+class Namespaces(Hosts):
+    """Host A and host B (tests/test_multihost.py's two namespaces and veth pair), removed on exit."""
 
     def __enter__(self) -> "Namespaces":
         try:
-            for host in ("A", "B"):
-                ip("netns", "add", self.ns[host])
-            ip("link", "add", self.dev["A"], "netns", self.ns["A"], "type", "veth", "peer", "name", self.dev["B"],
-               "netns", self.ns["B"])
-            for host in ("A", "B"):
-                ip("-n", self.ns[host], "link", "set", "lo", "up")
-                ip("-n", self.ns[host], "addr", "add", f"{self.addr[host]}/24", "dev", self.dev[host])
-                ip("-n", self.ns[host], "link", "set", self.dev[host], "up")
+            self.create()
         except BaseException:
-            self.__exit__()
+            self.destroy()
             raise
         return self
 
     def __exit__(self, *exc) -> None:
-        for ns in self.ns.values():
-            ip("netns", "del", ns, check=False)
+        self.destroy()
 
 
 class Started:
@@ -211,11 +189,8 @@ def main() -> int:
               "scaling_vs_1_actor": {p: {str(n): rows[f"{p}-{n}"]["steps_per_s"] / rows[f"{p}-{ns[0]}"]["steps_per_s"]
                                          for n in ns} for p in ("one-host", "two-hosts")},
               "command": command(), "machine": machine(), "date": now_iso()}
-    import shutil
     shutil.rmtree(root, ignore_errors=True)
-    if args.out:
-        args.out.write_text(json.dumps(result, default=str) + "\n")
-    emit(result)
+    emit(result, args.out)
     return 0
 
 

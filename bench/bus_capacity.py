@@ -34,6 +34,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import signal
 import statistics
 import struct
@@ -203,6 +204,21 @@ def worker_intake(endpoint: str, case: str, out: str, tls_dir: str = "") -> None
                                      "rejected": dict(intake.rejected)}))
 
 
+def disk_write_mb_per_s(folder: Path, total_mb: int = 2048) -> float:
+    """Sustained sequential write to ``folder``'s disk: ``total_mb`` in 1 MB blocks, then
+    fdatasync (the page cache alone would flatter it; the recorder writes for minutes)."""
+    path = folder / "disk-probe.bin"
+    block = os.urandom(1 << 20)
+    start = time.perf_counter()
+    with open(path, "wb", buffering=0) as f:
+        for _ in range(total_mb):
+            f.write(block)
+        os.fdatasync(f.fileno())
+    seconds = time.perf_counter() - start
+    path.unlink()
+    return total_mb * (1 << 20) / 1e6 / seconds
+
+
 # ----------------------------------------------------------------------------- one measurement
 def _wait_file(path: Path, timeout: float) -> None:
     deadline = time.monotonic() + timeout
@@ -367,6 +383,8 @@ def main() -> int:
     ks = [1, 2] if args.quick else [int(k) for k in args.publishers.split(",")]
     duration = 4.0 if args.quick else args.duration
     root = Path(tempfile.mkdtemp(prefix="bus-capacity-"))
+    disk = disk_write_mb_per_s(root)
+    progress(f"disk: {disk:.0f} MB/s sustained sequential write (1 MB blocks, fdatasync) in {root}")
     rows = {}
     securities = ["plain", "tls"] if args.security == "both" else [args.security]
     tls_dir = ""
@@ -389,16 +407,16 @@ def main() -> int:
                 progress(f"{name}: zforce {zf['mb_per_s']:.1f} MB/s ({zf['chunks_per_s']:.0f} chunks/s, put p99 "
                          f"{zf['put_p99_ms']:.1f} ms, lost log {zf['lost_in_log']} intake {zf['lost_at_learner']}) | "
                          f"raw {raw['mb_per_s']:.1f} MB/s (lost {raw['lost']}) | ratio {ratio:.2f}")
+    for row in rows.values():  # the recorder cannot write faster than the disk takes it
+        row["zforce_over_disk"] = row["zforce"]["mb_per_s"] / disk
     result = {"bench": "bus_capacity", "quick": args.quick, "duration_s": duration, "rows": rows,
+              "disk_write_mb_per_s": disk,
               "target": {"case": "mb", "ratio": 0.5, "lost": 0},
               "consumers": args.consumers, "command": command(), "machine": machine(), "date": now_iso(),
               "run_folder": str(root) if args.keep else None}
     if not args.keep:
-        import shutil
         shutil.rmtree(root, ignore_errors=True)
-    if args.out:
-        args.out.write_text(json.dumps(result, default=str) + "\n")
-    emit(result)
+    emit(result, args.out)
     return 0
 
 
