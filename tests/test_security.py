@@ -410,3 +410,29 @@ def test_launch_tls_runs_and_a_forged_learner_stop_is_not_seen(tmp_path):
     assert summary["counts"]["learner_received_steps"] >= 4000, summary["counts"]
     assert summary["exit_codes"] and all(code == 0 for code in summary["exit_codes"].values()), summary["exit_codes"]
 
+
+
+def test_a_recorder_paused_under_the_acl_recovers_everything(tmp_path):
+    """Recovery under the ACL for real, not only in the rule table: the recorder is SIGSTOPped
+    for 6 s of a ``launch --tls`` run (history queries, advanced-subscriber recovery and the
+    refetch from the actors' chunk history all pass the router's rules), and every chunk is in
+    the log and the ledger with nothing lost."""
+    import signal
+
+    from tests.helpers import check_every_chunk_accounted, kill_group, pids_of
+
+    run_dir, log_path = tmp_path / "run", tmp_path / "launch.log"
+    launcher = start_zforce("launch", "debug", "--tls", "--run-dir", str(run_dir), "--env-steps", "20000",
+                            "--set", "launch.max_wall_s=0", log_path=log_path)
+    try:
+        pid = wait_for(lambda: pids_of(log_path.read_text(), "recorder"), 60, "the recorder to start")[0]
+        wait_for(lambda: "| weights v" in log_path.read_text(), 90, "the run's first progress line")
+        os.kill(pid, signal.SIGSTOP)
+        time.sleep(6.0)
+        os.kill(pid, signal.SIGCONT)
+        assert launcher.wait(240) == 0, log_path.read_text()[-3000:]
+    finally:
+        kill_group(launcher) if launcher.poll() is None else None
+    summary = launcher_summary(run_dir)
+    assert summary["lost"] == {} and summary["restarts"]["recorder"] == 0, summary
+    check_every_chunk_accounted(run_dir)
