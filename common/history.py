@@ -24,7 +24,7 @@ import threading
 import time
 from typing import TYPE_CHECKING, Iterator
 
-from zforce.common.protocol import peek
+from zforce.common.protocol import ProtocolError, Stats, decode, peek
 
 if TYPE_CHECKING:
     from zforce.common.bus import Bus, Received
@@ -175,6 +175,19 @@ class SeenChunks:
             if settled >= low:
                 out[actor] = settled - low + 1 - sum(1 for seq in seqs if low < seq <= settled)
         return out
+
+
+def published_count(topics: "Topics", received: "Received") -> tuple[str, int] | None:
+    """(actor, its ``actor/chunks_published``) from an actor's stats sample on that actor's own
+    key (``SeenChunks.published`` takes it); None for anything else or a count out of range."""
+    try:
+        message = decode(received.payload)
+    except ProtocolError:
+        return None
+    if not isinstance(message, Stats) or message.role != "actor" or received.key != topics.stats("actor", message.id):
+        return None
+    chunks = message.metrics.get("actor/chunks_published")
+    return (message.id, chunks) if type(chunks) is int and 0 <= chunks < 1 << 53 else None
 
 
 REFETCH_TIMEOUT_S = 5.0  # one request; an actor answers at once with what its history holds

@@ -231,8 +231,8 @@ class Launcher:
         """The last lines this incarnation wrote (a restart appends to its predecessor's log)."""
         return log_tail(self._log_path(child), start=child.log_offset)
 
-    def _stop(self, children: list[Child], timeout_s: float = 60.0) -> None:
-        stop_processes({child.label: child.process for child in children}, timeout_s)
+    def _stop(self, children: list[Child], timeout_s: float = 60.0, while_waiting=None) -> None:
+        stop_processes({child.label: child.process for child in children}, timeout_s, while_waiting)
         for child in children:
             self.exit_codes[child.label] = child.process.returncode
 
@@ -413,19 +413,8 @@ class Launcher:
     def _stop_actors(self) -> None:
         """SIGINT every actor and wait for them (each waits, up to actor.flush_timeout_s, for the
         recorder to have its chunks) while keeping the recorder alive; SIGKILL what is left."""
-        actors = [c for c in self.children.values() if c.role == "actor"]
-        for child in actors:
-            signal_group(child.process, signal.SIGINT)
-        deadline = time.monotonic() + ACTORS_STOP_S
-        while any(c.process.poll() is None for c in actors) and time.monotonic() < deadline:
-            self._keep_the_recorder()
-            time.sleep(0.1)
-        for child in actors:
-            if child.process.poll() is None:
-                log.error("%s did not stop in %.0f s: killing it", child.label, ACTORS_STOP_S)
-                signal_group(child.process, signal.SIGKILL)
-                child.process.wait()
-            self.exit_codes[child.label] = child.process.returncode
+        self._stop([c for c in self.children.values() if c.role == "actor"], ACTORS_STOP_S,
+                   while_waiting=self._keep_the_recorder)
 
     def _finish(self) -> None:
         """The exit code and summary.json, once every child has stopped."""

@@ -11,6 +11,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Callable
 
 log = logging.getLogger(__name__)
 
@@ -70,11 +71,17 @@ def signal_group(process: subprocess.Popen, sig: int) -> None:
             pass
 
 
-def stop_processes(processes: dict[str, subprocess.Popen], timeout_s: float = 60.0) -> None:
-    """SIGINT them all, wait up to ``timeout_s`` together, then SIGKILL what is left."""
+def stop_processes(processes: dict[str, subprocess.Popen], timeout_s: float = 60.0,
+                   while_waiting: Callable[[], None] | None = None) -> None:
+    """SIGINT them all, wait up to ``timeout_s`` together, then SIGKILL what is left.
+    ``while_waiting`` is called every 0.1 s meanwhile (the launcher keeps the recorder alive)."""
     for process in processes.values():
         signal_group(process, signal.SIGINT)
     deadline = time.monotonic() + timeout_s
+    if while_waiting is not None:
+        while any(p.poll() is None for p in processes.values()) and time.monotonic() < deadline:
+            while_waiting()
+            time.sleep(0.1)
     for name, process in processes.items():
         try:
             process.wait(max(0.1, deadline - time.monotonic()))

@@ -32,8 +32,8 @@ import zenoh
 from zforce.common.bus import Bus
 from zforce.common.config import RunConfig, to_dict
 from zforce.common.process import StopFlag, drain_until_quiet
-from zforce.common.history import SeenChunks, refetch as refetch_from
-from zforce.common.protocol import ProtocolError, Stats, decode, encode, peek
+from zforce.common.history import SeenChunks, published_count, refetch as refetch_from
+from zforce.common.protocol import Stats, encode, peek
 from zforce.common.recording import RunLog, read_log
 from zforce.common.topics import split
 
@@ -59,14 +59,6 @@ def recorded_chunks(run_dir: Path, stem: str = "log") -> set[tuple[str, int]]:
 
 REFETCH_EVERY_S = 2.0    # how often missing chunks are asked for again
 MAX_ACTOR_COUNTS = 256  # per-actor chunk counts in one stats message (the protocol caps it at 512 metrics)
-
-
-def _actor_stats(payload: bytes) -> Stats | None:
-    try:
-        message = decode(payload)
-    except ProtocolError:
-        return None
-    return message if isinstance(message, Stats) and message.role == "actor" else None
 
 
 def _is_data(key: str) -> bool:
@@ -121,11 +113,8 @@ def run_recorder(config: RunConfig, run_dir: Path, recorder_id: str = "0") -> in
                     duplicates += 1
                     return
         elif received.key.startswith(topics.key("stats", "actor", "")):
-            stats = _actor_stats(received.payload)
-            if stats is not None and received.key.endswith("/" + stats.id):
-                chunks = stats.metrics.get("actor/chunks_published")
-                if type(chunks) is int and 0 <= chunks < 1 << 53:
-                    seen.published(stats.id, chunks)
+            if (published := published_count(topics, received)) is not None:
+                seen.published(*published)
         run_log.write(received.key, received.payload, log_time_ns=received.receive_time_ns,
                       publish_time_ns=received.publish_time_ns or received.receive_time_ns)
 

@@ -346,13 +346,9 @@ def run_watch(connect: list[str], run: str | None = None, interval_s: float = 2.
     """``zforce watch``: print the run's progress line every ``interval_s`` (``once``: one line
     after ``interval_s`` of listening; ``for_s``: for that long), as a read-only client of
     ``connect``. 0 when it heard the run, 1 when it heard nothing of it or could not connect."""
-    try:
-        bus = Bus(BusConfig(mode="client", connect=list(connect), tls_dir=tls_dir,
-                            tls_role="recorder" if tls_dir else ""), run or "*")
-    except zenoh.ZError as exc:
-        reason = str(exc).split("  at ")[0]  # Zenoh appends the Rust source location
-        print(f"zforce watch: cannot connect to {', '.join(connect)}: {reason}", file=sys.stderr)
-        return 1
+    # A bus that cannot be joined raises BusOpenError: the CLI says "cannot join ..." and exits 1.
+    bus = Bus(BusConfig(mode="client", connect=list(connect), tls_dir=tls_dir,
+                        tls_role="recorder" if tls_dir else ""), run or "*")
     stop = StopFlag()
     started = time.monotonic()
     end = started + (interval_s if once else for_s) if once or for_s else None

@@ -30,8 +30,8 @@ from typing import Callable
 import zenoh
 
 from zforce.common.bus import Bus, Received
-from zforce.common.history import SeenChunks, refetch
-from zforce.common.protocol import ProtocolError, Stats, decode, peek
+from zforce.common.history import SeenChunks, published_count, refetch
+from zforce.common.protocol import peek
 from zforce.common.recording import read_log
 
 log = logging.getLogger(__name__)
@@ -75,15 +75,9 @@ class Refill:
             self.seen.add(header.actor, header.seq)
 
     def _take_in(self) -> None:
-        for received in self.stats.drain(1024):
-            try:
-                message = decode(received.payload)
-            except ProtocolError:
-                continue  # stats are not ours to validate: the launcher counts them
-            if isinstance(message, Stats) and received.key == self.topics.stats("actor", message.id):
-                chunks = message.metrics.get("actor/chunks_published")
-                if type(chunks) is int and 0 <= chunks < 1 << 53:
-                    self.seen.published(message.id, chunks)
+        for received in self.stats.drain(1024):  # stats are not ours to validate: the launcher counts them
+            if (published := published_count(self.topics, received)) is not None:
+                self.seen.published(*published)
         while (sample := self.liveliness.try_recv()) is not None:
             name = str(sample.key_expr).rsplit("/", 1)[-1]
             if sample.kind == zenoh.SampleKind.PUT:
