@@ -104,7 +104,8 @@ class Actor:
         except WeightsRejected as exc:
             raise SystemExit(f"the learner's first weights were refused ({exc}): is it another run's "
                              f"learner, or a learner of another version?") from None
-        self.pool = EnvPool(config.env, seed, record_state=config.actor.record_state or self.behaviour.record_state)
+        self.pool = EnvPool(config.env, seed, record_state=config.actor.record_state or self.behaviour.record_state,
+                            reset_options=self.behaviour.env_options)
         self.behaviour.attach(self.pool, bus)
         stream = self.behaviour.weights_stream
         # A small ring: the newest few messages, each checked in turn (a forged or broken one
@@ -140,6 +141,8 @@ class Actor:
             self.steps_this_version = 0
         for received in self.weights_sub.drain():
             self.offer_weights(received)
+        # The learner's reset options (a curriculum's level) apply from each env's next episode.
+        self.pool.reset_options = self.behaviour.env_options
 
     def offer_weights(self, received) -> None:
         """Check one weights sample and offer it to the behaviour; a refusal is counted."""

@@ -136,6 +136,21 @@ class PPOConfig:
 
 
 @dataclass
+class CurriculumConfig:
+    """PPO's curriculum (learner/curriculum.py): a reset option stepped through ``levels`` once
+    the policy solves each (the paper's BabyAI expert: room size 6, +2 per level, up to 15)."""
+
+    option: str = "room_size"       # the env's reset option the levels set
+    levels: list[int] = field(default_factory=list)  # empty: no curriculum
+    success_rate: float = 0.9       # solved: this share of the window's episodes end in success
+    window_episodes: int = 200      # episodes of the current level the rate is taken over
+
+    def __post_init__(self):
+        if not 0 < self.success_rate <= 1 or self.window_episodes < 1 or not self.option:
+            raise ConfigError("curriculum.success_rate: in (0, 1], window_episodes >= 1, option not empty")
+
+
+@dataclass
 class ElboConfig:
     """The latent model's objective and its optimisation (learner/elbo.py); paper appendix."""
 
@@ -159,6 +174,9 @@ class ModelSizes:
     # Pixel observations: the conv encoder's channels (kernel 4, stride 2, batch norm, leaky ReLU;
     # the authors' 32-64-128-256 at 64x64); the decoder mirrors them with transposed convs.
     conv_channels: list[int] = field(default_factory=lambda: [32, 64, 128, 256])
+    # Grid observations (BabyAI's 7x7 symbolic view): the small encoder's channels (kernel 2,
+    # stride 1, leaky ReLU), flattened into a linear layer to ``embed``.
+    grid_channels: list[int] = field(default_factory=lambda: [16, 32, 64])
     # A learned reward head p(r_t | h_{t-1}, z_t), trained with the model (its -log p added to
     # the ELBO); the planner scores candidates with its mean when planner.reward = "learned".
     reward_head: bool = False
@@ -319,6 +337,7 @@ class RunConfig:
     env: EnvConfig = field(default_factory=EnvConfig)
     actor: ActorConfig = field(default_factory=ActorConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
+    curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
     learner: LearnerConfig = field(default_factory=LearnerConfig)
     imitate: ImitationConfig = field(default_factory=ImitationConfig)
     model: ModelSizes = field(default_factory=ModelSizes)

@@ -1,4 +1,5 @@
-"""Environments: any gymnasium id with Box observation and action spaces (MuJoCo by default).
+"""Environments: any gymnasium id with a Box observation space and a Box or Discrete action
+space (MuJoCo by default; zforce's own BabyAI and CarRacing wrappers).
 
 :class:`EnvPool` steps several environments in one process and hands back batched arrays, so an
 actor makes one policy call per step for all of them. It resets an environment itself when its
@@ -8,6 +9,10 @@ With ``env.obs = "pixels"`` the pool also renders every observation offscreen as
 ``image_size`` x ``image_size`` RGB frame (uint8): ``obs`` is then the frames (what chunks
 record and the imitation model sees) and ``state_obs`` the state vectors (what experts, PPO
 and random behaviours act on). With ``"state"`` the two are the same array.
+
+Actions are what the action space says: float vectors for a Box (clipped to its bounds before
+the step), integer indices for a Discrete(n) (``EnvSpec.act_n``; chunks carry them as int64 of
+shape (T,), checked against ``n`` where they arrive).
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ import os
 import gymnasium as gym
 import numpy as np
 
+from zforce.common import babyai as _babyai  # noqa: F401  registers zforce/BabyAI-UnlockPickup-v0
 from zforce.common import wheeled as _wheeled  # noqa: F401  registers zforce/WheeledGoals-v0
 from zforce.common.config import EnvConfig
 
@@ -40,7 +46,7 @@ _route_mujoco_warnings()
 
 
 class EnvError(ValueError):
-    """An environment the project cannot run (unknown id, non-Box spaces)."""
+    """An environment the project cannot run (unknown id, unsupported spaces)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,6 +59,17 @@ class EnvSpec:
     max_episode_steps: int | None
     state_shape: tuple = ()   # the environment's own observation (the state vector)
     pixels: bool = False
+    act_n: int = 0            # Discrete(n) actions: n; 0 for a Box
+
+    @property
+    def discrete(self) -> bool:
+        return self.act_n > 0
+
+    @property
+    def act_dim(self) -> int:
+        """The width of a policy's or a decoder's action output: n for Discrete(n) (a softmax),
+        the vector's size for a Box."""
+        return self.act_n if self.discrete else int(np.prod(self.act_shape))
 
 
 def make_env(config: EnvConfig) -> gym.Env:
@@ -66,10 +83,15 @@ def make_env(config: EnvConfig) -> gym.Env:
         env = gym.make(config.id, **kwargs)
     except (gym.error.Error, TypeError) as exc:  # TypeError: an env without width/height
         raise EnvError(f"env.id {config.id!r}{' with obs = pixels' if config.obs == 'pixels' else ''}: {exc}") from None
-    if not isinstance(env.observation_space, gym.spaces.Box) or not isinstance(env.action_space, gym.spaces.Box):
+    except ModuleNotFoundError as exc:  # an optional extra's package (minigrid, box2d)
+        raise EnvError(f"env.id {config.id!r} needs the Python package {exc.name!r}: "
+                       f"pip install -e '.[babyai]' or '.[carracing]'") from None
+    if (not isinstance(env.observation_space, gym.spaces.Box)
+            or not isinstance(env.action_space, (gym.spaces.Box, gym.spaces.Discrete))
+            or (isinstance(env.action_space, gym.spaces.Discrete) and env.action_space.start != 0)):
         env.close()
-        raise EnvError(f"env.id {config.id!r}: observation and action spaces must be Box "
-                       f"(got {env.observation_space} and {env.action_space})")
+        raise EnvError(f"env.id {config.id!r}: the observation space must be a Box and the action "
+                       f"space a Box or a Discrete(n) from 0 (got {env.observation_space} and {env.action_space})")
     if config.obs == "pixels":
         _place_camera(env)
     return env
@@ -97,9 +119,13 @@ def _spec_for(env_id: str, max_episode_steps: int, obs: str, image_size: int) ->
         limit = env.spec.max_episode_steps if env.spec is not None else None
         state_shape = tuple(env.observation_space.shape)
         pixels = obs == "pixels"
+        space = env.action_space
+        if isinstance(space, gym.spaces.Discrete):
+            low, high, act_n = np.zeros((), np.float32), np.full((), space.n - 1, np.float32), int(space.n)
+        else:
+            low, high, act_n = space.low.astype(np.float32), space.high.astype(np.float32), 0
         return EnvSpec(env_id, (image_size, image_size, 3) if pixels else state_shape,
-                       tuple(env.action_space.shape), env.action_space.low.astype(np.float32),
-                       env.action_space.high.astype(np.float32), limit, state_shape, pixels)
+                       tuple(space.shape), low, high, limit, state_shape, pixels, act_n)
     finally:
         env.close()
 
@@ -127,15 +153,19 @@ def mujoco_state(env: gym.Env) -> tuple[np.ndarray, np.ndarray] | None:
 class EnvPool:
     """N environments stepped in turn; observations and rewards come back as (N, ...) arrays."""
 
-    def __init__(self, config: EnvConfig, seed: int, record_state: bool = False):
+    def __init__(self, config: EnvConfig, seed: int, record_state: bool = False, reset_options: dict | None = None):
         self.config = config
         self.record_state = record_state
+        # Passed to every env's reset (gymnasium's ``reset(options=...)``): the learner's
+        # curriculum sets them (e.g. BabyAI's room size), so they apply to each env's next
+        # episode, never to one under way.
+        self.reset_options = reset_options
         self.envs = [make_env(config) for _ in range(config.num_envs)]
         self.spec = env_spec(config)
         self.num_envs = len(self.envs)
         self._seed = seed
         self.pixels = self.spec.pixels
-        self.state_obs = np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(self.envs)]).astype(np.float32)
+        self.state_obs = np.stack([env.reset(seed=seed + i, options=reset_options)[0] for i, env in enumerate(self.envs)]).astype(np.float32)
         self.obs = self._frames() if self.pixels else self.state_obs
         # The MuJoCo state (qpos, qvel) matching self.obs, and matching final_obs after a step.
         self.sim_states = [mujoco_state(env) for env in self.envs] if record_state else None
@@ -156,15 +186,21 @@ class EnvPool:
         terminated = np.zeros(n, bool)
         truncated = np.zeros(n, bool)
         final_obs = np.empty_like(self.obs)
-        clipped = np.clip(actions, self.spec.act_low, self.spec.act_high)
+        if self.spec.discrete:
+            chosen = np.asarray(actions).astype(np.int64, copy=False)
+            if chosen.shape != (n,) or chosen.min(initial=0) < 0 or chosen.max(initial=0) >= self.spec.act_n:
+                raise ValueError(f"actions {chosen.shape} {chosen.tolist()[:8]} for {n} envs of "
+                                 f"{self.spec.env_id}, which takes indices 0..{self.spec.act_n - 1}")
+        else:
+            chosen = np.clip(actions, self.spec.act_low, self.spec.act_high)
         for i, env in enumerate(self.envs):
-            obs, reward, term, trunc, _ = env.step(clipped[i])
+            obs, reward, term, trunc, _ = env.step(int(chosen[i]) if self.spec.discrete else chosen[i])
             final_obs[i] = render(env, self.config.image_size) if self.pixels else obs
             rewards[i], terminated[i], truncated[i] = reward, term, trunc
             if self.record_state:
                 self.final_sim_states[i] = mujoco_state(env)
             if term or trunc:
-                obs, _ = env.reset()
+                obs, _ = env.reset(options=self.reset_options)
                 if self.record_state:
                     self.sim_states[i] = mujoco_state(env)
             elif self.record_state:

@@ -33,13 +33,18 @@ class DatasetError(ValueError):
 
 @dataclasses.dataclass
 class Episode:
-    obs: np.ndarray       # (T+1, obs_dim) float32, or (T+1, S, S, 3) uint8 frames
-    actions: np.ndarray   # (T, act_dim)
+    obs: np.ndarray       # (T+1, obs_dim) float32, (T+1, S, S, 3) uint8 frames or float32 grids
+    actions: np.ndarray   # (T, act_dim) float32, or (T,) int64 indices of Discrete actions
     rewards: np.ndarray   # (T,)
 
     @property
     def episode_return(self) -> float:
         return float(self.rewards.sum())
+
+
+def _actions(actions: np.ndarray) -> np.ndarray:
+    """Discrete actions as int64 indices, Box actions as float32."""
+    return actions.astype(np.int64 if actions.dtype.kind == "i" else np.float32)
 
 
 class Dataset:
@@ -71,6 +76,9 @@ class Dataset:
         shapes = {(c.obs.shape[1:], c.obs.dtype.name) for chunks in streams.values() for c in chunks}
         if len(shapes) > 1:
             raise DatasetError(f"the dataset mixes observation shapes: {sorted(map(str, shapes))}")
+        kinds = {c.actions.dtype.kind == "i" for chunks in streams.values() for c in chunks}
+        if len(kinds) > 1:
+            raise DatasetError("the dataset mixes discrete (integer) and continuous actions")
         episodes, cut = [], 0
         for key in sorted(streams):
             chunks = sorted(streams[key], key=lambda c: c.t0)
@@ -82,7 +90,7 @@ class Dataset:
             obs = np.concatenate([chunks[0].obs[:1]] + [c.obs[1:] for c in chunks])
             episodes.append(Episode(
                 obs=obs if obs.dtype == np.uint8 else obs.astype(np.float32),
-                actions=np.concatenate([c.actions for c in chunks]).astype(np.float32),
+                actions=_actions(np.concatenate([c.actions for c in chunks])),
                 rewards=np.concatenate([c.rewards for c in chunks]).astype(np.float32)))
         if max_episodes:
             episodes = episodes[:max_episodes]
@@ -103,25 +111,36 @@ class Dataset:
     def pixels(self) -> bool:
         return self.episodes[0].obs.dtype == np.uint8
 
+    @property
+    def discrete(self) -> bool:
+        return self.episodes[0].actions.dtype == np.int64
+
     def model_obs(self) -> dict:
-        """The ModelConfig fields that describe these observations."""
+        """The ModelConfig fields that describe these observations: uint8 (S, S, 3) frames, float
+        (S, S, 3) grids (symbolic views), or state vectors."""
         shape = self.episodes[0].obs.shape[1:]
+        square = len(shape) == 3 and shape[0] == shape[1] and shape[2] == 3
         if self.pixels:
-            if len(shape) != 3 or shape[0] != shape[1] or shape[2] != 3:
+            if not square:
                 raise DatasetError(f"frames of shape {shape}: expected (size, size, 3)")
             return {"obs": "pixels", "image_size": shape[0], "obs_dim": 3 * shape[0] ** 2}
+        if square:
+            return {"obs": "grid", "image_size": shape[0], "obs_dim": 3 * shape[0] ** 2}
         if len(shape) != 1:
-            raise DatasetError(f"state observations of shape {shape}: expected a vector")
+            raise DatasetError(f"state observations of shape {shape}: expected a vector or an (S, S, 3) grid")
         return {"obs": "state", "obs_dim": shape[0]}
 
     def statistics(self) -> dict[str, np.ndarray]:
-        """Per-dimension mean and std of states and actions; frames map [0, 255] to [-0.5, 0.5]."""
-        actions = np.concatenate([e.actions for e in self.episodes])
+        """Per-dimension (per-cell for grids) mean and std of observations and of Box actions;
+        frames map [0, 255] to [-0.5, 0.5]; Discrete actions are not normalised (one-hot)."""
         if self.pixels:
             obs_stats = {"obs_mean": np.array([127.5], np.float32), "obs_std": np.array([255.0], np.float32)}
         else:
             obs = np.concatenate([e.obs for e in self.episodes])
             obs_stats = {"obs_mean": obs.mean(0), "obs_std": obs.std(0) + 1e-3}
+        if self.discrete:
+            return obs_stats
+        actions = np.concatenate([e.actions for e in self.episodes])
         return {**obs_stats, "act_mean": actions.mean(0), "act_std": actions.std(0) + 1e-3}
 
     def batch(self, size: int, rng: np.random.Generator, length: int | None = None):
@@ -137,7 +156,7 @@ class Dataset:
         steps = length or max(e.actions.shape[0] for e in episodes)
         size = len(episodes)
         obs = np.zeros((size, steps + 1, *episodes[0].obs.shape[1:]), episodes[0].obs.dtype)
-        actions = np.zeros((size, steps, episodes[0].actions.shape[1]), np.float32)
+        actions = np.zeros((size, steps, *episodes[0].actions.shape[1:]), episodes[0].actions.dtype)
         mask = np.zeros((size, steps), np.float32)
         for i, episode in enumerate(episodes):
             n = min(steps, episode.actions.shape[0])
@@ -162,11 +181,14 @@ class NormalisedModel(nn.Module):
         # "imitation": the weights' model kind on the wire and in checkpoints.
         self.model_config = {"kind": "imitation", "model": config.to_dict()}
         self.model = build_model(config)
-        # Frames are normalised by one scalar (Dataset.statistics), states per dimension.
-        obs_dim = 1 if config.obs == "pixels" else config.obs_dim
-        for name, dim in (("obs", obs_dim), ("act", config.act_dim)):
-            self.register_buffer(f"{name}_mean", torch.zeros(dim))
-            self.register_buffer(f"{name}_std", torch.ones(dim))
+        # Frames are normalised by one scalar (Dataset.statistics), states per dimension, grids
+        # per cell; Box actions per dimension, Discrete ones not at all (one-hot).
+        shapes = {"obs": (1,) if config.obs == "pixels" else config.obs_shape}
+        if not config.act_n:
+            shapes["act"] = (config.act_dim,)
+        for name, shape in shapes.items():
+            self.register_buffer(f"{name}_mean", torch.zeros(shape))
+            self.register_buffer(f"{name}_std", torch.ones(shape))
 
     @classmethod
     def from_config(cls, config: dict) -> "NormalisedModel":
@@ -190,7 +212,16 @@ class NormalisedModel(nn.Module):
         return (obs - self.obs_mean) / self.obs_std
 
     def normalise_actions(self, actions: torch.Tensor) -> torch.Tensor:
+        """Real actions -> the inner model's: standardised Box actions, one-hot Discrete ones."""
+        if self.config.act_n:
+            return torch.nn.functional.one_hot(actions.long(), self.config.act_n).float()
         return (actions - self.act_mean) / self.act_std
+
+    def real_actions(self, actions: torch.Tensor) -> torch.Tensor:
+        """The inner model's actions -> real ones: Box ones de-standardised, one-hot ones as indices."""
+        if self.config.act_n:
+            return actions.argmax(-1)
+        return actions * self.act_std + self.act_mean
 
     def forward(self, obs, actions, state=None, generator=None, rewards=None) -> ModelOutput:
         """The inner model's forward on normalised observations and actions; ``rewards`` (B, T)
@@ -206,7 +237,7 @@ class NormalisedModel(nn.Module):
     @torch.no_grad()
     def act(self, recurrent, generator=None):
         action, z = self.model.act(recurrent, generator=generator)
-        return action * self.act_std + self.act_mean, z
+        return self.real_actions(action), z
 
     @torch.no_grad()
     def observe(self, recurrent, obs: torch.Tensor, z):
@@ -219,7 +250,7 @@ class NormalisedModel(nn.Module):
         reward head's ``reward`` is in real units already and passes through as it is."""
         step = self.model.imagine(recurrent, z=z, action=None if action is None else self.normalise_actions(action),
                                   generator=generator)
-        return dataclasses.replace(step, action=step.action * self.act_std + self.act_mean,
+        return dataclasses.replace(step, action=self.real_actions(step.action),
                                    obs=step.obs * self.obs_std + self.obs_mean)
 
 

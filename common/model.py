@@ -10,7 +10,13 @@ Generative model, for t = 1..T (o_0 given; the chunk's actions are a_0..a_{T-1})
 
 Inference: b_t = g(o_t, b_{t+1}) runs backward over o_t..o_T, and
 q(z_t | h_{t-1}, b_t) is the posterior; the auxiliary model p(b_t | z_t) forces z_t to carry
-the summary of the future that b_t holds. All distributions are diagonal Gaussians from MLPs.
+the summary of the future that b_t holds. All distributions are diagonal Gaussians from MLPs,
+but for Discrete(n) actions (``act_n``): the action decoder is then a softmax over the n actions
+(the authors' 7-way softmax for BabyAI) and the model takes the actions one-hot.
+
+Observations are state vectors (a linear embedding), frames (``pixels``: the authors' conv
+encoder and transposed-conv decoder) or symbolic grids (``grid``: BabyAI's (7, 7, 3) view,
+through a small conv encoder of 2x2 kernels; decoded as a diagonal Gaussian per cell value).
 
 Only the posterior sample and the LSTM cell depend on the recurrence, so only they run in the
 time loop: the backward LSTM is one fused ``nn.LSTM`` call, the input projections of the
@@ -49,8 +55,9 @@ class ModelConfig(ModelSizes):
     obs_dim: int               # state size; for pixels, the frame's size x size x 3
     act_dim: int
     kind: str = "latent"       # "latent" | "recurrent-policy" | "recurrent-decoder"
-    obs: str = "state"         # "state" | "pixels": (size, size, 3) frames, normalised
+    obs: str = "state"         # "state" | "pixels": (size, size, 3) frames | "grid": (size, size, 3) cells
     image_size: int = 0
+    act_n: int = 0             # Discrete(act_n) actions (then act_dim == act_n, one-hot); 0: a Box
 
     @classmethod
     def from_sizes(cls, sizes: ModelSizes, **fields) -> "ModelConfig":
@@ -58,17 +65,19 @@ class ModelConfig(ModelSizes):
         return cls(**dataclasses.asdict(sizes), **fields)
 
     def __post_init__(self):
-        if self.obs not in ("state", "pixels"):
-            raise ValueError(f"ModelConfig.obs {self.obs!r}: expected 'state' or 'pixels'")
-        if self.obs == "pixels" and self.obs_dim != 3 * self.image_size ** 2:
-            raise ValueError(f"pixel model: obs_dim {self.obs_dim} != 3 x image_size^2 ({self.image_size})")
+        if self.obs not in ("state", "pixels", "grid"):
+            raise ValueError(f"ModelConfig.obs {self.obs!r}: expected 'state', 'pixels' or 'grid'")
+        if self.obs != "state" and self.obs_dim != 3 * self.image_size ** 2:
+            raise ValueError(f"{self.obs} model: obs_dim {self.obs_dim} != 3 x image_size^2 ({self.image_size})")
+        if self.act_n and (self.act_n < 2 or self.act_dim != self.act_n):
+            raise ValueError(f"Discrete actions: act_n {self.act_n} must be >= 2 and equal act_dim ({self.act_dim})")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
     @property
     def obs_shape(self) -> tuple:
-        return (self.image_size, self.image_size, 3) if self.obs == "pixels" else (self.obs_dim,)
+        return (self.image_size, self.image_size, 3) if self.obs != "state" else (self.obs_dim,)
 
 
 def full_precision(*tensors: torch.Tensor) -> list[torch.Tensor]:
@@ -98,6 +107,41 @@ class GaussianHead(nn.Module):
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         mean, log_var = self.net(x).chunk(2, dim=-1)
         return mean, log_var.clamp(-LOG_VAR_CLAMP, LOG_VAR_CLAMP)
+
+
+class GaussianActions(GaussianHead):
+    """The action decoder for Box actions: a diagonal Gaussian; its mode is the mean."""
+
+    def nll(self, x: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return gaussian_nll(actions, *full_precision(*self(x)))
+
+    def mode(self, x: torch.Tensor) -> torch.Tensor:
+        return self(x)[0]
+
+
+class CategoricalActions(nn.Module):
+    """The action decoder for Discrete(n) actions: MLP -> a softmax over the n actions; the
+    actions it scores and returns are one-hot (the model's action input)."""
+
+    def __init__(self, inputs: int, hidden: int, classes: int):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(inputs, hidden), nn.LeakyReLU(), nn.Linear(hidden, classes))
+
+    def log_probs(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.log_softmax(full_precision(self.net(x))[0], -1)
+
+    def nll(self, x: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """-log p(a | x) for one-hot ``actions`` (..., n); all-zero rows (padding) score 0."""
+        return -(actions * self.log_probs(x)).sum(-1)
+
+    def mode(self, x: torch.Tensor) -> torch.Tensor:
+        logits = self.net(x)
+        return F.one_hot(logits.argmax(-1), logits.shape[-1]).to(logits.dtype)
+
+
+def action_decoder(c: "ModelConfig", inputs: int) -> nn.Module:
+    """p(a | inputs): categorical for Discrete actions, a diagonal Gaussian for a Box."""
+    return CategoricalActions(inputs, c.mlp, c.act_n) if c.act_n else GaussianActions(inputs, c.mlp, c.act_dim)
 
 
 def _conv_sizes(size: int, layers: int) -> list[int]:
@@ -161,10 +205,47 @@ class ConvDecoder(nn.Module):
         return mean, torch.zeros_like(mean)
 
 
+class GridEncoder(nn.Module):
+    """Symbolic grids (..., S, S, 3), normalised, -> (..., embed): a small conv net (kernel 2,
+    stride 1, leaky ReLU; BabyAI's 7x7 view becomes 64 x 4 x 4), flattened, then a linear layer."""
+
+    def __init__(self, size: int, channels: list[int], embed: int):
+        super().__init__()
+        if size - len(channels) < 1:
+            raise ValueError(f"{len(channels)} 2x2 convolutions do not fit a {size}x{size} grid: "
+                             f"use fewer model.grid_channels")
+        layers, inputs = [], 3
+        for width in channels:
+            layers += [nn.Conv2d(inputs, width, 2), nn.LeakyReLU()]
+            inputs = width
+        self.size = size
+        self.convs = nn.Sequential(*layers, nn.Flatten())
+        self.out = nn.Sequential(nn.Linear(inputs * (size - len(channels)) ** 2, embed), nn.LeakyReLU())
+
+    def forward(self, grid: torch.Tensor) -> torch.Tensor:
+        lead = grid.shape[:-3]
+        x = grid.reshape(-1, self.size, self.size, 3).permute(0, 3, 1, 2)
+        return self.out(self.convs(x)).reshape(*lead, -1)
+
+
+class GridDecoder(GaussianHead):
+    """(..., inputs) -> (mean, log_var) of every cell value, shaped (..., S, S, 3)."""
+
+    def __init__(self, inputs: int, hidden: int, size: int):
+        super().__init__(inputs, hidden, 3 * size * size)
+        self.shape = (size, size, 3)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, log_var = super().forward(x)
+        return mean.unflatten(-1, self.shape), log_var.unflatten(-1, self.shape)
+
+
 def obs_encoder(c: ModelConfig) -> nn.Module:
-    """o_t -> its embedding: a linear layer for state vectors, a conv net for frames."""
+    """o_t -> its embedding: a linear layer for state vectors, a conv net for frames or grids."""
     if c.obs == "pixels":
         return ConvEncoder(c.image_size, c.conv_channels, c.embed)
+    if c.obs == "grid":
+        return GridEncoder(c.image_size, c.grid_channels, c.embed)
     return nn.Sequential(nn.Linear(c.obs_dim, c.embed), nn.LeakyReLU())
 
 
@@ -172,6 +253,8 @@ def obs_decoder(c: ModelConfig, inputs: int) -> nn.Module:
     """(inputs) -> (mean, log_var) of o_t, shaped like o_t."""
     if c.obs == "pixels":
         return ConvDecoder(inputs, c.image_size, c.conv_channels)
+    if c.obs == "grid":
+        return GridDecoder(inputs, c.mlp, c.image_size)
     return GaussianHead(inputs, c.mlp, c.obs_dim)
 
 
@@ -215,7 +298,7 @@ class LatentModel(nn.Module):
         self.post_b = nn.Linear(c.hidden, c.mlp, bias=False)
         self.post_out = nn.Linear(c.mlp, 2 * c.latent)
         self.prior = GaussianHead(c.hidden, c.mlp, c.latent)
-        self.action_decoder = GaussianHead(c.hidden + c.latent, c.mlp, c.act_dim)
+        self.action_decoder = action_decoder(c, c.hidden + c.latent)
         self.obs_decoder = obs_decoder(c, c.act_dim + c.hidden + c.latent)
         self.aux = GaussianHead(c.latent, c.mlp, c.hidden)
         # p(r_t | h_{t-1}, z_t), reading what the action decoder reads. Only built when asked
@@ -278,7 +361,6 @@ class LatentModel(nn.Module):
                 h, cell_state, b, w_latent, gates_in, noise)
             hz, z_aux = torch.cat([h_prev, z], -1), z
         prior_mean, prior_log_var = full_precision(*self.prior(h_prev))
-        act_mean, act_log_var = full_precision(*self.action_decoder(hz))
         obs_mean, obs_log_var = full_precision(*self.obs_decoder(torch.cat([actions, hz], -1)))
         # Auxiliary cost p(b_t | z_t). The target is detached; the path through z_t's
         # posterior is cut in learner/elbo.py: backpropagate().
@@ -290,7 +372,7 @@ class LatentModel(nn.Module):
             reward_nll = gaussian_nll(rewards.unsqueeze(-1), reward_mean, reward_log_var)
         return ModelOutput(
             obs_nll=observation_nll(obs[:, 1:], obs_mean, obs_log_var),
-            act_nll=gaussian_nll(actions, act_mean, act_log_var),
+            act_nll=self.action_decoder.nll(hz, actions),
             kl=gaussian_kl(post_mean, post_log_var, prior_mean, prior_log_var),
             aux_nll=gaussian_nll(b_target, aux_mean, aux_log_var),
             state=(h, cell_state),
@@ -335,8 +417,7 @@ class LatentModel(nn.Module):
         decoder's mean for (h_{t-1}, z_t). Returns (action, z_t)."""
         h, _ = recurrent
         z = self.prior_sample(h, generator)
-        action, _ = self.action_decoder(torch.cat([h, z], -1))
-        return action, z
+        return self.action_decoder.mode(torch.cat([h, z], -1)), z
 
     @torch.no_grad()
     def observe(self, recurrent, obs: torch.Tensor, z: torch.Tensor):
@@ -357,7 +438,7 @@ class LatentModel(nn.Module):
         if z is None:
             z = self.prior_sample(h, generator)                            # (B, Z)
         hz = torch.cat([h, z], -1)
-        decoded, _ = self.action_decoder(hz)                               # (B, A)
+        decoded = self.action_decoder.mode(hz)                             # (B, A)
         obs, _ = self.obs_decoder(torch.cat([decoded if action is None else action, hz], -1))  # (B, *obs)
         reward = None if self.reward_head is None else self.reward_head(hz)[0].squeeze(-1)  # (B,)
         return Imagined(action=decoded, obs=obs, z=z, recurrent=self.observe(recurrent, obs, z), reward=reward)
@@ -387,7 +468,7 @@ class RecurrentBaseline(nn.Module):
         c = config
         self.embed = obs_encoder(c)
         self.lstm = nn.LSTM(c.embed, c.hidden, batch_first=True)
-        self.action_decoder = GaussianHead(c.hidden, c.mlp, c.act_dim)
+        self.action_decoder = action_decoder(c, c.hidden)
         self.obs_decoder = obs_decoder(c, c.hidden + c.act_dim) if c.kind == "recurrent-decoder" else None
 
     def forward(self, obs: torch.Tensor, actions: torch.Tensor, state=None,
@@ -395,7 +476,6 @@ class RecurrentBaseline(nn.Module):
         """As :meth:`LatentModel.forward`; ``rewards`` is accepted and ignored (no reward head)."""
         lstm_state = None if state is None else tuple(s.unsqueeze(0) for s in state)
         h, (h_n, c_n) = self.lstm(self.embed(obs[:, :-1]), lstm_state)    # h_t for t = 0..T-1
-        act_mean, act_log_var = full_precision(*self.action_decoder(h))
         zeros = actions.new_zeros(actions.shape[:2])
         if self.obs_decoder is not None:
             obs_mean, obs_log_var = full_precision(*self.obs_decoder(torch.cat([h, actions], -1)))
@@ -405,7 +485,7 @@ class RecurrentBaseline(nn.Module):
         # The state after the chunk must have seen o_T too, as the latent model's does.
         _, (h_n, c_n) = self.lstm(self.embed(obs[:, -1:]), (h_n, c_n))
         h_n, c_n = full_precision(h_n, c_n)   # the carried state stays fp32 under autocast
-        return ModelOutput(obs_nll=obs_nll, act_nll=gaussian_nll(actions, act_mean, act_log_var),
+        return ModelOutput(obs_nll=obs_nll, act_nll=self.action_decoder.nll(h, actions),
                            kl=zeros, aux_nll=zeros, state=(h_n[0], c_n[0]))
 
     def start(self, obs0: torch.Tensor):
@@ -414,8 +494,7 @@ class RecurrentBaseline(nn.Module):
 
     @torch.no_grad()
     def act(self, recurrent, generator: torch.Generator | None = None):
-        action, _ = self.action_decoder(recurrent[0])
-        return action, None
+        return self.action_decoder.mode(recurrent[0]), None
 
     @torch.no_grad()
     def observe(self, recurrent, obs: torch.Tensor, z=None):
@@ -430,7 +509,7 @@ class RecurrentBaseline(nn.Module):
         if self.obs_decoder is None:
             raise ValueError("only the latent model and the recurrent decoder predict observations")
         h = recurrent[0]
-        decoded, _ = self.action_decoder(h)
+        decoded = self.action_decoder.mode(h)
         obs, _ = self.obs_decoder(torch.cat([h, decoded if action is None else action], -1))
         return Imagined(action=decoded, obs=obs, z=None, recurrent=self.observe(recurrent, obs))
 

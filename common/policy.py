@@ -1,7 +1,10 @@
-"""The PPO exploration policy: a Gaussian MLP actor with a value head and observation normaliser.
+"""PPO policies: an MLP actor with a value head and an observation normaliser, Gaussian for Box
+actions (:class:`GaussianPolicy`) and categorical for Discrete(n) (:class:`CategoricalPolicy`);
+:func:`make_policy` picks by the action space, :func:`policy_from_config` by the weights' kind.
 
 Shared by actors (inference) and the learner (training), so both normalise observations with the
 same statistics: the running mean and variance are buffers, and travel inside the weights.
+Observations of any shape (a grid view of (7, 7, 3)) are flattened to ``obs_dim`` first.
 """
 
 from __future__ import annotations
@@ -26,30 +29,30 @@ def _mlp(sizes: list[int], out_std: float) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
-class GaussianPolicy(nn.Module):
-    """pi(a | o) = N(mu(o), diag(exp(log_std))^2), V(o) from a separate MLP."""
+class _MLPPolicy(nn.Module):
+    """What both policies share: the value MLP, the observation normaliser, the device."""
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden: list[int], init_log_std: float = 0.0,
-                 obs_clip: float = 10.0):
-        super().__init__()
-        self.model_config = {"kind": "gaussian_mlp", "obs_dim": obs_dim, "act_dim": act_dim,
-                             "hidden": list(hidden), "init_log_std": init_log_std, "obs_clip": obs_clip}
-        self.obs_clip = obs_clip
-        self.mean_net = _mlp([obs_dim, *hidden, act_dim], out_std=0.01)
-        self.value_net = _mlp([obs_dim, *hidden, 1], out_std=1.0)
-        self.log_std = nn.Parameter(torch.full((act_dim,), float(init_log_std)))
+    obs_dim: int
+    obs_shape: tuple
+
+    def _register_obs_stats(self, obs_dim: int, obs_shape) -> None:
+        self.obs_dim, self.obs_shape = obs_dim, tuple(obs_shape or (obs_dim,))
+        if int(np.prod(self.obs_shape)) != obs_dim:
+            raise ValueError(f"obs_shape {self.obs_shape} does not hold obs_dim = {obs_dim} values")
         self.register_buffer("obs_mean", torch.zeros(obs_dim, dtype=torch.float64))
         self.register_buffer("obs_var", torch.ones(obs_dim, dtype=torch.float64))
         self.register_buffer("obs_count", torch.tensor(1e-4, dtype=torch.float64))
 
-    @classmethod
-    def from_config(cls, config: dict) -> "GaussianPolicy":
-        if config.get("kind") != "gaussian_mlp":
-            raise ValueError(f"weights are for model kind {config.get('kind')!r}, not gaussian_mlp")
-        return cls(config["obs_dim"], config["act_dim"], config["hidden"], config["init_log_std"],
-                   config["obs_clip"])
+    @property
+    def device(self) -> torch.device:
+        return self.obs_mean.device
+
+    def flat(self, obs: torch.Tensor) -> torch.Tensor:
+        """(..., *obs_shape) -> (..., obs_dim)."""
+        return obs.reshape(*obs.shape[:obs.dim() - len(self.obs_shape)], self.obs_dim)
 
     def normalize(self, obs: torch.Tensor) -> torch.Tensor:
+        obs = self.flat(obs)
         scaled = (obs - self.obs_mean.to(obs.dtype)) / torch.sqrt(self.obs_var.to(obs.dtype) + 1e-8)
         return scaled.clamp(-self.obs_clip, self.obs_clip)
 
@@ -69,6 +72,33 @@ class GaussianPolicy(nn.Module):
         self.obs_var.copy_(m2 / total)
         self.obs_count.copy_(total)
 
+    def value(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.value_net(self.normalize(obs)).squeeze(-1)
+
+
+class GaussianPolicy(_MLPPolicy):
+    """pi(a | o) = N(mu(o), diag(exp(log_std))^2), V(o) from a separate MLP."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: list[int], init_log_std: float = 0.0,
+                 obs_clip: float = 10.0, obs_shape=None):
+        super().__init__()
+        self.model_config = {"kind": "gaussian_mlp", "obs_dim": obs_dim, "act_dim": act_dim,
+                             "hidden": list(hidden), "init_log_std": init_log_std, "obs_clip": obs_clip}
+        self.obs_clip = obs_clip
+        self.mean_net = _mlp([obs_dim, *hidden, act_dim], out_std=0.01)
+        self.value_net = _mlp([obs_dim, *hidden, 1], out_std=1.0)
+        self.log_std = nn.Parameter(torch.full((act_dim,), float(init_log_std)))
+        self._register_obs_stats(obs_dim, obs_shape)
+        if obs_shape is not None:
+            self.model_config["obs_shape"] = list(self.obs_shape)
+
+    @classmethod
+    def from_config(cls, config: dict) -> "GaussianPolicy":
+        if config.get("kind") != "gaussian_mlp":
+            raise ValueError(f"weights are for model kind {config.get('kind')!r}, not gaussian_mlp")
+        return cls(config["obs_dim"], config["act_dim"], config["hidden"], config["init_log_std"],
+                   config["obs_clip"], config.get("obs_shape"))
+
     def distribution(self, obs: torch.Tensor) -> torch.distributions.Normal:
         mean = self.mean_net(self.normalize(obs))
         return torch.distributions.Normal(mean, self.log_std.exp().expand_as(mean))
@@ -84,14 +114,11 @@ class GaussianPolicy(nn.Module):
         entropy = (log_std + 0.5 * (1.0 + math.log(2 * math.pi))).sum()
         return logp, entropy, self.value_net(normed).squeeze(-1)
 
-    def value(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.value_net(self.normalize(obs)).squeeze(-1)
-
     @torch.no_grad()
     def act(self, obs: np.ndarray, generator: torch.Generator | None = None,
             deterministic: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Sample actions for a batch of raw observations; returns (actions, log-probs)."""
-        device = self.log_std.device
+        device = self.device
         dist = self.distribution(torch.as_tensor(obs, dtype=torch.float32, device=device))
         if deterministic:
             action = dist.mean
@@ -100,3 +127,72 @@ class GaussianPolicy(nn.Module):
             action = dist.mean + dist.stddev * noise
         logp = dist.log_prob(action).sum(-1)
         return action.cpu().numpy(), logp.cpu().numpy()
+
+
+class CategoricalPolicy(_MLPPolicy):
+    """pi(a | o) = Categorical(softmax(logits(o))) over Discrete(n) actions, V(o) from a separate
+    MLP; actions are int64 indices."""
+
+    def __init__(self, obs_dim: int, act_n: int, hidden: list[int], obs_clip: float = 10.0, obs_shape=None):
+        super().__init__()
+        if act_n < 2:
+            raise ValueError(f"a categorical policy needs at least 2 actions, not {act_n}")
+        self.model_config = {"kind": "categorical_mlp", "obs_dim": obs_dim, "act_n": act_n,
+                             "hidden": list(hidden), "obs_clip": obs_clip,
+                             "obs_shape": list(obs_shape or (obs_dim,))}
+        self.obs_clip = obs_clip
+        self.logits_net = _mlp([obs_dim, *hidden, act_n], out_std=0.01)
+        self.value_net = _mlp([obs_dim, *hidden, 1], out_std=1.0)
+        self._register_obs_stats(obs_dim, obs_shape)
+
+    @classmethod
+    def from_config(cls, config: dict) -> "CategoricalPolicy":
+        if config.get("kind") != "categorical_mlp":
+            raise ValueError(f"weights are for model kind {config.get('kind')!r}, not categorical_mlp")
+        return cls(config["obs_dim"], config["act_n"], config["hidden"], config["obs_clip"], config.get("obs_shape"))
+
+    def log_probs(self, normed: torch.Tensor) -> torch.Tensor:
+        return torch.log_softmax(self.logits_net(normed), -1)
+
+    def evaluate(self, obs: torch.Tensor, actions: torch.Tensor):
+        """(log pi(a|o), mean entropy, V(o)) for training."""
+        normed = self.normalize(obs)
+        log_probs = self.log_probs(normed)
+        logp = log_probs.gather(-1, actions.long().unsqueeze(-1)).squeeze(-1)
+        entropy = -(log_probs.exp() * log_probs).sum(-1).mean()
+        return logp, entropy, self.value_net(normed).squeeze(-1)
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, generator: torch.Generator | None = None,
+            deterministic: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """Sample (or, ``deterministic``, take the most likely) action indices for a batch of raw
+        observations; returns (int64 actions, log-probs)."""
+        log_probs = self.log_probs(self.normalize(torch.as_tensor(obs, dtype=torch.float32, device=self.device)))
+        if deterministic:
+            action = log_probs.argmax(-1)
+        else:
+            action = torch.multinomial(log_probs.exp(), 1, generator=generator).squeeze(-1)
+        logp = log_probs.gather(-1, action.unsqueeze(-1)).squeeze(-1)
+        return action.cpu().numpy().astype(np.int64), logp.cpu().numpy()
+
+
+Policy = GaussianPolicy | CategoricalPolicy
+
+
+def make_policy(spec, config) -> Policy:
+    """The PPO policy for an env (common/envs.EnvSpec: the state observation's size and the
+    action space) with the sizes of ``config`` (PPOConfig)."""
+    obs_dim = int(np.prod(spec.state_shape))
+    shape = None if len(spec.state_shape) == 1 else spec.state_shape  # vectors: the configs as before
+    if spec.discrete:
+        return CategoricalPolicy(obs_dim, spec.act_n, config.hidden, config.obs_clip, shape)
+    return GaussianPolicy(obs_dim, spec.act_dim, config.hidden, config.init_log_std, config.obs_clip, shape)
+
+
+def policy_from_config(config: dict) -> Policy:
+    """The policy a weights message's or a checkpoint's model config describes; ValueError or
+    KeyError for one that describes none."""
+    kinds = {"gaussian_mlp": GaussianPolicy, "categorical_mlp": CategoricalPolicy}
+    if config.get("kind") not in kinds:
+        raise ValueError(f"weights are for model kind {config.get('kind')!r}, not a PPO policy ({', '.join(kinds)})")
+    return kinds[config["kind"]].from_config(config)

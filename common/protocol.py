@@ -116,7 +116,7 @@ class TrajectoryChunk:
     behaviour: str
     env_id: str
     obs: np.ndarray          # (T+1, *obs_shape) float32
-    actions: np.ndarray      # (T, *act_shape) float32
+    actions: np.ndarray      # (T, *act_shape) float32; (T,) int64 indices for Discrete(n)
     rewards: np.ndarray      # (T,) float32
     terminated: np.ndarray   # (T,) bool
     truncated: np.ndarray    # (T,) bool
@@ -303,6 +303,8 @@ def _decode_traj(body: dict) -> TrajectoryChunk:
             raise ProtocolError("bad_field", f"{name} set before the chunk's last step")
     for name in ("obs", "actions", "rewards", "logp"):
         array = arrays[name]
+        if name == "actions" and array.dtype in (np.int32, np.int64) and array.ndim == 1:
+            continue  # indices of a Discrete(n) space, (T,): their range is checked against n by the receiver
         if array is not None:
             if array.dtype not in (np.float32, np.float64, np.uint8):
                 raise ProtocolError("wrong_dtype", f"{name} is {array.dtype}")
@@ -411,12 +413,23 @@ def peek(payload: bytes) -> Header | None:
     return header
 
 
-def check_chunk_against_space(chunk: TrajectoryChunk, obs_shape: tuple, act_shape: tuple) -> None:
-    """Reject a chunk whose arrays do not fit the environment the receiver expects."""
+def check_chunk_against_space(chunk: TrajectoryChunk, obs_shape: tuple, act_shape: tuple, act_n: int = 0) -> None:
+    """Reject a chunk whose arrays do not fit the environment the receiver expects: the shapes,
+    and the actions' kind: integer indices in [0, ``act_n``) for a Discrete(act_n) space (``act_n``
+    > 0), floats for a Box."""
     if tuple(chunk.obs.shape[1:]) != tuple(obs_shape):
         raise ProtocolError("wrong_obs_shape", f"{chunk.obs.shape[1:]} != {tuple(obs_shape)}")
     if tuple(chunk.actions.shape[1:]) != tuple(act_shape):
         raise ProtocolError("wrong_action_shape", f"{chunk.actions.shape[1:]} != {tuple(act_shape)}")
+    integer = chunk.actions.dtype in (np.int32, np.int64)
+    if act_n > 0:
+        if not integer:
+            raise ProtocolError("wrong_action_dtype", f"{chunk.actions.dtype} actions for a Discrete({act_n}) space")
+        if chunk.actions.size and (chunk.actions.min() < 0 or chunk.actions.max() >= act_n):
+            raise ProtocolError("action_out_of_range", f"actions in [{chunk.actions.min()}, {chunk.actions.max()}], "
+                                                      f"Discrete({act_n}) takes 0..{act_n - 1}")
+    elif integer:
+        raise ProtocolError("wrong_action_dtype", f"{chunk.actions.dtype} actions for a Box action space")
 
 
 # ----------------------------------------------------------------------------------- senders

@@ -36,6 +36,7 @@ import torch
 
 from zforce.common.bus import Bus, Received
 from zforce.common.config import RunConfig, to_dict
+from zforce.common.envs import env_spec
 from zforce.common.imitation import Dataset, DatasetError, NormalisedModel, load_dataset_paths
 from zforce.common.model import ModelConfig
 from zforce.common.process import StopFlag
@@ -174,13 +175,17 @@ class ImitationMethod(Method):
 
         # The evaluation actors must see what the model was trained on.
         def described(obs: str, size) -> str:
-            return f"{size}x{size} frames" if obs == "pixels" else "state vectors"
+            return f"{size}x{size} frames" if obs == "pixels" else "state vectors or grids"
 
         have = described(obs_fields["obs"], obs_fields.get("image_size"))
         if have != described(config.env.obs, config.env.image_size):
             raise SystemExit(f"imitate.dataset holds {have}, but the run's env.obs / env.image_size give "
                              f"{described(config.env.obs, config.env.image_size)}")
-        model_config = ModelConfig.from_sizes(config.model, **obs_fields, act_dim=self.train.episodes[0].actions.shape[1],
+        spec = env_spec(config.env)
+        if dataset.discrete != spec.discrete:
+            raise SystemExit(f"imitate.dataset holds {'discrete' if dataset.discrete else 'continuous'} actions, "
+                             f"but {spec.env_id} has {'Discrete' if spec.discrete else 'Box'} actions")
+        model_config = ModelConfig.from_sizes(config.model, **obs_fields, act_dim=spec.act_dim, act_n=spec.act_n,
                                               kind=config.learner.method)
         try:
             self.model = NormalisedModel(model_config).to(self.device)

@@ -24,13 +24,14 @@ import torch
 from zforce.common.bus import Received
 from zforce.common.config import RunConfig, to_dict
 from zforce.common.envs import env_spec
-from zforce.common.policy import GaussianPolicy
+from zforce.common.policy import make_policy
 from zforce.common.process import drain_until_quiet
 from zforce.common.protocol import Weights, peek
 from zforce.common.recording import read_log
 from zforce.common.topics import Topics
 from zforce.common.weights import load_optimizer, optimizer_tensors, to_message
 from zforce.learner import ppo
+from zforce.learner.curriculum import Curriculum
 from zforce.learner.intake import Intake, Ledger, VersionMap
 from zforce.learner.shell import Method
 
@@ -52,15 +53,14 @@ class PPOMethod(Method):
         torch.manual_seed(config.seed)
         self.generator = torch.Generator().manual_seed(config.seed)
         self.spec = env_spec(config.env)
-        obs_dim, act_dim = self.spec.obs_shape[0], self.spec.act_shape[0]
-        self.policy = GaussianPolicy(obs_dim, act_dim, config.ppo.hidden, config.ppo.init_log_std,
-                                     config.ppo.obs_clip).to(self.device)
+        self.policy = make_policy(self.spec, config.ppo).to(self.device)
         # Fused Adam: about 4x faster per step than the default for networks this small.
         self.optimizer = torch.optim.Adam(self.policy.parameters(), lr=config.ppo.lr, eps=1e-5, fused=True)
         self.scaler = ppo.RewardScaler(config.ppo.gamma, config.ppo.reward_clip) if config.ppo.norm_reward else None
         capacity = max(config.ppo.batch_steps * (config.learner.max_policy_lag + 2),
                        config.learner.queue_chunks * config.actor.chunk_length // 4)
         self.intake = Intake(self.spec, config.learner.max_policy_lag, capacity_steps=capacity)
+        self.curriculum = Curriculum(config.curriculum)
         self.version = 0
         self.updates = 0
         self.metrics: dict = {}
@@ -94,6 +94,7 @@ class PPOMethod(Method):
         self.intake.versions = VersionMap(meta.get("version_segments"))
         self.intake.versions.resume(meta["version"], self.version)
         self.resolved_before = dict(meta.get("last_seq", {}))
+        self.curriculum.load(meta.get("curriculum"), self.version)
         log.info("resumed from checkpoint version %d (%d updates); publishing as version %d",
                  self.resumed_from, self.updates, self.version)
         self.recover_from_log(self.resolved_before)
@@ -139,6 +140,7 @@ class PPOMethod(Method):
             "optimizer_groups": groups, "last_seq": self.last_seq(),
             "reward_scaler": self.scaler.state() if self.scaler else None,
             "version_segments": self.intake.versions.segments,
+            "curriculum": self.curriculum.state() if self.curriculum.active else None,
         }
         return {"policy": self.policy.state_dict(), "optimizer": tensors}, meta
 
@@ -151,7 +153,10 @@ class PPOMethod(Method):
         return {"policy": self.version}
 
     def weights(self, stream: str = "policy") -> Weights:
-        return to_message("policy", self.version, self.policy, self.policy.model_config)
+        # env_options: the curriculum's level, which actors pass to their envs' next resets
+        options = self.curriculum.env_options()
+        return to_message("policy", self.version, self.policy,
+                          {**self.policy.model_config, **({"env_options": options} if options else {})})
 
     @property
     def ledger(self) -> Ledger:
@@ -191,6 +196,7 @@ class PPOMethod(Method):
         batch = ppo.build_batch(chunks, self.policy, self.scaler, cfg, self.device)
         metrics = ppo.update(self.policy, self.optimizer, batch, cfg, self.generator)
         self.intake.consumed(chunks)
+        self.curriculum.observe(chunks, self.version + 1)
         lags = [self.intake.behind(self.version, c.policy_version) for c in chunks]
         self.updates += 1
         self.version += 1
@@ -208,6 +214,7 @@ class PPOMethod(Method):
             "learner/queued_steps": intake.queued_steps,
             "learner/dropped": sum(v for k, v in counts.items() if k.startswith("dropped_") and not k.endswith("steps")),
             **self.metrics,
+            **self.curriculum.metrics(),
         }
 
     def finish(self, drain: Callable[[], int]) -> None:

@@ -110,6 +110,9 @@ class MBRLMethod(Method):
         self.spec = env_spec(config.env)
         if len(self.spec.obs_shape) != 1:
             raise SystemExit("learner.method = mbrl: state observations only (env.obs = state)")
+        if self.spec.discrete:
+            raise SystemExit(f"learner.method = mbrl: continuous (Box) actions only; {self.spec.env_id} has "
+                             f"Discrete({self.spec.act_n}) (the planners search over continuous latents and actions)")
         obs_dim, act_dim = self.spec.obs_shape[0], self.spec.act_shape[0]
         model_config = ModelConfig.from_sizes(config.model, obs_dim=obs_dim, act_dim=act_dim, kind="latent")
         self.model = NormalisedModel(model_config).to(self.device)

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from zforce.common.config import PPOConfig
-from zforce.common.policy import GaussianPolicy
+from zforce.common.policy import Policy
 from zforce.common.protocol import TrajectoryChunk
 
 
@@ -59,8 +59,8 @@ class RewardScaler:
 
 @dataclasses.dataclass
 class Batch:
-    obs: torch.Tensor         # (N, obs_dim)
-    actions: torch.Tensor     # (N, act_dim)
+    obs: torch.Tensor         # (N, *obs_shape)
+    actions: torch.Tensor     # (N, act_dim) float, or (N,) int64 indices
     logp: torch.Tensor        # (N,)
     advantages: torch.Tensor  # (N,)
     returns: torch.Tensor     # (N,)
@@ -68,13 +68,12 @@ class Batch:
 
 
 @torch.no_grad()
-def build_batch(chunks: list[TrajectoryChunk], policy: GaussianPolicy, scaler: RewardScaler | None,
+def build_batch(chunks: list[TrajectoryChunk], policy: Policy, scaler: RewardScaler | None,
                 config: PPOConfig, device: torch.device) -> Batch:
     """Pad chunks to (B, T), compute values and GAE(lambda), flatten the valid steps."""
     lengths = np.array([c.steps for c in chunks])
     batch, horizon = len(chunks), int(lengths.max())
-    obs_dim = chunks[0].obs.shape[1]
-    obs = np.zeros((batch, horizon + 1, obs_dim), np.float32)
+    obs = np.zeros((batch, horizon + 1, *chunks[0].obs.shape[1:]), np.float32)
     rewards = np.zeros((batch, horizon), np.float32)
     mask = np.zeros((batch, horizon), bool)
     for i, chunk in enumerate(chunks):
@@ -102,13 +101,15 @@ def build_batch(chunks: list[TrajectoryChunk], policy: GaussianPolicy, scaler: R
     flat = lambda array: torch.as_tensor(array[mask], device=device)  # noqa: E731
     return Batch(
         obs=flat(obs[:, :horizon]),
-        actions=torch.as_tensor(np.concatenate([c.actions for c in chunks]), dtype=torch.float32, device=device),
+        # Box: float vectors; Discrete(n): int64 indices
+        actions=torch.as_tensor(np.concatenate([c.actions for c in chunks]),
+                                dtype=torch.int64 if chunks[0].actions.dtype.kind == "i" else torch.float32, device=device),
         logp=torch.as_tensor(np.concatenate([c.logp for c in chunks]), dtype=torch.float32, device=device),
         advantages=flat(advantages), returns=flat(returns), values=flat(values[:, :horizon]),
     )
 
 
-def update(policy: GaussianPolicy, optimizer: torch.optim.Optimizer, batch: Batch, config: PPOConfig,
+def update(policy: Policy, optimizer: torch.optim.Optimizer, batch: Batch, config: PPOConfig,
            generator: torch.Generator) -> dict[str, float]:
     """Epochs of shuffled minibatches of the clipped surrogate + clipped value loss - entropy."""
     n = batch.obs.shape[0]
@@ -143,5 +144,6 @@ def update(policy: GaussianPolicy, optimizer: torch.optim.Optimizer, batch: Batc
     variance = batch.returns.var().item()
     stats["ppo/explained_variance"] = (
         float("nan") if variance == 0 else 1 - (batch.returns - batch.values).var().item() / variance)
-    stats["ppo/log_std"] = policy.log_std.mean().item()
+    if hasattr(policy, "log_std"):  # the Gaussian's; the categorical's spread is loss/entropy
+        stats["ppo/log_std"] = policy.log_std.mean().item()
     return stats

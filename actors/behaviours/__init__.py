@@ -11,6 +11,7 @@ The actor loop (``actors/actor.py``) is the only caller, and calls a behaviour l
             env i's open chunk ends truncated, its episode is summarised, pool.restore(i, ...)
         if not behaviour.ready(): poll weights, wait a moment, go on (no env step)
         behaviour.poll()                          # held weights may be loaded now -> True
+        pool.reset_options = behaviour.env_options  # the learner's curriculum, at each env's next reset
         for each weights message on the stream:
             behaviour.offer_weights(message)      # True: loaded now; False: already held, or
                                                   # held until poll(); raises WeightsRejected
@@ -45,6 +46,7 @@ class Behaviour(Protocol):
     acts_on: str                # "obs": what chunks record (frames or states); "state_obs": state vectors
     weights_stream: str | None  # "policy", "model": the weights/<stream> it adopts; None: fixed
     record_state: bool          # it needs the MuJoCo state (qpos, qvel) of every step recorded
+    env_options: dict | None    # the learner's reset options for the envs (a curriculum's level)
 
     @property
     def paced(self) -> bool:
@@ -92,6 +94,7 @@ class BaseBehaviour:
     acts_on = "state_obs"
     weights_stream: str | None = None
     record_state = False
+    env_options: dict | None = None
 
     @property
     def paced(self) -> bool:

@@ -72,7 +72,8 @@ class ImitationBehaviour(BaseBehaviour):
         obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
         recurrent = self.episodes.current(self.model.start, obs_t)
         action, self.z = self.model.act(recurrent, generator=self.generator)
-        return action.cpu().numpy().astype(np.float32), None
+        action = action.cpu().numpy()  # int64 indices for Discrete actions, else float32 vectors
+        return action if action.dtype == np.int64 else action.astype(np.float32), None
 
     def observe(self, next_obs: np.ndarray, done: np.ndarray, rewards: np.ndarray) -> None:
         """After the env step: h_t from the real o_t; a fresh state where an episode restarted."""
