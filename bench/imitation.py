@@ -10,6 +10,10 @@ stats. Baseline in the same script: the expert's own return on the same environm
 dataset's episode summaries).
 
     python bench/imitation.py                 # Reacher-v5 and HalfCheetah-v5, seeds 0 1 2
+    python bench/imitation.py --tasks zforce/BabyAI-UnlockPickup-v0 --seeds 0 1 2 3 4   # BabyAI, 5 seeds
+
+BabyAI's figures add the success rate (the share of evaluation episodes with a positive reward:
+minigrid rewards only a completed task) beside the reward per episode.
     python bench/imitation.py --quick         # Reacher-v5, tiny budget, seed 0 (about a minute)
     python bench/imitation.py --table bench/results/imitation-*.json   # the README's table
 """
@@ -38,7 +42,9 @@ METHODS = ["latent", "recurrent-policy", "recurrent-decoder"]
 TASKS = {  # env id: (preset, expert, dataset episodes, imitation overrides)
     "Reacher-v5": ("reacher-imitate", "experts/reacher-v5", 1000, []),
     "HalfCheetah-v5": ("halfcheetah-imitate", "experts/halfcheetah-v5", 100, []),
+    "zforce/BabyAI-UnlockPickup-v0": ("babyai-imitate", "experts/babyai-unlockpickup", 1000, []),
 }
+STOCHASTIC = {"zforce/BabyAI-UnlockPickup-v0"}  # experts sampled (BabyAI's argmax policy loops: 89 % vs 99.5 %)
 QUICK = ["--set", "imitate.iterations=60", "--set", "imitate.publish_every=20", "--set", "imitate.test_every=60",
          "--set", "imitate.batch_size=8", "--set", "model.hidden=64", "--set", "model.embed=64",
          "--set", "model.mlp=64", "--set", "model.latent=16"]
@@ -61,6 +67,7 @@ def final_figures(run_dir: Path) -> dict:
     for e in returns:
         by_version.setdefault(e["policy_version"], []).append(e["episode_return"])
     final_returns = by_version.get(final_version, [])
+    success = {v: sum(r > 0 for r in rs) / len(rs) for v, rs in by_version.items()}
     stats = [msgpack.unpackb(m.payload)["metrics"] for m in read_log(run_dir, topics=["zforce/*/stats/learner/*"])]
     last = stats[-1]
     # Test return of every published version, keyed by the training iteration it was taken at.
@@ -68,6 +75,7 @@ def final_figures(run_dir: Path) -> dict:
              if v in iteration_of and iteration_of[v] is not None}
     return {"test_return": statistics.mean(final_returns) if final_returns else None,
             "test_episodes": len(final_returns), "final_version": final_version,
+            "success_rate": success.get(final_version),
             "iterations": last.get("learner/iteration"), "return_at_iteration": curve,
             **{k: last[k] for k in last if k.startswith("test/")}}
 
@@ -116,8 +124,11 @@ def markdown_table(results: list[dict]) -> str:
                 mse = " / ".join(_mean_std([r[f"test/pred_mse_h{k}"] for r in runs], 4) if all(f"test/pred_mse_h{k}" in r for r in runs)
                                  else "–" for k in (1, 10, 50, 100))
                 walls = [r["wall_s"] for r in runs]
+                rates = [r["success_rate"] for r in runs if r.get("success_rate") is not None]
+                success = f"; success rate {_mean_std(rates, 2)}" if env_id in STOCHASTIC and rates else ""
                 lines.append(f"| {env_id} ({task['dataset_episodes']} episodes) | {method} | {at[0]} | {at[1]} | "
-                             f"**{_mean_std(final, digits)}** (it. {budget}, >= {episodes} episodes per seed) | "
+                             f"**{_mean_std(final, digits)}** (it. {budget}, >= {episodes} episodes per seed"
+                             f"{success}) | "
                              f"{_mean_std(late, digits)} | "
                              f"{_mean_std([r['test/neg_elbo_per_step'] for r in runs], 2)} | "
                              f"{mse if method != 'recurrent-policy' else '–'} | {len(runs)} | "
@@ -143,17 +154,17 @@ def main() -> None:
         return
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    tasks = ["Reacher-v5"] if args.quick else args.tasks
+    tasks = args.tasks if args.quick and args.tasks != list(TASKS) else ["Reacher-v5"] if args.quick else args.tasks
     seeds = [0] if args.quick else args.seeds
     results = {}
     for env_id in tasks:
         preset, expert, episodes, overrides = TASKS[env_id]
         episodes = 40 if args.quick else (args.episodes or episodes)
-        dataset = out / f"{preset}-data.mcap"
+        dataset = out / f"{preset.replace('/', '-')}-data.mcap"
         if not dataset.exists():
             print(f"[imitation] collecting {episodes} expert episodes of {env_id}", file=sys.stderr, flush=True)
             zforce("collect", expert, "--env", env_id, "--episodes", str(episodes), "--out", str(dataset),
-                   log_path=out / f"{preset}-collect.log")
+                   *(["--stochastic"] if env_id in STOCHASTIC else []), log_path=out / f"{preset}-collect.log")
         expert_returns = [msgpack.unpackb(m.payload)["episode_return"]
                           for m in read_log(dataset, topics=["zforce/*/episodes/*"])]
         table = {}
@@ -170,7 +181,8 @@ def main() -> None:
                        log_path=out / f"{preset}-{method}-s{seed}.log")
                 figures = final_figures(run_dir)
                 figures.update(seed=seed, wall_s=round(time.monotonic() - start, 1))
-                print(f"[imitation]   test return {figures['test_return']}", file=sys.stderr, flush=True)
+                print(f"[imitation]   test return {figures['test_return']} (success rate {figures['success_rate']})",
+                      file=sys.stderr, flush=True)
                 runs.append(figures)
             finals = [r["test_return"] for r in runs if r["test_return"] is not None]
             table[method] = {"runs": runs, "test_return_mean": statistics.mean(finals) if finals else None,

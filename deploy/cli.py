@@ -228,8 +228,25 @@ def cmd_plot(args) -> int:
 
 
 def cmd_trace(args) -> int:
+    if args.subgoals:
+        from zforce.deploy.subgoals import trace_subgoals
+
+        if args.episodes < 1:
+            raise SystemExit("--episodes must be >= 1")
+        result = trace_subgoals(args.checkpoint, args.subgoals, args.episodes, Path(args.out), seed=args.seed,
+                                room_size=args.room_size)
+        if not result.get("events"):
+            print(f"zforce trace: no subgoal event in {result['episodes']} episodes; figure in {args.out}")
+            return 0
+        print(f"zforce trace: {result['events']} subgoal events in {result['episodes']} episodes: "
+              f"{result['share_at_events']:.2f} followed by a sharp drop of the aux cost within {result['window']} "
+              f"steps, {result['share_at_random_steps']:.2f} at random steps (p = {result['p_value']:.3g}); "
+              f"{args.out} and {Path(args.out).with_suffix('.json')}")
+        return 0
     from zforce.deploy.plot import trace
 
+    if args.data is None:
+        raise SystemExit("zforce trace: give a dataset (DATA), or --subgoals EXPERT to play BabyAI episodes")
     result = trace(args.checkpoint, args.data, args.episode, Path(args.out))
     print(f"zforce trace: {result['steps']} steps to {args.out}")
     return 0
@@ -355,9 +372,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("trace", help="the auxiliary cost per step of an episode (subgoal signal) to PNG")
     p.add_argument("checkpoint", help="a latent-model checkpoint (.json) or a run's checkpoints folder")
-    p.add_argument("data", help="a dataset or run log (.mcap or folder) holding the episode")
+    p.add_argument("data", nargs="?", help="a dataset or run log (.mcap or folder) holding the episode")
     p.add_argument("--episode", type=int, default=0, help="which finished episode (default 0)")
     p.add_argument("--out", default="trace.png")
+    p.add_argument("--subgoals", metavar="EXPERT", help="BabyAI: play --episodes test episodes with this expert, "
+                   "mark the subgoal events and test whether sharp drops of the aux cost follow them")
+    p.add_argument("--episodes", type=int, default=50, help="with --subgoals: how many episodes (default 50)")
+    p.add_argument("--seed", type=int, default=0, help="with --subgoals: the first episode's seed")
+    p.add_argument("--room-size", type=int, default=None, help="with --subgoals: BabyAI's room size (default 15)")
     p.set_defaults(func=cmd_trace)
 
     p = sub.add_parser("replay", help="republish an MCAP log onto the bus")

@@ -218,3 +218,41 @@ def test_debug_babyai_collects_trains_and_evaluates_over_the_bus(tmp_path):
     assert chunks[0]["actions"]["dtype"] == "int64" and 0 <= actions.min() and actions.max() < babyai.ACTIONS
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["exit_code"] == 0 and not any(summary["lost"].values()), summary
+    # The subgoal trace of the trained model: test episodes played by the expert, events marked.
+    out = tmp_path / "trace.png"
+    result = run_zforce("trace", str(run_dir / "checkpoints"), "--subgoals", "experts/babyai-unlockpickup",
+                        "--episodes", "2", "--out", str(out))
+    assert result.returncode == 0, result.stdout + result.stderr
+    traced = json.loads(out.with_suffix(".json").read_text())
+    assert out.stat().st_size > 10_000 and traced["episodes"] == 2 and traced["events"] >= 4
+    assert set(traced["by_event"]) <= set(babyai.SUBGOALS) and 0 <= traced["p_value"] <= 1
+
+
+def _traced(aux: np.ndarray, event_steps: list[int]):
+    from zforce.deploy.subgoals import TracedEpisode
+
+    flags = [{name: False for name in babyai.SUBGOALS} for _ in range(len(aux) + 1)]
+    for k, t in enumerate(event_steps):   # a different subgoal comes on at each event step, and stays on
+        for u in range(t, len(flags)):
+            flags[u][babyai.SUBGOALS[k % 4]] = True
+    return TracedEpisode(obs=np.zeros((len(aux) + 1, 7, 7, 3), np.float32), actions=np.zeros(len(aux), np.int64),
+                         rewards=np.zeros(len(aux), np.float32), flags=flags, aux=aux)
+
+
+def test_subgoal_statistic_finds_planted_drops_and_not_noise():
+    from zforce.deploy.subgoals import statistic
+
+    rng = np.random.default_rng(0)
+    planted, noise = [], []
+    for _ in range(10):
+        events = sorted(rng.choice(np.arange(5, 75), 4, replace=False).tolist())
+        aux = rng.normal(20, 0.3, 80)
+        for t in events:          # the cost falls sharply one step after o_t shows the subgoal
+            aux[t:] -= 3.0
+        planted.append(_traced(aux, events))
+        noise.append(_traced(rng.normal(20, 0.3, 80), events))
+    found = statistic(planted, draws=500)
+    assert found["events"] == 40 and found["share_at_events"] > 0.9
+    assert found["share_at_random_steps"] < 0.5 and found["p_value"] < 0.01
+    unrelated = statistic(noise, draws=500)
+    assert unrelated["p_value"] > 0.05 and abs(unrelated["share_at_events"] - unrelated["share_at_random_steps"]) < 0.2
