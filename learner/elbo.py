@@ -52,13 +52,14 @@ def kl_weight(config: ElboConfig, iteration: int) -> float:
 
 
 def objective(out: ModelOutput, config: ElboConfig, iteration: int,
-              mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, dict[str, float]]:
+              mask: torch.Tensor | None = None, batch: int | None = None) -> tuple[torch.Tensor, torch.Tensor, dict[str, float]]:
     """(ELBO part of the loss, weighted auxiliary part, metrics): per step summed over time,
-    mean over the batch; their sum is the loss. ``mask`` (B, T) marks real steps."""
+    mean over the batch; their sum is the loss. ``mask`` (B, T) marks real steps; ``batch``:
+    the whole batch's size when ``out`` holds only some of its rows (the others ended)."""
     weight = kl_weight(config, iteration)
     if mask is None:
         mask = torch.ones_like(out.act_nll)
-    batch = out.act_nll.shape[0]
+    batch = batch or out.act_nll.shape[0]
     # The reward head's term (zeros without one) is part of the likelihood, weight 1.
     elbo_loss = ((out.obs_nll + out.act_nll + out.reward_nll + weight * out.kl) * mask).sum() / batch
     aux_loss = config.aux_weight * (out.aux_nll * mask).sum() / batch
@@ -117,16 +118,32 @@ def train_on_sequences(model: torch.nn.Module, optimizer: torch.optim.Optimizer,
     """Train on a batch of whole sequences, obs (B, T+1, ...), actions (B, T, ...), rewards
     (B, T) or None (for a model with a reward head), as consecutive chunks of
     ``config.chunk_length`` with the forward state carried, detached.
+    Sequences shorter than the batch's longest are padded at their end (``mask`` 0 there): a
+    chunk leaves out the rows whose sequences ended before it (the loss is still the mean over
+    the whole batch), so one long episode does not make every row compute its padding.
     Returns (iterations after, metrics per chunk)."""
-    steps = actions.shape[1]
+    steps, batch = actions.shape[1], actions.shape[0]
     state = None
     history = []
+    rows = None  # the rows still running (None: all of them)
+    if mask is not None and not bool((mask[:, 1:] <= mask[:, :-1]).all()):
+        mask_prefix = False   # steps masked out mid-sequence: keep every row in every chunk
+    else:
+        mask_prefix = mask is not None
     for start in range(0, steps, config.chunk_length):
         end = min(start + config.chunk_length, steps)
-        chunk_rewards = None if rewards is None else rewards[:, start:end]
-        out = model(obs[:, start: end + 1], actions[:, start:end], state=state, generator=generator,
+        if mask_prefix:
+            running = mask[:, start:end].any(1) if rows is None else mask[rows, start:end].any(1)
+            if not bool(running.all()):
+                kept = running.nonzero().squeeze(1)
+                rows = kept if rows is None else rows[kept]
+                state = None if state is None else tuple(s[kept] for s in state)
+        pick = (lambda t: t) if rows is None else (lambda t: t[rows])
+        chunk_rewards = None if rewards is None else pick(rewards[:, start:end])
+        out = model(pick(obs[:, start: end + 1]), pick(actions[:, start:end]), state=state, generator=generator,
                     rewards=chunk_rewards)
-        elbo_loss, aux_loss, metrics = objective(out, config, iteration, None if mask is None else mask[:, start:end])
+        elbo_loss, aux_loss, metrics = objective(out, config, iteration,
+                                                 None if mask is None else pick(mask[:, start:end]), batch=batch)
         optimizer.zero_grad(set_to_none=True)
         backpropagate(model, elbo_loss, aux_loss)
         metrics["grad/norm"] = float(torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip))

@@ -681,3 +681,35 @@ def test_bf16_recurrence_rounds_only_its_products_and_keeps_the_cut():
         precision_context("float16")
     with precision_context("float32"):
         assert not torch.is_autocast_enabled("cpu")
+
+
+def test_chunks_leave_out_finished_rows_and_train_exactly_as_the_whole_padded_batch():
+    """train_on_sequences computes no padding of rows whose sequence ended (one long episode in
+    a batch of short ones), and the update is the one the whole masked batch gives. The
+    recurrent decoder draws no noise, so the two are comparable to the last bit."""
+    torch.manual_seed(0)
+    config = ElboConfig(chunk_length=4, grad_clip=1e9)
+    lengths = [11, 3, 6]
+    obs, actions = torch.randn(3, 12, 5), torch.randn(3, 11, 2)
+    mask = torch.stack([(torch.arange(11) < n).float() for n in lengths])
+    model = build_model(ModelConfig(kind="recurrent-decoder", **SMALL))
+    reference = build_model(ModelConfig(kind="recurrent-decoder", **SMALL))
+    reference.load_state_dict(model.state_dict())
+    seen = []
+    original_forward = model.forward
+    model.forward = lambda o, a, **kw: (seen.append(o.shape[0]), original_forward(o, a, **kw))[1]
+    optimizer = torch.optim.SGD(model.parameters(), lr=0.1)
+    train_on_sequences(model, optimizer, obs, actions, config, 0, mask)
+    assert seen == [3, 2, 1]  # chunks [0, 4), [4, 8), [8, 11): row 1 ends at 3, row 2 at 6
+    ref_optimizer = torch.optim.SGD(reference.parameters(), lr=0.1)
+    state = None
+    for start in range(0, 11, 4):   # the whole batch in every chunk, padding masked out
+        end = min(start + 4, 11)
+        out = reference(obs[:, start: end + 1], actions[:, start:end], state=state)
+        elbo_loss, aux_loss, _ = objective(out, config, 0, mask[:, start:end])
+        ref_optimizer.zero_grad()
+        (elbo_loss + aux_loss).backward()
+        ref_optimizer.step()
+        state = tuple(s.detach() for s in out.state)
+    for (name, got), want in zip(model.state_dict().items(), reference.state_dict().values()):
+        torch.testing.assert_close(got, want, msg=name)
