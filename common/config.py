@@ -89,7 +89,8 @@ class EnvConfig:
 class ActorConfig:
     """An actor process: environments, a behaviour, publishing."""
 
-    behaviour: str = choice("ppo", "random", "expert", "imitate", "mpc", "explore", doc="how actions are chosen")
+    behaviour: str = choice("ppo", "random", "expert", "imitate", "mpc", "explore", "pursuit",
+                            doc="how actions are chosen (pursuit: the CarRacing controller)")
     expert: str = ""                # behaviour "expert": a PPO checkpoint (its .json, or a checkpoints folder)
     deterministic: bool = True      # behaviour "expert": act with the policy's mean
     chunk_length: int = 64          # steps per trajectory chunk (a chunk never spans an episode end)

@@ -20,6 +20,7 @@ import os
 import gymnasium as gym
 import numpy as np
 
+from zforce.common import carracing as _carracing  # noqa: F401  registers zforce/CarRacing-v0
 from zforce.common import wheeled as _wheeled  # noqa: F401  registers zforce/WheeledGoals-v0
 from zforce.common.config import EnvConfig
 

@@ -216,7 +216,8 @@ def cmd_collect(args) -> int:
 
     return collect(args.expert, args.env, args.episodes, Path(args.out), actors=args.actors,
                    envs_per_actor=args.envs_per_actor, seed=args.seed, stochastic=args.stochastic,
-                   obs=args.obs, image_size=args.image_size)
+                   obs=args.obs, image_size=args.image_size, controller=args.controller,
+                   max_episode_steps=args.max_episode_steps)
 
 
 def cmd_plot(args) -> int:
@@ -333,8 +334,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_inspect)
 
     p = sub.add_parser("collect", help="record expert episodes (an imitation dataset) with parallel actors")
-    p.add_argument("expert", help="a PPO checkpoint: its .json file or a checkpoints folder")
-    p.add_argument("--env", required=True, help="gymnasium id, e.g. Reacher-v5")
+    p.add_argument("expert", nargs="?", help="a PPO checkpoint: its .json file or a checkpoints folder")
+    p.add_argument("--controller", metavar="NAME",
+                   help="instead of a checkpoint, one of zforce's own controllers: pursuit (pure pursuit "
+                        "on the track, for --env zforce/CarRacing-v0)")
+    p.add_argument("--env", required=True, help="gymnasium id, e.g. Reacher-v5 or zforce/CarRacing-v0")
     p.add_argument("--episodes", type=int, required=True, help="number of finished episodes to record")
     p.add_argument("--out", required=True, help="the dataset, an .mcap file")
     p.add_argument("--actors", type=int, default=2, help="actor processes (default 2)")
@@ -345,6 +349,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="what to record as observations: state vectors, or rendered RGB frames (the expert "
                         "acts on the state either way; pixels need MUJOCO_GL=egl or osmesa without a display)")
     p.add_argument("--image-size", type=int, default=64, help="frame size for --obs pixels (default 64)")
+    p.add_argument("--max-episode-steps", type=int, default=0,
+                   help="cut episodes at this many steps (default 0: the environment's own limit)")
     p.set_defaults(func=cmd_collect)
 
     p = sub.add_parser("plot", help="test return and loss curves of runs (MCAP logs) to PNG")

@@ -1,6 +1,8 @@
 """``zforce collect EXPERT --env ENV --episodes N --out DATA.mcap``: an imitation dataset.
 
-Runs the expert (a PPO checkpoint) in parallel actor processes over Zenoh, a recorder writes
+Runs the expert in parallel actor processes over Zenoh: a PPO checkpoint (``EXPERT``), or one
+of zforce's own controllers, a behaviour that needs no weights (``--controller pursuit`` for
+``zforce/CarRacing-v0``, actors/behaviours/pursuit.py). A recorder writes
 every chunk (with MuJoCo qpos/qvel) and episode summary to MCAP, exactly as in a training
 run, so the dataset is read with the same tools (``zforce inspect``, ``read_log``). The
 episodes are shared among the actors; each actor stops after its share of finished episodes,
@@ -29,12 +31,23 @@ from zforce.deploy.processes import spawn_role, stop_processes
 log = logging.getLogger(__name__)
 
 
-def collect(expert: str, env_id: str, episodes: int, out: Path, *, actors: int = 2, envs_per_actor: int = 4,
+# The controllers ``--controller`` may name: behaviours that act with no learner and no weights.
+CONTROLLERS = ("pursuit",)
+
+
+def collect(expert: str | None, env_id: str, episodes: int, out: Path, *, actors: int = 2, envs_per_actor: int = 4,
             seed: int = 0, stochastic: bool = False, timeout_s: float = 3600.0, obs: str = "state",
-            image_size: int = 64) -> int:
-    if episodes < 1 or actors < 1 or envs_per_actor < 1:
-        raise SystemExit("--episodes, --actors and --envs-per-actor must be >= 1")
-    if not Path(expert).exists():
+            image_size: int = 64, controller: str | None = None, max_episode_steps: int = 0) -> int:
+    """Record ``episodes`` finished episodes of ``expert`` (a PPO checkpoint) or ``controller``
+    (one of :data:`CONTROLLERS`; exactly one of the two) into ``out``; ``max_episode_steps``
+    > 0 cuts episodes shorter than the environment's own limit (truncated)."""
+    if episodes < 1 or actors < 1 or envs_per_actor < 1 or max_episode_steps < 0:
+        raise SystemExit("--episodes, --actors and --envs-per-actor must be >= 1, --max-episode-steps >= 0")
+    if (expert is None) == (controller is None):
+        raise SystemExit("give the expert as a PPO checkpoint (EXPERT) or as --controller NAME, not both or neither")
+    if controller is not None and controller not in CONTROLLERS:
+        raise SystemExit(f"--controller {controller!r}: one of {', '.join(CONTROLLERS)}")
+    if expert is not None and not Path(expert).exists():
         raise SystemExit(f"expert checkpoint {expert} does not exist")
     out = Path(out)
     if out.suffix != ".mcap":
@@ -45,9 +58,11 @@ def collect(expert: str, env_id: str, episodes: int, out: Path, *, actors: int =
     endpoint = f"tcp/127.0.0.1:{port}"
     config = from_dict(RunConfig, {
         "name": "collect", "seed": seed, "run_dir": str(work),
-        "env": {"id": env_id, "num_envs": envs_per_actor, "obs": obs, "image_size": image_size},
-        "actor": {"behaviour": "expert", "expert": str(Path(expert).resolve()), "deterministic": not stochastic,
-                  "record_state": True},
+        "env": {"id": env_id, "num_envs": envs_per_actor, "obs": obs, "image_size": image_size,
+                "max_episode_steps": max_episode_steps},
+        "actor": ({"behaviour": controller} if controller else
+                  {"behaviour": "expert", "expert": str(Path(expert).resolve()), "deterministic": not stochastic})
+                 | {"record_state": True},
     })
     env_spec(config.env)  # a bad env id fails here, before any process starts
     work.mkdir(parents=True)

@@ -152,4 +152,4 @@ def make_behaviour(config, spec, seed: int, fetch: Fetch) -> Behaviour:
 
 
 # Each module registers its behaviours on import (after the definitions above, which they use).
-from zforce.actors.behaviours import explore, imitate, mpc, policy, random  # noqa: E402,F401
+from zforce.actors.behaviours import explore, imitate, mpc, policy, pursuit, random  # noqa: E402,F401
