@@ -236,6 +236,16 @@ def cmd_trace(args) -> int:
     return 0
 
 
+def cmd_rollout(args) -> int:
+    from zforce.deploy.rollout import rollout
+
+    result = rollout(args.checkpoint, args.data, Path(args.out), steps=args.steps, context=args.context,
+                     start=args.start, episode=args.episode, scale=args.scale, seed=args.seed)
+    print(f"zforce rollout: {result['kind']} model, {result['steps']} open-loop steps, "
+          f"{result['shape'][1]}x{result['shape'][0]} strip to {args.out} (frame MSE {result['mse']:.4f})")
+    return 0
+
+
 def cmd_watch(args) -> int:
     from zforce.deploy.watch import run_watch
 
@@ -365,6 +375,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episode", type=int, default=0, help="which finished episode (default 0)")
     p.add_argument("--out", default="trace.png")
     p.set_defaults(func=cmd_trace)
+
+    p = sub.add_parser("rollout", help="open-loop frame predictions of a pixel model beside the real frames, to PNG")
+    p.add_argument("checkpoint", help="a latent or recurrent-decoder checkpoint (.json) or a checkpoints folder")
+    p.add_argument("--data", required=True, help="a pixel dataset or run log (.mcap or folder) holding the episode")
+    p.add_argument("--episode", type=int, default=0, help="which finished episode (default 0)")
+    p.add_argument("--start", type=int, default=100, help="the last real frame read; predictions follow it (default 100)")
+    p.add_argument("--context", type=int, default=5, help="real frames read before it (default 5)")
+    p.add_argument("--steps", type=int, default=15, help="open-loop steps (default 15)")
+    p.add_argument("--scale", type=int, default=1, help="pixels per frame pixel in the strip (default 1)")
+    p.add_argument("--seed", type=int, default=0, help="the latent model's prior samples")
+    p.add_argument("--out", default="strip.png")
+    p.set_defaults(func=cmd_rollout)
 
     p = sub.add_parser("replay", help="republish an MCAP log onto the bus")
     p.add_argument("file", help="an .mcap file or a run folder")

@@ -1,4 +1,5 @@
-"""Long-horizon prediction (paper, section 4.2): how far into the future a model stays right.
+"""Long-horizon prediction (paper, section 4.2): how far into the future a model stays right,
+and (:func:`trajectory_nll`) the test likelihood of whole trajectories (section 4.4, CarRacing).
 
 For each held-out episode, the model reads a prefix o_0..o_P teacher-forced (the latent model
 with its posterior, as in training), then rolls out open loop: at each step it predicts the
@@ -56,3 +57,46 @@ def _open_loop_errors(wrapper, dataset, prefix, horizons, samples, seed):
             state = step.recurrent
     mean = errors.mean(0)
     return {k: (float(mean[k - 1]) if k <= steps else None) for k in horizons}
+
+
+@torch.no_grad()
+def trajectory_nll(wrapper: NormalisedModel, dataset: Dataset, chunk_length: int, seed: int = 0,
+                   batch: int = 8) -> dict[str, np.ndarray]:
+    """The negative log-likelihood of each held-out trajectory, summed over its steps (and a
+    frame's pixels), each term per trajectory (E,):
+
+    - ``obs``: sum_t -log p(o_t | ...), the observation decoder's Gaussian on the normalised
+      observation (frames: unit variance on [0, 255] / 255 - 0.5, the constant included);
+    - ``act``: sum_t -log p(a_{t-1} | ...);
+    - ``kl``: sum_t KL(q(z_t | h_{t-1}, b_t) || p(z_t | h_{t-1})), 0 for the baselines;
+    - ``nll``: obs + act + kl: for the latent model the negative ELBO, an upper bound on
+      -log p(o_{1:T}, a_{0:T-1} | o_0) (one posterior sample); for the recurrent decoder the
+      exact -log p(o_{1:T}, a_{0:T-1} | o_0) of its autoregressive factorisation.
+
+    Read the way the models train: consecutive chunks of ``chunk_length`` with the forward
+    state carried across, in eval mode (batch norm from its running statistics)."""
+    training = wrapper.training
+    wrapper.eval()
+    generator = torch.Generator(device=wrapper.obs_mean.device).manual_seed(seed)
+    device = wrapper.obs_mean.device
+    sums = {"obs": [], "act": [], "kl": []}
+    try:
+        for start in range(0, len(dataset.episodes), batch):
+            obs, actions, mask = (t.to(device) for t in Dataset.pad(dataset.episodes[start: start + batch]))
+            totals = {key: torch.zeros(obs.shape[0], device=device) for key in sums}
+            state = None
+            for s in range(0, actions.shape[1], chunk_length):
+                e = min(s + chunk_length, actions.shape[1])
+                out = wrapper(obs[:, s: e + 1], actions[:, s:e], state=state, generator=generator)
+                chunk_mask = mask[:, s:e]
+                totals["obs"] += (out.obs_nll * chunk_mask).sum(1)
+                totals["act"] += (out.act_nll * chunk_mask).sum(1)
+                totals["kl"] += (out.kl * chunk_mask).sum(1)
+                state = out.state
+            for key in sums:
+                sums[key].append(totals[key].cpu().numpy())
+    finally:
+        wrapper.train(training)
+    result = {key: np.concatenate(values).astype(np.float64) for key, values in sums.items()}
+    result["nll"] = result["obs"] + result["act"] + result["kl"]
+    return result
