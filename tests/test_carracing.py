@@ -69,6 +69,18 @@ def test_pursuit_expert_drives_far_better_than_random():
     assert returns["pursuit"] > 200 and returns["random"] < 50, returns
 
 
+def test_collect_and_pursuit_refuse_what_they_cannot_do(tmp_path):
+    from zforce.actors.behaviours.pursuit import pursuit_behaviour
+
+    with pytest.raises(SystemExit, match="drives zforce/CarRacing-v0"):
+        pursuit_behaviour(None, env_spec(EnvConfig(id="Reacher-v5")), 0, None)
+    out = str(tmp_path / "x.mcap")
+    for args, message in ((["--controller", "nope"], "--controller 'nope'"), ([], "not both or neither"),
+                          (["--controller", "pursuit", str(tmp_path)], "not both or neither")):
+        result = run_zforce("collect", *args, "--env", ENV_ID, "--episodes", "1", "--out", out)
+        assert result.returncode != 0 and message in result.stderr, result.stderr
+
+
 @pytest.fixture(scope="module")
 def debug_dataset(tmp_path_factory):
     out = tmp_path_factory.mktemp("carracing") / "debug.mcap"
