@@ -20,6 +20,7 @@ from pathlib import Path
 
 import msgpack
 
+from zforce.actors.behaviours import make_behaviour
 from zforce.common.bus import Bus
 from zforce.common.config import BusConfig, RunConfig, dumps_toml, from_dict
 from zforce.common.envs import env_spec
@@ -64,7 +65,9 @@ def collect(expert: str | None, env_id: str, episodes: int, out: Path, *, actors
                   {"behaviour": "expert", "expert": str(Path(expert).resolve()), "deterministic": not stochastic})
                  | {"record_state": True},
     })
-    env_spec(config.env)  # a bad env id fails here, before any process starts
+    spec = env_spec(config.env)  # a bad env id fails here, before any process starts
+    if controller:
+        make_behaviour(config, spec, seed, fetch=None)  # and a controller for another env (it takes no weights)
     work.mkdir(parents=True)
     (work / "config.toml").write_text(dumps_toml(config))
     processes = {"recorder": spawn_role("record", "recorder", work, ["--listen", endpoint])}

@@ -76,8 +76,10 @@ def test_collect_and_pursuit_refuse_what_they_cannot_do(tmp_path):
         pursuit_behaviour(None, env_spec(EnvConfig(id="Reacher-v5")), 0, None)
     out = str(tmp_path / "x.mcap")
     for args, message in ((["--controller", "nope"], "--controller 'nope'"), ([], "not both or neither"),
-                          (["--controller", "pursuit", str(tmp_path)], "not both or neither")):
-        result = run_zforce("collect", *args, "--env", ENV_ID, "--episodes", "1", "--out", out)
+                          (["--controller", "pursuit", str(tmp_path)], "not both or neither"),
+                          (["--controller", "pursuit", "--env", "Reacher-v5"], "not Reacher-v5")):
+        env = [] if "--env" in args else ["--env", ENV_ID]
+        result = run_zforce("collect", *args, *env, "--episodes", "1", "--out", out)
         assert result.returncode != 0 and message in result.stderr, result.stderr
 
 
