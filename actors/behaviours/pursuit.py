@@ -5,7 +5,8 @@ Per env and step, from the state vector alone (car frame: forward, left):
 
     look-ahead  L = clip(LOOKAHEAD_BASE + LOOKAHEAD_PER_SPEED * v, LOOKAHEAD_MIN, LOOKAHEAD_MAX)
     target      the point at arc length L along the path car -> centre-line points (linear between)
-    steering    pure pursuit: curvature k = 2 sin(alpha) / L (alpha: the target's bearing),
+    steering    pure pursuit: curvature k = 2 sin(alpha) / d (alpha, d: the target's bearing
+                and distance),
                 wheel angle atan(WHEELBASE * k) times STEER_GAIN (the tyres slip), as CarRacing's
                 steer action (-1 right .. +1 left is -angle in radians)
     speed       each bend ahead allows sqrt(LATERAL_ACCEL / curvature); the target is the
