@@ -140,3 +140,32 @@ def test_debug_carracing_end_to_end(debug_dataset, tmp_path):
     refused = run_zforce("rollout", str(run_dir / "checkpoints"), "--data", str(debug_dataset), "--start", "195",
                          "--out", str(tmp_path / "x.png"))
     assert refused.returncode != 0 and "--start 195" in refused.stderr + refused.stdout
+
+
+def test_trajectory_nll_sums_whole_trajectories_whichever_the_chunking():
+    """The benchmark's NLL: per trajectory, summed over steps and pixels; for the recurrent
+    decoder the chunked read with the state carried is the unchunked one, and the Gaussian's
+    constant is in it (a frame of 16 x 16 x 3 values costs at least 768 x ½ log 2π)."""
+    from zforce.common.imitation import Episode
+    from zforce.learner.evaluation import trajectory_nll
+
+    rng = np.random.default_rng(0)
+    episodes = [Episode(obs=rng.integers(0, 256, (41, 16, 16, 3)).astype(np.uint8),
+                        actions=rng.uniform(-1, 1, (40, 3)).astype(np.float32), rewards=np.zeros(40, np.float32))
+                for _ in range(3)]
+    data = Dataset(episodes, ENV_ID)
+    for kind in ("recurrent-decoder", "latent"):
+        config = ModelConfig(obs_dim=768, act_dim=3, kind=kind, obs="pixels", image_size=16,
+                             embed=8, hidden=8, latent=2, mlp=8, conv_channels=[4, 4])
+        model = NormalisedModel(config)
+        model.set_statistics(data.statistics())
+        whole = trajectory_nll(model, data, chunk_length=40)
+        chunked = trajectory_nll(model, data, chunk_length=10, batch=2)
+        assert whole["nll"].shape == (3,)
+        np.testing.assert_allclose(whole["nll"], whole["obs"] + whole["act"] + whole["kl"])
+        assert (whole["obs"] > 40 * 768 * 0.5 * np.log(2 * np.pi)).all()
+        if kind == "recurrent-decoder":
+            assert (whole["kl"] == 0).all()
+            np.testing.assert_allclose(chunked["nll"], whole["nll"], rtol=1e-5)
+        else:
+            assert (whole["kl"] > 0).all()
