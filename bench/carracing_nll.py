@@ -82,7 +82,16 @@ def train_and_test(kind: str, train: Dataset, test: Dataset, sizes: ModelSizes, 
             "test_act_nll_per_trajectory": float(nll["act"].mean()),
             "test_kl_per_trajectory": float(nll["kl"].mean()),
             "test_nll_per_step": float(nll["nll"].mean() / steps),
+            "test_nll_trajectories": [round(v, 1) for v in nll["nll"].tolist()],
+            "test_obs_nll_trajectories": [round(v, 1) for v in nll["obs"].tolist()],
             "final_train_obs_nll_per_step": history[-1]}
+
+
+def paired(latent: list[float], decoder: list[float]) -> dict:
+    """Latent minus decoder per test trajectory: mean, sample std, and on how many the latent is lower."""
+    difference = np.array(latent) - np.array(decoder)
+    return {"mean": float(difference.mean()), "std": float(difference.std(ddof=1)) if len(difference) > 1 else 0.0,
+            "latent_lower_on": int((difference < 0).sum()), "trajectories": len(difference)}
 
 
 def main(argv=None) -> int:
@@ -136,6 +145,9 @@ def main(argv=None) -> int:
         # Negative: the latent model's bound is below the recurrent decoder's exact NLL (the paper's ordering).
         "latent_minus_decoder_nll": latent["test_nll_per_trajectory"] - decoder["test_nll_per_trajectory"],
         "latent_minus_decoder_obs_nll": latent["test_obs_nll_per_trajectory"] - decoder["test_obs_nll_per_trajectory"],
+        # The same test trajectories under both models: the difference per trajectory.
+        "paired": {key: paired(latent[f"test_{key}_trajectories"], decoder[f"test_{key}_trajectories"])
+                   for key in ("nll", "obs_nll")},
         "paper": PAPER, "wall_s": round(time.monotonic() - started, 1),
     }
     emit(result, args.out)
