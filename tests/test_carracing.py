@@ -11,7 +11,7 @@ import pytest
 from zforce.actors.behaviours.pursuit import pursuit_actions
 from zforce.common.carracing import ENV_ID, STATE_DIM, downsample
 from zforce.common.config import EnvConfig
-from zforce.common.envs import EnvPool, env_spec
+from zforce.common.envs import EnvError, EnvPool, env_spec, make_env
 from zforce.common.imitation import Dataset, NormalisedModel
 from zforce.common.model import ModelConfig
 from zforce.common.recording import read_log, summarize
@@ -48,6 +48,8 @@ def test_frames_are_64x64_uint8_downsampled_and_deterministic_per_seed():
     noise = np.random.default_rng(0).integers(0, 256, (96, 96, 3)).astype(np.uint8)
     assert abs(downsample(noise, 64, 64).mean() - noise.mean()) < 0.5
     np.testing.assert_allclose(downsample(noise, 32, 32)[0, 0], noise[:3, :3].reshape(-1, 3).mean(0), atol=0.5)
+    with pytest.raises(EnvError, match="at most 96x96"):  # larger would take a second render
+        make_env(EnvConfig(id=ENV_ID, obs="pixels", image_size=128))
 
 
 def test_pursuit_expert_drives_far_better_than_random():
