@@ -216,7 +216,8 @@ def cmd_collect(args) -> int:
 
     return collect(args.expert, args.env, args.episodes, Path(args.out), actors=args.actors,
                    envs_per_actor=args.envs_per_actor, seed=args.seed, stochastic=args.stochastic,
-                   obs=args.obs, image_size=args.image_size)
+                   obs=args.obs, image_size=args.image_size, controller=args.controller,
+                   max_episode_steps=args.max_episode_steps)
 
 
 def cmd_plot(args) -> int:
@@ -249,6 +250,16 @@ def cmd_trace(args) -> int:
         raise SystemExit("zforce trace: give a dataset (DATA), or --subgoals EXPERT to play BabyAI episodes")
     result = trace(args.checkpoint, args.data, args.episode, Path(args.out))
     print(f"zforce trace: {result['steps']} steps to {args.out}")
+    return 0
+
+
+def cmd_rollout(args) -> int:
+    from zforce.deploy.rollout import rollout
+
+    result = rollout(args.checkpoint, args.data, Path(args.out), steps=args.steps, context=args.context,
+                     start=args.start, episode=args.episode, scale=args.scale, seed=args.seed)
+    print(f"zforce rollout: {result['kind']} model, {result['steps']} open-loop steps, "
+          f"{result['shape'][1]}x{result['shape'][0]} strip to {args.out} (frame MSE {result['mse']:.4f})")
     return 0
 
 
@@ -350,8 +361,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_inspect)
 
     p = sub.add_parser("collect", help="record expert episodes (an imitation dataset) with parallel actors")
-    p.add_argument("expert", help="a PPO checkpoint: its .json file or a checkpoints folder")
-    p.add_argument("--env", required=True, help="gymnasium id, e.g. Reacher-v5")
+    p.add_argument("expert", nargs="?", help="a PPO checkpoint: its .json file or a checkpoints folder")
+    p.add_argument("--controller", metavar="NAME",
+                   help="instead of a checkpoint, one of zforce's own controllers: pursuit (pure pursuit "
+                        "on the track, for --env zforce/CarRacing-v0)")
+    p.add_argument("--env", required=True, help="gymnasium id, e.g. Reacher-v5 or zforce/CarRacing-v0")
     p.add_argument("--episodes", type=int, required=True, help="number of finished episodes to record")
     p.add_argument("--out", required=True, help="the dataset, an .mcap file")
     p.add_argument("--actors", type=int, default=2, help="actor processes (default 2)")
@@ -362,6 +376,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="what to record as observations: state vectors, or rendered RGB frames (the expert "
                         "acts on the state either way; pixels need MUJOCO_GL=egl or osmesa without a display)")
     p.add_argument("--image-size", type=int, default=64, help="frame size for --obs pixels (default 64)")
+    p.add_argument("--max-episode-steps", type=int, default=0,
+                   help="cut episodes at this many steps (default 0: the environment's own limit)")
     p.set_defaults(func=cmd_collect)
 
     p = sub.add_parser("plot", help="test return and loss curves of runs (MCAP logs) to PNG")
@@ -381,6 +397,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="with --subgoals: the first episode's seed")
     p.add_argument("--room-size", type=int, default=None, help="with --subgoals: BabyAI's room size (default 15)")
     p.set_defaults(func=cmd_trace)
+
+    p = sub.add_parser("rollout", help="open-loop frame predictions of a pixel model beside the real frames, to PNG")
+    p.add_argument("checkpoint", help="a latent or recurrent-decoder checkpoint (.json) or a checkpoints folder")
+    p.add_argument("--data", required=True, help="a pixel dataset or run log (.mcap or folder) holding the episode")
+    p.add_argument("--episode", type=int, default=0, help="which finished episode (default 0)")
+    p.add_argument("--start", type=int, default=100, help="the last real frame read; predictions follow it (default 100)")
+    p.add_argument("--context", type=int, default=5, help="real frames read before it (default 5)")
+    p.add_argument("--steps", type=int, default=15, help="open-loop steps (default 15)")
+    p.add_argument("--scale", type=int, default=1, help="pixels per frame pixel in the strip (default 1)")
+    p.add_argument("--seed", type=int, default=0, help="the latent model's prior samples")
+    p.add_argument("--out", default="strip.png")
+    p.set_defaults(func=cmd_rollout)
 
     p = sub.add_parser("replay", help="republish an MCAP log onto the bus")
     p.add_argument("file", help="an .mcap file or a run folder")
