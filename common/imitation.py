@@ -131,10 +131,14 @@ class Dataset:
         return {"obs": "state", "obs_dim": shape[0]}
 
     def statistics(self) -> dict[str, np.ndarray]:
-        """Per-dimension (per-cell for grids) mean and std of observations and of Box actions;
-        frames map [0, 255] to [-0.5, 0.5]; Discrete actions are not normalised (one-hot)."""
+        """Per-dimension mean and std of state observations and of Box actions; per channel for
+        grids (a cell that never changes in the data must not blow up at test time); frames map
+        [0, 255] to [-0.5, 0.5]; Discrete actions are not normalised (one-hot)."""
         if self.pixels:
             obs_stats = {"obs_mean": np.array([127.5], np.float32), "obs_std": np.array([255.0], np.float32)}
+        elif self.model_obs()["obs"] == "grid":
+            cells = np.concatenate([e.obs for e in self.episodes]).reshape(-1, 3)
+            obs_stats = {"obs_mean": cells.mean(0), "obs_std": cells.std(0) + 1e-3}
         else:
             obs = np.concatenate([e.obs for e in self.episodes])
             obs_stats = {"obs_mean": obs.mean(0), "obs_std": obs.std(0) + 1e-3}
@@ -182,8 +186,8 @@ class NormalisedModel(nn.Module):
         self.model_config = {"kind": "imitation", "model": config.to_dict()}
         self.model = build_model(config)
         # Frames are normalised by one scalar (Dataset.statistics), states per dimension, grids
-        # per cell; Box actions per dimension, Discrete ones not at all (one-hot).
-        shapes = {"obs": (1,) if config.obs == "pixels" else config.obs_shape}
+        # per channel; Box actions per dimension, Discrete ones not at all (one-hot).
+        shapes = {"obs": {"pixels": (1,), "grid": (3,)}.get(config.obs, config.obs_shape)}
         if not config.act_n:
             shapes["act"] = (config.act_dim,)
         for name, shape in shapes.items():

@@ -222,13 +222,13 @@ def test_models_on_grids_with_discrete_actions(kind):
     sizes = ModelSizes(embed=32, hidden=32, latent=8, mlp=32)
     model = NormalisedModel(ModelConfig.from_sizes(sizes, **fields, act_dim=7, act_n=7, kind=kind))
     stats = dataset.statistics()
-    assert set(stats) == {"obs_mean", "obs_std"} and stats["obs_mean"].shape == (7, 7, 3)
+    assert set(stats) == {"obs_mean", "obs_std"} and stats["obs_mean"].shape == (3,)  # per channel
     model.set_statistics(stats)
     obs, actions, mask = Dataset.pad(dataset.episodes)
     assert actions.dtype == torch.int64 and actions.shape == (4, 11) and mask[3].sum() == 6
     out = model(obs, actions, generator=torch.Generator().manual_seed(0))
     # The action term is the softmax's NLL of the recorded actions: ~log 7 at initialisation.
-    assert out.act_nll.shape == (4, 11) and abs(float(out.act_nll.mean()) - np.log(7)) < 0.3
+    assert out.act_nll.shape == (4, 11) and abs(out.act_nll.mean().item() - np.log(7)) < 0.3
     assert out.obs_nll.shape == (4, 11)
     (out.act_nll.mean() + out.obs_nll.mean() + out.kl.mean() + out.aux_nll.mean()).backward()
     recurrent = model.start(obs[:, 0])
