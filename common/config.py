@@ -92,7 +92,9 @@ class ActorConfig:
     behaviour: str = choice("ppo", "random", "expert", "imitate", "mpc", "explore", "pursuit",
                             doc="how actions are chosen (pursuit: the CarRacing controller)")
     expert: str = ""                # behaviour "expert": a PPO checkpoint (its .json, or a checkpoints folder)
-    deterministic: bool = True      # behaviour "expert": act with the policy's mean
+    # behaviours "expert" and "imitate": act with the policy's mean (its mode; the argmax for
+    # Discrete actions), or false: draw from the policy (BabyAI: an argmax policy can loop)
+    deterministic: bool = True
     chunk_length: int = 64          # steps per trajectory chunk (a chunk never spans an episode end)
     record_state: bool = False      # also send MuJoCo qpos/qvel per step
     device: str = "cpu"

@@ -239,8 +239,9 @@ class NormalisedModel(nn.Module):
         return self.model.start(self.normalise_obs(obs))
 
     @torch.no_grad()
-    def act(self, recurrent, generator=None):
-        action, z = self.model.act(recurrent, generator=generator)
+    def act(self, recurrent, generator=None, sample: bool = False):
+        """The policy's action in real units: the decoder's mode, or with ``sample`` a draw."""
+        action, z = self.model.act(recurrent, generator=generator, sample=sample)
         return self.real_actions(action), z
 
     @torch.no_grad()

@@ -118,6 +118,13 @@ class GaussianActions(GaussianHead):
     def mode(self, x: torch.Tensor) -> torch.Tensor:
         return self(x)[0]
 
+    def choose(self, x: torch.Tensor, sample: bool, generator: torch.Generator | None = None) -> torch.Tensor:
+        """The mode, or with ``sample`` a draw from the Gaussian."""
+        if not sample:
+            return self.mode(x)
+        mean, log_var = self(x)
+        return mean + torch.exp(0.5 * log_var) * torch.randn(mean.shape, generator=generator, device=x.device)
+
 
 class CategoricalActions(nn.Module):
     """The action decoder for Discrete(n) actions: MLP -> a softmax over the n actions; the
@@ -137,6 +144,14 @@ class CategoricalActions(nn.Module):
     def mode(self, x: torch.Tensor) -> torch.Tensor:
         logits = self.net(x)
         return F.one_hot(logits.argmax(-1), logits.shape[-1]).to(logits.dtype)
+
+    def choose(self, x: torch.Tensor, sample: bool, generator: torch.Generator | None = None) -> torch.Tensor:
+        """The most likely action, or with ``sample`` a draw from the softmax; one-hot."""
+        if not sample:
+            return self.mode(x)
+        probs = self.log_probs(x).exp()
+        drawn = torch.multinomial(probs.reshape(-1, probs.shape[-1]), 1, generator=generator).reshape(probs.shape[:-1])
+        return F.one_hot(drawn, probs.shape[-1]).to(probs.dtype)
 
 
 def action_decoder(c: "ModelConfig", inputs: int) -> nn.Module:
@@ -412,12 +427,12 @@ class LatentModel(nn.Module):
         return mean + torch.exp(0.5 * log_var) * torch.randn(mean.shape, generator=generator, device=h.device)
 
     @torch.no_grad()
-    def act(self, recurrent, generator: torch.Generator | None = None):
+    def act(self, recurrent, generator: torch.Generator | None = None, sample: bool = False):
         """The imitation policy's step: z_t from the prior p(z_t | h_{t-1}), the action
-        decoder's mean for (h_{t-1}, z_t). Returns (action, z_t)."""
+        decoder's mean (its mode; with ``sample`` a draw) for (h_{t-1}, z_t). Returns (action, z_t)."""
         h, _ = recurrent
         z = self.prior_sample(h, generator)
-        return self.action_decoder.mode(torch.cat([h, z], -1)), z
+        return self.action_decoder.choose(torch.cat([h, z], -1), sample, generator), z
 
     @torch.no_grad()
     def observe(self, recurrent, obs: torch.Tensor, z: torch.Tensor):
@@ -493,8 +508,8 @@ class RecurrentBaseline(nn.Module):
         return h[0], c[0]
 
     @torch.no_grad()
-    def act(self, recurrent, generator: torch.Generator | None = None):
-        return self.action_decoder.mode(recurrent[0]), None
+    def act(self, recurrent, generator: torch.Generator | None = None, sample: bool = False):
+        return self.action_decoder.choose(recurrent[0], sample, generator), None
 
     @torch.no_grad()
     def observe(self, recurrent, obs: torch.Tensor, z=None):

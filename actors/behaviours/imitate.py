@@ -1,7 +1,8 @@
 """The imitation policy as a behaviour (evaluation actors of the imitation presets).
 
 It runs the learner's current sequence model in the real environment: for the latent model,
-z_t from the prior p(z_t | h_{t-1}), the action decoder's mean for (h_{t-1}, z_t), then
+z_t from the prior p(z_t | h_{t-1}), the action decoder's mean for (h_{t-1}, z_t) (its mode; a
+draw from it with ``actor.deterministic = false``, as the BabyAI presets play), then
 h_t = f(o_t, h_{t-1}, z_t) with the real observation (paper, section 3.1); for the baselines,
 their LSTM on the real observations. Each environment has its own recurrent state, and new
 weights wait for every environment's episode start (:class:`EpisodeRecurrence`). The learner's
@@ -26,8 +27,9 @@ class ImitationBehaviour(BaseBehaviour):
     acts_on = "obs"   # what the chunks record: state vectors or frames, as the model was trained
     weights_stream = "model"
 
-    def __init__(self, weights: Weights, device: str, seed: int):
+    def __init__(self, weights: Weights, device: str, seed: int, sample: bool = False):
         self.device = torch.device(device)
+        self.sample = sample   # draw from the action decoder instead of taking its mode
         try:
             self.model = NormalisedModel.from_config(weights.config).to(self.device).eval()
         except (KeyError, TypeError, ValueError) as exc:
@@ -71,7 +73,7 @@ class ImitationBehaviour(BaseBehaviour):
     def act(self, obs: np.ndarray):
         obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
         recurrent = self.episodes.current(self.model.start, obs_t)
-        action, self.z = self.model.act(recurrent, generator=self.generator)
+        action, self.z = self.model.act(recurrent, generator=self.generator, sample=self.sample)
         action = action.cpu().numpy()  # int64 indices for Discrete actions, else float32 vectors
         return action if action.dtype == np.int64 else action.astype(np.float32), None
 
@@ -84,7 +86,7 @@ class ImitationBehaviour(BaseBehaviour):
 
 @register("imitate")
 def imitation_behaviour(config, spec, seed: int, fetch) -> ImitationBehaviour:
-    behaviour = ImitationBehaviour(fetch("model"), config.actor.device, seed)
+    behaviour = ImitationBehaviour(fetch("model"), config.actor.device, seed, sample=not config.actor.deterministic)
     trained_on = tuple(behaviour.model.config.obs_shape)
     if trained_on != tuple(spec.obs_shape):
         raise SystemExit(f"the learner's model takes observations of shape {trained_on}, but this "
