@@ -13,6 +13,7 @@ Every process is started here and stopped in ``finally``.
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -82,8 +83,9 @@ def assert_every_chunk_recorded(run_dir) -> dict:
 
 
 def test_flood_on_unused_and_stats_keys_does_not_stall_the_recorder(tmp_path):
+    # A budget it does not reach: the run is stopped once the recorder has spoken after the flood.
     launcher, log_path, run_dir, port = launch(
-        tmp_path, "learner.env_steps=20000", "launch.max_wall_s=240",
+        tmp_path, "learner.env_steps=10000000", "launch.max_wall_s=240",
         # Small queues, so that the flood certainly overflows what it reaches (a FIFO it filled
         # would block Zenoh's delivery, and with it the recorder's own stats put).
         "recorder.queue_samples=1000", "recorder.other_queue_samples=1000")
@@ -95,7 +97,15 @@ def test_flood_on_unused_and_stats_keys_does_not_stall_the_recorder(tmp_path):
         out, _ = flood.communicate(timeout=180)
         assert int(out.split("flooded ")[1].split()[0]) >= 200_000, out
         flood_end_ns = time.time_ns()
-        code = launcher.wait(240)
+        # It goes on recording after the flood (its stats, checked again below, and chunks
+        # published since), and the run goes on training.
+        wait_for(lambda: launcher.poll() is not None or (
+            trained(log_path) and recorded_after(run_dir, flood_end_ns, RECORDER_STATS)
+            and recorded_after(run_dir, flood_end_ns, TRAJ, count=20)),
+            120, "training, a recorder stats message and 20 chunks after the flood")
+        assert launcher.poll() is None, log_path.read_text()[-3000:]
+        os.killpg(launcher.pid, signal.SIGINT)  # Ctrl-C: the launcher stops everything in order
+        code = launcher.wait(120)
         assert code == 0, log_path.read_text()[-3000:]
     finally:
         if flood is not None and flood.poll() is None:
@@ -108,23 +118,54 @@ def test_flood_on_unused_and_stats_keys_does_not_stall_the_recorder(tmp_path):
     final = stats[-1]
     assert final.get("recorder/dropped/unknown", 0) + final.get("recorder/dropped/stats", 0) > 0, final
     # It went on publishing its stats during and after the flood.
-    after = [m for m in read_log(run_dir, topics=["zforce/*/stats/recorder/*"]) if m.log_time_ns > flood_end_ns]
-    assert len(after) >= 1, "no recorder stats after the flood"
+    assert recorded_after(run_dir, flood_end_ns, RECORDER_STATS), "no recorder stats after the flood"
+
+
+RECORDER_STATS, TRAJ = ["zforce/*/stats/recorder/*"], ["zforce/*/traj/**"]
+
+
+def recorded_after(run_dir, after_ns: int, topics: list[str], count: int = 1) -> bool:
+    """At least ``count`` messages on ``topics`` in the log so far, published after ``after_ns``."""
+    found = 0
+    for message in read_log(run_dir, topics=topics):
+        found += message.publish_time_ns > after_ns
+        if found >= count:
+            return True
+    return False
+
+
+def trained(log_path) -> bool:
+    """The launcher's latest progress line shows at least one learner update."""
+    updates = re.findall(r"\| updates (\d+) \|", log_path.read_text())
+    return bool(updates) and int(updates[-1]) >= 1
+
+
+def gone(pid: int) -> bool:
+    """The process has exited (a zombie its parent has not reaped yet counts as gone)."""
+    try:
+        with open(f"/proc/{pid}/stat") as stat:
+            return stat.read().rsplit(")", 1)[1].split()[0] == "Z"
+    except FileNotFoundError:
+        return True
 
 
 def stop_recorder_for(log_path, seconds: float, after_chunks: int = 1) -> None:
     """SIGSTOP the launch's recorder once ``after_chunks`` chunks are in the log, SIGCONT it
     ``seconds`` later. The launcher sees its liveliness token go after Zenoh's lease (10 s) and
     kills and restarts it, so the recorder that records the rest is a new instance: what the
-    stopped one missed must come back from the publishers' history either way."""
+    stopped one missed must come back from the publishers' history either way. Once the
+    launcher has killed it the wait ends: a SIGCONT then would reach no process."""
     pid = wait_for(lambda: pid_of(log_path.read_text(), "recorder"), 120, "the recorder to start")
     wait_for(lambda: pid_of(log_path.read_text(), "a1.0"), 120, "the actors to start")
     traj = ["zforce/*/traj/**"]
     wait_for(lambda: sum(1 for _ in read_log(log_path.parent / "run", topics=traj)) >= after_chunks,
              120, f"{after_chunks} chunks in the log")
     os.kill(pid, signal.SIGSTOP)
+    stopped_at = time.monotonic()
     try:
-        time.sleep(seconds)  # the fault itself: a recorder that does nothing for this long
+        # The fault itself: a recorder that does nothing for this long (or until it is killed).
+        while time.monotonic() - stopped_at < seconds and not gone(pid):
+            time.sleep(0.1)
     finally:
         try:
             os.kill(pid, signal.SIGCONT)
@@ -139,8 +180,9 @@ def test_recorder_stopped_20s_recovers_everything_from_history(tmp_path):
     try:
         stop_recorder_for(log_path, 20, after_chunks=200)  # mid-run: it knows every publisher
         resumed_ns = time.time_ns()
-        # Back: it must catch up and go on recording new chunks (logged by the launcher).
-        time.sleep(15)
+        # Back: it must catch up and go on recording new chunks (published after the stop ended).
+        wait_for(lambda: launcher.poll() is not None or recorded_after(run_dir, resumed_ns, TRAJ, count=20),
+                 90, "20 chunks published after the stop in the log")
         assert launcher.poll() is None, log_path.read_text()[-3000:]
         os.killpg(launcher.pid, signal.SIGINT)  # Ctrl-C: the launcher stops everything in order
         launcher.wait(120)
@@ -155,13 +197,17 @@ def test_recorder_stopped_20s_recovers_everything_from_history(tmp_path):
 
 def test_recorder_stopped_beyond_a_tiny_history_reports_the_loss(tmp_path):
     # bus.recovery_s = 1 s: a history of 250 samples per publisher, far less than 20 s of chunks.
+    # actor.flush_timeout_s: at the stop the actors wait that long for the recorder to have every
+    # chunk, which it never will here (by default 30 s, for nothing).
     launcher, log_path, run_dir, _ = launch(tmp_path, "learner.env_steps=10000000", "launch.max_wall_s=300",
-                                            "bus.recovery_s=1.0")
+                                            "bus.recovery_s=1.0", "actor.flush_timeout_s=2")
     try:
         # Stopped early: an actor whose first chunk had not reached it yet is a publisher Zenoh
         # cannot report misses for; the recorder's seq bookkeeping must.
         stop_recorder_for(log_path, 20)
-        time.sleep(10)
+        resumed_ns = time.time_ns()
+        wait_for(lambda: launcher.poll() is not None or recorded_after(run_dir, resumed_ns, TRAJ, count=20),
+                 90, "20 chunks published after the stop in the log")
         assert launcher.poll() is None, log_path.read_text()[-3000:]
         os.killpg(launcher.pid, signal.SIGINT)
         code = launcher.wait(120)
