@@ -27,7 +27,7 @@ import zenoh
 from zforce.common.bus import Bus
 from zforce.common.config import BusConfig
 from zforce.common.recording import read_log, summarize
-from tests.helpers import (REPO, final_actor_stats, free_port, kill_group, pid_of, start_zforce, stop,
+from tests.helpers import (REPO, final_actor_stats, free_port, gone, kill_group, pid_of, start_zforce, stop,
                            wait_for)
 
 pytestmark = pytest.mark.timeout(400)
@@ -138,15 +138,6 @@ def trained(log_path) -> bool:
     """The launcher's latest progress line shows at least one learner update."""
     updates = re.findall(r"\| updates (\d+) \|", log_path.read_text())
     return bool(updates) and int(updates[-1]) >= 1
-
-
-def gone(pid: int) -> bool:
-    """The process has exited (a zombie its parent has not reaped yet counts as gone)."""
-    try:
-        with open(f"/proc/{pid}/stat") as stat:
-            return stat.read().rsplit(")", 1)[1].split()[0] == "Z"
-    except FileNotFoundError:
-        return True
 
 
 def stop_recorder_for(log_path, seconds: float, after_chunks: int = 1) -> None:

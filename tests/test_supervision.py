@@ -20,7 +20,7 @@ from zforce.common.bus import Bus, Received
 from zforce.common.config import BusConfig
 from zforce.common.protocol import EpisodeSummary, Stats, encode
 from zforce.deploy.watch import RunView
-from tests.helpers import (check_every_chunk_accounted, free_port, instance_of, kill_group, launcher_summary,
+from tests.helpers import (check_every_chunk_accounted, free_port, gone, instance_of, kill_group, launcher_summary,
                            pids_of, run_zforce, start_zforce, stop, wait_for)
 
 pytestmark = pytest.mark.timeout(400)
@@ -263,7 +263,7 @@ def test_recorder_out_of_restarts_exits_non_zero(tmp_path):
 
 
 def test_killed_actor_and_sigstopped_actor_lose_nothing(tmp_path):
-    """kill -9 of one actor, SIGSTOP of the other for 20 s: both slots are restarted (the hung
+    """kill -9 of one actor, SIGSTOP of the other (20 s, or until the launcher kills it): both slots are restarted (the hung
     one once its liveliness token goes with Zenoh's lease), the run completes, nothing lost."""
     run_dir, log_path = tmp_path / "run", tmp_path / "launch.log"
     launcher = start_debug(run_dir, log_path)
@@ -278,7 +278,8 @@ def test_killed_actor_and_sigstopped_actor_lose_nothing(tmp_path):
         try:
             wait_for(lambda: "a1.0 stopped answering" in text(), 40, "the launcher to see a1.0 hung")
             wait_for(lambda: pids_of(text(), "a1.1"), 20, "slot 1's restart")
-            time.sleep(max(0.0, 20 - (time.monotonic() - stopped_at)))  # the SIGSTOP lasts 20 s ...
+            while time.monotonic() - stopped_at < 20 and not gone(hung):  # the SIGSTOP lasts 20 s ...
+                time.sleep(0.1)
         finally:
             try:
                 os.kill(hung, signal.SIGCONT)  # ... unless the launcher killed it already
