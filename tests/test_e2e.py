@@ -29,12 +29,20 @@ def start_unbounded_debug(run_dir, log_path, *extra: str):
                         "--set", "launch.max_wall_s=0", *extra, log_path=log_path)
 
 
-def test_debug_run_records_and_accounts_for_every_chunk(tmp_path):
-    run_dir = tmp_path / "run"
+@pytest.fixture(scope="module")
+def debug_run(tmp_path_factory):
+    """One whole ``launch debug`` (its default 4000-step budget), read but never changed by the
+    tests that use it. Returns its folder and the launcher's stdout."""
+    run_dir = tmp_path_factory.mktemp("debug") / "run"
     result = run_zforce("launch", "debug", "--run-dir", str(run_dir))
     assert result.returncode == 0, result.stdout + result.stderr
-    assert "the learner finished its training budget (4,000 env steps received)" in result.stdout
-    assert "env steps" in result.stdout and "weights v" in result.stdout  # live progress lines
+    return run_dir, result.stdout
+
+
+def test_debug_run_records_and_accounts_for_every_chunk(debug_run):
+    run_dir, stdout = debug_run
+    assert "the learner finished its training budget (4,000 env steps received)" in stdout
+    assert "env steps" in stdout and "weights v" in stdout  # live progress lines
 
     book = ledger(run_dir)
     summary = check_every_chunk_accounted(run_dir, [book])
@@ -131,9 +139,8 @@ def test_garbage_on_trajectory_topic_is_rejected_and_training_goes_on(tmp_path):
     assert summarize(run_dir)["undecodable"] >= 4  # the recorder kept the garbage, as received
 
 
-def test_truncated_log_reads_up_to_the_cut(tmp_path):
-    run_dir = tmp_path / "run"
-    assert run_zforce("launch", "debug", "--run-dir", str(run_dir)).returncode == 0
+def test_truncated_log_reads_up_to_the_cut(debug_run, tmp_path):
+    run_dir, _ = debug_run
     whole = (run_dir / "log-000.mcap").read_bytes()
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(whole[: len(whole) * 2 // 3])
