@@ -267,10 +267,7 @@ def test_imitation_learner_killed_and_resumed_finishes_with_versions_rising(data
     settings = ["--run-dir", str(run_dir), "--set", f"imitate.dataset={dataset}", "--set", "imitate.publish_every=2",
                 "--set", "imitate.test_every=10", "--set", "imitate.batch_size=4", "--set", "model.hidden=32",
                 "--set", "model.embed=32", "--set", "model.mlp=32", "--set", "model.latent=8",
-                "--set", "env.num_envs=2", "--set", "launch.max_wall_s=200",
-                # The preset's 100 evaluation episodes of the final weights end each launch; this
-                # test checks the training state across launches, not the final test return.
-                "--set", "imitate.final_episodes=2"]
+                "--set", "env.num_envs=2", "--set", "launch.max_wall_s=200"]
     # A budget it will not reach: the learner is killed once it published past a checkpoint.
     launcher = start_zforce("launch", "reacher-imitate", *settings, "--set", "imitate.iterations=1000000",
                             "--set", "launch.max_restarts=0", log_path=log_path)

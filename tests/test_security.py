@@ -422,8 +422,7 @@ def test_a_recorder_paused_under_the_acl_recovers_everything(tmp_path):
     from tests.helpers import check_every_chunk_accounted, kill_group, pids_of
 
     run_dir, log_path = tmp_path / "run", tmp_path / "launch.log"
-    # ~10 s of run at ~1000 steps/s: it goes on after the pause, which starts at its first progress line.
-    launcher = start_zforce("launch", "debug", "--tls", "--run-dir", str(run_dir), "--env-steps", "10000",
+    launcher = start_zforce("launch", "debug", "--tls", "--run-dir", str(run_dir), "--env-steps", "20000",
                             "--set", "launch.max_wall_s=0", log_path=log_path)
     try:
         pid = wait_for(lambda: pids_of(log_path.read_text(), "recorder"), 60, "the recorder to start")[0]
