@@ -4,6 +4,6 @@ import torch
 
 # One intra-op thread, as every zforce process runs (actor.torch_threads = learner.torch_threads
 # = 1): the in-process model tests use tensors far too small to gain from a second thread, and
-# on the shared 2-core CI machine (where the actor, learner and recorder of the process tests
-# compete for the same cores) torch's spinning worker threads made them up to 10x slower.
+# on 2 cores that other processes also use, torch's spinning worker threads made them 10-20x
+# slower (test_model's latent overfit: 33 s instead of 1.6 s); on idle cores it is the same.
 torch.set_num_threads(1)

@@ -83,7 +83,7 @@ def assert_every_chunk_recorded(run_dir) -> dict:
 
 
 def test_flood_on_unused_and_stats_keys_does_not_stall_the_recorder(tmp_path):
-    # A budget it does not reach: the run is stopped once the recorder has spoken after the flood.
+    # A budget it does not reach: the run is stopped once it has trained and recorded after the flood.
     launcher, log_path, run_dir, port = launch(
         tmp_path, "learner.env_steps=10000000", "launch.max_wall_s=240",
         # Small queues, so that the flood certainly overflows what it reaches (a FIFO it filled

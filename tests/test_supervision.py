@@ -263,8 +263,9 @@ def test_recorder_out_of_restarts_exits_non_zero(tmp_path):
 
 
 def test_killed_actor_and_sigstopped_actor_lose_nothing(tmp_path):
-    """kill -9 of one actor, SIGSTOP of the other (20 s, or until the launcher kills it): both slots are restarted (the hung
-    one once its liveliness token goes with Zenoh's lease), the run completes, nothing lost."""
+    """kill -9 of one actor, SIGSTOP of the other for 20 s (or until the launcher kills it): both
+    slots are restarted (the hung one once its liveliness token goes with Zenoh's lease), the run
+    completes, nothing lost."""
     run_dir, log_path = tmp_path / "run", tmp_path / "launch.log"
     launcher = start_debug(run_dir, log_path)
     try:
