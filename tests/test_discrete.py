@@ -188,7 +188,7 @@ def test_categorical_ppo_learns_a_tiny_grid_task_above_random():
         stats = ppo.update(policy, optimizer, batch, config, generator)
         assert "ppo/log_std" not in stats and np.isfinite(stats["loss/policy"])
     learned = _returns(EnvPool(CORRIDOR, seed=100), policy, 200, generator)
-    # Random play reaches the far corner of a 4x4 grid in 16 steps about a third of the time;
+    # Random play reaches the far corner of a 4x4 grid in 16 steps in about 18 % of episodes;
     # the shortest path takes 6 steps.
     assert learned > random_return + 0.3, (learned, random_return)
     assert learned > 0.9, learned
