@@ -243,16 +243,20 @@ class GridEncoder(nn.Module):
         return self.out(self.convs(x)).reshape(*lead, -1)
 
 
-class GridDecoder(GaussianHead):
-    """(..., inputs) -> (mean, log_var) of every cell value, shaped (..., S, S, 3)."""
+class GridDecoder(nn.Module):
+    """(..., inputs) -> the mean of every cell value, shaped (..., S, S, 3), and a log-variance
+    of 0: the squared error to the (normalised) grid, as the pixel decoder's. A free variance
+    per cell collapses to the clamp on cells that rarely change, and a rare value there then
+    costs e^8 times its error: the loss swung by hundreds of nats between batches."""
 
     def __init__(self, inputs: int, hidden: int, size: int):
-        super().__init__(inputs, hidden, 3 * size * size)
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(inputs, hidden), nn.LeakyReLU(), nn.Linear(hidden, 3 * size * size))
         self.shape = (size, size, 3)
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        mean, log_var = super().forward(x)
-        return mean.unflatten(-1, self.shape), log_var.unflatten(-1, self.shape)
+        mean = self.net(x).unflatten(-1, self.shape)
+        return mean, torch.zeros_like(mean)
 
 
 def obs_encoder(c: ModelConfig) -> nn.Module:
