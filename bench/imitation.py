@@ -154,7 +154,7 @@ def main() -> None:
         return
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    tasks = args.tasks if args.quick and args.tasks != list(TASKS) else ["Reacher-v5"] if args.quick else args.tasks
+    tasks = ["Reacher-v5"] if args.quick and args.tasks == list(TASKS) else args.tasks
     seeds = [0] if args.quick else args.seeds
     results = {}
     for env_id in tasks:

@@ -43,7 +43,7 @@ from zforce.common.config import ElboConfig, RunConfig, to_dict
 from zforce.common.envs import env_spec
 from zforce.common.imitation import NormalisedModel
 from zforce.common.model import ModelConfig
-from zforce.common.policy import GaussianPolicy
+from zforce.common.policy import make_policy
 from zforce.common.process import StopFlag, drain_until_quiet
 from zforce.common.protocol import ProtocolError, Starts, TrajectoryChunk, Weights, encode, peek
 from zforce.common.recording import read_log
@@ -117,8 +117,7 @@ class MBRLMethod(Method):
         model_config = ModelConfig.from_sizes(config.model, obs_dim=obs_dim, act_dim=act_dim, kind="latent")
         self.model = NormalisedModel(model_config).to(self.device)
         self.model_optimizer = torch.optim.Adam(self.model.parameters(), lr=config.elbo.lr, fused=True)
-        self.policy = GaussianPolicy(obs_dim, act_dim, config.ppo.hidden, config.ppo.init_log_std,
-                                     config.ppo.obs_clip).to(self.device)
+        self.policy = make_policy(self.spec, config.ppo).to(self.device)
         self.policy_optimizer = torch.optim.Adam(self.policy.parameters(), lr=config.ppo.lr, eps=1e-5, fused=True)
         self.scaler = ppo.RewardScaler(config.ppo.gamma, config.ppo.reward_clip) if config.ppo.norm_reward else None
         self.rng = np.random.default_rng(config.seed)

@@ -18,7 +18,7 @@ import torch
 
 from zforce.actors.adoption import WeightsRejected, checked_state
 from zforce.actors.behaviours import BaseBehaviour, register
-from zforce.common.policy import Policy, policy_from_config
+from zforce.common.policy import CategoricalPolicy, Policy, policy_from_config
 from zforce.common.protocol import Weights
 
 
@@ -88,7 +88,7 @@ class PolicyBehaviour(BaseBehaviour):
 
 
 def _check_obs(behaviour: PolicyBehaviour, spec) -> PolicyBehaviour:
-    obs_shape, discrete = behaviour.policy.obs_shape, isinstance(behaviour.policy.model_config.get("act_n"), int)
+    obs_shape, discrete = behaviour.policy.obs_shape, isinstance(behaviour.policy, CategoricalPolicy)
     if int(np.prod(obs_shape)) != int(np.prod(spec.state_shape)):
         raise SystemExit(f"the {behaviour.name} policy takes observations of shape {obs_shape}, but "
                          f"{spec.env_id} gives {tuple(spec.state_shape)} (env.id)")
