@@ -45,12 +45,13 @@ class ChunkBuilder:
         self.t0 = 0
         self.episode_return = 0.0
         self.episode_length = 0
+        self.last_version = 0           # the version of the episode's latest step (its summary's)
         self.start(first_obs, sim_state)
 
     def start(self, obs: np.ndarray, sim_state) -> None:
         self.obs = [obs.copy()]
         self.actions, self.rewards, self.logp, self.qpos, self.qvel = [], [], [], [], []
-        self.versions: list[int] = []
+        self.versions: list[int] = []   # the weights' version of each step's action
         self.append_sim_state(sim_state)
 
     def append_sim_state(self, sim_state) -> None:
@@ -188,15 +189,16 @@ class Actor:
         self.poll_weights()
         obs = self.pool.obs if self.behaviour.acts_on == "obs" else self.pool.state_obs
         actions, logp = self.behaviour.act(obs)
+        versions = self.behaviour.env_versions(self.pool.num_envs)   # the version that chose each action
         next_obs, rewards, terminated, truncated, final_obs = self.pool.step(actions)
         self.behaviour.observe(next_obs, terminated | truncated, rewards)
-        version = self.behaviour.version
         for i, b in enumerate(self.builders):
             b.actions.append(actions[i])
             b.rewards.append(float(rewards[i]))
             if logp is not None:
                 b.logp.append(float(logp[i]))
-            b.versions.append(version)
+            b.versions.append(int(versions[i]))
+            b.last_version = int(versions[i])
             b.obs.append(final_obs[i].copy())
             b.episode_return += float(rewards[i])
             b.episode_length += 1
@@ -238,7 +240,7 @@ class Actor:
         b = self.builders[index]
         summary = EpisodeSummary(actor=self.name, env_index=index, episode=b.episode,
                                  episode_return=b.episode_return, length=b.episode_length,
-                                 behaviour=self.behaviour.name, policy_version=self.behaviour.version,
+                                 behaviour=self.behaviour.name, policy_version=b.last_version,
                                  env_id=self.spec.env_id)
         self.episode_pub.put(encode(summary))
         self.returns.append(b.episode_return)

@@ -19,7 +19,7 @@ from zforce.actors.adoption import WeightsRejected, checked_state
 from zforce.actors.behaviours import REGISTRY, BaseBehaviour, make_behaviour
 from zforce.actors.behaviours.imitate import ImitationBehaviour
 from zforce.actors.behaviours.policy import PolicyBehaviour
-from zforce.actors.behaviours.recurrent import EpisodeRecurrence
+from zforce.actors.behaviours.recurrent import EpisodeVersions
 from zforce.common.bus import Bus, Received
 from zforce.common.config import ActorConfig, BusConfig, RunConfig
 from zforce.common.imitation import NormalisedModel
@@ -123,23 +123,49 @@ def model_weights(version: int, seed: int, config: ModelConfig = SMALL_MODEL, **
     return to_message("model", version, model, {**model.model_config, "iteration": version, **extra})
 
 
-def test_evaluation_policy_switches_weights_only_at_episode_starts():
+def test_evaluation_policy_plays_each_episode_with_the_version_it_started_under():
     behaviour = ImitationBehaviour(model_weights(0, seed=0), "cpu", seed=0)
     obs = np.zeros((2, 3), np.float32)
     actions, _ = behaviour.act(obs)
-    assert actions.shape == (2, 2)
+    assert actions.shape == (2, 2) and behaviour.env_versions(2).tolist() == [0, 0]
     behaviour.observe(obs, np.array([False, False]), np.zeros(2, np.float32))  # mid-episode in both envs
-    assert behaviour.offer_weights(model_weights(1, seed=1)) is False
-    assert behaviour.version == 0 and behaviour.holds_weights
+    assert behaviour.offer_weights(model_weights(1, seed=1)) is True  # loaded at once, as the newest
+    assert behaviour.version == 1 and not behaviour.holds_weights
     behaviour.act(obs)
-    behaviour.observe(obs, np.array([True, False]), np.zeros(2, np.float32))  # only one env restarted: still held
-    assert behaviour.poll() is False and behaviour.version == 0
+    assert behaviour.env_versions(2).tolist() == [0, 0]  # both envs finish their episodes under v0
+    behaviour.observe(obs, np.array([True, False]), np.zeros(2, np.float32))  # env 0 starts a new episode
     behaviour.act(obs)
-    behaviour.observe(obs, np.array([True, True]), np.zeros(2, np.float32))  # both at an episode start: loaded
-    assert behaviour.poll() is True and behaviour.version == 1 and not behaviour.holds_weights
+    assert behaviour.env_versions(2).tolist() == [1, 0] and behaviour.metrics()["imitate/versions_in_play"] == 2
+    behaviour.offer_weights(model_weights(2, seed=2))  # v1 is played by env 0: kept, and v0 by env 1
+    assert behaviour.metrics()["imitate/versions_in_play"] == 3
+    behaviour.observe(obs, np.array([False, True]), np.zeros(2, np.float32))
+    behaviour.act(obs)
+    assert behaviour.env_versions(2).tolist() == [1, 2] and behaviour.metrics()["imitate/versions_in_play"] == 2  # v0 dropped
     assert behaviour.paced
-    behaviour.offer_weights(model_weights(2, seed=2, final=True))
-    assert behaviour.version == 2 and not behaviour.paced  # the final weights play on unpaced
+    behaviour.offer_weights(model_weights(3, seed=3, final=True))
+    assert behaviour.version == 3 and not behaviour.paced  # the final weights play on unpaced
+
+
+def test_each_env_acts_exactly_as_its_own_version_would_alone():
+    """Two versions in play give each row what that version alone gives it (recurrent-policy:
+    no latent draw, so the comparison is exact)."""
+    config = dataclasses.replace(SMALL_MODEL, kind="recurrent-policy")
+    rng = np.random.default_rng(0)
+    steps = [rng.normal(size=(2, 3)).astype(np.float32) for _ in range(6)]
+    mixed = ImitationBehaviour(model_weights(0, seed=0, config=config), "cpu", seed=0)
+    old = ImitationBehaviour(model_weights(0, seed=0, config=config), "cpu", seed=0)   # v0 only
+    new = ImitationBehaviour(model_weights(1, seed=1, config=config), "cpu", seed=0)   # v1 only
+    not_done = np.array([False, False])
+    mixed.act(steps[0]), old.act(steps[0])
+    mixed.observe(steps[1], np.array([True, False]), np.zeros(2)), old.observe(steps[1], not_done, np.zeros(2))
+    mixed.offer_weights(model_weights(1, seed=1, config=config))
+    for t in range(1, 5):  # env 0: a new episode from steps[1] under v1; env 1: its v0 episode goes on
+        got, _ = mixed.act(steps[t])
+        assert mixed.env_versions(2).tolist() == [1, 0]
+        np.testing.assert_allclose(got[1], old.act(steps[t])[0][1], rtol=0, atol=1e-6)
+        np.testing.assert_allclose(got[0], new.act(steps[t])[0][0], rtol=0, atol=1e-6)
+        for b in (mixed, old, new):
+            b.observe(steps[t + 1], not_done, np.zeros(2))
 
 
 def test_evaluation_policy_refuses_bad_weights_at_once_even_while_it_would_hold_them():
@@ -157,18 +183,30 @@ def test_evaluation_policy_refuses_bad_weights_at_once_even_while_it_would_hold_
     assert behaviour.version == 0
 
 
-def test_episode_recurrence_restarts_only_the_rows_whose_episode_ended():
-    episodes = EpisodeRecurrence()
-    start = lambda obs: (obs[:, :1].repeat(1, 2), -obs[:, :1].repeat(1, 2))  # (n, 2) each
+def test_episode_versions_restart_only_the_rows_whose_episode_ended():
+    class Toy:  # h = the observation at the episode start, plus the steps since; c = the model's id
+        def __init__(self, ident):
+            self.ident = ident
+
+        def start(self, obs):
+            return obs[:, :1].clone(), torch.full_like(obs[:, :1], self.ident)
+
+        def act(self, recurrent, generator=None, sample=False):
+            return recurrent[0] + recurrent[1], None
+
+        def observe(self, recurrent, obs, z):
+            return recurrent[0] + 1, recurrent[1]
+
+    episodes = EpisodeVersions(Toy(100), version=0)
     obs = torch.arange(3, dtype=torch.float32)[:, None].repeat(1, 4)     # env i sees i
-    h, c = episodes.current(start, obs)
-    assert h[:, 0].tolist() == [0, 1, 2]
-    episodes.advance((h + 10, c + 10), obs + 5, np.array([False, True, False]), start)
-    assert episodes.recurrent[0][:, 0].tolist() == [10, 6, 12] and episodes.recurrent[1][:, 0].tolist() == [10, -6, 8]
-    episodes.hold("weights")
-    assert episodes.release() is None and episodes.holding  # envs 0 and 2 are mid-episode
-    episodes.advance(episodes.recurrent, obs, np.array([True, True, True]), start)
-    assert episodes.release() == "weights" and episodes.recurrent is None and not episodes.holding
+    assert episodes.act(obs)[:, 0].tolist() == [100, 101, 102]
+    episodes.observe(obs + 5, np.array([False, True, False]))
+    episodes.add(1, Toy(200))
+    assert episodes.act(obs + 5)[:, 0].tolist() == [101, 206, 103]   # env 1 restarted from its new obs, under v1
+    assert episodes.versions(3).tolist() == [0, 1, 0] and set(episodes.models) == {0, 1}
+    episodes.observe(obs, np.array([True, False, True]))
+    episodes.act(obs)
+    assert episodes.versions(3).tolist() == [1, 1, 1] and set(episodes.models) == {1}
 
 
 # ---------------------------------------------------------- the actor loop counts what it refuses

@@ -17,9 +17,11 @@ The actor loop (``actors/actor.py``) is the only caller, and calls a behaviour l
                                                   # held until poll(); raises WeightsRejected
         obs = pool.obs if behaviour.acts_on == "obs" else pool.state_obs
         actions, logp = behaviour.act(obs)        # (N, *act), (N,) or None
+        versions = behaviour.env_versions(N)      # the version that chose each env's action
         next_obs, rewards, terminated, truncated, ... = pool.step(actions)
         behaviour.observe(next_obs, terminated | truncated, rewards)
-        chunks and episode summaries are stamped with behaviour.name and behaviour.version
+        chunks are stamped with behaviour.name and the oldest of their steps' versions, an
+        episode summary with the version of its last step
         behaviour.metrics() joins the actor's stats
         on-policy pacing (actor.steps_per_version) waits for a newer version only while
         behaviour.paced, and stops waiting once behaviour.holds_weights
@@ -42,7 +44,7 @@ class Behaviour(Protocol):
     """What the actor loop reads and calls (see the module docstring for when)."""
 
     name: str                   # stamped on chunks and episode summaries
-    version: int                # the weights' version acting now (stamped on chunks)
+    version: int                # the newest weights' version it holds (env_versions: per env)
     acts_on: str                # "obs": what chunks record (frames or states); "state_obs": state vectors
     weights_stream: str | None  # "policy", "model": the weights/<stream> it adopts; None: fixed
     record_state: bool          # it needs the MuJoCo state (qpos, qvel) of every step recorded
@@ -59,6 +61,10 @@ class Behaviour(Protocol):
     def act(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """Actions (N, *act) float32 for the N envs' observations, and their log-probabilities
         (N,) float32 where the behaviour has them (PPO needs them), else None."""
+
+    def env_versions(self, n: int) -> np.ndarray:
+        """(n,) int64: the weights' version that chose each env's last action (``version`` for
+        all, unless envs adopt new weights at their own episode starts)."""
 
     def attach(self, pool, bus) -> None:
         """Once, after the actor built its environments (common/envs.EnvPool) and joined the bus."""
@@ -106,6 +112,9 @@ class BaseBehaviour:
 
     def act(self, obs: np.ndarray):
         raise NotImplementedError
+
+    def env_versions(self, n: int) -> np.ndarray:
+        return np.full(n, self.version, np.int64)
 
     def attach(self, pool, bus) -> None:
         pass

@@ -4,20 +4,23 @@ It runs the learner's current sequence model in the real environment: for the la
 z_t from the prior p(z_t | h_{t-1}), the action decoder's mean for (h_{t-1}, z_t) (its mode; a
 draw from it with ``actor.deterministic = false``, as the BabyAI presets play), then
 h_t = f(o_t, h_{t-1}, z_t) with the real observation (paper, section 3.1); for the baselines,
-their LSTM on the real observations. Each environment has its own recurrent state, and new
-weights wait for every environment's episode start (:class:`EpisodeRecurrence`). The learner's
-final weights (marked ``final``) are played continuously, not paced, until the learner has its
-final test episodes.
+their LSTM on the real observations. Each environment has its own recurrent state and plays each
+episode with the version it started under; new weights are loaded at once, and each env takes
+them at its next episode start (:class:`EpisodeVersions`), so chunks and episode summaries
+carry each env's own version (:meth:`env_versions`). The learner's final weights (marked
+``final``) are played continuously, not paced, until the learner has its final test episodes.
 """
 
 from __future__ import annotations
+
+import copy
 
 import numpy as np
 import torch
 
 from zforce.actors.adoption import WeightsRejected, checked_state
 from zforce.actors.behaviours import BaseBehaviour, register
-from zforce.actors.behaviours.recurrent import EpisodeRecurrence
+from zforce.actors.behaviours.recurrent import EpisodeVersions
 from zforce.common.imitation import NormalisedModel
 from zforce.common.protocol import Weights
 
@@ -31,57 +34,56 @@ class ImitationBehaviour(BaseBehaviour):
         self.device = torch.device(device)
         self.sample = sample   # draw from the action decoder instead of taking its mode
         try:
-            self.model = NormalisedModel.from_config(weights.config).to(self.device).eval()
+            model = NormalisedModel.from_config(weights.config).to(self.device).eval()
         except (KeyError, TypeError, ValueError) as exc:
             raise WeightsRejected("bad_model_config", str(exc)) from None
+        model.load_state_dict(checked_state(weights, model))
         self.generator = torch.Generator(device=self.device).manual_seed(seed)
-        self.version, self.sha = -1, ""
-        self.final = False
-        self.episodes = EpisodeRecurrence()
-        self.z = None
-        self._load(weights, checked_state(weights, self.model))
+        self.episodes = EpisodeVersions(model, weights.version)
+        self._take(weights)
 
-    def _load(self, weights: Weights, state: dict) -> None:
-        self.model.load_state_dict(state)
-        self.version, self.sha = weights.version, weights.sha256
+    def _take(self, weights: Weights) -> None:
+        self.version, self.sha = weights.version, weights.sha256   # the newest, which new episodes start with
         # The learner's last weights: play them on without waiting (no newer version will come).
         self.final = bool(weights.config.get("final", False))
+
+    @property
+    def model(self) -> NormalisedModel:
+        """The newest version's model."""
+        return self.episodes.model
 
     @property
     def paced(self) -> bool:
         return not self.final
 
-    @property
-    def holds_weights(self) -> bool:
-        return self.episodes.holding
+    def env_versions(self, n: int) -> np.ndarray:
+        return self.episodes.versions(n)
+
+    def metrics(self) -> dict:
+        return {"imitate/versions_in_play": len(self.episodes.models)}
 
     def offer_weights(self, weights: Weights) -> bool:
-        """Check the weights now; load them if every env is at an episode start, else hold
-        them until that happens (:meth:`poll`)."""
+        """Check the weights and load them as the newest version (True); each env plays them
+        from its next episode start on."""
         if weights.sha256 == self.sha and weights.version == self.version:
             return False
-        self.episodes.hold((weights, checked_state(weights, self.model)))
-        return self.poll()
-
-    def poll(self) -> bool:
-        held = self.episodes.release()
-        if held is None:
-            return False
-        self._load(*held)
+        state = checked_state(weights, self.model)
+        model = copy.deepcopy(self.model)
+        model.load_state_dict(state)
+        self.episodes.add(weights.version, model)
+        self._take(weights)
         return True
 
     def act(self, obs: np.ndarray):
         obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
-        recurrent = self.episodes.current(self.model.start, obs_t)
-        action, self.z = self.model.act(recurrent, generator=self.generator, sample=self.sample)
-        action = action.cpu().numpy()  # int64 indices for Discrete actions, else float32 vectors
+        action = self.episodes.act(obs_t, generator=self.generator, sample=self.sample).cpu().numpy()
+        # int64 indices for Discrete actions, else float32 vectors
         return action if action.dtype == np.int64 else action.astype(np.float32), None
 
     def observe(self, next_obs: np.ndarray, done: np.ndarray, rewards: np.ndarray) -> None:
-        """After the env step: h_t from the real o_t; a fresh state where an episode restarted."""
-        obs_t = torch.as_tensor(next_obs, dtype=torch.float32, device=self.device)
-        advanced = self.model.observe(self.episodes.recurrent, obs_t, self.z)
-        self.episodes.advance(advanced, obs_t, done, self.model.start)
+        """After the env step: h_t from the real o_t; where an episode ended, the next act starts
+        the new one (with the newest version)."""
+        self.episodes.observe(torch.as_tensor(next_obs, dtype=torch.float32, device=self.device), done)
 
 
 @register("imitate")
