@@ -318,7 +318,18 @@ def wait_until_recorded(bus: Bus, name: str, chunks: int, timeout_s: float) -> b
     return False
 
 
+def check_certificate_name(config: RunConfig, name: str) -> None:
+    """An ``actor-<X>`` certificate may publish only under actor name X (the router's ACL): with
+    another name every chunk would be dropped at the router, so refuse to start instead."""
+    role = config.bus.tls_role
+    if config.bus.tls_dir and role.startswith("actor-") and role != f"actor-{name}":
+        raise SystemExit(f"actor {name}: the certificate {role} may publish only as actor {role[len('actor-'):]} "
+                         f"(the router's access control); use --name {role[len('actor-'):]}, or the shared "
+                         f"actor certificate")
+
+
 def run_actor(config: RunConfig, name: str, seed: int) -> int:
+    check_certificate_name(config, name)
     torch.set_num_threads(config.actor.torch_threads)
     stop = StopFlag()
     bus = Bus(config.bus, config.name)

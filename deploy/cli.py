@@ -109,7 +109,7 @@ def cmd_launch(args) -> int:
             raise SystemExit(f"zforce: run folder {run_dir} already holds a run ({', '.join(used)}): pass --resume "
                              f"to continue it, or choose another --run-dir")
         if args.tls is not None:
-            extra += _launch_tls(args.tls, run_dir, args.resume)
+            extra += _launch_tls(args.tls, run_dir, args.resume, config)
         config = load(args.config, list(args.overrides) + extra + [f"run_dir={json.dumps(str(run_dir))}"])
         print("zforce: resolved config\n" + dumps_toml(config), flush=True)
         try:
@@ -119,15 +119,19 @@ def cmd_launch(args) -> int:
             return 3
 
 
-def _launch_tls(tls_dir: str, run_dir: Path, resume: bool) -> list[str]:
+def _launch_tls(tls_dir: str, run_dir: Path, resume: bool, config) -> list[str]:
     """``launch --tls [DIR]``: the overrides that secure the run's bus; without DIR, a fresh set of
-    certificates for this machine in ``<run_dir>/certs`` (kept, and reused by ``--resume``)."""
+    certificates for this machine in ``<run_dir>/certs`` (kept, and reused by ``--resume``): the
+    roles', and one ``actor-<name>`` per actor incarnation the launcher can start (each slot's
+    first and its ``launch.max_restarts`` restarts), so that the ACL pins each actor to its name."""
     from zforce.deploy.security import make_certs
 
     folder = Path(tls_dir) if tls_dir else run_dir / "certs"
     if not tls_dir and not (resume and (folder / "ca.pem").exists()):
-        make_certs(folder)
-        print(f"zforce: made a CA and role certificates for this machine in {folder}", flush=True)
+        names = [f"a{slot}.{i}" for slot in range(config.launch.actors) for i in range(config.launch.max_restarts + 1)]
+        make_certs(folder, actors=names)
+        print(f"zforce: made a CA, role certificates and {len(names)} actor-name certificates for this machine "
+              f"in {folder}", flush=True)
     return [f"bus.tls_dir={json.dumps(str(folder.resolve()))}", 'bus.mode="client"']
 
 

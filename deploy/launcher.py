@@ -145,6 +145,7 @@ class Launcher:
         self.instances: dict[str, list[str]] = {"learner": [], "recorder": []}
         self.stopping = False
         self.stop_reason = ""
+        self._warned_shared_actor_cert = False
         self.code = EXIT_OK
         self.view = RunView(time.monotonic)
         self.updates_first: int | None = None      # the learner's update count when this launch began
@@ -213,12 +214,25 @@ class Launcher:
         name = f"a{slot}.{incarnation}"
         seed = self.config.seed * 1_000_003 + slot * 7919 + incarnation * 104_729
         self.view.expect("actor", name)
-        extra = ["--connect", self.endpoint, "--name", name, "--seed", str(seed), *self._tls("actor")]
+        extra = ["--connect", self.endpoint, "--name", name, "--seed", str(seed), *self._tls(self._actor_role(name))]
         behaviours = self.config.launch.behaviours
         if behaviours:  # slot i runs behaviours[i % len]: e.g. MPC and exploration actors side by side
             extra += ["--set", f'actor.behaviour="{behaviours[slot % len(behaviours)]}"']
         return self._spawn("actor", name, extra, self.bus.topics.alive("actor", name), slot=slot,
                            incarnation=incarnation)
+
+    def _actor_role(self, name: str) -> str:
+        """The certificate an actor uses: ``actor-<name>`` where the TLS folder has one (the ACL
+        then lets it publish only under its own name), else the shared ``actor`` (any name)."""
+        if not self.config.bus.tls_dir:
+            return "actor"
+        if (Path(self.config.bus.tls_dir) / f"actor-{name}.pem").exists():
+            return f"actor-{name}"
+        if not self._warned_shared_actor_cert:
+            print(f"zforce: no actor-{name} certificate in {self.config.bus.tls_dir}: actor {name} uses the shared "
+                  f"actor certificate, which may publish under any actor name", flush=True)
+            self._warned_shared_actor_cert = True
+        return "actor"
 
     def _tls(self, role: str) -> list[str]:
         """A child's certificate (the run's config.toml already says bus.tls_dir and mode client)."""

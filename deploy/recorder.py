@@ -176,13 +176,14 @@ def run_recorder(config: RunConfig, run_dir: Path, recorder_id: str = "0") -> in
                 reported_lost[name] = count
         return dict(out)
 
-    def publish_stats(final: bool = False) -> bytes:
+    def publish_stats(final: bool = False, drain_cut: bool = False) -> bytes:
         elapsed = max(time.monotonic() - started, 1e-9)
         metrics = {
             "recorder/messages": run_log.messages_written, "recorder/bytes": run_log.bytes_written,
             "rate/recorder_mb_per_s": run_log.bytes_written / elapsed / 1e6,
             "recorder/files": len(run_log.paths), "recorder/duplicates_skipped": duplicates,
             "recorder/final": final, "recorder/refetched": refetched,
+            **({"recorder/stopped_while_receiving": True} if drain_cut else {}),
             **{f"recorder/dropped/{kind}": n for kind, n in other_sub.dropped.items()},
             **{f"recorder/rejected/{reason}": n for reason, n in rejected.items()},
             **(losses := lost(final)), "recorder/lost": sum(losses.values()),
@@ -209,12 +210,15 @@ def run_recorder(config: RunConfig, run_dir: Path, recorder_id: str = "0") -> in
             if time.monotonic() - last_stats >= 1.0:
                 publish_stats()
                 last_stats = time.monotonic()
-        drain_until_quiet(drain)  # the launcher stops the recorder last
+        # The launcher stops the recorder last; a sender still publishing after every role of the
+        # run stopped (outside the run) cannot hold it here: that is said in its final stats.
+        drain_cut = not drain_until_quiet(drain)
         refetched += refetch()  # the actors that are still up can still fill a last gap
         # The final word (what was lost, dropped, skipped) goes into the log directly: our own
         # put reaches our subscription through Zenoh, but not before we stop draining.
         now = time.time_ns()
-        run_log.write(stats_pub.key, publish_stats(final=True), log_time_ns=now, publish_time_ns=now)
+        run_log.write(stats_pub.key, publish_stats(final=True, drain_cut=drain_cut), log_time_ns=now,
+                      publish_time_ns=now)
     except OSError as exc:
         code = _cannot_write(exc, run_log.paths[-1] if run_log.paths else run_dir)
     finally:

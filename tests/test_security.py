@@ -19,9 +19,10 @@ from cryptography import x509
 from cryptography.x509.oid import NameOID
 
 from zforce.common.bus import Bus, BusOpenError, BusSecurityError, tls_files
-from zforce.common.config import BusConfig, ConfigError
-from zforce.common.protocol import Stats, encode
-from zforce.common.recording import summarize
+from zforce.common.config import BusConfig, ConfigError, RunConfig
+from zforce.common.process import drain_until_quiet
+from zforce.common.protocol import Stats, decode, encode
+from zforce.common.recording import read_log, summarize
 from zforce.deploy.security import access_control, certificate_names, make_certs, role_rules
 from tests.helpers import (REPO, free_port, instance_of, launcher_summary, run_zforce, start_zforce, stop,
                            wait_for)
@@ -256,7 +257,8 @@ INTRUDER = """
 import json, sys, time
 from zforce.common.bus import Bus, BusOpenError
 from zforce.common.config import BusConfig
-from zforce.common.protocol import Stats, encode
+from zforce.common.process import drain_until_quiet
+from zforce.common.protocol import Stats, decode, encode
 endpoint, good, other = sys.argv[1:4]
 out = {}
 for label, folder, role in (("no_certificate", "", ""), ("other_ca", other, "actor")):
@@ -395,9 +397,18 @@ def test_launch_tls_runs_and_a_forged_learner_stop_is_not_seen(tmp_path):
         watch = run_zforce("watch", "--tls", str(run_dir / "certs"), "--connect", endpoint, "--run", "debug",
                            "--once", "--interval", "3", timeout=60)
         assert watch.returncode == 0 and "| weights v" in watch.stdout, watch.stdout + watch.stderr
-        while launcher.poll() is None:
-            intruder.session.put(key, done)
-            time.sleep(0.05)
+        # The launcher's actor a0.0 has its own certificate: under another actor's name its puts
+        # stop at the router; the shared actor certificate's put under any name goes through.
+        named = Bus(BusConfig(mode="client", connect=[endpoint], tls_dir=str(run_dir / "certs"),
+                              tls_role="actor-a0.0"), "debug")
+        try:
+            while launcher.poll() is None:
+                intruder.session.put(key, done)
+                named.session.put("zforce/debug/stats/actor/a9.0", encode(Stats(role="actor", id="a9.0", metrics={})))
+                intruder.session.put("zforce/debug/stats/actor/a8.0", encode(Stats(role="actor", id="a8.0", metrics={})))
+                time.sleep(0.05)
+        finally:
+            named.close()
         assert launcher.wait(120) == 0, log_path.read_text()[-3000:]
     finally:
         if intruder is not None:
@@ -405,11 +416,36 @@ def test_launch_tls_runs_and_a_forged_learner_stop_is_not_seen(tmp_path):
         stop(launcher)
     text = log_path.read_text()
     assert "mutual TLS" in text and "tls/127.0.0.1" in text
+    assert (run_dir / "certs" / "actor-a0.0.pem").exists() and "shared actor certificate" not in text
+    topics = {m.key for m in read_log(run_dir, topics=["zforce/debug/stats/actor/*"])}
+    assert "zforce/debug/stats/actor/a8.0" in topics and "zforce/debug/stats/actor/a9.0" not in topics, topics
+    # The intruder published until the launcher exited: the recorder stopped anyway, and said so.
+    final = [decode(m.payload).metrics for m in read_log(run_dir, topics=["zforce/debug/stats/recorder/*"])][-1]
+    assert final["recorder/final"] and final["recorder/stopped_while_receiving"] is True, final
     summary = launcher_summary(run_dir)
     assert summary["stop_reason"].startswith("the learner finished its training budget"), summary["stop_reason"]
     assert summary["counts"]["learner_received_steps"] >= 4000, summary["counts"]
     assert summary["exit_codes"] and all(code == 0 for code in summary["exit_codes"].values()), summary["exit_codes"]
 
+
+def test_draining_at_stop_is_bounded_against_a_sender_that_never_stops():
+    calls = []
+    assert drain_until_quiet(lambda: calls.append(1) or 1, quiet_s=0.2, max_s=0.5) is False  # a flood
+    assert 10 < len(calls) < 200
+    left = [3, 2, 1]
+    assert drain_until_quiet(lambda: left.pop() if left else 0, quiet_s=0.1, max_s=5) is True
+
+
+
+def test_an_actor_refuses_a_certificate_of_another_name():
+    from zforce.actors.actor import check_certificate_name
+
+    config = RunConfig(bus=BusConfig(mode="client", tls_dir="/certs", tls_role="actor-a0.0"))
+    check_certificate_name(config, "a0.0")
+    with pytest.raises(SystemExit, match="may publish only as actor a0.0"):
+        check_certificate_name(config, "a1.0")
+    config.bus.tls_role = "actor"  # the shared certificate: any name
+    check_certificate_name(config, "a1.0")
 
 
 def test_a_recorder_paused_under_the_acl_recovers_everything(tmp_path):
