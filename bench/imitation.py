@@ -113,8 +113,11 @@ def markdown_table(results: list[dict]) -> str:
                 budget = max(r["iterations"] for r in runs)
                 at = []
                 for fraction in (4, 2):
-                    key = str(min((int(k) for k in entry["return_at_iteration"]), key=lambda k: abs(k - budget / fraction)))
-                    at.append(f"{_mean_std([r['return_at_iteration'][key] for r in runs], digits)} (it. {key})")
+                    # Each seed's version nearest the fraction (seeds publish a few iterations apart).
+                    keys = [min(r["return_at_iteration"], key=lambda k: abs(int(k) - budget / fraction)) for r in runs]
+                    span = sorted({int(k) for k in keys})
+                    label = f"{span[0]}" if len(span) == 1 else f"{span[0]}–{span[-1]}"
+                    at.append(f"{_mean_std([r['return_at_iteration'][k] for r, k in zip(runs, keys)], digits)} (it. {label})")
                 final = [r["test_return"] for r in runs if r["test_return"] is not None]
                 # Per seed, the mean test return of every version published in the second half of
                 # the budget (single versions can collapse: a flipped cheetah), then over seeds.
