@@ -250,6 +250,41 @@ class FakeBus:
         self.served = (key, replies)
 
 
+class _TwoVersions(BaseBehaviour):
+    """Env 0 switches from version 10 to 11 at its 4th step; env 1 stays on 20."""
+    name = "two-versions"
+
+    def __init__(self):
+        self.acts = 0
+
+    def act(self, obs):
+        self.acts += 1
+        return np.zeros((obs.shape[0], REACHER_ACT), np.float32), None
+
+    def env_versions(self, n):
+        return np.array([10 if self.acts < 4 else 11, 20], np.int64)
+
+
+def test_actor_stamps_each_envs_own_version_on_its_chunks_and_episodes(monkeypatch):
+    monkeypatch.setitem(REGISTRY, "two-versions", lambda config, spec, seed, fetch: _TwoVersions())
+    config = RunConfig(actor=ActorConfig(behaviour="random", chunk_length=5))
+    config.actor.behaviour = "two-versions"  # past the config's choices, straight to the registry
+    config.env.num_envs = 2
+    bus = FakeBus(policy_weights(1))
+    actor = Actor(config, "a0.0", seed=0, bus=bus)
+    try:
+        for _ in range(50):  # one Reacher-v5 episode in each env
+            actor.step()
+    finally:
+        actor.pool.close()
+    chunks = [decode(p) for p in bus.sent[bus.topics.traj("a0.0")]]
+    first = {c.env_index: c.policy_version for c in chunks if c.t0 == 0}
+    later = {c.env_index: c.policy_version for c in chunks if c.t0 == 5}
+    assert first == {0: 10, 1: 20} and later == {0: 11, 1: 20}  # a chunk: the oldest of its steps' versions
+    episodes = {e.env_index: e.policy_version for e in map(decode, bus.sent[bus.topics.episodes("a0.0")])}
+    assert episodes == {0: 11, 1: 20}  # an episode: its last step's version
+
+
 def test_actor_counts_each_refused_weights_message_by_reason_and_keeps_acting():
     config = RunConfig(actor=ActorConfig(behaviour="ppo", chunk_length=5))
     config.env.num_envs = 2
