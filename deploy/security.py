@@ -232,6 +232,13 @@ def role_rules(role: str) -> dict[str, dict[str, list[str]]]:
                 **declarations,
             },
         }
+    if role == "router":
+        # Another router of the run (a router per host, linked to the learner's): it forwards its
+        # own clients' messages, which its own ACL checked where they entered, so between routers
+        # everything passes. The router certificate is therefore as powerful as every role at once.
+        everything = _advanced(f"{RUN}/**")
+        kinds = (PUT, QUERY, REPLY, *DECLARATIONS, LIVELINESS_QUERY, LIVELINESS_SUBSCRIBE)
+        return {flow: {kind: list(everything) for kind in kinds} for flow in ("ingress", "egress")}
     if role == "recorder":
         everything = _advanced(f"{RUN}/**")
         return {
@@ -250,7 +257,7 @@ def role_rules(role: str) -> dict[str, dict[str, list[str]]]:
 def access_control(names: Iterable[str], by: str = "cert_common_names") -> dict:
     """Zenoh's ``access_control`` section for these subjects (certificate CNs, or user names with
     ``by="usernames"``): one subject, one allow rule per flow and message type each, deny by
-    default. A name that is no role (e.g. ``router``) gets no rule, so is denied everything."""
+    default. A name that is no role gets no rule, so is denied everything."""
     rules, subjects, policies = [], [], []
     for name in sorted(set(names)):
         table = role_rules(name)

@@ -197,10 +197,7 @@ DENIED = {
         ingress reply weights/policy/latest
         ingress declare_queryable weights/policy/latest
     """),
-    # No rules: a second router is no role; nor is a CN that names none.
-    "router": _ops("""
-        ingress put weights/policy
-    """),
+    # No rules: a CN that names no role.
     "intruder": _ops("""
         ingress put stats/actor/x
     """),
@@ -210,7 +207,10 @@ DENIED = {
 def test_acl_lets_each_role_do_its_job_and_nothing_else():
     acl = access_control(["actor", "actor-b0", "learner", "recorder", "router", "intruder"])
     assert acl["enabled"] is True and acl["default_permission"] == "deny"
-    assert not role_rules("router") and not role_rules("intruder")
+    assert not role_rules("intruder")
+    for flow in ("ingress", "egress"):  # a second router forwards what its own ACL let in
+        for message in ("put", "query", "reply", "declare_subscriber", "liveliness_token"):
+            assert allowed(acl, "router", flow, message, "zforce/r1/weights/policy"), (flow, message)
     for role, operations in NEEDED.items():
         for flow, message, key in operations:
             assert allowed(acl, role, flow, message, key), (role, flow, message, key)
@@ -304,11 +304,14 @@ def _netns_python(hosts, host: str, script: str, *args: str, timeout: float = 60
 
 
 def test_secured_run_across_hosts(hosts, tmp_path):
-    """Router (TLS + ACL), learner and recorder on A; the actor on B joins with its certificate
-    over tls/ only (as the deployment files run it: --tls DIR --connect tls/<router>:7447)."""
+    """Router (TLS + ACL), learner and recorder on A; a second router on B, linked to A's with
+    the router certificate (a router per host), and the actor on B joins B's router with its
+    certificate over tls/ only (as the deployment files run it: --tls DIR --connect tls/<router>:7447)."""
     certs = tmp_path / "certs"
-    assert run_zforce("certs", "--out", str(certs), "--hosts", hosts.addr["A"], timeout=60).returncode == 0
+    assert run_zforce("certs", "--out", str(certs), "--hosts", f"{hosts.addr['A']},{hosts.addr['B']}",
+                      timeout=60).returncode == 0
     router = f"tls/{hosts.addr['A']}:{PORT}"
+    router_b = f"tls/{hosts.addr['B']}:{PORT}"
     run_dir, logs = tmp_path / "run", tmp_path / "logs"
     logs.mkdir()
     procs = Processes(hosts, logs)
@@ -320,15 +323,18 @@ def test_secured_run_across_hosts(hosts, tmp_path):
         procs.wait_line("learner", "learner up")
         procs.start("A", "recorder", "record", "debug", *tls, "--run-dir", str(run_dir))
         procs.wait_line("recorder", "recorder up")
-        actor = procs.start("B", "b0.0", "actor", "debug", *tls, "--name", "b0.0", "--seed", "5",
+        procs.start("B", "router-b", "router", "--tls", str(certs), "--listen", router_b, "--connect", router)
+        procs.wait_line("router-b", "zforce router listening")
+        actor = procs.start("B", "b0.0", "actor", "debug", "--tls", str(certs), "--connect", router_b,
+                            "--name", "b0.0", "--seed", "5",
                             "--set", "actor.max_env_steps=800", "--set", "actor.steps_per_version=400")
         try:
             assert actor.wait(150) == 0, procs.text("b0.0")[-3000:]
         except subprocess.TimeoutExpired:
             raise AssertionError("the actor on host B did not finish:\n" + procs.text("b0.0")[-3000:])
-        for name in ("learner", "recorder", "router"):
+        for name in ("learner", "recorder", "router-b", "router"):
             assert procs.stop(name) == 0, procs.text(name)[-3000:]
-        assert "(access control on)" in procs.text("router")
+        assert "(access control on)" in procs.text("router") and "(access control on)" in procs.text("router-b")
     finally:
         procs.kill_all()
     summary = summarize(run_dir)
