@@ -42,7 +42,7 @@ from _common import command, emit, machine, now_iso, progress  # noqa: E402
 from zforce.common.config import ElboConfig, ModelSizes  # noqa: E402
 from zforce.common.imitation import Dataset, NormalisedModel, load_dataset_paths  # noqa: E402
 from zforce.common.model import ModelConfig  # noqa: E402
-from zforce.learner.elbo import train_on_sequences  # noqa: E402
+from zforce.learner.elbo import precision_context, train_on_sequences  # noqa: E402
 from zforce.learner.evaluation import trajectory_nll  # noqa: E402
 from zforce.learner.imitation import save_training  # noqa: E402
 
@@ -63,7 +63,8 @@ def train_and_test(kind: str, train: Dataset, test: Dataset, sizes: ModelSizes, 
     iteration, started, history = 0, time.monotonic(), []
     while iteration < args.iterations:
         obs, actions, mask = (t.to(device) for t in train.batch(args.batch, rng))
-        iteration, chunks = train_on_sequences(model, optimizer, obs, actions, elbo, iteration, mask, generator)
+        with precision_context(args.precision, device):  # the update's matmuls and convs (weights stay fp32)
+            iteration, chunks = train_on_sequences(model, optimizer, obs, actions, elbo, iteration, mask, generator)
         history.append(float(np.mean([c["loss/obs_nll"] for c in chunks])))
         if len(history) % 5 == 0:
             progress(f"{kind}: iteration {iteration}/{args.iterations}, train obs NLL per step {history[-1]:.1f}, "
@@ -109,6 +110,8 @@ def main(argv=None) -> int:
     parser.add_argument("--mlp", type=int, default=256)
     parser.add_argument("--conv", default="32,64,128,256", help="conv channels (paper: 32,64,128,256)")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--precision", default="float32", choices=["float32", "bfloat16"],
+                        help="the training update's autocast precision (the test NLL is computed in fp32)")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--save", type=Path, help="keep both models' checkpoints here (for zforce rollout)")
@@ -132,7 +135,7 @@ def main(argv=None) -> int:
     latent, decoder = results["latent"], results["recurrent-decoder"]
     result = {
         "bench": "carracing_nll", "date": now_iso(), "command": command(), "machine": machine(),
-        "env": dataset.env_id, "device": args.device,
+        "env": dataset.env_id, "device": args.device, "precision": args.precision,
         "dataset": {"train_trajectories": len(train.episodes), "test_trajectories": len(test.episodes),
                     "train_steps": train.steps, "test_steps": test.steps, "frame": list(dataset.episodes[0].obs.shape[1:])},
         "budget": {"iterations": args.iterations, "batch": args.batch, "chunk": args.chunk,
