@@ -31,7 +31,7 @@ import zenoh
 
 from zforce.common.bus import Bus, Received
 from zforce.common.history import SeenChunks, published_count, refetch
-from zforce.common.protocol import peek
+from zforce.common.protocol import decode, peek
 from zforce.common.recording import read_log
 
 log = logging.getLogger(__name__)
@@ -57,6 +57,7 @@ class Refill:
         self.stats = bus.subscribe_dropping(self.topics.stats("actor"), capacity=1024)
         self.liveliness = bus.watch_liveliness(self.topics.alive("actor"))
         self.live: set[str] = set()
+        self.finished: set[str] = set()   # actors whose final stats came: their count is their whole tail
         self.waiting: dict[str, set[int]] = {}          # per actor, the seqs missing at the last round
         self.missing_since: dict[tuple[str, int], float] = {}
         self.looked_in_log: set[tuple[str, int]] = set()  # not there then: only looked for again at the stop
@@ -78,6 +79,8 @@ class Refill:
         for received in self.stats.drain(1024):  # stats are not ours to validate: the launcher counts them
             if (published := published_count(self.topics, received)) is not None:
                 self.seen.published(*published)
+                if decode(received.payload).metrics.get("actor/final") is True:
+                    self.finished.add(published[0])
         while (sample := self.liveliness.try_recv()) is not None:
             name = str(sample.key_expr).rsplit("/", 1)[-1]
             if sample.kind == zenoh.SampleKind.PUT:
@@ -126,16 +129,19 @@ class Refill:
             got += self.from_log(overdue)
         return got
 
-    def from_log(self, wanted: dict[str, set[int]]) -> int:
-        """Offer every chunk of ``wanted`` (actor -> seqs) the run's MCAP log holds."""
+    def from_log(self, wanted: dict[str, set[int]], tails: bool = False) -> int:
+        """Offer every chunk of ``wanted`` (actor -> seqs) the run's MCAP log holds; with
+        ``tails``, also every chunk this learner lacks of an actor whose final stats never came
+        (one killed or cut off: the chunks it published last reveal themselves to nothing else)."""
         files = sorted(self.run_dir.glob("log-*.mcap"))
-        if not files or not wanted:
+        if not files or not (wanted or tails):
             return 0
         self.looked_in_log.update((actor, seq) for actor, seqs in wanted.items() for seq in seqs)
         found = 0
         for message in read_log(files, topics=[self.topics.traj()]):
             header = peek(message.payload)
-            if header is None or header.seq not in wanted.get(header.actor, ()):
+            if header is None or (header.seq not in wanted.get(header.actor, ())
+                                  and not (tails and header.actor not in self.finished)):
                 continue
             if self._give(Received(message.key, message.payload, message.publish_time_ns, message.log_time_ns)):
                 found += 1
@@ -144,10 +150,12 @@ class Refill:
         return found
 
     def final(self) -> int:
-        """At the stop: what the actors' stats say they published and never came, from the log."""
+        """At the stop, from the log: what the actors' stats say they published and never came,
+        and the tails of actors that ended without final stats (a chunk the recorder got from an
+        actor killed right after publishing it, which never reached this learner: CI saw one)."""
         self._take_in()
         wanted = {actor: set(gaps) for actor in self.seen.actors() if (gaps := self.seen.gaps(actor))}
-        return self.from_log(wanted) if wanted else 0
+        return self.from_log(wanted, tails=bool(set(self.seen.actors()) - self.finished))
 
     # -------------------------------------------------------------------------- reporting
     def lost(self, final: bool = False) -> dict[str, int]:

@@ -34,16 +34,18 @@ def test_seen_chunks_through_and_a_bounded_gap_list():
 
 
 def test_learner_refetches_from_the_actors_history_then_the_log_and_counts_the_rest(tmp_path):
-    """Live: seqs 0, 1, 4, 6, 8; the actor's history: 2, 3; the log: 5; nowhere: 7, and 9 (a
-    tail only the actor's stats reveal). The learner books 0-6 and 8 and reports 2 lost."""
+    """Live: seqs 0, 1, 4, 6, 8; the actor's history: 2, 3; the log: 5, and 10 (a tail that only
+    the log holds: the actor sent no final stats, as one killed after publishing it); nowhere: 7,
+    and 9 (a tail only the actor's stats reveal). The learner books 0-6, 8 and 10 and reports 2 lost."""
     run_dir, log_path = tmp_path / "run", tmp_path / "learner.log"
     config = from_dict(RunConfig, {"name": "debug", "env": {"id": "Reacher-v5"}})
     scratch = open_method(PPOMethod, config, tmp_path / "scratch")
-    chunks = {seq: encode(reacher_chunk(scratch, seq, actor=ACTOR)) for seq in range(10)}
+    chunks = {seq: encode(reacher_chunk(scratch, seq, actor=ACTOR)) for seq in range(11)}
     key = f"zforce/debug/traj/{ACTOR}"
     run_dir.mkdir()
     log = RunLog(run_dir)  # what a recorder wrote, the only copy of seq 5
     log.write(key, chunks[5], log_time_ns=1, publish_time_ns=1)
+    log.write(key, chunks[10], log_time_ns=2, publish_time_ns=2)
     log.close()
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -92,6 +94,6 @@ def test_learner_refetches_from_the_actors_history_then_the_log_and_counts_the_r
         kill_group(learner) if learner.poll() is None else None
     book = ledger(run_dir)
     booked = sorted(seq for seqs in book["actors"][ACTOR].values() for seq in seqs)
-    assert booked == [0, 1, 2, 3, 4, 5, 6, 8], book
+    assert booked == [0, 1, 2, 3, 4, 5, 6, 8, 10], book
     assert final[f"lost/learner/traj/{ACTOR}"] == 2, final
     assert f"2 chunks of {ACTOR} never reached the learner" in log_path.read_text()
