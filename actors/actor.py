@@ -45,7 +45,6 @@ class ChunkBuilder:
         self.t0 = 0
         self.episode_return = 0.0
         self.episode_length = 0
-        self.last_version = 0           # the version of the episode's latest step (its summary's)
         self.start(first_obs, sim_state)
 
     def start(self, obs: np.ndarray, sim_state) -> None:
@@ -198,7 +197,6 @@ class Actor:
             if logp is not None:
                 b.logp.append(float(logp[i]))
             b.versions.append(int(versions[i]))
-            b.last_version = int(versions[i])
             b.obs.append(final_obs[i].copy())
             b.episode_return += float(rewards[i])
             b.episode_length += 1
@@ -240,7 +238,7 @@ class Actor:
         b = self.builders[index]
         summary = EpisodeSummary(actor=self.name, env_index=index, episode=b.episode,
                                  episode_return=b.episode_return, length=b.episode_length,
-                                 behaviour=self.behaviour.name, policy_version=b.last_version,
+                                 behaviour=self.behaviour.name, policy_version=b.versions[-1],
                                  env_id=self.spec.env_id)
         self.episode_pub.put(encode(summary))
         self.returns.append(b.episode_return)

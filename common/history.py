@@ -177,9 +177,10 @@ class SeenChunks:
         return out
 
 
-def published_count(topics: "Topics", received: "Received") -> tuple[str, int] | None:
-    """(actor, its ``actor/chunks_published``) from an actor's stats sample on that actor's own
-    key (``SeenChunks.published`` takes it); None for anything else or a count out of range."""
+def published_count(topics: "Topics", received: "Received") -> tuple[str, int, bool] | None:
+    """(actor, its ``actor/chunks_published``, whether it is the actor's final stats message)
+    from an actor's stats sample on that actor's own key (``SeenChunks.published`` takes the
+    first two); None for anything else or a count out of range."""
     try:
         message = decode(received.payload)
     except ProtocolError:
@@ -187,7 +188,9 @@ def published_count(topics: "Topics", received: "Received") -> tuple[str, int] |
     if not isinstance(message, Stats) or message.role != "actor" or received.key != topics.stats("actor", message.id):
         return None
     chunks = message.metrics.get("actor/chunks_published")
-    return (message.id, chunks) if type(chunks) is int and 0 <= chunks < 1 << 53 else None
+    if type(chunks) is not int or not 0 <= chunks < 1 << 53:
+        return None
+    return message.id, chunks, message.metrics.get("actor/final") is True
 
 
 REFETCH_TIMEOUT_S = 5.0  # one request; an actor answers at once with what its history holds

@@ -16,7 +16,8 @@ but for Discrete(n) actions (``act_n``): the action decoder is then a softmax ov
 
 Observations are state vectors (a linear embedding), frames (``pixels``: the authors' conv
 encoder and transposed-conv decoder) or symbolic grids (``grid``: BabyAI's (7, 7, 3) view,
-through a small conv encoder of 2x2 kernels; decoded as a diagonal Gaussian per cell value).
+through a small conv encoder of 2x2 kernels; decoded with the squared error to each cell value,
+a unit variance, as frames are).
 
 Only the posterior sample and the LSTM cell depend on the recurrence, so only they run in the
 time loop: the backward LSTM is one fused ``nn.LSTM`` call, the input projections of the

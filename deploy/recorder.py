@@ -114,7 +114,7 @@ def run_recorder(config: RunConfig, run_dir: Path, recorder_id: str = "0") -> in
                     return
         elif received.key.startswith(topics.key("stats", "actor", "")):
             if (published := published_count(topics, received)) is not None:
-                seen.published(*published)
+                seen.published(*published[:2])
         run_log.write(received.key, received.payload, log_time_ns=received.receive_time_ns,
                       publish_time_ns=received.publish_time_ns or received.receive_time_ns)
 

@@ -126,10 +126,9 @@ def train_on_sequences(model: torch.nn.Module, optimizer: torch.optim.Optimizer,
     state = None
     history = []
     rows = None  # the rows still running (None: all of them)
-    if mask is not None and not bool((mask[:, 1:] <= mask[:, :-1]).all()):
-        mask_prefix = False   # steps masked out mid-sequence: keep every row in every chunk
-    else:
-        mask_prefix = mask is not None
+    # Rows drop out only where the mask is a prefix (padding at the end); a step masked out
+    # mid-sequence keeps every row in every chunk.
+    mask_prefix = mask is not None and bool((mask[:, 1:] <= mask[:, :-1]).all())
     for start in range(0, steps, config.chunk_length):
         end = min(start + config.chunk_length, steps)
         if mask_prefix:

@@ -31,7 +31,7 @@ import zenoh
 
 from zforce.common.bus import Bus, Received
 from zforce.common.history import SeenChunks, published_count, refetch
-from zforce.common.protocol import decode, peek
+from zforce.common.protocol import peek
 from zforce.common.recording import read_log
 
 log = logging.getLogger(__name__)
@@ -78,9 +78,10 @@ class Refill:
     def _take_in(self) -> None:
         for received in self.stats.drain(1024):  # stats are not ours to validate: the launcher counts them
             if (published := published_count(self.topics, received)) is not None:
-                self.seen.published(*published)
-                if decode(received.payload).metrics.get("actor/final") is True:
-                    self.finished.add(published[0])
+                actor, chunks, final = published
+                self.seen.published(actor, chunks)
+                if final:
+                    self.finished.add(actor)
         while (sample := self.liveliness.try_recv()) is not None:
             name = str(sample.key_expr).rsplit("/", 1)[-1]
             if sample.kind == zenoh.SampleKind.PUT:
