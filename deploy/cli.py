@@ -202,8 +202,13 @@ def cmd_certs(args) -> int:
     hosts = args.hosts.split(",")
     actors = [a for a in args.actors.split(",") if a] if args.actors else []
     written = make_certs(Path(args.out), hosts, actors)
+    if args.owner is not None:
+        # For a folder mounted into containers that run as another user (the image's 10001): keys
+        # stay 0600, so only that user (and root) reads them.
+        for path in [Path(args.out), *written]:
+            os.chown(path, args.owner, -1)
     print(f"zforce certs: a CA and {(len(written) - 1) // 2} role certificates for {', '.join(hosts)} in {args.out} "
-          f"(keys readable by you only; the CA's key was not kept)")
+          f"(keys readable by their owner only; the CA's key was not kept)")
     return 0
 
 
@@ -357,6 +362,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="host names and IP addresses the processes are reached at (default localhost,127.0.0.1)")
     p.add_argument("--actors", metavar="N1,N2",
                    help="also a certificate actor-<N> per actor name, which may publish under its own name only")
+    p.add_argument("--owner", type=int, metavar="UID",
+                   help="give the folder and its files to this user (as root: e.g. 10001, the image's user, "
+                        "for a folder that containers mount)")
     p.set_defaults(func=cmd_certs)
 
     p = sub.add_parser("inspect", help="channels, counts, time range and sequence gaps of an MCAP log")

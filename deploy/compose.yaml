@@ -11,7 +11,6 @@
 # yet, a crash) is restarted; the learner then resumes from the run folder (--resume-existing)
 # and a restarted actor is a new incarnation (--new-incarnation), so no (actor, seq) repeats.
 # The router's port is published for actors on other machines and for `zforce watch`.
-name: zforce
 
 x-role: &role
   image: ${ZFORCE_IMAGE:-zforce:cpu}
@@ -73,8 +72,8 @@ services:
     profiles: [setup]
     restart: "no"
     depends_on: []
-    user: "${UID:-10001}"
-    command: ["certs", "--out", "/certs", "--hosts", "router,localhost,127.0.0.1"]
+    user: "0"   # to create the folder's files for the image's user, whoever owns deploy/certs
+    command: ["certs", "--out", "/certs", "--hosts", "router,localhost,127.0.0.1", "--owner", "10001"]
     volumes:
       - ./certs:/certs
 

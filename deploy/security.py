@@ -134,9 +134,11 @@ def make_certs(out: Path, hosts: Sequence[str] = DEFAULT_HOSTS, actors: Sequence
 
 
 def certificate_names(tls_dir: Path) -> list[str]:
-    """The common names of the role certificates in ``tls_dir`` (every ``*.pem`` but ``ca.pem``
-    whose CN is a role or ``actor-<name>``), sorted: the subjects the router's ACL knows."""
-    names = set()
+    """The subjects the router's ACL knows, sorted: the four roles always, and every per-name
+    actor certificate (CN ``actor-<name>``) whose ``*.pem`` lies in ``tls_dir``. The roles do not
+    depend on the folder: a router in a container or pod holds only its own certificate and key
+    (and the CA), and an ACL read off that folder alone denied every other role everything."""
+    names = set(TLS_ROLES)
     for path in sorted(Path(tls_dir).glob("*.pem")):
         if path.name == "ca.pem":
             continue

@@ -6,10 +6,13 @@ kustomize`` is used where the binary exists."""
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 import subprocess
+import sys
 import tomllib
+import zipfile
 from pathlib import Path
 
 import kubernetes_validate
@@ -228,7 +231,44 @@ def test_the_dockerfile_installs_zforce_as_its_entry_point():
     assert re.search(r'^ENTRYPOINT \["zforce"\]$', text, re.M)
     scripts = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["scripts"]
     assert scripts["zforce"] == "zforce.deploy.cli:main"
-    for source in re.findall(r"^COPY (\S+(?: \S+)*) \S+$", text, re.M):
+    for source in re.findall(r"^COPY (?!--from=)(\S+(?: \S+)*) \S+$", text, re.M):
         for path in source.split():
             assert (REPO / path).exists(), f"COPY {path}: not in the repository"
     assert re.search(r"^ARG VARIANT=cpu$", text, re.M) and "cuda)" in text  # the CUDA variant by build arg
+
+
+def test_the_wheel_holds_every_module_and_data_file(tmp_path):
+    """What `pip install .` (the image) installs: a non-editable wheel, built here. An editable
+    install finds subpackages the `packages` list forgets; the image's did not (every actor died
+    on `import zforce.actors.behaviours`)."""
+    package_dir = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["package-dir"]
+    source = tmp_path / "src"  # a copy: setuptools' build/ in the checkout would hide what is missing
+    source.mkdir()
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(REPO / name, source / name)
+    for folder in {folder.split("/")[0] for folder in package_dir.values()}:
+        shutil.copytree(REPO / folder, source / folder, ignore=shutil.ignore_patterns("__pycache__"))
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
+                    "-w", str(tmp_path), str(source)], check=True, timeout=300, capture_output=True)
+    (wheel,) = tmp_path.glob("zforce-*.whl")
+    in_wheel = set(zipfile.ZipFile(wheel).namelist())
+    wanted = set()
+    for package, folder in package_dir.items():
+        if package.count(".") > 1 or package == "zforce.deploy.configs":
+            continue  # a root's subfolders are walked below
+        for path in (REPO / folder).rglob("*"):
+            relative = path.relative_to(REPO / folder)
+            if (path.is_file() and "__pycache__" not in path.parts and path.suffix in (".py", ".toml", ".xml")
+                    and relative.parts[0] not in ("docker", "k8s")):
+                wanted.add("/".join(package.split(".") + list(relative.parts)))
+    assert wanted, "no source files found"
+    assert wanted <= in_wheel, f"not in the wheel: {sorted(wanted - in_wheel)}"
+
+
+def test_certs_owner_gives_the_folder_and_files_to_that_user(tmp_path):
+    # compose's certs one-off runs as root with --owner 10001; here, the one uid a test may give.
+    out = tmp_path / "certs"
+    assert cli.main(["certs", "--out", str(out), "--owner", str(os.getuid())]) == 0
+    files = [out, *out.iterdir()]
+    assert len(files) == 10 and all(path.stat().st_uid == os.getuid() for path in files)
+    assert all((out / f"{role}.key").stat().st_mode & 0o777 == 0o600 for role in ("router", "learner", "recorder", "actor"))

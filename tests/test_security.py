@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -219,6 +220,36 @@ def test_acl_lets_each_role_do_its_job_and_nothing_else():
     for role, operations in DENIED.items():
         for flow, message, key in operations:
             assert not allowed(acl, role, flow, message, key), (role, flow, message, key)
+
+
+def test_a_router_holding_only_its_own_certificate_admits_every_role(tmp_path):
+    """As in compose and Kubernetes: the router's folder has ca.pem, router.pem and router.key
+    only. Its ACL must still know the learner, the recorder and the actors."""
+    make_certs(tmp_path / "all")
+    own = tmp_path / "router-only"
+    own.mkdir()
+    for name in ("ca.pem", "router.pem", "router.key"):
+        shutil.copy(tmp_path / "all" / name, own / name)
+    assert certificate_names(own) == ["actor", "learner", "recorder", "router"]
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    from zforce.deploy.router import router_access_control
+
+    router_config = BusConfig(mode="router", listen=[endpoint], tls_dir=str(own), tls_role="router")
+    router = Bus(router_config, "r", router_access_control(router_config))
+    clients = []
+    try:
+        seen = []
+        router.session.declare_subscriber("zforce/**", lambda sample: seen.append(str(sample.key_expr)))
+        for role, key in (("learner", "zforce/r/weights/policy"), ("actor", "zforce/r/traj/a0.0")):
+            client = Bus(BusConfig(mode="client", connect=[endpoint], tls_dir=str(tmp_path / "all"), tls_role=role), "r")
+            clients.append(client)
+            client.session.put(key, b"x")
+        wait_for(lambda: len(seen) == 2, 10, "the learner's and the actor's puts through the router")
+        assert sorted(seen) == ["zforce/r/traj/a0.0", "zforce/r/weights/policy"]
+    finally:
+        for client in clients:
+            client.close()
+        router.close()
 
 
 # ------------------------------------------------------------------------------- usrpwd

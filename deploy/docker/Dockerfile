@@ -6,44 +6,58 @@
 # Both start from the same Python image: the CUDA variant differs only in the torch wheel, which
 # brings its CUDA libraries with it (the host needs the NVIDIA driver and container toolkit, and
 # `actor.device` / `learner.device` = "cuda"). Build from the repository root (the context).
+#
+# Offline or behind a mirror (a cluster without a route to the PyTorch index): put the torch
+# wheel in deploy/docker/wheels/ and build with VARIANT=wheels; BASE names another image that
+# has Python 3.11 and pip on its PATH (a registry mirror's, or one built locally). The other
+# dependencies come from PyPI, or from the index that PIP_INDEX_URL names.
 ARG PYTHON=3.11
-FROM python:${PYTHON}-slim
+ARG BASE=python:${PYTHON}-slim
 
-# cpu | cuda; CUDA_WHEELS names the PyTorch wheel index of the CUDA build.
+# Stage 1: everything pip installs, in a venv, so that the final image holds no wheel files.
+FROM ${BASE} AS build
+# cpu | cuda | wheels; CUDA_WHEELS names the PyTorch wheel index of the CUDA build.
 ARG VARIANT=cpu
 ARG CUDA_WHEELS=cu128
-
-# MuJoCo renders frames (env.obs = "pixels") without a display through EGL (GPU) or OSMesa (CPU).
-RUN apt-get update \
-    && apt-get install -y --no-install-recommends libegl1 libgl1 libosmesa6 \
-    && rm -rf /var/lib/apt/lists/*
-
-WORKDIR /opt/zforce
+ARG PIP_INDEX_URL=https://pypi.org/simple
+WORKDIR /src
 COPY pyproject.toml README.md ./
 COPY common ./common
 COPY actors ./actors
 COPY learner ./learner
 COPY planner ./planner
 COPY deploy ./deploy
+# torch first, from the variant's source, at the version pyproject.toml pins (one place).
+RUN python -m venv /opt/venv \
+    && . /opt/venv/bin/activate \
+    && torch=$(python -c "import tomllib; print(next(d for d in tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies'] if d.startswith('torch')))") \
+    && case "$VARIANT" in \
+        cpu) pip install --no-cache-dir --index-url https://download.pytorch.org/whl/cpu "$torch" ;; \
+        cuda) pip install --no-cache-dir --index-url "https://download.pytorch.org/whl/$CUDA_WHEELS" "$torch" ;; \
+        wheels) pip install --no-cache-dir --find-links deploy/docker/wheels --index-url "$PIP_INDEX_URL" "$torch" ;; \
+        *) echo "VARIANT must be cpu, cuda or wheels, not '$VARIANT'" >&2; exit 1 ;; \
+    esac \
+    && pip install --no-cache-dir --index-url "$PIP_INDEX_URL" . \
+    && zforce --help > /dev/null
+
+# Stage 2: the runtime image.
+FROM ${BASE}
+# MuJoCo renders frames (env.obs = "pixels") without a display through EGL (GPU) or OSMesa (CPU).
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends libegl1 libgl1 libosmesa6 \
+    && rm -rf /var/lib/apt/lists/*
+COPY --from=build /opt/venv /opt/venv
+WORKDIR /opt/zforce
 # The shipped expert policies (presets and README commands name experts/...).
 COPY experts ./experts
 
-# torch first, from the index of the variant, at the version pyproject.toml pins (one place).
-RUN case "$VARIANT" in \
-        cpu) index=https://download.pytorch.org/whl/cpu ;; \
-        cuda) index="https://download.pytorch.org/whl/$CUDA_WHEELS" ;; \
-        *) echo "VARIANT must be cpu or cuda, not '$VARIANT'" >&2; exit 1 ;; \
-    esac \
-    && torch=$(python -c "import tomllib; print(next(d for d in tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies'] if d.startswith('torch')))") \
-    && pip install --no-cache-dir --index-url "$index" "$torch" \
-    && pip install --no-cache-dir . \
-    && zforce --help > /dev/null
-
-ENV PYTHONUNBUFFERED=1 \
+ENV PATH=/opt/venv/bin:$PATH \
+    PYTHONUNBUFFERED=1 \
     MUJOCO_GL=osmesa \
     MPLCONFIGDIR=/tmp/matplotlib
 # A fixed uid, so that a volume's owner can be set to match (Kubernetes: fsGroup 10001).
-RUN useradd --uid 10001 --create-home zforce && mkdir -p /runs /certs && chown zforce /runs
+RUN useradd --uid 10001 --create-home zforce && mkdir -p /runs /certs && chown zforce /runs \
+    && zforce --help > /dev/null
 USER 10001
 VOLUME ["/runs"]
 # The router's port (a role that only connects needs none).
