@@ -441,6 +441,18 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def check_gl_backend() -> None:
+    """MUJOCO_GL=osmesa with a torch that ships triton (the CUDA builds) is a segfault, not an
+    error: ``import mujoco`` loads OSMesa and with it Mesa's LLVM, and triton's own LLVM then
+    crashes on import (torch imports it with the first optimiser). Seen in the CUDA image; refuse
+    it in one line instead, before either is imported."""
+    import importlib.util
+
+    if os.environ.get("MUJOCO_GL", "").strip().lower() == "osmesa" and importlib.util.find_spec("triton"):
+        raise ConfigError("MUJOCO_GL=osmesa beside triton (a CUDA build of torch) crashes the process "
+                          "(two LLVMs in one process): use MUJOCO_GL=egl")
+
+
 def main(argv: list[str] | None = None) -> int:
     from zforce.common.bus import BusOpenError, BusSecurityError
 
@@ -448,6 +460,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     try:
+        check_gl_backend()
         return args.func(args)
     except BusSecurityError as exc:
         print(f"zforce: {exc}", file=sys.stderr)

@@ -272,3 +272,16 @@ def test_certs_owner_gives_the_folder_and_files_to_that_user(tmp_path):
     files = [out, *out.iterdir()]
     assert len(files) == 10 and all(path.stat().st_uid == os.getuid() for path in files)
     assert all((out / f"{role}.key").stat().st_mode & 0o777 == 0o600 for role in ("router", "learner", "recorder", "actor"))
+
+
+def test_osmesa_beside_triton_is_refused_in_one_line(monkeypatch, capsys):
+    # The CUDA image segfaulted (learner exit -11, four times) on MUJOCO_GL=osmesa: refused now.
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: object() if name == "triton" else real(name, *a))
+    monkeypatch.setenv("MUJOCO_GL", "osmesa")
+    assert cli.main(["inspect", "/nonexistent.mcap"]) == 2
+    assert "MUJOCO_GL=osmesa beside triton" in capsys.readouterr().err
+    monkeypatch.setenv("MUJOCO_GL", "egl")
+    cli.check_gl_backend()  # no error

@@ -19,6 +19,9 @@ FROM ${BASE} AS build
 # cpu | cuda | wheels; CUDA_WHEELS names the PyTorch wheel index of the CUDA build.
 ARG VARIANT=cpu
 ARG CUDA_WHEELS=cu128
+# TORCH_INDEX: another index for torch (PyPI's torch for Linux x86_64 is a CUDA build:
+# VARIANT=cuda TORCH_INDEX=https://pypi.org/simple builds without the PyTorch index).
+ARG TORCH_INDEX=
 ARG PIP_INDEX_URL=https://pypi.org/simple
 WORKDIR /src
 COPY pyproject.toml README.md ./
@@ -32,8 +35,8 @@ RUN python -m venv /opt/venv \
     && . /opt/venv/bin/activate \
     && torch=$(python -c "import tomllib; print(next(d for d in tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies'] if d.startswith('torch')))") \
     && case "$VARIANT" in \
-        cpu) pip install --no-cache-dir --index-url https://download.pytorch.org/whl/cpu "$torch" ;; \
-        cuda) pip install --no-cache-dir --index-url "https://download.pytorch.org/whl/$CUDA_WHEELS" "$torch" ;; \
+        cpu) pip install --no-cache-dir --index-url "${TORCH_INDEX:-https://download.pytorch.org/whl/cpu}" "$torch" ;; \
+        cuda) pip install --no-cache-dir --index-url "${TORCH_INDEX:-https://download.pytorch.org/whl/$CUDA_WHEELS}" "$torch" ;; \
         wheels) pip install --no-cache-dir --find-links deploy/docker/wheels --index-url "$PIP_INDEX_URL" "$torch" ;; \
         *) echo "VARIANT must be cpu, cuda or wheels, not '$VARIANT'" >&2; exit 1 ;; \
     esac \
@@ -42,9 +45,11 @@ RUN python -m venv /opt/venv \
 
 # Stage 2: the runtime image.
 FROM ${BASE}
-# MuJoCo renders frames (env.obs = "pixels") without a display through EGL (GPU) or OSMesa (CPU).
+# MuJoCo renders frames (env.obs = "pixels") without a display through EGL: the NVIDIA driver's
+# where the container toolkit mounts it (NVIDIA_DRIVER_CAPABILITIES: graphics), else Mesa's
+# software renderer. Not OSMesa: beside the CUDA build's triton it segfaults (two LLVMs).
 RUN apt-get update \
-    && apt-get install -y --no-install-recommends libegl1 libgl1 libosmesa6 \
+    && apt-get install -y --no-install-recommends libegl1 libegl-mesa0 libgl1-mesa-dri libgl1 \
     && rm -rf /var/lib/apt/lists/*
 COPY --from=build /opt/venv /opt/venv
 WORKDIR /opt/zforce
@@ -53,7 +58,8 @@ COPY experts ./experts
 
 ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
-    MUJOCO_GL=osmesa \
+    MUJOCO_GL=egl \
+    NVIDIA_DRIVER_CAPABILITIES=compute,utility,graphics \
     MPLCONFIGDIR=/tmp/matplotlib
 # A fixed uid, so that a volume's owner can be set to match (Kubernetes: fsGroup 10001).
 RUN useradd --uid 10001 --create-home zforce && mkdir -p /runs /certs && chown zforce /runs \
