@@ -408,6 +408,9 @@ def test_a_second_launch_into_a_running_folder_is_refused(tmp_path):
         assert launcher.poll() is None
         before = learner_received(log_path)
         wait_for(lambda: learner_received(log_path) > before, 60, "the first run to go on")
+        # and to have trained (a launch whose learner trained nothing exits 1, truthfully: a slow
+        # machine once stopped it before its first update)
+        wait_for(lambda: re.search(r"updates [1-9]", log_path.read_text()), 90, "the first run's first update")
         assert stop(launcher, 120) == 0, log_path.read_text()
     finally:
         kill_group(launcher) if launcher.poll() is None else None
