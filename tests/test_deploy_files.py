@@ -285,3 +285,17 @@ def test_osmesa_beside_triton_is_refused_in_one_line(monkeypatch, capsys):
     assert "MUJOCO_GL=osmesa beside triton" in capsys.readouterr().err
     monkeypatch.setenv("MUJOCO_GL", "egl")
     cli.check_gl_backend()  # no error
+
+
+def test_the_image_smoke_scripts_parse_and_expand_args_as_a_kubelet_does():
+    # They need a Docker daemon (not in CI); here: they parse, and $(VAR) expands as Kubernetes does.
+    subprocess.run(["bash", "-n", str(DEPLOY / "docker" / "smoke.sh")], check=True, timeout=30)
+    sys.path.insert(0, str(DEPLOY / "docker"))
+    try:
+        import k8s_smoke
+    finally:
+        sys.path.pop(0)
+    assert k8s_smoke.expand("--name=$(POD_NAME)", {"POD_NAME": "actor-5f-x"}) == "--name=actor-5f-x"
+    assert k8s_smoke.expand("$(UNSET)", {}) == "$(UNSET)"  # the kubelet leaves an unknown reference as is
+    assert set(k8s_smoke.manifests()) >= {"kustomization", "Deployment/router", "Deployment/learner",
+                                           "Deployment/actor", "ConfigMap/zforce-run"}
