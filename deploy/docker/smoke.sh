@@ -1,13 +1,15 @@
 #!/usr/bin/env bash
 # Build the image and run zforce in it, the two ways the deployment files promise, on one Docker
 # host: `zforce launch debug` in one container, then deploy/compose.yaml over TLS with the ACL
-# (certs one-off, `up --scale actor=2`, a third actor added mid-run, the roles stopped actors
-# first), and check the run's MCAP log: every chunk each actor says it sent, no seq missing.
+# (certs one-off, `up --scale actor=2`, a third actor added mid-run, the learner and an actor
+# crashed with kill -9 and restarted by compose, the roles stopped actors first), and check
+# the run's MCAP log: every chunk each actor says it sent, no seq missing in any incarnation.
 #
 #   bash deploy/docker/smoke.sh                        # python:3.11-slim, torch from the CPU index
 #   BUILD_ARGS="--build-arg BASE=my-python:3.11 --build-arg VARIANT=wheels" bash deploy/docker/smoke.sh
 #
-# Needs a Docker daemon and compose (`docker compose` or `docker-compose`). Run from anywhere;
+# Needs a Docker daemon, compose (`docker compose` or `docker-compose`) and root on the Docker
+# host (the crash is a kill -9 of the container's process: `docker kill` would not be restarted). Run from anywhere;
 # it leaves nothing behind (project zforce-smoke, its volume and deploy/certs are removed).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
@@ -48,6 +50,18 @@ echo "  $line"
 for _ in $(seq 30); do line=$(watch || true); [[ $line == *"actors 3"* ]] && break; sleep 2; done
 echo "  $line"
 [[ $line == *"actors 3"* ]] || fail "the third actor did not join"
+
+echo "smoke: kill -9 the learner and an actor (a crash, not docker kill: compose restarts them)"
+crash() { kill -9 "$(docker inspect -f '{{.State.Pid}}' "$1")"; }
+learner=$("${COMPOSE[@]}" ps -q learner); actor=$("${COMPOSE[@]}" ps -q actor | sed -n 1p)  # sed reads it all: no SIGPIPE under pipefail
+crash "$learner"; sleep 2; crash "$actor"
+for _ in $(seq 45); do
+    [ "$(docker inspect -f '{{.RestartCount}}' "$learner")" -ge 1 ] && [ "$(docker inspect -f '{{.RestartCount}}' "$actor")" -ge 1 ] && break
+    sleep 2
+done
+for _ in $(seq 30); do line=$(watch || true); [[ $line == *"actors 3"* && $line != *"updates 0 "* ]] && break; sleep 2; done
+echo "  $line"
+[ "$(docker inspect -f '{{.RestartCount}}' "$learner")" -ge 1 ] || fail "the learner was not restarted"
 sleep 10
 "${COMPOSE[@]}" stop actor 2> /dev/null
 "${COMPOSE[@]}" stop learner 2> /dev/null
@@ -61,10 +75,14 @@ SENT="$sent" python3 - "$runs/inspect.json" <<'EOF' || fail "the log does not ho
 import json, os, sys
 log = json.load(open(sys.argv[1]))["actors"]
 sent = dict(line.split() for line in os.environ["SENT"].splitlines() if line.strip())
-assert len(sent) == 3, f"expected 3 actors' final counts, got {sent}"
-for name, chunks in sent.items():
-    got = log.get(name, {})
-    assert got.get("chunks") == int(chunks) and not got["missing_seq"] and not got["duplicate_seq"], (name, chunks, got)
-    print(f"  logged: {name} {got['chunks']} chunks, seq {got['first_seq']}-{got['last_seq']}, none missing")
+# 3 actors' final counts (the crashed actor's restart among them) and, in the log, one more
+# incarnation: the crashed one, which never sent final stats.
+assert len(sent) == 3 and len(log) == 4 and set(sent) < set(log), (sent, sorted(log))
+for name, got in sorted(log.items()):
+    assert got["first_seq"] == 0 and not got["missing_seq"] and not got["duplicate_seq"], (name, got)
+    if name in sent:
+        assert got["chunks"] == int(sent[name]), (name, sent[name], got)
+    print(f"  logged: {name} {got['chunks']} chunks, seq 0-{got['last_seq']}, none missing"
+          + (f" (sent {sent[name]})" if name in sent else " (crashed: no final count)"))
 EOF
 echo "smoke: passed"
