@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # Build the image and run zforce in it, the two ways the deployment files promise, on one Docker
 # host: `zforce launch debug` in one container, then deploy/compose.yaml over TLS with the ACL
-# (certs one-off, `up --scale actor=2`, a third actor added mid-run, the learner and an actor
-# crashed with kill -9 and restarted by compose, the roles stopped actors first), and check
-# the run's MCAP log: every chunk each actor says it sent, no seq missing in any incarnation.
+# (certs one-off, `up --scale actor=2`, a third actor added mid-run, the recorder and the
+# learner paused 15 s each, the learner and an actor crashed with kill -9 and restarted by
+# compose, the roles stopped actors first), and check the run's MCAP log: every chunk each
+# actor says it sent, no seq missing in any incarnation.
 #
 #   bash deploy/docker/smoke.sh                        # python:3.11-slim, torch from the CPU index
 #   BUILD_ARGS="--build-arg BASE=my-python:3.11 --build-arg VARIANT=wheels" bash deploy/docker/smoke.sh
@@ -50,6 +51,13 @@ echo "  $line"
 for _ in $(seq 30); do line=$(watch || true); [[ $line == *"actors 3"* ]] && break; sleep 2; done
 echo "  $line"
 [[ $line == *"actors 3"* ]] || fail "the third actor did not join"
+
+echo "smoke: pause the recorder, then the learner, 15 s each (docker pause: the cgroup freezer, a SIGSTOP)"
+for role in recorder learner; do
+    id=$("${COMPOSE[@]}" ps -q "$role"); docker pause "$id" > /dev/null; sleep 15; docker unpause "$id" > /dev/null
+done
+for _ in $(seq 30); do line=$(watch || true); [[ $line == *"actors 3"* ]] && break; sleep 2; done
+echo "  $line"
 
 echo "smoke: kill -9 the learner and an actor (a crash, not docker kill: compose restarts them)"
 crash() { kill -9 "$(docker inspect -f '{{.State.Pid}}' "$1")"; }
