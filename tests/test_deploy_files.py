@@ -253,9 +253,7 @@ def test_the_wheel_holds_every_module_and_data_file(tmp_path):
     (wheel,) = tmp_path.glob("zforce-*.whl")
     in_wheel = set(zipfile.ZipFile(wheel).namelist())
     wanted = set()
-    for package, folder in package_dir.items():
-        if package.count(".") > 1 or package == "zforce.deploy.configs":
-            continue  # a root's subfolders are walked below
+    for package, folder in package_dir.items():  # deploy/configs is walked twice: a set
         for path in (REPO / folder).rglob("*"):
             relative = path.relative_to(REPO / folder)
             if (path.is_file() and "__pycache__" not in path.parts and path.suffix in (".py", ".toml", ".xml")

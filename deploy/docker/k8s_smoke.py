@@ -61,7 +61,7 @@ def expand(text: str, env: dict[str, str]) -> str:
 class Pods:
     def __init__(self, image: str, config: dict[str, str], work: Path):
         self.docs = manifests()
-        self.image, self.work = image, work
+        self.image = image
         self.configmap = {**self.docs["ConfigMap/zforce-run"]["data"], **config}
         self.network, self.volume = f"{PREFIX}-net", f"{PREFIX}-runs"
         self.started: list[str] = []
@@ -160,7 +160,7 @@ def main() -> int:
     work = Path(tempfile.mkdtemp())
     pods = Pods(args.image, {"ZFORCE_CONFIG": args.config, "ZFORCE_RUN_DIR": f"/runs/{args.config}"}, work)
     try:
-        replicas = manifests()["Deployment/actor"]["spec"]["replicas"]
+        replicas = pods.docs["Deployment/actor"]["spec"]["replicas"]
         pods.start("router", "router-7c9f6d5b8-x2k4p")
         learner = pods.start("learner", "learner-6b7d9c8f4-q8w2n")
         actors = [pods.start("actor", f"actor-5f8d7c9b6-{s}")[0] for s in ("a1b2c", "d3e4f", "g5h6i")[:replicas]]

@@ -44,20 +44,23 @@ watch() {  # one progress line, read on the compose network with the recorder's 
     timeout 60 docker run --rm --network "${PROJECT}_default" -v "$PWD/deploy/certs:/certs:ro" "$IMAGE" \
         watch --connect tls/router:7447 --tls /certs --once | tail -1
 }
-for _ in $(seq 30); do line=$(watch || true); [[ $line == *"actors 2"* && $line != *"env steps 0 "* ]] && break; sleep 2; done
-echo "  $line"
-[[ $line == *"actors 2"* ]] || fail "two actors did not appear on the bus"
+wait_line() {  # up to 30 tries for a progress line with $1 and without $2; prints it; false if none
+    for _ in $(seq 30); do
+        line=$(watch || true)
+        [[ $line == *"$1"* && ( -z ${2:-} || $line != *"$2"* ) ]] && { echo "  $line"; return 0; }
+        sleep 2
+    done
+    echo "  $line"; return 1
+}
+wait_line "actors 2" "env steps 0 " || fail "two actors did not appear on the bus"
 "${COMPOSE[@]}" up -d --scale actor=3 2> /dev/null
-for _ in $(seq 30); do line=$(watch || true); [[ $line == *"actors 3"* ]] && break; sleep 2; done
-echo "  $line"
-[[ $line == *"actors 3"* ]] || fail "the third actor did not join"
+wait_line "actors 3" || fail "the third actor did not join"
 
 echo "smoke: pause the recorder, then the learner, 15 s each (docker pause: the cgroup freezer, a SIGSTOP)"
 for role in recorder learner; do
     id=$("${COMPOSE[@]}" ps -q "$role"); docker pause "$id" > /dev/null; sleep 15; docker unpause "$id" > /dev/null
 done
-for _ in $(seq 30); do line=$(watch || true); [[ $line == *"actors 3"* ]] && break; sleep 2; done
-echo "  $line"
+wait_line "actors 3" || fail "an actor was gone after the pauses"
 
 echo "smoke: kill -9 the learner and an actor (a crash, not docker kill: compose restarts them)"
 crash() { kill -9 "$(docker inspect -f '{{.State.Pid}}' "$1")"; }
@@ -67,8 +70,7 @@ for _ in $(seq 45); do
     [ "$(docker inspect -f '{{.RestartCount}}' "$learner")" -ge 1 ] && [ "$(docker inspect -f '{{.RestartCount}}' "$actor")" -ge 1 ] && break
     sleep 2
 done
-for _ in $(seq 30); do line=$(watch || true); [[ $line == *"actors 3"* && $line != *"updates 0 "* ]] && break; sleep 2; done
-echo "  $line"
+wait_line "actors 3" "updates 0 " || true  # the restart checks below say what failed
 [ "$(docker inspect -f '{{.RestartCount}}' "$learner")" -ge 1 ] || fail "the learner was not restarted"
 sleep 10
 "${COMPOSE[@]}" stop actor 2> /dev/null
