@@ -76,7 +76,7 @@ READ: dict[str, Callable[[object], bool]] = {
     "actor/env_steps": _count, "actor/episodes": _count, "actor/chunks_published": _count,
     "actor/final": _flag, "rate/env_steps_per_s": _rate,
     "learner/received_steps": _count, "learner/updates": _count, "learner/version": _count,
-    "learner/rejected": _count, "learner/dropped": _count, "learner/done": _flag,
+    "learner/rejected": _count, "learner/duplicates": _count, "learner/dropped": _count, "learner/done": _flag,
     "learner/final": _flag, "learner/budget": _text,
     "recorder/messages": _count, "recorder/final": _flag,
     # The model-based loop's progress (mpc behaviour, mbrl learner): shown, never acted on.
@@ -248,7 +248,8 @@ def progress_line(view: RunView, elapsed: float, live_actors: set[str], expected
             f"{ls.get('learner/received_steps', 0):,} | episodes {view.episodes} | return "
             f"{mean_return:.2f} | updates {ls.get('learner/updates', 0)} | weights v{ls.get('learner/version', 0)}"
             + _lag_and_losses(ls)
-            + f" | rejected {ls.get('learner/rejected', 0)} dropped {ls.get('learner/dropped', 0)}"
+            + f" | rejected {ls.get('learner/rejected', 0)} duplicates {ls.get('learner/duplicates', 0)}"
+            f" dropped {ls.get('learner/dropped', 0)}"
             f" | actors {count} | recorded {view.stats_of('recorder').get('recorder/messages', 0)} | lost {lost:,}"
             + _model_based_progress(view, actors, ls))
 

@@ -9,6 +9,9 @@ and every payload that fails decoding or validation is counted under ``rejected`
 among them ``impersonation`` (a chunk whose ``actor`` is not the one its key names, checked
 before the duplicate check so that a forged chunk cannot make the real one a duplicate) and the
 bus's attachment errors (``missing_attachment``, ``bad_attachment``, ``bad_publish_time``).
+A ``duplicate`` (a seq already booked: after a restart the refill from the log and the actors'
+history both bring some chunks twice) is refused the same way, but the stats count it apart
+(``learner/duplicates``) from ``learner/rejected``, which is what was bad.
 The ledger also keeps the outcomes booked since the journal last took them
 (``take_fresh``, ``learner/journal.py``), so that they outlive the process.
 """
@@ -23,6 +26,13 @@ from zforce.common.protocol import (MAX_TRAJ_BYTES, ProtocolError, TrajectoryChu
                                     decode_from_actor)
 
 log = logging.getLogger(__name__)
+
+
+def rejected_totals(rejected: collections.Counter) -> dict[str, int]:
+    """``learner/rejected``: payloads refused as bad; ``learner/duplicates``: copies of a chunk
+    already booked (refused too, but expected after a restart, so an operator reads them apart)."""
+    duplicates = rejected.get("duplicate", 0)
+    return {"learner/rejected": sum(rejected.values()) - duplicates, "learner/duplicates": duplicates}
 
 
 class Ledger:
@@ -211,7 +221,7 @@ class Intake:
         return {
             "learner/received_steps": self.received_steps,
             "learner/received_chunks": self.received_chunks,
-            "learner/rejected": sum(self.rejected.values()),
+            **rejected_totals(self.rejected),
             "learner/budget": f"{budget_steps:,} env steps received",
             **{f"rejected/{k}": v for k, v in self.rejected.items()},
             **{f"count/{k}": v for k, v in self.counts.items()},

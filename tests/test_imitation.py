@@ -52,11 +52,7 @@ def test_dataset_rejoins_episodes_from_chunks(dataset):
     assert obs.shape == (4, 51, 10) and mask.sum() == 200
 
 
-# The baselines differ from the latent model only in the model the same shell trains (their
-# training, resume, evaluation and discrete heads are tested per method above and in
-# test_discrete/test_evaluation); over the bus they run with -m slow, to keep CI under 15 min.
-@pytest.mark.parametrize("method", ["latent", pytest.param("recurrent-policy", marks=pytest.mark.slow),
-                                    pytest.param("recurrent-decoder", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("method", ["latent", "recurrent-policy", "recurrent-decoder"])
 def test_imitation_run_trains_and_evaluates_over_the_bus(dataset, tmp_path, method):
     run_dir = tmp_path / "run"
     result = run_zforce(

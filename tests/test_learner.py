@@ -94,6 +94,9 @@ def test_intake_ledger_accounts_for_every_chunk():
     other_env = make_chunk(10)
     other_env.env_id = "Other-v0"
     assert intake.offer(encode(other_env), 0) is None and intake.rejected["wrong_env"] == 1
+    # The stats count the duplicate apart from the four bad payloads.
+    metrics = intake.metrics(100)
+    assert (metrics["learner/rejected"], metrics["learner/duplicates"], metrics["rejected/duplicate"]) == (4, 1, 1)
 
     taken = intake.take(6)  # two chunks: 5 + 5 >= 6
     assert [c.seq for c in taken] == [0, 1]

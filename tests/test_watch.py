@@ -25,7 +25,7 @@ pytestmark = pytest.mark.timeout(120)
 RUN = "w1"
 LEARNER = {"learner/received_steps": 1200, "learner/updates": 3, "learner/version": 7, "lag/mean": 0.5,
            "lag/max": 1, "loss/policy": 0.0123, "loss/value": 0.4567, "learner/rejected": 2,
-           "learner/dropped": 1, "lost/learner/traj/a0.0": 3}
+           "learner/duplicates": 4, "learner/dropped": 1, "lost/learner/traj/a0.0": 3}
 
 
 def test_watch_prints_the_run_from_tokens_and_stats_and_puts_nothing_on_the_bus(tmp_path):
@@ -79,7 +79,7 @@ def test_watch_prints_the_run_from_tokens_and_stats_and_puts_nothing_on_the_bus(
         last = lines[-1]
         for field in ("env steps 1,234 (100/s)", "learner received 1,200", "episodes 2", "return -2.00",
                       "updates 3", "weights v7", "lag 0.50 max 1", "loss policy 0.0123 value 0.4567",
-                      "rejected 2 dropped 1", "actors 1 |", "recorded 99", "lost 3"):
+                      "rejected 2 duplicates 4 dropped 1", "actors 1 |", "recorded 99", "lost 3"):
             assert field in last, (field, last)
     finally:
         stop_publishing.set()
