@@ -142,6 +142,15 @@ class SeenChunks:
                     break
         return out
 
+    def frontier(self, actor: str) -> int:
+        """The lowest seq of ``actor`` not present: every one below it is."""
+        seqs, low = self._seqs.get(actor, set()), self._low.get(actor, 0)
+        while low in seqs:
+            low += 1
+        if actor in self._seqs:
+            self._low[actor] = low
+        return low
+
     def actors(self) -> list[str]:
         return list(self._seqs)
 

@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Iterator
 
 from mcap.exceptions import EndOfFile
+from mcap.reader import SeekingReader
 from mcap.records import Channel, Chunk, Message, Metadata
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.well_known import MessageEncoding, SchemaEncoding
@@ -276,7 +277,10 @@ class LogReader:
     ``errors`` (one line per damaged file); iteration never raises for a damaged file, it stops
     reading that file at the damage and goes on with the next. ``config`` is the first
     ``zforce.config`` metadata found; reading it before iterating scans the files' heads only.
-    Time range: ``start_ns <= log_time < end_ns``.
+    Time range: ``start_ns <= log_time < end_ns``. A closed file (footer and statistics intact)
+    whose messages all lie outside the range is skipped unopened: its summary says so, and a
+    file holds its own channel records. So a read from a recent time costs the files since then,
+    not the whole log (files rotate at ``recorder.max_file_mib``); an open or cut file is read.
     """
 
     def __init__(self, paths, *, topics: list[str] | None = None, start_ns: int | None = None,
@@ -338,7 +342,23 @@ class LogReader:
         self.errors = []
         wanted: dict[str, bool] = {}
         for path in self.paths:
-            yield from self._file_messages(path, wanted)
+            if not self._outside_range(path):
+                yield from self._file_messages(path, wanted)
+
+    def _outside_range(self, path: Path) -> bool:
+        """Whether a closed file's statistics put every message outside the time range."""
+        if self.start_ns is None and self.end_ns is None:
+            return False
+        try:
+            with open(path, "rb") as stream:
+                summary = SeekingReader(stream, validate_crcs=True).get_summary()
+        except Exception:  # no footer yet (the file being written), cut or corrupt: read it
+            return False
+        stats = summary.statistics if summary is not None else None
+        if stats is None or stats.message_count == 0:
+            return False
+        return ((self.start_ns is not None and stats.message_end_time < self.start_ns)
+                or (self.end_ns is not None and stats.message_start_time >= self.end_ns))
 
     def _file_messages(self, path: Path, wanted: dict) -> Iterator[LogMessage]:
         start = self.start_ns if self.start_ns is not None else -1

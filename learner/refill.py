@@ -16,6 +16,15 @@ is gone), at most once per ``LOG_EVERY_S``. At the stop, every seq still missing
 in the log once more, and what is not there is counted: ``lost/learner/traj/<actor>`` in the
 learner's stats, which the launcher sums into the run's losses (its exit code says so).
 
+A read of the log during the run starts from a time, so that it costs the log files since the
+gaps, not the whole log (a long run's log is many 1 GiB files, and a full read every
+``LOG_EVERY_S`` would stall the learner): an actor publishes its chunks in seq order, so the
+publish time of a chunk below the actor's first gap bounds every missing one from below, and the
+read starts ``LOG_SLACK_S`` before the earliest such bound of the actors it looks for (the
+recorder's clock may differ from the actor's). An actor with no such bound yet (nothing of it
+came live) makes the read a whole one. The stop's read stays whole: it also looks for the tails
+of actors that sent no final stats, which nothing bounds.
+
 Whatever is found goes through the method's own intake (``offer``), like live data: the same
 checks, identity and duplicates included.
 """
@@ -40,6 +49,7 @@ REFILL_EVERY_S = 2.0   # a refetch round
 LOG_AFTER_S = 6.0      # missing this long (three rounds of asking the actor): look in the log
 LOG_EVERY_S = 10.0     # at most one log read per this long (the log can be large)
 GRACE_S = 20.0         # a seq counts as lost once a higher one has been known this long
+LOG_SLACK_S = 300.0    # a read from the log starts this long before its bound (clocks of two hosts)
 
 
 class Refill:
@@ -65,6 +75,7 @@ class Refill:
         self._last_round = self._last_log = time.monotonic()
         self._prefix = self.topics.traj("")
         self._reported: dict[str, int] = {}
+        self.bound_ns: dict[str, int] = {}  # per actor: a publish time no missing chunk of it precedes
 
     # -------------------------------------------------------------------------- what came
     def note(self, received: Received) -> None:
@@ -73,7 +84,12 @@ class Refill:
         header = peek(received.payload)
         if header is not None and header.actor is not None and header.seq is not None \
                 and received.key == self._prefix + header.actor:
-            self.seen.add(header.actor, header.seq)
+            if self.seen.add(header.actor, header.seq) and header.seq < self.seen.frontier(header.actor):
+                # Below the first gap: every missing seq was published after this one. Its stamp
+                # is the sender's; it cannot lie past its arrival here.
+                stamp = min(received.publish_time_ns, received.receive_time_ns)
+                if stamp > self.bound_ns.get(header.actor, 0):
+                    self.bound_ns[header.actor] = stamp
 
     def _take_in(self) -> None:
         for received in self.stats.drain(1024):  # stats are not ours to validate: the launcher counts them
@@ -127,19 +143,27 @@ class Refill:
                               if key[1] in self.waiting.get(key[0], ())}
         if overdue and now - self._last_log >= LOG_EVERY_S:
             self._last_log = now
-            got += self.from_log(overdue)
+            got += self.from_log(overdue, start_ns=self.scan_start(overdue))
         return got
 
-    def from_log(self, wanted: dict[str, set[int]], tails: bool = False) -> int:
-        """Offer every chunk of ``wanted`` (actor -> seqs) the run's MCAP log holds; with
-        ``tails``, also every chunk this learner lacks of an actor whose final stats never came
-        (one killed or cut off: the chunks it published last reveal themselves to nothing else)."""
+    def scan_start(self, actors) -> int | None:
+        """Where a log read for ``actors``' missing chunks may start (log time, ns); None: the start."""
+        bounds = [self.bound_ns.get(actor) for actor in actors]
+        if not bounds or None in bounds:
+            return None
+        return max(0, min(bounds) - int(LOG_SLACK_S * 1e9))
+
+    def from_log(self, wanted: dict[str, set[int]], tails: bool = False, start_ns: int | None = None) -> int:
+        """Offer every chunk of ``wanted`` (actor -> seqs) the run's MCAP log holds (logged at
+        or after ``start_ns``, if given); with ``tails``, also every chunk this learner lacks of
+        an actor whose final stats never came (one killed or cut off: the chunks it published
+        last reveal themselves to nothing else)."""
         files = sorted(self.run_dir.glob("log-*.mcap"))
         if not files or not (wanted or tails):
             return 0
         self.looked_in_log.update((actor, seq) for actor, seqs in wanted.items() for seq in seqs)
         found = 0
-        for message in read_log(files, topics=[self.topics.traj()]):
+        for message in read_log(files, topics=[self.topics.traj()], start_ns=start_ns):
             header = peek(message.payload)
             if header is None or (header.seq not in wanted.get(header.actor, ())
                                   and not (tails and header.actor not in self.finished)):

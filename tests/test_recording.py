@@ -14,7 +14,7 @@ from mcap.reader import make_reader
 
 from zforce.common import protocol
 from zforce.common.topics import kind_of
-from zforce.common.recording import (SCHEMAS, RunLog, format_summary, key_matches,
+from zforce.common.recording import (SCHEMAS, LogReader, RunLog, format_summary, key_matches,
                               read_log, summarize)
 
 RUN = "zforce/r1"
@@ -190,6 +190,33 @@ def test_rotation(tmp_path):
     for path in runlog.paths:  # every file is complete on its own, config included
         assert read_log(path).config == CONFIG
         assert not read_log(path).truncated
+
+
+def test_a_time_range_skips_closed_files_outside_it_unopened(tmp_path, monkeypatch):
+    """Rotated files: a read from a time opens only the closed files its range reaches (their
+    statistics say where they end), and every file that is open or cut; the result is the same."""
+    messages = sample_messages(60)
+    runlog = write_all(tmp_path / "w", messages, chunk_size=1024, max_file_bytes=4096)
+    runlog.close()
+    paths = runlog.paths
+    assert len(paths) >= 3
+    start = messages[-5][2]  # in the last file
+    open_copy = tmp_path / "w" / "log-999.mcap"  # a file being written (no footer), early times
+    shutil.copy(paths[0], open_copy)
+    with open(open_copy, "r+b") as f:
+        f.truncate(open_copy.stat().st_size - 50)
+    opened: list[str] = []
+    read_file = LogReader._file_messages
+    monkeypatch.setattr(LogReader, "_file_messages",
+                        lambda self, path, wanted: (opened.append(path.name), read_file(self, path, wanted))[1])
+    got = as_tuples(read_log([*paths, open_copy], start_ns=start))
+    assert got == [m for m in messages if m[2] >= start]
+    assert opened == [paths[-1].name, open_copy.name]  # the earlier closed files: not opened
+    opened.clear()
+    assert as_tuples(read_log(paths, end_ns=messages[3][2])) == messages[:3]
+    assert opened == [paths[0].name]
+    opened.clear()
+    assert as_tuples(read_log(paths)) == messages and len(opened) == len(paths)  # no range: all
 
 
 def test_restart_continues_numbering_and_sorts_numerically(tmp_path):
