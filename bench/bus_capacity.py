@@ -27,6 +27,11 @@ the router, learner and recorder: past K = 2 the figure shows the CPU, not the n
     python bench/bus_capacity.py --out bench/results/bus_capacity.json
     python bench/bus_capacity.py --security tls --cases state,mb --out bench/results/bus_capacity-tls.json
     python bench/bus_capacity.py --quick           # K = 1, 2; state and mb; 4 s each
+    TMPDIR=/dev/shm python bench/bus_capacity.py ...  # the run folders in memory: the disk out
+
+Beside the disk probe, the same run measures the recorder's write path alone (``RunLog.write``
+of 1 MB payloads in this process, into the same folder, with its time split between the file
+write, the chunk CRC and zstd): ``runlog_write`` and each row's ``zforce_over_runlog``.
 """
 
 from __future__ import annotations
@@ -219,6 +224,37 @@ def disk_write_mb_per_s(folder: Path, total_mb: int = 2048) -> float:
     return total_mb * (1 << 20) / 1e6 / seconds
 
 
+def runlog_write(folder: Path, total_mb: int = 800) -> dict:
+    """The recorder's write path alone, in this process, into ``folder``: ``RunLog.write`` of
+    1 MB random payloads (what zstd cannot shrink, as the bench's frames), with the share of its
+    time in the file write, the chunk CRC and zstd (cProfile's own time of each)."""
+    import cProfile
+    import pstats
+
+    from zforce.common.recording import RunLog
+
+    directory = folder / "runlog-probe"
+    payload = os.urandom(1 << 20)
+    profile = cProfile.Profile()
+    log = RunLog(directory)
+    start = time.perf_counter()
+    profile.enable()
+    for i in range(total_mb):
+        log.write(f"zforce/{RUN}/traj/probe", payload, log_time_ns=i, publish_time_ns=i)
+    log.close()
+    profile.disable()
+    seconds = time.perf_counter() - start
+    shutil.rmtree(directory, ignore_errors=True)
+    own = {}  # the C functions' own time, by name
+    for (_, _, name), (_, _, tottime, _, _) in pstats.Stats(profile).stats.items():
+        own[name] = own.get(name, 0.0) + tottime
+    total = sum(own.values())
+    share = lambda *names: sum(t for n, t in own.items() if any(x in n for x in names)) / total  # noqa: E731
+    return {"mb_per_s": total_mb * (1 << 20) / 1e6 / seconds,
+            "share": {"file_write": share("'write' of '_io.BufferedWriter'"), "crc32": share("zlib.crc32"),
+                      "zstd": share("ZstdCompressor"), "buffer_copies": share("'write' of '_io.BytesIO'")}}
+
+
 # ----------------------------------------------------------------------------- one measurement
 def _wait_file(path: Path, timeout: float) -> None:
     deadline = time.monotonic() + timeout
@@ -385,6 +421,9 @@ def main() -> int:
     root = Path(tempfile.mkdtemp(prefix="bus-capacity-"))
     disk = disk_write_mb_per_s(root)
     progress(f"disk: {disk:.0f} MB/s sustained sequential write (1 MB blocks, fdatasync) in {root}")
+    runlog = runlog_write(root)
+    progress(f"recorder's write path alone (RunLog.write, 1 MB, one process): {runlog['mb_per_s']:.0f} MB/s; "
+             + ", ".join(f"{k} {v:.0%}" for k, v in runlog["share"].items()))
     rows = {}
     securities = ["plain", "tls"] if args.security == "both" else [args.security]
     tls_dir = ""
@@ -409,8 +448,9 @@ def main() -> int:
                          f"raw {raw['mb_per_s']:.1f} MB/s (lost {raw['lost']}) | ratio {ratio:.2f}")
     for row in rows.values():  # the recorder cannot write faster than the disk takes it
         row["zforce_over_disk"] = row["zforce"]["mb_per_s"] / disk
+        row["zforce_over_runlog"] = row["zforce"]["mb_per_s"] / runlog["mb_per_s"]
     result = {"bench": "bus_capacity", "quick": args.quick, "duration_s": duration, "rows": rows,
-              "disk_write_mb_per_s": disk,
+              "disk_write_mb_per_s": disk, "runlog_write": runlog,
               "target": {"case": "mb", "ratio": 0.5, "lost": 0},
               "consumers": args.consumers, "command": command(), "machine": machine(), "date": now_iso(),
               "run_folder": str(root) if args.keep else None}
