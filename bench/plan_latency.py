@@ -14,8 +14,9 @@ of a shared machine hits them all alike:
 so ``compute_bound_fraction`` = (2 x MACs / matmul GFLOP/s) / plan time: 1.0 would be a plan
 that runs every one of its multiply-adds at the speed of that one large matmul (the elementwise
 work, the sampling of the noise and the thin layers (obs 17, act 6) count against it). Beside
-it, ``lstm_nonlinearity_s``: the LSTM's sigmoid and tanh alone over the plan (fp32, the same
-threads), which no matmul tuning removes; with AMX bf16 matmuls it is of the order of the whole
+it, ``lstm_nonlinearity_s``: the LSTM's nonlinearities alone over the plan as the rollout
+computes them (fp32, the same threads; one sigmoid over the gates, tanh as 2 sigmoid(2x) - 1),
+which no matmul tuning removes; with AMX bf16 matmuls it is of the order of the whole
 matmul bound, so ``bound_with_nonlinearity_fraction`` says how close the rest of the plan is.
 ``bf16_speedup_vs_fp32``: fp32 plan time / bf16 plan time at the same sizes and threads.
 ``bf16_choice_quality``: on the same candidates (the same noise), the fp32-scored return of the
@@ -83,17 +84,19 @@ def matmul_seconds(config: ModelConfig, rows: int, dtype, device: str, repeats: 
 
 
 def nonlinearity_seconds(config: ModelConfig, rows: int, steps: int, device: str, repeats: int = 5) -> float:
-    """Median seconds of the LSTM's transcendentals alone over a plan, in fp32: sigmoid over
-    (rows, 3H) and tanh over (rows, H) twice, per step. No matmul tuning removes this part."""
+    """Median seconds of the LSTM's transcendentals alone over a plan, in fp32, as the rollout
+    computes them (planner/rollout.py): per step one sigmoid over the (rows, 4H) gates, then
+    tanh as 2 sigmoid(2x) - 1 for the g gate and for the cell (rows, H). No matmul tuning
+    removes this part."""
     gates = torch.randn(rows, 4 * config.hidden, device=device)
     cell = torch.randn(rows, config.hidden, device=device)
     out = torch.empty_like(cell)
     hidden = config.hidden
 
     def one_step():
-        gates[:, : 3 * hidden].sigmoid_()
-        gates[:, 3 * hidden:].tanh_()
-        torch.tanh(cell, out=out)
+        gates.sigmoid_()
+        gates[:, 3 * hidden:].mul_(2.0).sub_(1.0)
+        torch.mul(cell, 2.0, out=out).sigmoid_().mul_(2.0).sub_(1.0)
 
     one_step()
     times = []

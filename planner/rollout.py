@@ -21,7 +21,11 @@ What makes it fast (all of it exact algebra on the model's weights, rebuilt by :
   the embedding and the decoder's action input take them.
 - Outputs nobody reads are not computed: only the prior keeps its log-variance; the decoders
   keep their means; the action decoder is skipped when the actions are planned.
-- Gates are reordered to (i, f, o, g): one sigmoid over 3H columns, one tanh over H.
+- Gates are reordered to (i, f, o, g), and the g rows of the gate weights are doubled (exact:
+  a power of two), so one sigmoid over the whole contiguous (B, 4H) buffer gives i, f, o and
+  sigmoid(2 x_g), and tanh(x) = 2 sigmoid(2x) - 1 for g and for the cell: torch's CPU tanh
+  (SLEEF's, 1-ulp) runs 8x slower than its sigmoid here (1.88 against 0.22 ms over a
+  (2048, 256) fp32 tensor, one thread), the identity is within 2e-7 of it.
 - Buffers are allocated once per batch size. ``precision = bfloat16`` keeps bf16 copies of
   the fused weights (AMX on recent x86) with the LSTM cell state, z, the rewards and the
   returns in fp32.
@@ -115,9 +119,11 @@ class FusedRollout:
         # LSTM: gates reordered (i, f, g, o) -> (i, f, o, g); W_hh and W_ih's z part on [h, z].
         order = torch.cat([torch.arange(0, 2 * H), torch.arange(3 * H, 4 * H), torch.arange(2 * H, 3 * H)])
         w_ih_embed, w_ih_z = inner.cell.weight_ih.split([c.embed, Z], dim=1)
-        w["gates"] = torch.cat([inner.cell.weight_hh, w_ih_z], 1)[order]
-        w["gates_b"] = (inner.cell.bias_ih + inner.cell.bias_hh)[order]
-        w["gates_embed"] = w_ih_embed[order]
+        # The g rows doubled: the rollout takes tanh(x_g) as 2 sigmoid(2 x_g) - 1.
+        double_g = torch.cat([torch.ones(3 * H), torch.full((H,), 2.0)])
+        w["gates"] = torch.cat([inner.cell.weight_hh, w_ih_z], 1)[order] * double_g[:, None]
+        w["gates_b"] = (inner.cell.bias_ih + inner.cell.bias_hh)[order] * double_g
+        w["gates_embed"] = w_ih_embed[order] * double_g[:, None]
         # Embedding of a real-unit o_t: W (o - mean) / std + b.
         embed = inner.embed[0]
         w["embed"] = embed.weight / obs_std
@@ -224,7 +230,6 @@ class FusedRollout:
         gates32 = b["gates32"] if low else gates     # the nonlinearities' fp32 operand
         gate_i, gate_f, gate_o, gate_g = (gates32[:, :H], gates32[:, H:2 * H], gates32[:, 2 * H:3 * H],
                                           gates32[:, 3 * H:])
-        sigmoid_gates = gates32[:, :3 * H]
         for t in range(steps):
             z_t = b["latents"][:, t]
             if self.prior == "sequential":
@@ -260,10 +265,10 @@ class FusedRollout:
                 # bf16's transcendental kernels are slower than fp32's and strided ones slower
                 # still: one conversion pass to a contiguous fp32 copy, then fp32 throughout.
                 gates32.copy_(gates)   # a plain cast is vectorised; mixed-dtype arithmetic is not
-            sigmoid_gates.sigmoid_()
-            gate_g.tanh_()
+            gates32.sigmoid_()                # i, f, o; and sigmoid(2 x_g) (the g rows doubled)
+            gate_g.mul_(2.0).sub_(1.0)        # = tanh(x_g)
             cell.mul_(gate_f).addcmul_(gate_i, gate_g)
-            torch.tanh(cell, out=tanh_c)
+            torch.mul(cell, 2.0, out=tanh_c).sigmoid_().mul_(2.0).sub_(1.0)  # = tanh(c_t)
             if low:
                 h_part.copy_(tanh_c.mul_(gate_o))
             else:
