@@ -62,6 +62,10 @@ DISK_EXIT = 3          # what a role exits with when its disk is full or not wri
 DISK_ERRNOS = ("[Errno 28]", "[Errno 30]", "[Errno 122]")  # ENOSPC, EROFS, EDQUOT
 RECORDER_UP_S = 60.0  # how long the stop waits for a restarted recorder's token
 HANG_GRACE_S = 2.0     # a token gone this long while the process runs: it is hung, not exiting
+# ... unless it sent its final stats first: it is exiting (its token goes with its bus, and the
+# interpreter's teardown after that took over 2 s on a loaded 2-core machine: CI saw two
+# finishing actors killed as hung and restarted). It is killed only after this long.
+EXIT_GRACE_S = 30.0
 ACTORS_STOP_S = 120.0  # the actors' stop: their flush wait (actor.flush_timeout_s) and a recorder restart
 RECORDER_FRESH_S = 3.0  # the recorder's stats (every second) are this recent: it is up, not paused
 STATS_SILENT_S = 20.0  # no stats from a live child for this long: warn (it may be hung or starved)
@@ -275,16 +279,18 @@ class Launcher:
         for child in list(self.children.values()) if children is None else children:
             if child.process.poll() is not None:
                 continue
-            if child.gone_since is not None and now - child.gone_since >= HANG_GRACE_S:
+            role = "recorder" if child.role == "record" else child.role
+            id = child.name if role == "actor" else child.instance
+            source = self.view.sources.get((role, id))
+            exiting = source is not None and source.metrics.get(f"{role}/final") is True
+            if child.gone_since is not None and now - child.gone_since >= (EXIT_GRACE_S if exiting else HANG_GRACE_S):
                 print(f"zforce: {child.label} stopped answering (its liveliness token is gone but the "
-                      f"process runs): killing it", flush=True)
+                      f"process runs" + (f" {EXIT_GRACE_S:.0f} s after its final stats" if exiting else "")
+                      + "): killing it", flush=True)
                 self.events.append({"t": time.time(), "event": "hung", "name": child.label})
                 signal_group(child.process, signal.SIGKILL)
                 child.gone_since = None
                 continue
-            role = "recorder" if child.role == "record" else child.role
-            id = child.name if role == "actor" else child.instance
-            source = self.view.sources.get((role, id))
             last = source.last_monotonic if source and source.last_monotonic else child.started
             if now - last >= STATS_SILENT_S and not child.warned_silent:
                 print(f"zforce: warning: no stats from {child.label} for {now - last:.0f} s", flush=True)

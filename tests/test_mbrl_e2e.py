@@ -175,6 +175,8 @@ def test_mpc_actor_refuses_bad_model_weights_and_keeps_planning(tmp_path):
         plans = stats.metric("a0.0", "mpc/plans")
         wait_for(lambda: stats.metric("a0.0", "mpc/plans") > plans, 60, "planning to go on")
         assert stats.metric("a0.0", "actor/policy_version") < real.version + 1000  # still its own weights
+        # stopped before its learner's first update, a launch exits 1 (truthfully)
+        wait_for(lambda: re.search(r"updates [1-9]", log_path.read_text()), 90, "the first update")
         assert stop(launcher, 120) == 0, log_path.read_text()
     finally:
         if bus is not None:

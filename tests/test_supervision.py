@@ -149,6 +149,37 @@ def test_a_child_exiting_with_3_stops_the_run_as_a_disk_error_without_restart(tm
     assert "  | OSError: [Errno 28] No space left on device" in capsys.readouterr().err  # its log's tail
 
 
+def test_a_child_whose_token_goes_after_its_final_stats_is_exiting_not_hung(tmp_path, monkeypatch):
+    """A token gone while the process runs is a hang after HANG_GRACE_S; after the child's final
+    stats it is its exit (a role closes its bus before the interpreter's teardown, which took
+    over 2 s on a loaded machine: CI saw two finishing actors killed and restarted), and only
+    EXIT_GRACE_S later is the process killed."""
+    from zforce.deploy import launcher as launcher_module
+    from zforce.deploy.configs import load
+    from zforce.deploy.launcher import EXIT_GRACE_S, HANG_GRACE_S, Child, Launcher
+
+    killed: list[int] = []
+    monkeypatch.setattr(launcher_module, "signal_group", lambda process, sig: killed.append(process.pid))
+    launcher = Launcher(load("debug", []), tmp_path)
+    processes = [subprocess.Popen(["sleep", "60"]) for _ in range(2)]
+    try:
+        exiting, hung = (Child("actor", name, process, f"alive/{name}")
+                         for name, process in zip(("a0.0", "a1.0"), processes))
+        for child in (exiting, hung):
+            launcher.children[child.name] = child
+            launcher.view.expect("actor", child.name).metrics.update({"actor/final": child is exiting})
+            child.gone_since = time.monotonic() - HANG_GRACE_S - 1
+        launcher._check_hung()
+        assert killed == [hung.process.pid]
+        exiting.gone_since = time.monotonic() - EXIT_GRACE_S - 1
+        launcher._check_hung()
+        assert killed == [hung.process.pid, exiting.process.pid]
+    finally:
+        for process in processes:
+            process.kill()
+            process.wait()
+
+
 # ------------------------------------------------------------------------------------ kill -9
 def test_killed_learner_is_restarted_with_resume_and_the_run_completes(tmp_path):
     run_dir, log_path = tmp_path / "run", tmp_path / "launch.log"
@@ -186,6 +217,8 @@ def test_killed_recorder_is_restarted_and_the_run_completes_with_nothing_lost(tm
     try:
         pid = wait_for(lambda: pids_of(log_path.read_text(), "recorder"), 60, "the recorder to start")[0]
         wait_for(lambda: learner_received(log_path) >= 2000, 90, "the run to be under way", interval=0.02)
+        # stopped before its learner's first update, a launch exits 1 (truthfully)
+        wait_for(lambda: re.search(r"updates [1-9]", log_path.read_text()), 90, "the first update", interval=0.02)
         if when == "hung-at-the-stop":
             os.kill(pid, signal.SIGSTOP)
             assert stop(launcher, 240) == 0, log_path.read_text()
@@ -383,6 +416,9 @@ def test_poisoned_and_forged_stats_neither_crash_nor_stop_the_run(tmp_path):
         assert launcher.poll() is None, log_path.read_text()  # neither crashed nor stopped
         before = learner_received(log_path)
         wait_for(lambda: learner_received(log_path) > before, 60, "progress after the poison")
+        # and an update (a launch stopped before its learner trained one exits 1, truthfully:
+        # CI's loaded machine got there once)
+        wait_for(lambda: re.search(r"updates [1-9]", log_path.read_text()), 90, "the first update")
         assert stop(launcher, 120) == 0, log_path.read_text()
     finally:
         if bus is not None:
