@@ -131,9 +131,7 @@ class SeenChunks:
 
     def gaps(self, actor: str, limit: int = MAX_GAPS) -> list[int]:
         """The seqs of ``actor`` below its highest known one that never came (the first ``limit``)."""
-        seqs, low = self._seqs.get(actor, set()), self._low.get(actor, 0)
-        while low in seqs:
-            low += 1
+        seqs, low = self._seqs.get(actor, set()), self.frontier(actor)
         out = []
         for seq in range(low, self._top.get(actor, -1) + 1):
             if seq not in seqs:
@@ -177,10 +175,7 @@ class SeenChunks:
             while len(marks) > 1 and marks[1][0] <= now - self.grace_s:
                 marks.popleft()  # keep the newest mark that is old enough, and younger ones
             settled = self._top[actor] if final else (marks[0][1] if marks[0][0] <= now - self.grace_s else -1)
-            low = self._low[actor]
-            while low in seqs:
-                low += 1
-            self._low[actor] = low
+            low = self.frontier(actor)
             if settled >= low:
                 out[actor] = settled - low + 1 - sum(1 for seq in seqs if low < seq <= settled)
         return out
