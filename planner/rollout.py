@@ -1,22 +1,26 @@
 """The batched model rollout the planner scores candidates with: ``NormalisedModel.imagine``
 repeated T times, rewritten so that it runs at the machine's matmul bound.
 
-One step, per row (real units throughout, ``hz`` = [h_{t-1}, z_t])::
+One step, per row (real units throughout, ``hz`` = [h_{t-1}, z_t], e_t = embed(o_t))::
 
     z_t     = mu(h_{t-1}) + sigma(h_{t-1}) * eps_t      (prior = "fixed": z_t = eps_t)
     a_{t-1} = action decoder mean (hz)                  (space = "action": the planned action)
     o_t     = observation decoder mean (a, hz)
     r_t     = reward(o_t, a_{t-1})                      (learned: reward head mean (hz))
-    h_t     = LSTM cell(embed(o_t), z_t; h_{t-1}, c_{t-1})
+    h_t     = LSTM cell(e_t, z_t; h_{t-1}, c_{t-1})
 
 What makes it fast (all of it exact algebra on the model's weights, rebuilt by :meth:`load`):
 
-- Every first layer that reads h_{t-1} and z_t reads the one buffer ``hz``: the LSTM's W_hh and
-  the z part of W_ih are one (4H, H+Z) weight, the decoders' (and the reward head's) first
-  layers one (., H+Z) weight, so the sum over the h and z parts happens inside the matmul.
-  The prior's first layer reads the h half of the same buffer (z depends on it).
-- The second contributions accumulate into the same output buffer (``addmm_``, BLAS beta = 1):
-  embed(o_t) @ W_ih_embed into the gates, a_{t-1} @ W_obs_action into the decoder's hidden.
+- One row buffer holds [h_{t-1}, z_t, e_t], and the LSTM's gates are one matmul over all of it:
+  W_hh, W_ih's z part and W_ih's embedding part stacked into one (H+Z+E, 4H) weight, so the sum
+  of the three contributions happens inside the matmul (K = H+Z+E), with no second pass that
+  reads the gates back to accumulate into them (a bf16 (2048, 576) x (576, 1024) matmul took
+  7.0 ms here on 2 threads, the two it replaces, K = 320 then K = 256 accumulated, 8.3).
+- The heads that read [h_{t-1}, z_t] (the observation decoder's first layer, the action
+  decoder's, the reward head's) are one matmul on the first H+Z columns of that buffer, their
+  weights stacked, their outputs column blocks of one buffer. The observation decoder's action
+  input accumulates into its block (``addmm_``, BLAS beta = 1). The prior's first layer reads
+  the h columns (z depends on it).
 - The normalisation is folded into the weights: the decoders' output layers emit real units,
   the embedding and the decoder's action input take them.
 - Outputs nobody reads are not computed: only the prior keeps its log-variance; the decoders
@@ -26,9 +30,14 @@ What makes it fast (all of it exact algebra on the model's weights, rebuilt by :
   sigmoid(2 x_g), and tanh(x) = 2 sigmoid(2x) - 1 for g and for the cell: torch's CPU tanh
   (SLEEF's, 1-ulp) runs 8x slower than its sigmoid here (1.88 against 0.22 ms over a
   (2048, 256) fp32 tensor, one thread), the identity is within 2e-7 of it.
-- Buffers are allocated once per batch size. ``precision = bfloat16`` keeps bf16 copies of
+- Buffers are allocated once per batch size; the per-step outputs (z_t, a_{t-1}, r_t) are kept
+  step-major, (T, B, .), so that each step writes one contiguous block (a write into a column
+  of a (B, T, .) buffer is strided, and a strided cast is not vectorised); the result's (B, T, .)
+  tensors are transposed views of them. ``precision = bfloat16`` keeps bf16 copies of
   the fused weights (AMX on recent x86) with the LSTM cell state, z, the rewards and the
-  returns in fp32.
+  returns in fp32; on CPU its large layers run through oneDNN's linear with the bias fused,
+  their weights packed once into oneDNN's blocked layout at load (else every call reorders
+  them: packed, the (2048, 576) x (576, 1024) matmul took 4-10 % less here).
 """
 
 from __future__ import annotations
@@ -42,6 +51,8 @@ from zforce.common.model import LatentModel
 from zforce.common.recurrence import LOG_VAR_CLAMP
 
 LEAK = 0.01  # nn.LeakyReLU's default slope, as the model's heads use
+# The bf16 layers run through oneDNN (where it runs bf16 natively), weights packed at load.
+ONEDNN_LAYERS = ("gates", "heads", "prior1", "prior2", "embed")
 # oneDNN's fused linear + pointwise op (what torch.compile emits on CPU); absent in builds without it.
 _ONEDNN_LINEAR = getattr(getattr(torch.ops, "mkldnn", None), "_linear_pointwise", None) \
     if torch.backends.mkldnn.is_available() else None
@@ -116,14 +127,14 @@ class FusedRollout:
         obs_mean, obs_std = model.obs_mean.float(), model.obs_std.float()
         act_mean, act_std = model.act_mean.float(), model.act_std.float()
         w = {}
-        # LSTM: gates reordered (i, f, g, o) -> (i, f, o, g); W_hh and W_ih's z part on [h, z].
+        # LSTM: gates reordered (i, f, g, o) -> (i, f, o, g), on [h, z, e]; the cell's input is
+        # [e, z], so W_ih splits into its embedding and z parts.
         order = torch.cat([torch.arange(0, 2 * H), torch.arange(3 * H, 4 * H), torch.arange(2 * H, 3 * H)])
         w_ih_embed, w_ih_z = inner.cell.weight_ih.split([c.embed, Z], dim=1)
         # The g rows doubled: the rollout takes tanh(x_g) as 2 sigmoid(2 x_g) - 1.
         double_g = torch.cat([torch.ones(3 * H), torch.full((H,), 2.0)])
-        w["gates"] = torch.cat([inner.cell.weight_hh, w_ih_z], 1)[order] * double_g[:, None]
+        w["gates"] = torch.cat([inner.cell.weight_hh, w_ih_z, w_ih_embed], 1)[order] * double_g[:, None]
         w["gates_b"] = (inner.cell.bias_ih + inner.cell.bias_hh)[order] * double_g
-        w["gates_embed"] = w_ih_embed[order] * double_g[:, None]
         # Embedding of a real-unit o_t: W (o - mean) / std + b.
         embed = inner.embed[0]
         w["embed"] = embed.weight / obs_std
@@ -149,28 +160,34 @@ class FusedRollout:
             head = inner.reward_head
             w["rew1"], w["rew1_b"] = head.net[0].weight, head.net[0].bias
             w["rew2"], w["rew2_b"] = _mean_rows(head.net[2], 1)
+        # The first layers on [h, z], stacked: their outputs are column blocks of one buffer.
+        self.heads = [n for n in ("obs1", "act1", "rew1") if n in w]
+        self.head_widths = [w[n].shape[0] for n in self.heads]
+        w["heads"] = torch.cat([w.pop(n) for n in self.heads], 0)
+        w["heads_b"] = torch.cat([w.pop(n + "_b") for n in self.heads], 0)
         # Stored as (in, out) for x @ W, in the compute precision.
         self.w = {k: (v.t() if v.dim() == 2 else v).contiguous().to(self.device, self.dtype) for k, v in w.items()}
-        # bf16 on CPU: oneDNN's linear with the bias and the leaky ReLU fused into the matmul
-        # (the op inductor emits) for the layers that feed nothing else, so neither the bias
-        # broadcast nor the activation costs a pass over the output; it takes (out, in) weights.
-        # fp32: a column of ones leads the [h, z] buffer and the first layers' biases lead their
-        # weights, so those matmuls add their own bias (no broadcast copy into the output, no
-        # read of it back); bf16 keeps K aligned for AMX and has oneDNN's fused bias instead.
+        # bf16 on CPU: oneDNN's linear with the bias (and the leaky ReLU) fused into the matmul
+        # (the op inductor emits) for the layers that read a whole buffer or its leading columns
+        # (ONEDNN_LAYERS), so neither the bias broadcast nor the activation costs a pass over the
+        # output; it takes (out, in) weights. The heads' second layers read column blocks of the
+        # heads' output, which addmm reads in place.
+        # fp32: a column of ones leads the row buffer and the biases of the layers that read it
+        # lead their weights, so those matmuls add their own bias (no broadcast copy into the
+        # output, no read of it back); bf16 keeps K aligned for AMX and has oneDNN's fused bias.
         self.ones = 1 if self.dtype == torch.float32 else 0
         if self.ones:
-            for name in ("gates", "obs1", "act1", "rew1", "prior1"):
-                if name in self.w:
-                    self.w[name + "_aug"] = torch.cat([self.w[name + "_b"][None], self.w[name]], 0).contiguous()
+            for name in ("gates", "heads", "prior1"):
+                self.w[name + "_aug"] = torch.cat([self.w[name + "_b"][None], self.w[name]], 0).contiguous()
         self.onednn = {}
         if self.dtype == torch.bfloat16 and self.device.type == "cpu" and _onednn_bf16():
-            self.onednn = {k: w[k].contiguous().to(self.device, self.dtype)
-                           for k in ("prior2", "act1", "act2", "obs2", "embed", "rew1", "rew2") if k in w}
-            # (not prior1: it reads the h half of the [h, z] rows, a strided input oneDNN copies)
+            # Weights packed once into oneDNN's blocked layout (else each call reorders them).
+            self.onednn = {k: torch.ops.mkldnn._reorder_linear_weight(w[k].contiguous().to(self.device, self.dtype))
+                           for k in ONEDNN_LAYERS if k in w}
         self._buffers.clear()
 
     def _first(self, full: torch.Tensor, name: str, width: int, leaky: bool, out: torch.Tensor) -> torch.Tensor:
-        """A first layer on the buffer's [h, z] (its first ``width`` columns after the ones)."""
+        """A layer on the row buffer's first ``width`` columns after the ones (h; [h, z]; all)."""
         if self.ones:
             y = torch.mm(full[:, : 1 + width], self.w[name + "_aug"], out=out)
             return F.leaky_relu_(y, LEAK) if leaky else y
@@ -195,15 +212,13 @@ class FusedRollout:
             H, Z, M = c.hidden, c.latent, c.mlp
             new = lambda *shape, dtype=dt: torch.empty(*shape, dtype=dtype, device=dev)  # noqa: E731
             self._buffers = {key: {
-                "hz": new(rows, self.ones + H + Z), "cell": new(rows, H, dtype=torch.float32),
+                "row": new(rows, self.ones + H + Z + c.embed), "cell": new(rows, H, dtype=torch.float32),
                 "tanh_c": new(rows, H, dtype=torch.float32), "gates": new(rows, 4 * H),
                 "gates32": new(rows, 4 * H, dtype=torch.float32) if dt != torch.float32 else None,
-                "prior1": new(rows, M), "prior2": new(rows, 2 * Z),
-                "act1": new(rows, M), "obs1": new(rows, M), "embed": new(rows, c.embed),
-                "rew1": new(rows, M),
-                "latents": new(rows, steps, Z, dtype=torch.float32),
-                "actions": new(rows, steps, c.act_dim, dtype=torch.float32),
-                "rewards": new(rows, steps, dtype=torch.float32),
+                "prior1": new(rows, M), "prior2": new(rows, 2 * Z), "heads": new(rows, sum(self.head_widths)),
+                "latents": new(steps, rows, Z, dtype=torch.float32),
+                "actions": new(steps, rows, c.act_dim, dtype=torch.float32),
+                "rewards": new(steps, rows, dtype=torch.float32),
             }}
         return self._buffers[key]
 
@@ -218,20 +233,16 @@ class FusedRollout:
         H = c.hidden
         rows, steps = eps.shape[:2]
         b = self._buffers_for(rows, steps)
-        full, cell, tanh_c, gates = b["hz"], b["cell"], b["tanh_c"], b["gates"]
+        full, cell, tanh_c = b["row"], b["cell"], b["tanh_c"]
         if self.ones:
             full[:, 0] = 1.0
-        hz = full[:, self.ones:]
-        h_part, z_part = hz[:, :H], hz[:, H:]
+        h_part, z_part, e_part = full[:, self.ones:].split([H, c.latent, c.embed], dim=1)
         width = H + c.latent
         h_part.copy_(recurrent[0])
         cell.copy_(recurrent[1])
         low = self.dtype != torch.float32
-        gates32 = b["gates32"] if low else gates     # the nonlinearities' fp32 operand
-        gate_i, gate_f, gate_o, gate_g = (gates32[:, :H], gates32[:, H:2 * H], gates32[:, 2 * H:3 * H],
-                                          gates32[:, 3 * H:])
         for t in range(steps):
-            z_t = b["latents"][:, t]
+            z_t = b["latents"][t]
             if self.prior == "sequential":
                 hidden = self._first(full, "prior1", H, True, b["prior1"])
                 prior = self._linear(hidden, "prior2", False, b["prior2"])
@@ -241,31 +252,34 @@ class FusedRollout:
                 z_part.copy_(torch.addcmul(mean, std, eps[:, t], out=z_t))
             else:
                 z_part.copy_(z_t.copy_(eps[:, t]))
-            # Everything that reads [h_{t-1}, z_t], before h is overwritten.
-            self._first(full, "gates", width, False, gates)
-            self._first(full, "obs1", width, False, b["obs1"])
+            # The heads on [h_{t-1}, z_t], one matmul.
+            heads = dict(zip(self.heads, self._first(full, "heads", width, False, b["heads"])
+                             .split(self.head_widths, dim=1)))
             if self.space == "latent":
-                action = self._linear(self._first(full, "act1", width, True, b["act1"]), "act2", False)
-                b["actions"][:, t].copy_(action)
+                action = self._linear(F.leaky_relu_(heads["act1"], LEAK), "act2", False)
+                b["actions"][t].copy_(action)
             else:
-                b["actions"][:, t].copy_(planned[:, t])
-                action = planned[:, t].to(self.dtype)
-            b["obs1"].addmm_(action, w["obs1_act"])
-            F.leaky_relu_(b["obs1"], LEAK)
-            obs = self._linear(b["obs1"], "obs2", False)
+                b["actions"][t].copy_(planned[:, t])
+                action = b["actions"][t].to(self.dtype)
+            obs1 = heads["obs1"].addmm_(action, w["obs1_act"])
+            obs = self._linear(F.leaky_relu_(obs1, LEAK), "obs2", False)
             if self.learned:
-                hidden = self._first(full, "rew1", width, True, b["rew1"])
-                b["rewards"][:, t].copy_(self._linear(hidden, "rew2", False)[:, 0])
+                hidden = F.leaky_relu_(heads["rew1"], LEAK)
+                b["rewards"][t].copy_(self._linear(hidden, "rew2", False)[:, 0])
             else:
-                r, reward_state = reward.step(obs.float(), b["actions"][:, t], reward_state)
-                b["rewards"][:, t].copy_(r)
-            # h_t = f(o_t, h_{t-1}, z_t): the embedding's share accumulates into the gates.
-            gates.addmm_(self._linear(obs, "embed", True, b["embed"]), w["gates_embed"])
+                r, reward_state = reward.step(obs.float(), b["actions"][t], reward_state)
+                b["rewards"][t].copy_(r)
+            # e_t = embed(o_t) into the row, then the gates over [h_{t-1}, z_t, e_t] in one matmul.
+            embedded = self._linear(obs, "embed", True, e_part)
+            if embedded.data_ptr() != e_part.data_ptr():
+                e_part.copy_(embedded)                # oneDNN's linear has no out=
+            gates = self._first(full, "gates", width + c.embed, False, b["gates"])
             if low:
                 # bf16's transcendental kernels are slower than fp32's and strided ones slower
                 # still: one conversion pass to a contiguous fp32 copy, then fp32 throughout.
-                gates32.copy_(gates)   # a plain cast is vectorised; mixed-dtype arithmetic is not
-            gates32.sigmoid_()                # i, f, o; and sigmoid(2 x_g) (the g rows doubled)
+                gates = b["gates32"].copy_(gates)    # a plain cast is vectorised; mixed-dtype arithmetic is not
+            gate_i, gate_f, gate_o, gate_g = gates.split(H, dim=1)
+            gates.sigmoid_()                  # i, f, o; and sigmoid(2 x_g) (the g rows doubled)
             gate_g.mul_(2.0).sub_(1.0)        # = tanh(x_g)
             cell.mul_(gate_f).addcmul_(gate_i, gate_g)
             torch.mul(cell, 2.0, out=tanh_c).sigmoid_().mul_(2.0).sub_(1.0)  # = tanh(c_t)
@@ -273,5 +287,5 @@ class FusedRollout:
                 h_part.copy_(tanh_c.mul_(gate_o))
             else:
                 torch.mul(gate_o, tanh_c, out=h_part)
-        return RolloutResult(returns=b["rewards"].sum(1), rewards=b["rewards"], latents=b["latents"],
-                             actions=b["actions"])
+        return RolloutResult(returns=b["rewards"].sum(0), rewards=b["rewards"].t(),
+                             latents=b["latents"].transpose(0, 1), actions=b["actions"].transpose(0, 1))

@@ -280,6 +280,30 @@ def test_bf16_chooses_as_well_as_fp32():
     assert torch.corrcoef(torch.stack([r32, plain]))[0, 1] > 0.99
 
 
+@pytest.mark.parametrize("space,prior,learned", [("latent", "sequential", False), ("latent", "fixed", False),
+                                                 ("action", "sequential", False), ("latent", "sequential", True)])
+def test_bf16_rollout_tracks_fp32_in_every_variant(space, prior, learned):
+    """Every layout the rollout builds (the stacked heads with and without the action decoder or
+    the reward head; the gates over [h, z, e]) gives the fp32 rollout's rewards in bf16, on
+    oneDNN's path and on the plain one."""
+    model = random_model(reward_head=learned, seed=3, embed=24, hidden=32, latent=8, mlp=32)
+    rows, steps = 96, 6
+    generator = torch.Generator().manual_seed(4)
+    h, c = (0.5 * torch.randn(rows, 32, generator=generator) for _ in range(2))
+    eps = torch.randn(rows, steps, 8, generator=generator)
+    planned = torch.randn(rows, steps, 2, generator=generator) if space == "action" else None
+    kwargs = dict(space=space, prior=prior, learned=learned)
+    want = FusedRollout(model, **kwargs).run((h, c), eps, planned, Recording()).rewards.clone()
+    bf16 = FusedRollout(model, precision="bfloat16", **kwargs)
+    for path in ("onednn", "plain"):
+        if path == "plain":
+            bf16.onednn = {}
+        got = bf16.run((h, c), eps, planned, Recording()).rewards
+        assert got.shape == want.shape == (rows, steps)
+        assert torch.corrcoef(torch.stack([got.flatten(), want.flatten()]))[0, 1] > 0.99, path
+        assert (got - want).abs().max() < 0.05 * want.abs().max() + 0.05, path
+
+
 def test_set_model_rebuilds_the_fused_weights():
     model = random_model(seed=0)
     planner = Planner(model, PlannerConfig(candidates=8, horizon=3, execute=3), reward=Recording())
