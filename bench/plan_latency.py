@@ -7,11 +7,16 @@ of a shared machine hits them all alike:
 
 - the plan's wall time (median of ``--rounds``; min beside it), with the task reward of
   HalfCheetah-v5 (obs 17, act 6) on a randomly initialised model;
-- the throughput (GFLOP/s) of the plan's dominant matmul, (m, H+Z) x (H+Z, 4H) (the LSTM gates
-  from [h, z]), in the same precision and thread count;
+- the throughput (GFLOP/s) of the plan's dominant matmul, (m, H+Z+E) x (H+Z+E, 4H) (the LSTM's
+  gates from the rollout's [h, z, e] row), in the same precision and thread count, timed in
+  the same turns as the plans (after each one): on a shared VM the machine's speed moves
+  between spells, and a bound measured in another spell than its plans can give a fraction
+  above 1. The faster of torch.mm and oneDNN's linear with a packed weight (what the rollout
+  runs on CPU) sets it;
 - the plan's multiply-adds, counted from the fused layers' shapes (``macs_per_step``);
 
-so ``compute_bound_fraction`` = (2 x MACs / matmul GFLOP/s) / plan time: 1.0 would be a plan
+so ``compute_bound_fraction`` = (2 x MACs / matmul GFLOP/s) / plan time (medians;
+``compute_bound_fraction_min``: the fastest plan against the fastest matmul burst): 1.0 would be a plan
 that runs every one of its multiply-adds at the speed of that one large matmul (the elementwise
 work, the sampling of the noise and the thin layers (obs 17, act 6) count against it). Beside
 it, ``lstm_nonlinearity_s``: the LSTM's nonlinearities alone over the plan as the rollout
@@ -48,6 +53,7 @@ from zforce.common.config import ModelSizes, PlannerConfig  # noqa: E402
 from zforce.common.imitation import NormalisedModel  # noqa: E402
 from zforce.common.model import ModelConfig  # noqa: E402
 from zforce.planner import FusedRollout, Planner, macs_per_step, task_reward  # noqa: E402
+from zforce.planner.rollout import _onednn_for  # noqa: E402
 
 SIZES = {"presets": {}, "authors": {"embed": 512, "hidden": 512, "latent": 256, "mlp": 256}}
 PRECISIONS = {"fp32": "float32", "bf16": "bfloat16"}
@@ -65,22 +71,40 @@ def sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def matmul_seconds(config: ModelConfig, rows: int, dtype, device: str, repeats: int = 5) -> float:
-    """Median seconds of the plan's dominant matmul, (rows, H+Z) x (H+Z, 4H), into a buffer."""
-    x = torch.randn(rows, config.hidden + config.latent, device=device).to(dtype)
-    w = torch.randn(config.hidden + config.latent, 4 * config.hidden, device=device).to(dtype)
-    out = torch.empty(rows, 4 * config.hidden, device=device, dtype=dtype)
-    for _ in range(3):
-        torch.mm(x, w, out=out)
-    times = []
-    for _ in range(repeats):
-        sync(device)
-        start = time.perf_counter()
-        for _ in range(10):
-            torch.mm(x, w, out=out)
-        sync(device)
-        times.append((time.perf_counter() - start) / 10)
-    return statistics.median(times)
+def matmul_width(config: ModelConfig) -> int:
+    """K of the plan's dominant matmul: the gates read the [h, z, e] row (planner/rollout.py)."""
+    return config.hidden + config.latent + config.embed
+
+
+class MatmulProbe:
+    """The plan's dominant matmul, (rows, K) x (K, 4H), K = ``matmul_width``, in ``dtype``;
+    each call of :meth:`seconds` times one short burst (the fastest of the ways it is run)."""
+
+    def __init__(self, config: ModelConfig, rows: int, dtype, device: str):
+        k, n = matmul_width(config), 4 * config.hidden
+        self.device = device
+        self.x = torch.randn(rows, k, device=device).to(dtype)
+        self.w = torch.randn(k, n, device=device).to(dtype)
+        self.out = torch.empty(rows, n, device=device, dtype=dtype)
+        self.flop = 2 * rows * k * n
+        self.ways = {"mm": lambda: torch.mm(self.x, self.w, out=self.out)}
+        if _onednn_for(dtype, torch.device(device)):
+            packed = torch.ops.mkldnn._reorder_linear_weight(self.w.t().contiguous())
+            self.ways["onednn_packed"] = lambda: torch.ops.mkldnn._linear_pointwise(self.x, packed, None, "none", [], "")
+        for way in self.ways.values():
+            for _ in range(2):
+                way()
+
+    def seconds(self, repeats: int = 10) -> float:
+        best = float("inf")
+        for way in self.ways.values():
+            sync(self.device)
+            start = time.perf_counter()
+            for _ in range(repeats):
+                way()
+            sync(self.device)
+            best = min(best, (time.perf_counter() - start) / repeats)
+        return best
 
 
 def nonlinearity_seconds(config: ModelConfig, rows: int, steps: int, device: str, repeats: int = 5) -> float:
@@ -149,7 +173,7 @@ def main() -> None:
                                        precision=precision) for p, precision in PRECISIONS.items()}
     threads = sorted({int(t) for t in args.threads.split(",") if t})
     reward = task_reward(ENV_ID)
-    rows, fractions, speedups, quality = {}, {}, {}, {}
+    rows, fractions, fractions_min, speedups, quality = {}, {}, {}, {}, {}
     for size_name in args.sizes.split(","):
         model = build_model(SIZES[size_name]).to(args.device)
         config = model.config
@@ -159,6 +183,9 @@ def main() -> None:
             torch.set_num_threads(n_threads)
             state = model.model.initial_state(1, device=args.device)
             times = {p: [] for p in PRECISIONS}
+            probes = {p: MatmulProbe(config, candidates, torch.bfloat16 if p == "bf16" else torch.float32,
+                                     args.device) for p in PRECISIONS}
+            probe_times = {p: [] for p in PRECISIONS}
             for p, planner in planners.items():
                 planner.plan(state)  # warm-up: buffers, oneDNN kernels
             for _ in range(rounds):
@@ -169,23 +196,30 @@ def main() -> None:
                     planner.plan(state, generator=generator)
                     sync(args.device)
                     times[p].append(time.perf_counter() - start)
+                    probe_times[p].append(probes[p].seconds())
             for p in PRECISIONS:
-                dtype = torch.bfloat16 if p == "bf16" else torch.float32
-                matmul_flop = 2 * candidates * (config.hidden + config.latent) * 4 * config.hidden
-                gflops = matmul_flop / matmul_seconds(config, candidates, dtype, args.device) / 1e9
+                gflops = probes[p].flop / statistics.median(probe_times[p]) / 1e9
                 plan_s = statistics.median(times[p])
                 nonlinear_s = nonlinearity_seconds(config, candidates, horizon, args.device)
                 bound_s = 2 * macs / 1e9 / gflops
                 name = f"{size_name}-{p}-{n_threads}t"
                 rows[name] = {"plan_s": plan_s, "plan_s_min": min(times[p]), "matmul_gflops": gflops,
+                              "matmul_gflops_range": [probes[p].flop / max(probe_times[p]) / 1e9,
+                                                      probes[p].flop / min(probe_times[p]) / 1e9],
                               "plan_gflop": 2 * macs / 1e9, "bound_s": bound_s, "fraction": bound_s / plan_s,
                               "plan_gflops": 2 * macs / 1e9 / plan_s, "threads": n_threads,
                               "lstm_nonlinearity_s": nonlinear_s,
                               "bound_with_nonlinearity_fraction": (bound_s + nonlinear_s) / plan_s}
                 fractions[name] = bound_s / plan_s
+                # The fastest plan against the fastest probe burst: noise only adds time, so on a
+                # shared machine the minima are the steadier pair (the bound is the stricter too).
+                bound_min_s = 2 * macs / (probes[p].flop / min(probe_times[p]))
+                rows[name].update(bound_min_s=bound_min_s, fraction_min=bound_min_s / min(times[p]))
+                fractions_min[name] = bound_min_s / min(times[p])
                 progress(f"{name}: plan {plan_s * 1e3:.1f} ms (min {min(times[p]) * 1e3:.1f}), "
                          f"{2 * macs / 1e9:.1f} GFLOP, matmul {gflops:.0f} GFLOP/s -> bound {bound_s * 1e3:.1f} ms "
-                         f"({bound_s / plan_s:.2f} of it); the LSTM's sigmoid/tanh alone {nonlinear_s * 1e3:.1f} ms")
+                         f"({bound_s / plan_s:.2f} of it; minima {fractions_min[name]:.2f}); "
+                         f"the LSTM's sigmoid/tanh alone {nonlinear_s * 1e3:.1f} ms")
             key = f"{size_name}-{n_threads}t"
             fp32_s, bf16_s = (rows[f"{size_name}-{p}-{n_threads}t"]["plan_s"] for p in ("fp32", "bf16"))
             speedups[key] = fp32_s / bf16_s
@@ -196,9 +230,11 @@ def main() -> None:
     result = {
         "bench": "plan_latency", "quick": args.quick, "candidates": candidates, "horizon": horizon, "envs": 1,
         "rounds": rounds, "env_id": ENV_ID, "device": args.device,
-        "compute_bound_fraction": fractions, "bf16_speedup_vs_fp32": speedups, "bf16_choice_quality": quality,
+        "compute_bound_fraction": fractions, "compute_bound_fraction_min": fractions_min,
+        "bf16_speedup_vs_fp32": speedups, "bf16_choice_quality": quality,
         "configs": rows, "sizes": {k: SIZES[k] or "ModelSizes defaults" for k in args.sizes.split(",")},
-        "bound": "the plan's multiply-adds at the measured GFLOP/s of its (m, H+Z) x (H+Z, 4H) matmul",
+        "bound": ("the plan's multiply-adds at the measured GFLOP/s of its (m, H+Z+E) x (H+Z+E, 4H) matmul, "
+                  "timed after each plan (median over the rounds); the faster of torch.mm and packed oneDNN"),
         "targets": {"fp32_fraction": 0.85, "bf16_fraction": 0.8, "bf16_speedup": 3.5, "choice_within": 0.01},
         "command": command(), "machine": machine(), "date": now_iso(),
     }

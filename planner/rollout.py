@@ -35,9 +35,11 @@ What makes it fast (all of it exact algebra on the model's weights, rebuilt by :
   of a (B, T, .) buffer is strided, and a strided cast is not vectorised); the result's (B, T, .)
   tensors are transposed views of them. ``precision = bfloat16`` keeps bf16 copies of
   the fused weights (AMX on recent x86) with the LSTM cell state, z, the rewards and the
-  returns in fp32; on CPU its large layers run through oneDNN's linear with the bias fused,
-  their weights packed once into oneDNN's blocked layout at load (else every call reorders
-  them: packed, the (2048, 576) x (576, 1024) matmul took 4-10 % less here).
+  returns in fp32.
+- On CPU the large layers (fp32, and bf16 where oneDNN runs it natively) run through oneDNN's
+  linear with the bias (and the leaky ReLU) fused, their weights packed once into oneDNN's
+  blocked layout at load (else every call reorders them: packed, a bf16 (2048, 576) x
+  (576, 1024) matmul took 4-10 % less here; in fp32 the packed oneDNN linear beat torch.mm).
 """
 
 from __future__ import annotations
@@ -51,7 +53,7 @@ from zforce.common.model import LatentModel
 from zforce.common.recurrence import LOG_VAR_CLAMP
 
 LEAK = 0.01  # nn.LeakyReLU's default slope, as the model's heads use
-# The bf16 layers run through oneDNN (where it runs bf16 natively), weights packed at load.
+# The layers that run through oneDNN on CPU (see _onednn_for), weights packed at load.
 ONEDNN_LAYERS = ("gates", "heads", "prior1", "prior2", "embed")
 # oneDNN's fused linear + pointwise op (what torch.compile emits on CPU); absent in builds without it.
 _ONEDNN_LINEAR = getattr(getattr(torch.ops, "mkldnn", None), "_linear_pointwise", None) \
@@ -64,6 +66,16 @@ def _onednn_bf16() -> bool:
         return _ONEDNN_LINEAR is not None and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
     except (AttributeError, RuntimeError):
         return False
+
+
+def _onednn_for(dtype: torch.dtype, device: torch.device) -> bool:
+    """Whether the rollout's large layers go through oneDNN's linear with packed weights: on
+    CPU, in fp32 wherever oneDNN is built in (it beat torch.mm's sgemm here: 22-25 against
+    25-37 ms for the (2048, 576) x (576, 1024) gates, 1 and 2 threads), in bf16 where oneDNN
+    runs bf16 natively. Elsewhere (CUDA; a CPU without native bf16) the plain path: addmm."""
+    if device.type != "cpu" or _ONEDNN_LINEAR is None:
+        return False
+    return dtype == torch.float32 or _onednn_bf16()
 
 
 @dataclasses.dataclass
@@ -167,23 +179,22 @@ class FusedRollout:
         w["heads_b"] = torch.cat([w.pop(n + "_b") for n in self.heads], 0)
         # Stored as (in, out) for x @ W, in the compute precision.
         self.w = {k: (v.t() if v.dim() == 2 else v).contiguous().to(self.device, self.dtype) for k, v in w.items()}
-        # bf16 on CPU: oneDNN's linear with the bias (and the leaky ReLU) fused into the matmul
-        # (the op inductor emits) for the layers that read a whole buffer or its leading columns
-        # (ONEDNN_LAYERS), so neither the bias broadcast nor the activation costs a pass over the
-        # output; it takes (out, in) weights. The heads' second layers read column blocks of the
-        # heads' output, which addmm reads in place.
-        # fp32: a column of ones leads the row buffer and the biases of the layers that read it
-        # lead their weights, so those matmuls add their own bias (no broadcast copy into the
-        # output, no read of it back); bf16 keeps K aligned for AMX and has oneDNN's fused bias.
-        self.ones = 1 if self.dtype == torch.float32 else 0
+        # On CPU (_onednn_for): oneDNN's linear with the bias (and the leaky ReLU) fused into the
+        # matmul (the op inductor emits) for the layers that read a whole buffer or its leading
+        # columns (ONEDNN_LAYERS), so neither the bias broadcast nor the activation costs a pass
+        # over the output; their (out, in) weights packed once into oneDNN's blocked layout (else
+        # each call reorders them). The heads' second layers read column blocks of the heads'
+        # output, which addmm reads in place.
+        # The plain path in fp32 (CUDA): a column of ones leads the row buffer and the biases of
+        # the layers that read it lead their weights, so those matmuls add their own bias (no
+        # broadcast copy into the output, no read of it back). bf16 keeps K aligned instead.
+        onednn = _onednn_for(self.dtype, self.device)
+        self.ones = 1 if self.dtype == torch.float32 and not onednn else 0
         if self.ones:
             for name in ("gates", "heads", "prior1"):
                 self.w[name + "_aug"] = torch.cat([self.w[name + "_b"][None], self.w[name]], 0).contiguous()
-        self.onednn = {}
-        if self.dtype == torch.bfloat16 and self.device.type == "cpu" and _onednn_bf16():
-            # Weights packed once into oneDNN's blocked layout (else each call reorders them).
-            self.onednn = {k: torch.ops.mkldnn._reorder_linear_weight(w[k].contiguous().to(self.device, self.dtype))
-                           for k in ONEDNN_LAYERS if k in w}
+        self.onednn = {k: torch.ops.mkldnn._reorder_linear_weight(w[k].contiguous().to(self.device, self.dtype))
+                       for k in ONEDNN_LAYERS if k in w} if onednn else {}
         self._buffers.clear()
 
     def _first(self, full: torch.Tensor, name: str, width: int, leaky: bool, out: torch.Tensor) -> torch.Tensor:

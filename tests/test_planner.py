@@ -14,6 +14,7 @@ from zforce.common.imitation import NormalisedModel
 from zforce.common.model import GaussianHead, ModelConfig
 from zforce.common.wheeled import REACH
 from zforce.planner import FusedRollout, Planner, Reward, require_task_reward, task_reward
+from zforce.planner import rollout as rollout_module
 from zforce.planner.rewards import WheeledReward
 
 
@@ -92,8 +93,11 @@ def zero_state(model, n):
 
 
 # ----------------------------------------------------------------------------------- rollout
+@pytest.mark.parametrize("path", ["onednn", "plain"])
 @pytest.mark.parametrize("space,prior", [("latent", "sequential"), ("latent", "fixed"), ("action", "sequential")])
-def test_rollout_equals_repeated_imagine(space, prior):
+def test_rollout_equals_repeated_imagine(space, prior, path, monkeypatch):
+    if path == "plain":  # addmm, with the column of ones carrying the biases (as on CUDA)
+        monkeypatch.setattr(rollout_module, "_onednn_for", lambda dtype, device: False)
     model = random_model()
     rows, steps = 7, 5
     generator = torch.Generator().manual_seed(1)
@@ -101,7 +105,10 @@ def test_rollout_equals_repeated_imagine(space, prior):
     eps = torch.randn(rows, steps, 6, generator=generator)
     planned = torch.randn(rows, steps, 2, generator=generator) if space == "action" else None
     reward = Recording()
-    result = FusedRollout(model, space=space, prior=prior).run((h, c), eps, planned, reward)
+    fused = FusedRollout(model, space=space, prior=prior)
+    assert bool(fused.onednn) == (path == "onednn" and rollout_module._ONEDNN_LINEAR is not None)
+    assert fused.ones == (path == "plain")
+    result = fused.run((h, c), eps, planned, reward)
     recurrent, worst = (h, c), 0.0
     for t in range(steps):
         if prior == "sequential":
