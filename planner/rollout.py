@@ -45,6 +45,7 @@ What makes it fast (all of it exact algebra on the model's weights, rebuilt by :
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import torch
 from torch.nn import functional as F
@@ -75,7 +76,18 @@ def _onednn_for(dtype: torch.dtype, device: torch.device) -> bool:
     runs bf16 natively. Elsewhere (CUDA; a CPU without native bf16) the plain path: addmm."""
     if device.type != "cpu" or _ONEDNN_LINEAR is None:
         return False
-    return dtype == torch.float32 or _onednn_bf16()
+    return (dtype == torch.float32 or _onednn_bf16()) and _packed_linear_works(dtype)
+
+
+@functools.lru_cache(maxsize=None)
+def _packed_linear_works(dtype: torch.dtype) -> bool:
+    """A packed linear on a tiny input gives x @ W^T + b in this build (else the plain path)."""
+    try:
+        x, weight, bias = torch.ones(3, 4, dtype=dtype), torch.ones(2, 4, dtype=dtype), torch.ones(2, dtype=dtype)
+        y = _ONEDNN_LINEAR(x, torch.ops.mkldnn._reorder_linear_weight(weight), bias, "none", [], "")
+        return bool((y.float() == 5.0).all())
+    except (AttributeError, RuntimeError):
+        return False
 
 
 @dataclasses.dataclass
