@@ -55,7 +55,7 @@ from zforce.common.recurrence import LOG_VAR_CLAMP
 
 LEAK = 0.01  # nn.LeakyReLU's default slope, as the model's heads use
 # The layers that run through oneDNN on CPU (see _onednn_for), weights packed at load.
-ONEDNN_LAYERS = ("gates", "heads", "prior1", "prior2", "embed")
+ONEDNN_LAYERS = ("gates", "heads", "prior1", "prior2", "embed", "act2", "rew2")
 # oneDNN's fused linear + pointwise op (what torch.compile emits on CPU); absent in builds without it.
 _ONEDNN_LINEAR = getattr(getattr(torch.ops, "mkldnn", None), "_linear_pointwise", None) \
     if torch.backends.mkldnn.is_available() else None
@@ -196,7 +196,10 @@ class FusedRollout:
         # columns (ONEDNN_LAYERS), so neither the bias broadcast nor the activation costs a pass
         # over the output; their (out, in) weights packed once into oneDNN's blocked layout (else
         # each call reorders them). The heads' second layers read column blocks of the heads'
-        # output, which addmm reads in place.
+        # output: the observation decoder's through addmm, which reads the block in place; the
+        # action decoder's and the reward head's (6 and 1 outputs) through oneDNN, which copies
+        # the block but beat the thin sgemm (0.30 against 0.87 ms at (2048, 256) x (256, 6),
+        # fp32, one thread).
         # The plain path in fp32 (CUDA): a column of ones leads the row buffer and the biases of
         # the layers that read it lead their weights, so those matmuls add their own bias (no
         # broadcast copy into the output, no read of it back). bf16 keeps K aligned instead.
