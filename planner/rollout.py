@@ -237,11 +237,14 @@ class FusedRollout:
             c, dt, dev = self.config, self.dtype, self.device
             H, Z, M = c.hidden, c.latent, c.mlp
             new = lambda *shape, dtype=dt: torch.empty(*shape, dtype=dtype, device=dev)  # noqa: E731
+            # A layer's output buffer only where addmm runs it: oneDNN's linear returns its own.
+            out = lambda name, *shape: None if name in self.onednn else new(*shape)  # noqa: E731
             self._buffers = {key: {
                 "row": new(rows, self.ones + H + Z + c.embed), "cell": new(rows, H, dtype=torch.float32),
-                "tanh_c": new(rows, H, dtype=torch.float32), "gates": new(rows, 4 * H),
+                "tanh_c": new(rows, H, dtype=torch.float32), "gates": out("gates", rows, 4 * H),
                 "gates32": new(rows, 4 * H, dtype=torch.float32) if dt != torch.float32 else None,
-                "prior1": new(rows, M), "prior2": new(rows, 2 * Z), "heads": new(rows, sum(self.head_widths)),
+                "prior1": out("prior1", rows, M), "prior2": out("prior2", rows, 2 * Z),
+                "heads": out("heads", rows, sum(self.head_widths)),
                 "latents": new(steps, rows, Z, dtype=torch.float32),
                 "actions": new(steps, rows, c.act_dim, dtype=torch.float32),
                 "rewards": new(steps, rows, dtype=torch.float32),
