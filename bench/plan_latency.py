@@ -197,10 +197,11 @@ def main() -> None:
                     sync(args.device)
                     times[p].append(time.perf_counter() - start)
                     probe_times[p].append(probes[p].seconds())
+            # fp32 in both precisions' rollouts (planner/rollout.py): one measurement serves both rows.
+            nonlinear_s = nonlinearity_seconds(config, candidates, horizon, args.device)
             for p in PRECISIONS:
                 gflops = probes[p].flop / statistics.median(probe_times[p]) / 1e9
                 plan_s = statistics.median(times[p])
-                nonlinear_s = nonlinearity_seconds(config, candidates, horizon, args.device)
                 bound_s = 2 * macs / 1e9 / gflops
                 name = f"{size_name}-{p}-{n_threads}t"
                 rows[name] = {"plan_s": plan_s, "plan_s_min": min(times[p]), "matmul_gflops": gflops,
