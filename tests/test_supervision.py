@@ -346,8 +346,11 @@ def test_every_actor_gone_exits_non_zero(tmp_path):
 
 
 def test_zero_updates_trained_exits_non_zero(tmp_path):
-    # Each actor stops after its first step: the learner never gets a batch.
-    result = run_zforce("launch", "debug", "--run-dir", str(tmp_path / "run"), "--set", "actor.max_env_steps=1")
+    # Each actor stops after its first step, and the learner never trains on a partial batch
+    # (learner.idle_update_s, 2 s by default, would let it train on those 4 steps had the stop
+    # taken longer than that: it did once in CI): it never gets a batch.
+    result = run_zforce("launch", "debug", "--run-dir", str(tmp_path / "run"), "--set", "actor.max_env_steps=1",
+                        "--set", "learner.idle_update_s=1e9")
     assert result.returncode == 1, result.stdout + result.stderr
     assert "the learner trained zero updates in this launch" in result.stderr
 
