@@ -31,11 +31,13 @@ averaged over several start states.
 
     python bench/plan_latency.py --out bench/results/plan_latency.json
     python bench/plan_latency.py --quick
+    python bench/plan_latency.py --compare-native   # + the same plans on the torch ops (native_speedup)
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import statistics
@@ -53,6 +55,7 @@ from zforce.common.config import ModelSizes, PlannerConfig  # noqa: E402
 from zforce.common.imitation import NormalisedModel  # noqa: E402
 from zforce.common.model import ModelConfig  # noqa: E402
 from zforce.planner import FusedRollout, Planner, macs_per_step, task_reward  # noqa: E402
+from zforce.planner import kernels  # noqa: E402
 from zforce.planner.rollout import _onednn_for  # noqa: E402
 
 SIZES = {"presets": {}, "authors": {"embed": 512, "hidden": 512, "latent": 256, "mlp": 256}}
@@ -167,22 +170,28 @@ def main() -> None:
     parser.add_argument("--threads", default=f"1,{os.cpu_count()}", help="torch thread counts")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--out", type=Path, help="also write the JSON line to this file")
+    parser.add_argument("--compare-native", action="store_true",
+                        help="also time each configuration with planner.native = false (the torch ops for the "
+                             "cell, the prior's sample and the noise), in the same turns: native_speedup")
     args = parser.parse_args()
     candidates, horizon, rounds = (256, 5, 2) if args.quick else (2048, 20, args.rounds)
     planner_config = {p: PlannerConfig(candidates=candidates, horizon=horizon, execute=horizon - 1 or 1,
                                        precision=precision) for p, precision in PRECISIONS.items()}
     threads = sorted({int(t) for t in args.threads.split(",") if t})
     reward = task_reward(ENV_ID)
-    rows, fractions, fractions_min, speedups, quality = {}, {}, {}, {}, {}
+    rows, fractions, fractions_min, speedups, quality, native_speedup = {}, {}, {}, {}, {}, {}
     for size_name in args.sizes.split(","):
         model = build_model(SIZES[size_name]).to(args.device)
         config = model.config
         macs = macs_per_step(config) * candidates * horizon
         planners = {p: Planner(model, planner_config[p], reward=reward, device=args.device) for p in PRECISIONS}
+        if args.compare_native:  # the same plans with the torch ops instead of planner/kernels.py
+            planners.update({f"{p}-torch-ops": Planner(model, dataclasses.replace(planner_config[p], native=False),
+                                                       reward=reward, device=args.device) for p in PRECISIONS})
         for n_threads in threads:
             torch.set_num_threads(n_threads)
             state = model.model.initial_state(1, device=args.device)
-            times = {p: [] for p in PRECISIONS}
+            times = {p: [] for p in planners}
             probes = {p: MatmulProbe(config, candidates, torch.bfloat16 if p == "bf16" else torch.float32,
                                      args.device) for p in PRECISIONS}
             probe_times = {p: [] for p in PRECISIONS}
@@ -196,7 +205,8 @@ def main() -> None:
                     planner.plan(state, generator=generator)
                     sync(args.device)
                     times[p].append(time.perf_counter() - start)
-                    probe_times[p].append(probes[p].seconds())
+                    if p in probes:
+                        probe_times[p].append(probes[p].seconds())
             # fp32 in both precisions' rollouts (planner/rollout.py): one measurement serves both rows.
             nonlinear_s = nonlinearity_seconds(config, candidates, horizon, args.device)
             for p in PRECISIONS:
@@ -222,6 +232,12 @@ def main() -> None:
                          f"({bound_s / plan_s:.2f} of it; minima {fractions_min[name]:.2f}); "
                          f"the LSTM's sigmoid/tanh alone {nonlinear_s * 1e3:.1f} ms")
             key = f"{size_name}-{n_threads}t"
+            for p in PRECISIONS if args.compare_native else ():
+                name, torch_ops = f"{size_name}-{p}-{n_threads}t", times[f"{p}-torch-ops"]
+                rows[name].update(torch_ops_plan_s=statistics.median(torch_ops), torch_ops_plan_s_min=min(torch_ops))
+                native_speedup[name] = rows[name]["torch_ops_plan_s"] / rows[name]["plan_s"]
+                progress(f"{name}: the compiled loops {native_speedup[name]:.2f}x faster than the torch ops "
+                         f"({rows[name]['torch_ops_plan_s'] * 1e3:.1f} ms)")
             fp32_s, bf16_s = (rows[f"{size_name}-{p}-{n_threads}t"]["plan_s"] for p in ("fp32", "bf16"))
             speedups[key] = fp32_s / bf16_s
             progress(f"{key}: bf16 {speedups[key]:.2f}x faster than fp32")
@@ -233,6 +249,7 @@ def main() -> None:
         "rounds": rounds, "env_id": ENV_ID, "device": args.device,
         "compute_bound_fraction": fractions, "compute_bound_fraction_min": fractions_min,
         "bf16_speedup_vs_fp32": speedups, "bf16_choice_quality": quality,
+        "native_speedup": native_speedup or None, "native": kernels.load() is not None,
         "configs": rows, "sizes": {k: SIZES[k] or "ModelSizes defaults" for k in args.sizes.split(",")},
         "bound": ("the plan's multiply-adds at the measured GFLOP/s of its (m, H+Z+E) x (H+Z+E, 4H) matmul, "
                   "timed after each plan (median over the rounds); the faster of torch.mm and packed oneDNN"),

@@ -9,6 +9,7 @@ API::
     planner = Planner(model, config.planner, reward=reward, device="cpu", action_bounds=None)
     planner.set_model(model)                   # new weights loaded: rebuild the fused (bf16) weights
     plan = planner.plan(recurrent, reward_state=None, generator=None)
+    eps = planner.noise(shape, generator=None)  # the N(0, 1) draws plan() samples candidates from
 
 - ``model``: a ``NormalisedModel`` (common/imitation.py) of a ``LatentModel`` on state
   observations; everything in and out is in real units.
@@ -25,12 +26,15 @@ API::
   candidates per round x horizon; m x T for every method at the same config).
 
 Modules: planner.py (the search: shooting, CEM, MPPI; latent or action space), rollout.py (the
-fused batched rollout, fp32 or bf16), rewards.py (the tasks' rewards and the learned one).
+fused batched rollout, fp32 or bf16), kernels.py (its LSTM cell step and prior sample as
+compiled C loops, kernels.c, built on first use), rewards.py (the tasks' rewards and the learned
+one).
 """
 
 from zforce.planner.planner import Plan, Planner
 from zforce.planner.rewards import Reward, learned_reward, require_task_reward, task_reward
+from zforce.planner import kernels
 from zforce.planner.rollout import FusedRollout, macs_per_step
 
 __all__ = ["Plan", "Planner", "Reward", "task_reward", "require_task_reward", "learned_reward",
-           "FusedRollout", "macs_per_step"]
+           "FusedRollout", "macs_per_step", "kernels"]

@@ -56,7 +56,7 @@ class Planner:
         self.rounds = 1 if config.method == "shooting" else config.iterations
         self.per_round = config.candidates // self.rounds
         self.rollout = FusedRollout(model, config.precision, device, config.space, config.prior,
-                                    learned=isinstance(reward, LearnedReward))
+                                    learned=isinstance(reward, LearnedReward), native=config.native)
         self._box(model)
 
     def set_model(self, model) -> None:
@@ -76,16 +76,28 @@ class Planner:
         self.low, self.high = low, high
 
     # ------------------------------------------------------------------------ planning
+    def noise(self, shape, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Standard normal draws of ``shape`` (fp32) on the planner's device, a function of the
+        generator's state (None: torch's default generator). On CPU with the compiled loops
+        (planner/kernels.py): Philox4x32-10 keyed by one 63-bit draw from ``generator``, so that
+        a seeded generator gives the same noise (torch.randn there is one serial Mersenne
+        Twister, 4 % of a plan); elsewhere torch.randn."""
+        native = self.rollout.native
+        if native is None:
+            return torch.randn(shape, generator=generator, device=self.device)
+        seed = int(torch.randint(0, 2 ** 63 - 1, (), generator=generator))
+        return native.normal(torch.empty(shape), seed)
+
     def _sample(self, shape, mean, std, round_index, generator):
         """Candidates (N, m', T, D) for one round: the first from the search's prior, later
         ones from the refit Gaussian (mean, std (N, 1, T, D))."""
         latent = self.config.space == "latent"
         if round_index == 0:
             if latent:
-                return torch.randn(shape, generator=generator, device=self.device)
+                return self.noise(shape, generator)
             u = torch.rand(shape, generator=generator, device=self.device)
             return self.low + (self.high - self.low) * u
-        x = mean + std * torch.randn(shape, generator=generator, device=self.device)
+        x = mean + std * self.noise(shape, generator)
         return x if latent else torch.maximum(torch.minimum(x, self.high), self.low)
 
     def _refit(self, candidates, scores):
@@ -128,7 +140,7 @@ class Planner:
             if latent:
                 eps, planned = flat, None
             else:
-                eps = torch.randn(n * m, steps, c.latent, generator=generator, device=self.device)
+                eps = self.noise((n * m, steps, c.latent), generator)
                 planned = flat
             result = self.rollout.run((h_rows, c_rows), eps, planned, self.reward, state_rows)
             scores = result.returns.reshape(n, m)

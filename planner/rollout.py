@@ -40,6 +40,11 @@ What makes it fast (all of it exact algebra on the model's weights, rebuilt by :
   linear with the bias (and the leaky ReLU) fused, their weights packed once into oneDNN's
   blocked layout at load (else every call reorders them: packed, a bf16 (2048, 576) x
   (576, 1024) matmul took 4-10 % less here; in fp32 the packed oneDNN linear beat torch.mm).
+- On CPU the LSTM cell step and the prior's sample are compiled C loops (planner/kernels.py,
+  ``native``): one pass each instead of chains of eager ops (``_cell_step`` and the prior's
+  four lines stay, for CUDA and machines without a C compiler). There the loops also keep
+  contiguous copies of h and [h, z] for the prior's and the heads' oneDNN linears, which
+  copy a strided input first.
 """
 
 from __future__ import annotations
@@ -52,6 +57,7 @@ from torch.nn import functional as F
 
 from zforce.common.model import LatentModel
 from zforce.common.recurrence import LOG_VAR_CLAMP
+from zforce.planner import kernels
 
 LEAK = 0.01  # nn.LeakyReLU's default slope, as the model's heads use
 # The layers that run through oneDNN on CPU (see _onednn_for), weights packed at load.
@@ -127,10 +133,13 @@ class FusedRollout:
     """The rollout of :meth:`run` on one model's weights, fused (see the module docstring)."""
 
     def __init__(self, model, precision: str = "float32", device="cpu", space: str = "latent",
-                 prior: str = "sequential", learned: bool = False):
+                 prior: str = "sequential", learned: bool = False, native: bool = True):
         self.device = torch.device(device)
         self.dtype = torch.bfloat16 if precision == "bfloat16" else torch.float32
         self.space, self.prior, self.learned = space, prior, learned
+        # On CPU the LSTM cell step and the prior's sample as compiled loops (planner/kernels.py)
+        # where they build; else (CUDA, no compiler, native = False) torch ops.
+        self.native = kernels.load() if native and self.device.type == "cpu" else None
         self._buffers: dict[tuple, dict] = {}
         self.load(model)
 
@@ -210,6 +219,7 @@ class FusedRollout:
                 self.w[name + "_aug"] = torch.cat([self.w[name + "_b"][None], self.w[name]], 0).contiguous()
         self.onednn = {k: torch.ops.mkldnn._reorder_linear_weight(w[k].contiguous().to(self.device, self.dtype))
                        for k in ONEDNN_LAYERS if k in w} if onednn else {}
+        self.contiguous_inputs = self.native is not None and bool(self.onednn)
         self._buffers.clear()
 
     def _first(self, full: torch.Tensor, name: str, width: int, leaky: bool, out: torch.Tensor) -> torch.Tensor:
@@ -241,8 +251,15 @@ class FusedRollout:
             out = lambda name, *shape: None if name in self.onednn else new(*shape)  # noqa: E731
             self._buffers = {key: {
                 "row": new(rows, self.ones + H + Z + c.embed), "cell": new(rows, H, dtype=torch.float32),
-                "tanh_c": new(rows, H, dtype=torch.float32), "gates": out("gates", rows, 4 * H),
-                "gates32": new(rows, 4 * H, dtype=torch.float32) if dt != torch.float32 else None,
+                "gates": out("gates", rows, 4 * H),
+                # With the compiled loops on oneDNN's path: contiguous copies of h and [h, z], which
+                # the loops write beside the row buffer (oneDNN's linear copies a strided input
+                # first: the prior's h columns and the heads' [h, z] were two copies a step).
+                "h": new(rows, H) if self.contiguous_inputs else None,
+                "hz": new(rows, H + Z) if self.contiguous_inputs else None,
+                # The torch ops' cell step (_cell_step) only: fp32 scratch.
+                "tanh_c": new(rows, H, dtype=torch.float32) if self.native is None else None,
+                "gates32": new(rows, 4 * H, dtype=torch.float32) if dt != torch.float32 and self.native is None else None,
                 "prior1": out("prior1", rows, M), "prior2": out("prior2", rows, 2 * Z),
                 "heads": out("heads", rows, sum(self.head_widths)),
                 "latents": new(steps, rows, Z, dtype=torch.float32),
@@ -262,28 +279,42 @@ class FusedRollout:
         H = c.hidden
         rows, steps = eps.shape[:2]
         b = self._buffers_for(rows, steps)
-        full, cell, tanh_c = b["row"], b["cell"], b["tanh_c"]
+        full, cell = b["row"], b["cell"]
         if self.ones:
             full[:, 0] = 1.0
         h_part, z_part, e_part = full[:, self.ones:].split([H, c.latent, c.embed], dim=1)
         width = H + c.latent
         h_part.copy_(recurrent[0])
         cell.copy_(recurrent[1])
+        # The layers on h and on [h, z] read contiguous copies where the loops keep them.
+        h_copy, hz_copy = b["h"], b["hz"]
+        h_copies = z_copies = ()
+        if self.contiguous_inputs:
+            h_copies, z_copies = (h_copy, hz_copy[:, :H]), (hz_copy[:, H:],)
+            for copy in h_copies:
+                copy.copy_(recurrent[0])
         low = self.dtype != torch.float32
         for t in range(steps):
             z_t = b["latents"][t]
             if self.prior == "sequential":
-                hidden = self._first(full, "prior1", H, True, b["prior1"])
+                hidden = self._linear(h_copy, "prior1", True) if self.contiguous_inputs else \
+                    self._first(full, "prior1", H, True, b["prior1"])
                 prior = self._linear(hidden, "prior2", False, b["prior2"])
-                # z_t in fp32 (bf16 elementwise kernels are slow here): one cast of (B, 2Z).
-                mean, log_var = (prior.float() if low else prior).chunk(2, dim=-1)
-                std = log_var.clamp_(-LOG_VAR_CLAMP, LOG_VAR_CLAMP).mul_(0.5).exp_()
-                z_part.copy_(torch.addcmul(mean, std, eps[:, t], out=z_t))
+                if self.native is not None:  # the else branch, one loop
+                    self.native.prior_sample(prior, eps[:, t], z_t, z_part, *z_copies)
+                else:
+                    # z_t in fp32 (bf16 elementwise kernels are slow here): one cast of (B, 2Z).
+                    mean, log_var = (prior.float() if low else prior).chunk(2, dim=-1)
+                    std = log_var.clamp_(-LOG_VAR_CLAMP, LOG_VAR_CLAMP).mul_(0.5).exp_()
+                    z_part.copy_(torch.addcmul(mean, std, eps[:, t], out=z_t))
             else:
                 z_part.copy_(z_t.copy_(eps[:, t]))
+                for copy in z_copies:
+                    copy.copy_(z_t)
             # The heads on [h_{t-1}, z_t], one matmul.
-            heads = dict(zip(self.heads, self._first(full, "heads", width, False, b["heads"])
-                             .split(self.head_widths, dim=1)))
+            heads = self._linear(hz_copy, "heads", False) if self.contiguous_inputs else \
+                self._first(full, "heads", width, False, b["heads"])
+            heads = dict(zip(self.heads, heads.split(self.head_widths, dim=1)))
             if self.space == "latent":
                 action = self._linear(F.leaky_relu_(heads["act1"], LEAK), "act2", False)
                 b["actions"][t].copy_(action)
@@ -303,18 +334,29 @@ class FusedRollout:
             if embedded.data_ptr() != e_part.data_ptr():
                 e_part.copy_(embedded)                # oneDNN's linear has no out=
             gates = self._first(full, "gates", width + c.embed, False, b["gates"])
-            if low:
-                # bf16's transcendental kernels are slower than fp32's and strided ones slower
-                # still: one conversion pass to a contiguous fp32 copy, then fp32 throughout.
-                gates = b["gates32"].copy_(gates)    # a plain cast is vectorised; mixed-dtype arithmetic is not
-            gate_i, gate_f, gate_o, gate_g = gates.split(H, dim=1)
-            gates.sigmoid_()                  # i, f, o; and sigmoid(2 x_g) (the g rows doubled)
-            gate_g.mul_(2.0).sub_(1.0)        # = tanh(x_g)
-            cell.mul_(gate_f).addcmul_(gate_i, gate_g)
-            torch.mul(cell, 2.0, out=tanh_c).sigmoid_().mul_(2.0).sub_(1.0)  # = tanh(c_t)
-            if low:
-                h_part.copy_(tanh_c.mul_(gate_o))
+            if self.native is not None:
+                self.native.lstm_cell(gates, cell, h_part, *h_copies)  # what _cell_step does, as one loop
             else:
-                torch.mul(gate_o, tanh_c, out=h_part)
+                self._cell_step(gates, cell, h_part, b)
         return RolloutResult(returns=b["rewards"].sum(0), rewards=b["rewards"].t(),
                              latents=b["latents"].transpose(0, 1), actions=b["actions"].transpose(0, 1))
+
+    def _cell_step(self, gates: torch.Tensor, cell: torch.Tensor, h_part: torch.Tensor, b: dict) -> None:
+        """c_t = f c_{t-1} + i g, h_t = o tanh(c_t) as torch ops, from the (B, 4H) gates in (i, f, o, g)
+        order with the g rows doubled: ``cell`` in place, h_t into the row buffer's ``h_part``."""
+        H = self.config.hidden
+        low = self.dtype != torch.float32
+        if low:
+            # bf16's transcendental kernels are slower than fp32's and strided ones slower
+            # still: one conversion pass to a contiguous fp32 copy, then fp32 throughout.
+            gates = b["gates32"].copy_(gates)    # a plain cast is vectorised; mixed-dtype arithmetic is not
+        gate_i, gate_f, gate_o, gate_g = gates.split(H, dim=1)
+        gates.sigmoid_()                  # i, f, o; and sigmoid(2 x_g) (the g rows doubled)
+        gate_g.mul_(2.0).sub_(1.0)        # = tanh(x_g)
+        cell.mul_(gate_f).addcmul_(gate_i, gate_g)
+        tanh_c = b["tanh_c"]
+        torch.mul(cell, 2.0, out=tanh_c).sigmoid_().mul_(2.0).sub_(1.0)  # = tanh(c_t)
+        if low:
+            h_part.copy_(tanh_c.mul_(gate_o))
+        else:
+            torch.mul(gate_o, tanh_c, out=h_part)

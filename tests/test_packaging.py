@@ -24,6 +24,7 @@ def test_a_wheel_holds_only_the_zforce_namespace_and_the_presets(tmp_path):
     assert {f"zforce/{role}/__init__.py" for role in ROLES} <= set(names)
     assert "zforce/deploy/configs/debug.toml" in names
     assert "zforce/common/assets/wheeled.xml" in names
+    assert "zforce/planner/kernels.c" in names  # the planner compiles it on first use (planner/kernels.py)
     entry_points = zipfile.ZipFile(wheel).read(next(n for n in names if n.endswith("entry_points.txt"))).decode()
     assert "zforce = zforce.deploy.cli:main" in entry_points
 

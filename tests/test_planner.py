@@ -13,7 +13,7 @@ from zforce.common.config import PlannerConfig
 from zforce.common.imitation import NormalisedModel
 from zforce.common.model import GaussianHead, ModelConfig
 from zforce.common.wheeled import REACH
-from zforce.planner import FusedRollout, Planner, Reward, require_task_reward, task_reward
+from zforce.planner import FusedRollout, Planner, Reward, kernels, require_task_reward, task_reward
 from zforce.planner import rollout as rollout_module
 from zforce.planner.rewards import WheeledReward
 
@@ -93,9 +93,10 @@ def zero_state(model, n):
 
 
 # ----------------------------------------------------------------------------------- rollout
+@pytest.mark.parametrize("native", [True, False], ids=["compiled-cell", "torch-cell"])
 @pytest.mark.parametrize("path", ["onednn", "plain"])
 @pytest.mark.parametrize("space,prior", [("latent", "sequential"), ("latent", "fixed"), ("action", "sequential")])
-def test_rollout_equals_repeated_imagine(space, prior, path, monkeypatch):
+def test_rollout_equals_repeated_imagine(space, prior, path, native, monkeypatch):
     if path == "plain":  # addmm, with the column of ones carrying the biases (as on CUDA)
         monkeypatch.setattr(rollout_module, "_onednn_for", lambda dtype, device: False)
     model = random_model()
@@ -105,7 +106,8 @@ def test_rollout_equals_repeated_imagine(space, prior, path, monkeypatch):
     eps = torch.randn(rows, steps, 6, generator=generator)
     planned = torch.randn(rows, steps, 2, generator=generator) if space == "action" else None
     reward = Recording()
-    fused = FusedRollout(model, space=space, prior=prior)
+    fused = FusedRollout(model, space=space, prior=prior, native=native)
+    assert (fused.native is not None) == native, kernels.unavailable()  # CI's machines have a C compiler
     assert bool(fused.onednn) == (path == "onednn" and rollout_module._ONEDNN_LINEAR is not None)
     assert fused.ones == (path == "plain")
     result = fused.run((h, c), eps, planned, reward)
@@ -168,7 +170,7 @@ def test_picks_the_best_of_known_candidates_per_env():
     seed = 7
     plan = planner.plan(zero_state(model, n), reward.initial_state(n, sign=[1.0, -1.0]),
                         generator=torch.Generator().manual_seed(seed))
-    eps = torch.randn((n, 64, 6, 3), generator=torch.Generator().manual_seed(seed))  # the same draw
+    eps = planner.noise((n, 64, 6, 3), torch.Generator().manual_seed(seed))  # the same draw
     returns = eps[..., 0].sum(-1) * torch.tensor([[1.0], [-1.0]])
     best = returns.argmax(1)
     for env in range(n):
@@ -189,8 +191,9 @@ def test_envs_plan_from_their_own_states():
     reward = ObsReward([1.0, -1.0])
     generator = torch.Generator().manual_seed(11)
     h, c = (torch.randn(n, 16, generator=generator) for _ in range(2))
-    plan = Planner(model, config, reward=reward).plan((h, c), generator=torch.Generator().manual_seed(5))
-    eps = torch.randn((n, m, steps, 6), generator=torch.Generator().manual_seed(5))
+    planner = Planner(model, config, reward=reward)
+    plan = planner.plan((h, c), generator=torch.Generator().manual_seed(5))
+    eps = planner.noise((n, m, steps, 6), torch.Generator().manual_seed(5))  # the same draw
     alone = FusedRollout(model)
     for env in range(n):
         result = alone.run((h[env].expand(m, -1), c[env].expand(m, -1)), eps[env], reward=reward)
@@ -300,15 +303,17 @@ def test_bf16_rollout_tracks_fp32_in_every_variant(space, prior, learned):
     eps = torch.randn(rows, steps, 8, generator=generator)
     planned = torch.randn(rows, steps, 2, generator=generator) if space == "action" else None
     kwargs = dict(space=space, prior=prior, learned=learned)
-    want = FusedRollout(model, **kwargs).run((h, c), eps, planned, Recording()).rewards.clone()
-    bf16 = FusedRollout(model, precision="bfloat16", **kwargs)
-    for path in ("onednn", "plain"):
-        if path == "plain":
-            bf16.onednn = {}
-        got = bf16.run((h, c), eps, planned, Recording()).rewards
-        assert got.shape == want.shape == (rows, steps)
-        assert torch.corrcoef(torch.stack([got.flatten(), want.flatten()]))[0, 1] > 0.99, path
-        assert (got - want).abs().max() < 0.05 * want.abs().max() + 0.05, path
+    want = FusedRollout(model, native=False, **kwargs).run((h, c), eps, planned, Recording()).rewards.clone()
+    for native in (True, False):  # the compiled cell and prior sample, and the torch ops
+        bf16 = FusedRollout(model, precision="bfloat16", native=native, **kwargs)
+        assert (bf16.native is not None) == native, kernels.unavailable()
+        for path in ("onednn", "plain"):
+            if path == "plain":
+                bf16.onednn = {}
+            got = bf16.run((h, c), eps, planned, Recording()).rewards
+            assert got.shape == want.shape == (rows, steps)
+            assert torch.corrcoef(torch.stack([got.flatten(), want.flatten()]))[0, 1] > 0.99, (path, native)
+            assert (got - want).abs().max() < 0.05 * want.abs().max() + 0.05, (path, native)
 
 
 def test_set_model_rebuilds_the_fused_weights():

@@ -15,7 +15,8 @@ boundary of any env after the weights were held for 2k steps. Adopting re-runs e
 recurrent state through the new model over its episode so far (the real observations and the
 latents executed), so h is the new model's own.
 
-Metrics (``mpc/...``): plan latency, plans made, and the model's honesty per executed segment:
+Metrics (``mpc/...``): plan latency, plans made, whether the planner runs its compiled loops
+(``mpc/native``), and the model's honesty per executed segment:
 the return the plan predicted for its first k steps against the real return of those steps.
 """
 
@@ -208,6 +209,8 @@ class MPCBehaviour(BaseBehaviour):
         return {
             "mpc/plans": self.plans,
             "mpc/plan_ms_p50": latency[len(latency) // 2] if latency else None,
+            # The planner's compiled loops (planner/kernels.py) in use, or its torch ops (slower).
+            "mpc/native": self.planner is not None and self.planner.rollout.native is not None,
             "mpc/segment_predicted_return": float(np.mean(predicted)) if predicted else None,
             "mpc/segment_real_return": float(np.mean(real)) if real else None,
             # The model's honesty: how far the plan's predicted return of the k executed steps

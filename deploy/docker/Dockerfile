@@ -48,8 +48,10 @@ FROM ${BASE}
 # MuJoCo renders frames (env.obs = "pixels") without a display through EGL: the NVIDIA driver's
 # where the container toolkit mounts it (NVIDIA_DRIVER_CAPABILITIES: graphics), else Mesa's
 # software renderer. Not OSMesa: beside the CUDA build's triton it segfaults (two LLVMs).
+# gcc: an MPC actor compiles the planner's loops (planner/kernels.c) for its node's CPU on first
+# use (-march=native, so not at image build); without it the planner runs them as torch ops.
 RUN apt-get update \
-    && apt-get install -y --no-install-recommends libegl1 libegl-mesa0 libgl1-mesa-dri libgl1 \
+    && apt-get install -y --no-install-recommends libegl1 libegl-mesa0 libgl1-mesa-dri libgl1 gcc libc6-dev \
     && rm -rf /var/lib/apt/lists/*
 COPY --from=build /opt/venv /opt/venv
 WORKDIR /opt/zforce

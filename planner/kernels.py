@@ -1,0 +1,286 @@
+"""The rollout's per-step elementwise work as compiled loops (planner/kernels.c), built on first use.
+
+As torch ops the cell step is about ten passes over (B, 4H) and (B, H) tensors; in bf16 on this
+project's CPUs those passes took a fifth of a plan, twice their share in fp32 since the bf16
+matmuls are twice as fast. The C loop reads the gates and the cell once and writes the cell and
+h once. It is plain C (no torch headers): one compiler call of well under a second, cached.
+
+    from zforce.planner import kernels
+    native = kernels.load()            # a Kernels, or None (then kernels.unavailable() says why)
+    native.lstm_cell(gates, cell, h)   # gates (B, 4H), cell (B, H) fp32 in place, h (B, H) out
+    native.prior_sample(prior, eps, z, z_row)   # z_t = mean + sigma eps_t into z (fp32) and z_row
+    native.normal(out, seed)           # out (fp32) filled with N(0, 1) draws: Philox4x32-10, Box-Muller
+
+The prior's sample (a cast, a clamp, an exp, a multiply-add and a cast back, over (B, 2Z)) is
+one loop the same way. The candidates' noise comes from a counter-based generator (Philox4x32-10,
+the one torch uses on CUDA) through Box-Muller, vectorised and split over threads; torch.randn
+on CPU is one serial Mersenne Twister, 15-22 ms of a plan's 2.6 M draws.
+
+- Built with the machine's C compiler (``$CC``, else ``cc`` or ``gcc``) for this CPU
+  (``-march=native``) into ``$ZFORCE_CACHE_DIR`` (default ``$XDG_CACHE_HOME/zforce`` or
+  ``~/.cache/zforce``), named by a hash of the source, the flags, the compiler, the CPU's flags
+  and the OpenMP runtime, so that a shared home directory never hands one CPU another's build.
+  Concurrent builders (actors starting together) each write their own file and rename it in.
+- Threads: compiled with OpenMP and linked against the libgomp that torch itself loaded, so its
+  loop runs on torch's thread pool and ``torch.set_num_threads`` holds for it (a second OpenMP
+  runtime would have its own threads competing for the cores). No libgomp in the process (a
+  torch built on another runtime, a platform without /proc): built serial.
+- Checked against the torch ops on a small case before first use; no compiler, a failed build or
+  a failed check: ``load()`` is None, and the rollout runs the torch ops (one warning says why).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import logging
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import torch
+
+from zforce.common.recurrence import LOG_VAR_CLAMP
+
+log = logging.getLogger(__name__)
+
+SOURCE = Path(__file__).with_name("kernels.c")
+# No -ffast-math: NaN and inf keep their meaning; these two only let the loops vectorise.
+FLAGS = ["-O3", "-march=native", "-fPIC", "-fno-trapping-math", "-fno-math-errno"]
+BUILD_TIMEOUT_S = 120.0
+_unavailable = ""
+
+
+def unavailable() -> str:
+    """Why :func:`load` gave None ("" when it loaded, or was not called yet)."""
+    return _unavailable
+
+
+class Kernels:
+    """The loaded library; :meth:`lstm_cell` is the one call the rollout makes."""
+
+    def __init__(self, path: Path, openmp: str):
+        self.path, self.openmp = path, openmp
+        library = ctypes.CDLL(str(path))
+        self._cell, self._prior = {}, {}
+        pointer, size = ctypes.c_void_p, ctypes.c_int64
+        for dtype, suffix in ((torch.bfloat16, "bf16"), (torch.float32, "fp32")):
+            self._cell[dtype] = _declare(library, f"zforce_lstm_cell_{suffix}",
+                                         [pointer] * 3 + [size] * 3 + [pointer, size] * 2)
+            self._prior[dtype] = _declare(library, f"zforce_prior_sample_{suffix}",
+                                          [pointer, pointer, size, pointer, pointer, size, size, size, ctypes.c_float,
+                                           pointer, size])
+        self._normal = _declare(library, "zforce_normal", [pointer, size, ctypes.c_uint64])
+        self._philox = _declare(library, "zforce_philox4x32_10", [pointer] * 3)
+
+    def lstm_cell(self, gates: torch.Tensor, cell: torch.Tensor, h: torch.Tensor, *copies: torch.Tensor) -> None:
+        """One LSTM cell step: gates (B, 4H) contiguous, in the rollout's (i, f, o, g) order with
+        the g pre-activations doubled, bf16 or fp32; ``cell`` (B, H) fp32 contiguous, updated in
+        place to c_t; ``h`` (B, H), the gates' dtype, unit column stride (any row stride), set to
+        h_t, and so is each of up to two ``copies`` like it. CPU tensors only."""
+        rows, hidden = cell.shape
+        function = self._cell.get(gates.dtype)
+        if function is None or cell.dtype != torch.float32 or any(t.dtype != gates.dtype for t in (h, *copies)):
+            raise ValueError(f"lstm_cell: gates and h bf16 or fp32 alike, cell fp32 (got {gates.dtype}, "
+                             f"{h.dtype}, {cell.dtype})")
+        if gates.shape != (rows, 4 * hidden) or any(t.shape != (rows, hidden) for t in (h, *copies)):
+            raise ValueError(f"lstm_cell: gates {tuple(gates.shape)}, cell {tuple(cell.shape)}, h {tuple(h.shape)}")
+        _require(len(copies) <= 2, "lstm_cell: at most two copies of h")
+        _require_cpu("lstm_cell: CPU tensors; gates and cell contiguous, h with unit column stride",
+                     contiguous=(gates, cell), rows=(h, *copies))
+        function(gates.data_ptr(), cell.data_ptr(), h.data_ptr(), rows, hidden, h.stride(0), *_copies(copies, 2))
+
+
+    def prior_sample(self, prior: torch.Tensor, eps: torch.Tensor, z: torch.Tensor, z_row: torch.Tensor,
+                     *copies: torch.Tensor) -> None:
+        """z_t = mean + exp(clamp(log_var) / 2) eps_t: ``prior`` (B, 2Z) = [mean, log_var], bf16 or
+        fp32, contiguous; ``eps`` (B, Z) fp32, unit column stride; ``z`` (B, Z) fp32 contiguous and
+        ``z_row`` (B, Z) in the prior's dtype, unit column stride: both set to z_t, and so is one
+        copy like ``z_row`` if given."""
+        rows, latent = z.shape
+        function = self._prior.get(prior.dtype)
+        if function is None or z.dtype != torch.float32 or eps.dtype != torch.float32 or \
+                any(t.dtype != prior.dtype for t in (z_row, *copies)):
+            raise ValueError(f"prior_sample: prior and z_row bf16 or fp32 alike, eps and z fp32 (got {prior.dtype}, "
+                             f"{z_row.dtype}, {eps.dtype}, {z.dtype})")
+        if prior.shape != (rows, 2 * latent) or any(t.shape != (rows, latent) for t in (eps, z_row, *copies)):
+            raise ValueError(f"prior_sample: prior {tuple(prior.shape)}, eps {tuple(eps.shape)}, z {tuple(z.shape)}, "
+                             f"z_row {tuple(z_row.shape)}")
+        _require(len(copies) <= 1, "prior_sample: at most one copy of z")
+        _require_cpu("prior_sample: CPU tensors; prior and z contiguous, eps and z_row with unit column stride",
+                     contiguous=(prior, z), rows=(eps, z_row, *copies))
+        function(prior.data_ptr(), eps.data_ptr(), eps.stride(0), z.data_ptr(), z_row.data_ptr(), z_row.stride(0),
+                 rows, latent, LOG_VAR_CLAMP, *_copies(copies, 1))
+
+
+    def normal(self, out: torch.Tensor, seed: int) -> torch.Tensor:
+        """Fill ``out`` (fp32, contiguous, CPU) with standard normal draws, a function of
+        (``seed``, the draw's index) only: Philox4x32-10 and Box-Muller (kernels.c)."""
+        if out.dtype != torch.float32 or not out.is_contiguous() or out.device.type != "cpu":
+            raise ValueError(f"normal: a contiguous fp32 CPU tensor (got {out.dtype}, {out.device})")
+        if not 0 <= seed < 2 ** 64:
+            raise ValueError(f"normal: a seed in [0, 2^64), not {seed}")
+        self._normal(out.data_ptr(), out.numel(), seed)
+        return out
+
+    def philox(self, counter: list[int], key: list[int]) -> list[int]:
+        """One Philox4x32-10 block (the known-answer test's handle)."""
+        words = (ctypes.c_uint32 * 4)()
+        self._philox((ctypes.c_uint32 * 4)(*counter), (ctypes.c_uint32 * 2)(*key), words)
+        return list(words)
+
+
+def _require(condition: bool, message: str) -> None:
+    if not condition:
+        raise ValueError(message)
+
+
+def _require_cpu(message: str, contiguous: tuple, rows: tuple) -> None:
+    """CPU tensors, ``contiguous`` ones contiguous, ``rows`` with unit column stride (else the
+    C loop would read or write past them)."""
+    _require(all(t.device.type == "cpu" for t in contiguous + rows) and all(t.is_contiguous() for t in contiguous)
+             and all(t.stride(1) == 1 for t in rows), message)
+
+
+def _copies(copies: tuple, slots: int) -> list:
+    """(pointer, row stride in bytes) per slot, NULL for the slots without a copy."""
+    flat = []
+    for t in copies:
+        flat += [t.data_ptr(), t.stride(0) * t.element_size()]
+    return flat + [None, 0] * (slots - len(copies))
+
+
+def _declare(library: ctypes.CDLL, name: str, argtypes: list):
+    function = getattr(library, name)
+    function.restype, function.argtypes = None, argtypes
+    return function
+
+
+def reference_prior_sample(prior: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
+    """What :meth:`Kernels.prior_sample` computes, as torch ops in fp32: z_t (B, Z)."""
+    mean, log_var = prior.float().chunk(2, dim=-1)
+    return mean + (log_var.clamp(-LOG_VAR_CLAMP, LOG_VAR_CLAMP) / 2).exp() * eps
+
+
+def reference_lstm_cell(gates: torch.Tensor, cell: torch.Tensor) -> torch.Tensor:
+    """What :meth:`Kernels.lstm_cell` computes, as torch ops in fp32 (updates ``cell``; returns h_t)."""
+    gate_i, gate_f, gate_o, gate_g = gates.float().split(cell.shape[1], dim=1)
+    cell.mul_(torch.sigmoid(gate_f)).add_(torch.sigmoid(gate_i) * torch.tanh(gate_g / 2))
+    return torch.sigmoid(gate_o) * torch.tanh(cell)
+
+
+def _compiler() -> str | None:
+    return os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+
+
+def _cache_dir() -> Path:
+    if os.environ.get("ZFORCE_CACHE_DIR"):
+        return Path(os.environ["ZFORCE_CACHE_DIR"])
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "zforce"
+
+
+def _writable(folder: Path) -> bool:
+    return os.access(folder, os.W_OK)
+
+
+def _loaded_libgomp() -> str:
+    """The path of the libgomp torch loaded into this process, or "" (none, or no /proc)."""
+    try:
+        with open("/proc/self/maps") as maps:
+            paths = {line.split()[-1] for line in maps if "/libgomp" in line}
+    except OSError:
+        return ""
+    return sorted(paths)[0] if len(paths) == 1 else ""
+
+
+def _cpu_flags() -> str:
+    try:
+        with open("/proc/cpuinfo") as cpuinfo:
+            return next((line for line in cpuinfo if line.startswith(("flags", "Features"))), "")
+    except OSError:
+        return platform.processor()
+
+
+def _build(compiler: str, libgomp: str) -> Path:
+    """Compile (or find in the cache) the library; raises RuntimeError with the compiler's words."""
+    version = subprocess.run([compiler, "--version"], capture_output=True, text=True, timeout=30).stdout
+    flags = FLAGS + (["-fopenmp"] if libgomp else [])
+    key = hashlib.sha256("\0".join([SOURCE.read_text(), " ".join(flags), compiler, version, platform.machine(),
+                                    _cpu_flags(), libgomp]).encode()).hexdigest()[:16]
+    cache = _cache_dir()
+    try:
+        cache.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        pass
+    target = cache / f"planner-kernels-{key}.so"
+    if target.exists():
+        return target
+    if not _writable(cache):  # a read-only home (a container's): the temporary directory
+        cache = Path(tempfile.gettempdir()) / f"zforce-{os.getuid()}"
+        cache.mkdir(parents=True, exist_ok=True)
+        target = cache / target.name
+        if target.exists():
+            return target
+    with tempfile.TemporaryDirectory(dir=cache) as scratch:
+        obj, lib = Path(scratch) / "kernels.o", Path(scratch) / "kernels.so"
+        # Linked against torch's libgomp by path (not -lgomp): the same OpenMP runtime, one pool.
+        steps = [[compiler, *flags, "-c", str(SOURCE), "-o", str(obj)],
+                 [compiler, "-shared", str(obj), *([libgomp] if libgomp else []), "-o", str(lib)]]
+        for step in steps:
+            done = subprocess.run(step, capture_output=True, text=True, timeout=BUILD_TIMEOUT_S)
+            if done.returncode != 0:
+                raise RuntimeError(f"{' '.join(step[:2])} ... failed: {(done.stderr or done.stdout).strip()[-500:]}")
+        os.replace(lib, target)
+    return target
+
+
+def _check(kernels: Kernels) -> None:
+    """The loop against the torch ops on odd sizes, a strided h and saturating inputs."""
+    generator = torch.Generator().manual_seed(0)
+    rows, hidden = 37, 19
+    for dtype, tolerance in ((torch.float32, 1e-5), (torch.bfloat16, 1e-2)):
+        gates = (torch.randn(rows, 4 * hidden, generator=generator) * 4).to(dtype)
+        gates[0, :8] = torch.tensor([-200.0, 200.0, -90.0, 90.0, 0.0, 1e-30, -1e-30, 40.0])
+        cell = torch.randn(rows, hidden, generator=generator)
+        want_cell = cell.clone()
+        want_h = reference_lstm_cell(gates, want_cell)
+        row = torch.zeros(rows, hidden + 5, dtype=dtype)
+        kernels.lstm_cell(gates, cell, row[:, :hidden])
+        error = max((row[:, :hidden].float() - want_h).abs().max().item(), (cell - want_cell).abs().max().item())
+        if not error <= tolerance or row[:, hidden:].any():
+            raise RuntimeError(f"the compiled LSTM cell is off the torch ops by {error:.3g} in {dtype}")
+        latent = 11
+        prior = (torch.randn(rows, 2 * latent, generator=generator) * 6).to(dtype)
+        eps = torch.randn(rows, 3, latent, generator=generator)[:, 1]
+        z, row = torch.empty(rows, latent), torch.zeros(rows, latent + 5, dtype=dtype)
+        kernels.prior_sample(prior, eps, z, row[:, :latent])
+        want = reference_prior_sample(prior, eps)
+        error = max(((z - want).abs() / want.abs().clamp(min=1)).max().item(),
+                    ((row[:, :latent].float() - want).abs() / want.abs().clamp(min=1)).max().item())
+        if not error <= tolerance or row[:, latent:].any():
+            raise RuntimeError(f"the compiled prior sample is off the torch ops by {error:.3g} in {dtype}")
+
+
+@functools.lru_cache(maxsize=None)
+def load() -> Kernels | None:
+    """The compiled kernels for this machine, built on first use; None where that fails."""
+    global _unavailable
+    compiler = _compiler()
+    try:
+        if not compiler:
+            raise RuntimeError("no C compiler (cc, gcc, or $CC)")
+        libgomp = _loaded_libgomp() if torch.__config__.parallel_info().find("OpenMP") >= 0 else ""
+        kernels = Kernels(_build(compiler, libgomp), libgomp)
+        _check(kernels)
+    except (RuntimeError, OSError, subprocess.SubprocessError, AttributeError) as exc:
+        _unavailable = str(exc)
+        log.warning("planner: the compiled LSTM cell is unavailable (%s); the rollout runs it as torch ops", exc)
+        return None
+    _unavailable = ""
+    log.info("planner: compiled loops %s (%s)", kernels.path,
+             f"OpenMP: {libgomp}" if libgomp else "serial: no libgomp in the process")
+    return kernels
