@@ -21,6 +21,8 @@ on CPU is one serial Mersenne Twister, 15-22 ms of a plan's 2.6 M draws.
   ``~/.cache/zforce``), named by a hash of the source, the flags, the compiler, the CPU's flags
   and the OpenMP runtime, so that a shared home directory never hands one CPU another's build.
   Concurrent builders (actors starting together) each write their own file and rename it in.
+  Only a folder this user owns and nobody else may write is used (a library there is code the
+  actor runs); a cached library that does not load is built again.
 - Threads: compiled with OpenMP and linked against the libgomp that torch itself loaded, so its
   loop runs on torch's thread pool and ``torch.set_num_threads`` holds for it (a second OpenMP
   runtime would have its own threads competing for the cores). No libgomp in the process (a
@@ -31,6 +33,7 @@ on CPU is one serial Mersenne Twister, 15-22 ms of a plan's 2.6 M draws.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import functools
 import hashlib
@@ -38,6 +41,7 @@ import logging
 import os
 import platform
 import shutil
+import stat
 import subprocess
 import tempfile
 from pathlib import Path
@@ -187,6 +191,16 @@ def _writable(folder: Path) -> bool:
     return os.access(folder, os.W_OK)
 
 
+def _private(folder: Path) -> bool:
+    """A directory (not a link) this user owns and nobody else may write: a library in it is
+    code this process runs, so a folder others can write (a shared /tmp's) is never used."""
+    try:
+        st = os.lstat(folder)
+    except OSError:
+        return False
+    return stat.S_ISDIR(st.st_mode) and st.st_uid == os.getuid() and not st.st_mode & 0o022
+
+
 def _loaded_libgomp() -> str:
     """The path of the libgomp torch loaded into this process, or "" (none, or no /proc)."""
     try:
@@ -205,26 +219,29 @@ def _cpu_flags() -> str:
         return platform.processor()
 
 
-def _build(compiler: str, libgomp: str) -> Path:
-    """Compile (or find in the cache) the library; raises RuntimeError with the compiler's words."""
+def _build(compiler: str, libgomp: str) -> tuple[Path, bool]:
+    """The library's path, compiled now or found in the cache (then True); raises RuntimeError
+    with the compiler's words."""
     version = subprocess.run([compiler, "--version"], capture_output=True, text=True, timeout=30).stdout
     flags = FLAGS + (["-fopenmp"] if libgomp else [])
     key = hashlib.sha256("\0".join([SOURCE.read_text(), " ".join(flags), compiler, version, platform.machine(),
                                     _cpu_flags(), libgomp]).encode()).hexdigest()[:16]
-    cache = _cache_dir()
-    try:
-        cache.mkdir(parents=True, exist_ok=True)
-    except OSError:
-        pass
-    target = cache / f"planner-kernels-{key}.so"
-    if target.exists():
-        return target
-    if not _writable(cache):  # a read-only home (a container's): the temporary directory
-        cache = Path(tempfile.gettempdir()) / f"zforce-{os.getuid()}"
-        cache.mkdir(parents=True, exist_ok=True)
-        target = cache / target.name
-        if target.exists():
-            return target
+    name = f"planner-kernels-{key}.so"
+    # The cache, else (a read-only home: a container's) a folder of our own in the temporary one.
+    folders = [_cache_dir(), Path(tempfile.gettempdir()) / f"zforce-{os.getuid()}"]
+    for cache in folders:
+        with contextlib.suppress(OSError):
+            cache.mkdir(parents=True, exist_ok=True, mode=0o700)
+        if not _private(cache):
+            continue
+        if (cache / name).exists():
+            return cache / name, True
+        if _writable(cache):
+            break
+    else:
+        raise RuntimeError(f"no folder of this user's alone to build in ({', '.join(map(str, folders))}: "
+                           "missing, read-only, or writable by others)")
+    target = cache / name
     with tempfile.TemporaryDirectory(dir=cache) as scratch:
         obj, lib = Path(scratch) / "kernels.o", Path(scratch) / "kernels.so"
         # Linked against torch's libgomp by path (not -lgomp): the same OpenMP runtime, one pool.
@@ -235,7 +252,31 @@ def _build(compiler: str, libgomp: str) -> Path:
             if done.returncode != 0:
                 raise RuntimeError(f"{' '.join(step[:2])} ... failed: {(done.stderr or done.stdout).strip()[-500:]}")
         os.replace(lib, target)
-    return target
+    return target, False
+
+
+def _open(compiler: str, libgomp: str) -> Kernels:
+    """Build or find the library, load it and check it. A cached file that does not load (a
+    damaged file) is built again; one that loads but fails the check is removed (this process
+    runs the torch ops: a library once loaded stays mapped under its name), so the next start
+    builds it afresh."""
+    path, cached = _build(compiler, libgomp)
+    try:
+        kernels = Kernels(path, libgomp)
+    except OSError as exc:
+        if not cached:
+            raise
+        log.warning("planner: the cached %s does not load (%s); building it again", path, exc)
+        path.unlink(missing_ok=True)
+        kernels = Kernels(_build(compiler, libgomp)[0], libgomp)
+    try:
+        _check(kernels)
+    except RuntimeError as exc:
+        if cached:
+            path.unlink(missing_ok=True)
+            raise RuntimeError(f"{exc} (the cached {path}: removed, the next start builds it again)") from None
+        raise
+    return kernels
 
 
 def _check(kernels: Kernels) -> None:
@@ -274,11 +315,10 @@ def load() -> Kernels | None:
         if not compiler:
             raise RuntimeError("no C compiler (cc, gcc, or $CC)")
         libgomp = _loaded_libgomp() if torch.__config__.parallel_info().find("OpenMP") >= 0 else ""
-        kernels = Kernels(_build(compiler, libgomp), libgomp)
-        _check(kernels)
+        kernels = _open(compiler, libgomp)
     except (RuntimeError, OSError, subprocess.SubprocessError, AttributeError) as exc:
         _unavailable = str(exc)
-        log.warning("planner: the compiled LSTM cell is unavailable (%s); the rollout runs it as torch ops", exc)
+        log.warning("planner: the compiled loops are unavailable (%s); the rollout runs torch ops instead", exc)
         return None
     _unavailable = ""
     log.info("planner: compiled loops %s (%s)", kernels.path,

@@ -5,6 +5,9 @@ fallback to the torch ops where no compiler is at hand."""
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -114,11 +117,66 @@ def test_it_runs_on_torchs_openmp_runtime_and_its_thread_count(native):
 
 def test_the_build_is_cached_and_keyed_by_its_inputs(native, tmp_path, monkeypatch):
     monkeypatch.setenv("ZFORCE_CACHE_DIR", str(tmp_path))
-    first = kernels._build(kernels._compiler(), native.openmp)
+    first, cached = kernels._build(kernels._compiler(), native.openmp)
     stamp = first.stat().st_mtime_ns
-    assert kernels._build(kernels._compiler(), native.openmp) == first and first.stat().st_mtime_ns == stamp
-    serial = kernels._build(kernels._compiler(), "")  # another OpenMP setting: another file
+    assert not cached and kernels._build(kernels._compiler(), native.openmp) == (first, True)
+    assert first.stat().st_mtime_ns == stamp
+    serial, _ = kernels._build(kernels._compiler(), "")  # another OpenMP setting: another file
     assert serial != first and sorted(p.name for p in tmp_path.iterdir()) == sorted([first.name, serial.name])
+
+
+def test_actors_starting_together_build_one_library(tmp_path):
+    """Four processes load the loops at once into an empty cache: each gets them, from one file,
+    and no scratch folder is left behind."""
+    script = "from zforce.planner import kernels; k = kernels.load(); print(k.path if k else kernels.unavailable())"
+    env = {**os.environ, "ZFORCE_CACHE_DIR": str(tmp_path / "cache")}
+    children = [subprocess.Popen([sys.executable, "-c", script], env=env, stdout=subprocess.PIPE, text=True)
+                for _ in range(4)]
+    try:
+        paths = {child.communicate(timeout=240)[0].strip() for child in children}
+    finally:
+        for child in children:
+            child.kill() if child.poll() is None else None
+    assert all(child.returncode == 0 for child in children)
+    (path,) = paths
+    assert [p.name for p in (tmp_path / "cache").iterdir()] == [Path(path).name]
+
+
+def test_a_damaged_cached_library_is_built_again(native, tmp_path, monkeypatch):
+    monkeypatch.setenv("ZFORCE_CACHE_DIR", str(tmp_path))
+    path, _ = kernels._build(kernels._compiler(), native.openmp)
+    path.write_bytes(b"\x7fELF truncated by a full disk")
+    kernels.load.cache_clear()
+    try:
+        loaded = kernels.load()
+    finally:
+        kernels.load.cache_clear()
+    assert loaded is not None and loaded.path == path and path.stat().st_size > 1000
+
+
+def test_a_cache_folder_others_may_write_is_never_used(native, tmp_path, monkeypatch):
+    """A library in the cache is code the actor runs: a folder another user may write (a shared
+    /tmp's zforce-<uid> planted by someone else) is skipped, and with no folder of our own the
+    planner runs the torch ops."""
+    shared, scratch = tmp_path / "shared", tmp_path / "tmp"
+    shared.mkdir(mode=0o777)
+    shared.chmod(0o777)
+    scratch.mkdir()
+    monkeypatch.setenv("ZFORCE_CACHE_DIR", str(shared))
+    monkeypatch.setattr(kernels.tempfile, "tempdir", str(scratch))
+    built, _ = kernels._build(kernels._compiler(), native.openmp)
+    assert built.parent == scratch / f"zforce-{os.getuid()}" and not any(shared.iterdir())
+    assert oct(built.parent.stat().st_mode & 0o777) == oct(0o700)
+    built.parent.chmod(0o777)  # now the fallback is open to others too: nothing is used
+    with pytest.raises(RuntimeError, match="alone"):
+        kernels._build(kernels._compiler(), native.openmp)
+    built.parent.chmod(0o700)
+    if os.geteuid() == 0:  # owned by another user (root can hand it over): skipped as well
+        os.chown(built.parent, 12345, -1)
+        assert not kernels._private(built.parent)
+    link = tmp_path / "link"
+    link.symlink_to(scratch)
+    assert not kernels._private(link)  # a link may point anywhere: never followed
 
 
 def test_no_compiler_falls_back_to_the_torch_ops(monkeypatch, tmp_path, caplog):
@@ -128,7 +186,7 @@ def test_no_compiler_falls_back_to_the_torch_ops(monkeypatch, tmp_path, caplog):
     try:
         with caplog.at_level("WARNING"):
             assert kernels.load() is None
-        assert "no-such-cc" in kernels.unavailable() and "runs it as torch ops" in caplog.text
+        assert "no-such-cc" in kernels.unavailable() and "runs torch ops instead" in caplog.text
         model = random_model()
         fused = FusedRollout(model)
         assert fused.native is None
@@ -151,9 +209,9 @@ def test_a_read_only_cache_builds_in_the_temporary_directory(native, tmp_path, m
     monkeypatch.setattr(kernels.tempfile, "tempdir", str(scratch))
     # os.access says what this user may write (root: everything, so a chmod proves nothing in CI).
     monkeypatch.setattr(kernels, "_writable", lambda folder: folder != cache)
-    built = kernels._build(kernels._compiler(), native.openmp)
+    built, _ = kernels._build(kernels._compiler(), native.openmp)
     assert built.parent == scratch / f"zforce-{os.getuid()}" and built.exists() and not any(cache.iterdir())
-    assert kernels._build(kernels._compiler(), native.openmp) == built  # found there the next time
+    assert kernels._build(kernels._compiler(), native.openmp) == (built, True)  # found there the next time
 
 
 # ------------------------------------------------------------------------------------ noise
