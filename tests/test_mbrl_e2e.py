@@ -79,6 +79,7 @@ def test_debug_mbrl_runs_the_whole_loop_and_loses_nothing(tmp_path):
     assert learner["learner/updates"] > 0 and learner["mbrl/starts_published"] >= 1
     mpc_stats = [s for s in summary["actors"].values() if s.get("mpc/plans")]
     assert mpc_stats and mpc_stats[0]["mpc/plan_ms_p50"] > 0
+    assert all(s["mpc/native"] is True for s in mpc_stats)  # the planner's compiled loops, in the actor process
     # zforce plot shows it per behaviour, with the model's losses and the plans' honesty.
     from zforce.deploy.plot import curves
 
