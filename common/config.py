@@ -213,8 +213,9 @@ class PlannerConfig:
     # (planner/rewards.py); learned: the model's reward head (model.reward_head = true).
     reward: str = choice("task", "learned", doc="what scores a candidate")
     precision: str = choice("float32", "bfloat16", doc="the rollout's matmul precision")
-    # On CPU the LSTM cell step and the prior's sample as compiled C loops (planner/kernels.py),
-    # built on first use with the machine's C compiler; false, or no compiler: torch ops.
+    # On CPU the LSTM cell step, the prior's sample and the candidates' noise as compiled C loops
+    # (planner/kernels.py), built on first use with the machine's C compiler; false, or no
+    # compiler: torch ops (and torch.randn).
     native: bool = True
 
     def __post_init__(self):

@@ -26,8 +26,8 @@ API::
   candidates per round x horizon; m x T for every method at the same config).
 
 Modules: planner.py (the search: shooting, CEM, MPPI; latent or action space), rollout.py (the
-fused batched rollout, fp32 or bf16), kernels.py (its LSTM cell step and prior sample as
-compiled C loops, kernels.c, built on first use), rewards.py (the tasks' rewards and the learned
+fused batched rollout, fp32 or bf16), kernels.py (its LSTM cell step, prior sample and
+noise as compiled C loops, kernels.c, built on first use), rewards.py (the tasks' rewards and the learned
 one).
 """
 

@@ -65,7 +65,8 @@ def unavailable() -> str:
 
 
 class Kernels:
-    """The loaded library; :meth:`lstm_cell` is the one call the rollout makes."""
+    """The loaded library: :meth:`lstm_cell` and :meth:`prior_sample` (the rollout's),
+    :meth:`normal` (the planner's noise)."""
 
     def __init__(self, path: Path, openmp: str):
         self.path, self.openmp = path, openmp
@@ -88,16 +89,15 @@ class Kernels:
         h_t, and so is each of up to two ``copies`` like it. CPU tensors only."""
         rows, hidden = cell.shape
         function = self._cell.get(gates.dtype)
-        if function is None or cell.dtype != torch.float32 or any(t.dtype != gates.dtype for t in (h, *copies)):
-            raise ValueError(f"lstm_cell: gates and h bf16 or fp32 alike, cell fp32 (got {gates.dtype}, "
-                             f"{h.dtype}, {cell.dtype})")
-        if gates.shape != (rows, 4 * hidden) or any(t.shape != (rows, hidden) for t in (h, *copies)):
-            raise ValueError(f"lstm_cell: gates {tuple(gates.shape)}, cell {tuple(cell.shape)}, h {tuple(h.shape)}")
+        _require(function is not None and cell.dtype == torch.float32
+                 and all(t.dtype == gates.dtype for t in (h, *copies)),
+                 f"lstm_cell: gates and h bf16 or fp32 alike, cell fp32 (got {gates.dtype}, {h.dtype}, {cell.dtype})")
+        _require(gates.shape == (rows, 4 * hidden) and all(t.shape == (rows, hidden) for t in (h, *copies)),
+                 f"lstm_cell: gates {tuple(gates.shape)}, cell {tuple(cell.shape)}, h {tuple(h.shape)}")
         _require(len(copies) <= 2, "lstm_cell: at most two copies of h")
         _require_cpu("lstm_cell: CPU tensors; gates and cell contiguous, h with unit column stride",
                      contiguous=(gates, cell), rows=(h, *copies))
         function(gates.data_ptr(), cell.data_ptr(), h.data_ptr(), rows, hidden, h.stride(0), *_copies(copies, 2))
-
 
     def prior_sample(self, prior: torch.Tensor, eps: torch.Tensor, z: torch.Tensor, z_row: torch.Tensor,
                      *copies: torch.Tensor) -> None:
@@ -107,27 +107,25 @@ class Kernels:
         copy like ``z_row`` if given."""
         rows, latent = z.shape
         function = self._prior.get(prior.dtype)
-        if function is None or z.dtype != torch.float32 or eps.dtype != torch.float32 or \
-                any(t.dtype != prior.dtype for t in (z_row, *copies)):
-            raise ValueError(f"prior_sample: prior and z_row bf16 or fp32 alike, eps and z fp32 (got {prior.dtype}, "
-                             f"{z_row.dtype}, {eps.dtype}, {z.dtype})")
-        if prior.shape != (rows, 2 * latent) or any(t.shape != (rows, latent) for t in (eps, z_row, *copies)):
-            raise ValueError(f"prior_sample: prior {tuple(prior.shape)}, eps {tuple(eps.shape)}, z {tuple(z.shape)}, "
-                             f"z_row {tuple(z_row.shape)}")
+        _require(function is not None and z.dtype == eps.dtype == torch.float32
+                 and all(t.dtype == prior.dtype for t in (z_row, *copies)),
+                 f"prior_sample: prior and z_row bf16 or fp32 alike, eps and z fp32 (got {prior.dtype}, "
+                 f"{z_row.dtype}, {eps.dtype}, {z.dtype})")
+        _require(prior.shape == (rows, 2 * latent) and all(t.shape == (rows, latent) for t in (eps, z_row, *copies)),
+                 f"prior_sample: prior {tuple(prior.shape)}, eps {tuple(eps.shape)}, z {tuple(z.shape)}, "
+                 f"z_row {tuple(z_row.shape)}")
         _require(len(copies) <= 1, "prior_sample: at most one copy of z")
         _require_cpu("prior_sample: CPU tensors; prior and z contiguous, eps and z_row with unit column stride",
                      contiguous=(prior, z), rows=(eps, z_row, *copies))
         function(prior.data_ptr(), eps.data_ptr(), eps.stride(0), z.data_ptr(), z_row.data_ptr(), z_row.stride(0),
                  rows, latent, LOG_VAR_CLAMP, *_copies(copies, 1))
 
-
     def normal(self, out: torch.Tensor, seed: int) -> torch.Tensor:
         """Fill ``out`` (fp32, contiguous, CPU) with standard normal draws, a function of
         (``seed``, the draw's index) only: Philox4x32-10 and Box-Muller (kernels.c)."""
-        if out.dtype != torch.float32 or not out.is_contiguous() or out.device.type != "cpu":
-            raise ValueError(f"normal: a contiguous fp32 CPU tensor (got {out.dtype}, {out.device})")
-        if not 0 <= seed < 2 ** 64:
-            raise ValueError(f"normal: a seed in [0, 2^64), not {seed}")
+        _require(out.dtype == torch.float32 and out.is_contiguous() and out.device.type == "cpu",
+                 f"normal: a contiguous fp32 CPU tensor (got {out.dtype}, {out.device})")
+        _require(0 <= seed < 2 ** 64, f"normal: a seed in [0, 2^64), not {seed}")
         self._normal(out.data_ptr(), out.numel(), seed)
         return out
 

@@ -219,11 +219,20 @@ class FusedRollout:
                 self.w[name + "_aug"] = torch.cat([self.w[name + "_b"][None], self.w[name]], 0).contiguous()
         self.onednn = {k: torch.ops.mkldnn._reorder_linear_weight(w[k].contiguous().to(self.device, self.dtype))
                        for k in ONEDNN_LAYERS if k in w} if onednn else {}
-        self.contiguous_inputs = self.native is not None and bool(self.onednn)
         self._buffers.clear()
 
-    def _first(self, full: torch.Tensor, name: str, width: int, leaky: bool, out: torch.Tensor) -> torch.Tensor:
-        """A layer on the row buffer's first ``width`` columns after the ones (h; [h, z]; all)."""
+    @property
+    def contiguous_inputs(self) -> bool:
+        """The compiled loops keep contiguous copies of h and [h, z] for oneDNN's linears (which
+        copy a strided input first): with the loops, on oneDNN's path."""
+        return self.native is not None and bool(self.onednn)
+
+    def _first(self, full: torch.Tensor, name: str, width: int, leaky: bool, out: torch.Tensor,
+               copy: torch.Tensor | None = None) -> torch.Tensor:
+        """A layer on the row buffer's first ``width`` columns after the ones (h; [h, z]; all),
+        or on ``copy``, a contiguous copy of those columns where the compiled loops keep one."""
+        if copy is not None:
+            return self._linear(copy, name, leaky)
         if self.ones:
             y = torch.mm(full[:, : 1 + width], self.w[name + "_aug"], out=out)
             return F.leaky_relu_(y, LEAK) if leaky else y
@@ -259,7 +268,8 @@ class FusedRollout:
                 "hz": new(rows, H + Z) if self.contiguous_inputs else None,
                 # The torch ops' cell step (_cell_step) only: fp32 scratch.
                 "tanh_c": new(rows, H, dtype=torch.float32) if self.native is None else None,
-                "gates32": new(rows, 4 * H, dtype=torch.float32) if dt != torch.float32 and self.native is None else None,
+                "gates32": new(rows, 4 * H, dtype=torch.float32) if self.native is None and dt != torch.float32
+                else None,
                 "prior1": out("prior1", rows, M), "prior2": out("prior2", rows, 2 * Z),
                 "heads": out("heads", rows, sum(self.head_widths)),
                 "latents": new(steps, rows, Z, dtype=torch.float32),
@@ -287,9 +297,9 @@ class FusedRollout:
         h_part.copy_(recurrent[0])
         cell.copy_(recurrent[1])
         # The layers on h and on [h, z] read contiguous copies where the loops keep them.
-        h_copy, hz_copy = b["h"], b["hz"]
+        h_copy, hz_copy = (b["h"], b["hz"]) if self.contiguous_inputs else (None, None)
         h_copies = z_copies = ()
-        if self.contiguous_inputs:
+        if hz_copy is not None:
             h_copies, z_copies = (h_copy, hz_copy[:, :H]), (hz_copy[:, H:],)
             for copy in h_copies:
                 copy.copy_(recurrent[0])
@@ -297,8 +307,7 @@ class FusedRollout:
         for t in range(steps):
             z_t = b["latents"][t]
             if self.prior == "sequential":
-                hidden = self._linear(h_copy, "prior1", True) if self.contiguous_inputs else \
-                    self._first(full, "prior1", H, True, b["prior1"])
+                hidden = self._first(full, "prior1", H, True, b["prior1"], h_copy)
                 prior = self._linear(hidden, "prior2", False, b["prior2"])
                 if self.native is not None:  # the else branch, one loop
                     self.native.prior_sample(prior, eps[:, t], z_t, z_part, *z_copies)
@@ -312,9 +321,8 @@ class FusedRollout:
                 for copy in z_copies:
                     copy.copy_(z_t)
             # The heads on [h_{t-1}, z_t], one matmul.
-            heads = self._linear(hz_copy, "heads", False) if self.contiguous_inputs else \
-                self._first(full, "heads", width, False, b["heads"])
-            heads = dict(zip(self.heads, heads.split(self.head_widths, dim=1)))
+            heads = dict(zip(self.heads, self._first(full, "heads", width, False, b["heads"], hz_copy)
+                             .split(self.head_widths, dim=1)))
             if self.space == "latent":
                 action = self._linear(F.leaky_relu_(heads["act1"], LEAK), "act2", False)
                 b["actions"][t].copy_(action)
