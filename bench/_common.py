@@ -49,14 +49,57 @@ def _cpu_model() -> str:
     return ""
 
 
+def _cpu_flags() -> list[str]:
+    """The CPU's vector and matrix extensions that decide the matmuls' speed (x86 Linux)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                flags = set(line.split(":", 1)[1].split())
+                return sorted(f for f in flags if f in ("avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile"))
+    except OSError:
+        pass
+    return []
+
+
 def machine() -> dict:
+    from zforce.common.precision import bf16_native
+
     try:
         load = os.getloadavg()
     except OSError:
         load = None
     return {"platform": platform.platform(), "cpu_count": os.cpu_count(),
             "processor": platform.processor() or _cpu_model(), "cpu_model": _cpu_model(),
+            "cpu_flags": _cpu_flags(), "bf16_native": bf16_native("cpu"),
             "python": platform.python_version(), "loadavg_at_end": load}
+
+
+def bf16_rows(device: str = "cpu", force: bool = False, size: int = 512) -> dict:
+    """Whether a bench times its bf16 rows: where the device has native bf16
+    (common/precision.py), or when ``force``d. Elsewhere a bf16 matmul has no fast kernel (100x
+    slower than fp32 on an AVX2 CPU) and a bf16 plan would take minutes; the returned record
+    says so with the measured time of one (size, size) x (size, size) bf16 matmul over fp32's."""
+    import torch
+
+    from zforce.common.precision import bf16_native
+
+    native = bf16_native(device)
+    record = {"native": native, "run": native or force}
+    if not native:
+        a = torch.randn(size, size, device=device)
+        seconds = {}
+        for dtype in (torch.float32, torch.bfloat16):
+            x = a.to(dtype)
+            torch.mm(x, x)
+            start = time.perf_counter()
+            torch.mm(x, x)
+            seconds[dtype] = time.perf_counter() - start
+        record["matmul_bf16_over_fp32_time"] = seconds[torch.bfloat16] / seconds[torch.float32]
+        record["why"] = (f"no native bf16 on {device} (common/precision.py): a ({size}, {size}) x ({size}, {size}) bf16 "
+                         f"matmul took {record['matmul_bf16_over_fp32_time']:.0f}x fp32's time"
+                         + ("; timed anyway (--force-bf16)" if force else "; bf16 rows skipped (--force-bf16 runs them)"))
+        progress(record["why"])
+    return record
 
 
 def now_iso() -> str:

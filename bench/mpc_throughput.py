@@ -10,6 +10,9 @@ batched, one plan serves N envs for k steps, so steps/s ~ N k / (plan time + N k
 
     python bench/mpc_throughput.py            # HalfCheetah-v5, N = 1, 4, 8
     python bench/mpc_throughput.py --quick
+
+On a device without native bf16 (common/precision.py) the bf16 rows are skipped and the JSON's
+``bf16`` says why (``--force-bf16`` times them anyway).
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
 
-from _common import command, emit, machine, now_iso  # noqa: E402
+from _common import bf16_rows, command, emit, machine, now_iso  # noqa: E402
 from zforce.actors.behaviours.mpc import MPCBehaviour  # noqa: E402
 from zforce.common.config import resolve  # noqa: E402
 from zforce.common.envs import EnvPool  # noqa: E402
@@ -71,10 +74,12 @@ def main() -> None:
     parser.add_argument("--env", default="HalfCheetah-v5")
     parser.add_argument("--envs", type=int, nargs="+", default=[1, 4, 8])
     parser.add_argument("--plans", type=int, default=5, help="plans measured per configuration")
+    parser.add_argument("--force-bf16", action="store_true", help="bf16 rows on a CPU without native bf16 too")
     args = parser.parse_args()
+    bf16 = bf16_rows("cpu", args.force_bf16)
     envs, plans, candidates = ([1, 2], 2, 256) if args.quick else (args.envs, args.plans, 2048)
     rows = {}
-    for precision in ("float32", "bfloat16"):
+    for precision in ("float32", "bfloat16") if bf16["run"] else ("float32",):
         for threads in sorted({1, os.cpu_count() or 1}):
             for n in envs:
                 name = f"{'bf16' if precision == 'bfloat16' else 'fp32'}-{threads}t-N{n}"
@@ -83,7 +88,7 @@ def main() -> None:
                       f"{rows[name]['plan_ms_p50']:.0f} ms, planning {rows[name]['planning_share']:.0%}",
                       file=sys.stderr, flush=True)
     emit({"bench": "mpc_throughput", "env": args.env, "candidates": candidates, "horizon": 20, "execute": 19,
-          "quick": args.quick, "results": rows, "command": command(), "machine": machine(), "date": now_iso()})
+          "quick": args.quick, "results": rows, "bf16": bf16, "command": command(), "machine": machine(), "date": now_iso()})
 
 
 if __name__ == "__main__":

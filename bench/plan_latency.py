@@ -32,6 +32,9 @@ averaged over several start states.
     python bench/plan_latency.py --out bench/results/plan_latency.json
     python bench/plan_latency.py --quick
     python bench/plan_latency.py --compare-native   # + the same plans on the torch ops (native_speedup)
+
+On a device without native bf16 (common/precision.py) the bf16 rows are skipped and the JSON's
+``bf16`` says why (``--force-bf16`` times them anyway: minutes a plan on an AVX2 CPU).
 """
 
 from __future__ import annotations
@@ -50,7 +53,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import command, emit, machine, now_iso, progress  # noqa: E402
+from _common import bf16_rows, command, emit, machine, now_iso, progress  # noqa: E402
 from zforce.common.config import ModelSizes, PlannerConfig  # noqa: E402
 from zforce.common.imitation import NormalisedModel  # noqa: E402
 from zforce.common.model import ModelConfig  # noqa: E402
@@ -173,10 +176,14 @@ def main() -> None:
     parser.add_argument("--compare-native", action="store_true",
                         help="also time each configuration with planner.native = false (the torch ops for the "
                              "cell, the prior's sample and the noise), in the same turns: native_speedup")
+    parser.add_argument("--force-bf16", action="store_true",
+                        help="time the bf16 rows on a device without native bf16 too (minutes a plan)")
     args = parser.parse_args()
+    bf16 = bf16_rows(args.device, args.force_bf16)
+    precisions = {p: v for p, v in PRECISIONS.items() if p == "fp32" or bf16["run"]}
     candidates, horizon, rounds = (256, 5, 2) if args.quick else (2048, 20, args.rounds)
     planner_config = {p: PlannerConfig(candidates=candidates, horizon=horizon, execute=horizon - 1 or 1,
-                                       precision=precision) for p, precision in PRECISIONS.items()}
+                                       precision=precision) for p, precision in precisions.items()}
     threads = sorted({int(t) for t in args.threads.split(",") if t})
     reward = task_reward(ENV_ID)
     rows, fractions, fractions_min, speedups, quality, native_speedup = {}, {}, {}, {}, {}, {}
@@ -184,17 +191,17 @@ def main() -> None:
         model = build_model(SIZES[size_name]).to(args.device)
         config = model.config
         macs = macs_per_step(config) * candidates * horizon
-        planners = {p: Planner(model, planner_config[p], reward=reward, device=args.device) for p in PRECISIONS}
+        planners = {p: Planner(model, planner_config[p], reward=reward, device=args.device) for p in precisions}
         if args.compare_native:  # the same plans with the torch ops instead of planner/kernels.py
             planners.update({f"{p}-torch-ops": Planner(model, dataclasses.replace(planner_config[p], native=False),
-                                                       reward=reward, device=args.device) for p in PRECISIONS})
+                                                       reward=reward, device=args.device) for p in precisions})
         for n_threads in threads:
             torch.set_num_threads(n_threads)
             state = model.model.initial_state(1, device=args.device)
             times = {p: [] for p in planners}
             probes = {p: MatmulProbe(config, candidates, torch.bfloat16 if p == "bf16" else torch.float32,
-                                     args.device) for p in PRECISIONS}
-            probe_times = {p: [] for p in PRECISIONS}
+                                     args.device) for p in precisions}
+            probe_times = {p: [] for p in precisions}
             for p, planner in planners.items():
                 planner.plan(state)  # warm-up: buffers, oneDNN kernels
             for _ in range(rounds):
@@ -209,7 +216,7 @@ def main() -> None:
                         probe_times[p].append(probes[p].seconds())
             # fp32 in both precisions' rollouts (planner/rollout.py): one measurement serves both rows.
             nonlinear_s = nonlinearity_seconds(config, candidates, horizon, args.device)
-            for p in PRECISIONS:
+            for p in precisions:
                 gflops = probes[p].flop / statistics.median(probe_times[p]) / 1e9
                 plan_s = statistics.median(times[p])
                 bound_s = 2 * macs / 1e9 / gflops
@@ -232,23 +239,25 @@ def main() -> None:
                          f"({bound_s / plan_s:.2f} of it; minima {fractions_min[name]:.2f}); "
                          f"the LSTM's sigmoid/tanh alone {nonlinear_s * 1e3:.1f} ms")
             key = f"{size_name}-{n_threads}t"
-            for p in PRECISIONS if args.compare_native else ():
+            for p in precisions if args.compare_native else ():
                 name, torch_ops = f"{size_name}-{p}-{n_threads}t", times[f"{p}-torch-ops"]
                 rows[name].update(torch_ops_plan_s=statistics.median(torch_ops), torch_ops_plan_s_min=min(torch_ops))
                 native_speedup[name] = rows[name]["torch_ops_plan_s"] / rows[name]["plan_s"]
                 progress(f"{name}: the compiled loops {native_speedup[name]:.2f}x faster than the torch ops "
                          f"({rows[name]['torch_ops_plan_s'] * 1e3:.1f} ms)")
-            fp32_s, bf16_s = (rows[f"{size_name}-{p}-{n_threads}t"]["plan_s"] for p in ("fp32", "bf16"))
-            speedups[key] = fp32_s / bf16_s
-            progress(f"{key}: bf16 {speedups[key]:.2f}x faster than fp32")
+            if "bf16" in precisions:
+                fp32_s, bf16_s = (rows[f"{size_name}-{p}-{n_threads}t"]["plan_s"] for p in ("fp32", "bf16"))
+                speedups[key] = fp32_s / bf16_s
+                progress(f"{key}: bf16 {speedups[key]:.2f}x faster than fp32")
         torch.set_num_threads(max(threads))
-        quality[size_name] = choice_quality(model, planner_config["fp32"], args.device)
-        progress(f"{size_name}: bf16 choice quality {quality[size_name]}")
+        if "bf16" in precisions:
+            quality[size_name] = choice_quality(model, planner_config["fp32"], args.device)
+            progress(f"{size_name}: bf16 choice quality {quality[size_name]}")
     result = {
         "bench": "plan_latency", "quick": args.quick, "candidates": candidates, "horizon": horizon, "envs": 1,
         "rounds": rounds, "env_id": ENV_ID, "device": args.device,
         "compute_bound_fraction": fractions, "compute_bound_fraction_min": fractions_min,
-        "bf16_speedup_vs_fp32": speedups, "bf16_choice_quality": quality,
+        "bf16_speedup_vs_fp32": speedups or None, "bf16_choice_quality": quality or None, "bf16": bf16,
         "native_speedup": native_speedup or None, "native": kernels.load() is not None,
         "configs": rows, "sizes": {k: SIZES[k] or "ModelSizes defaults" for k in args.sizes.split(",")},
         "bound": ("the plan's multiply-adds at the measured GFLOP/s of its (m, H+Z+E) x (H+Z+E, 4H) matmul, "

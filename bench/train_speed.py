@@ -25,7 +25,9 @@ tiles); ``bf16_speedup_vs_fp32`` is each model's fp32 step time over its bf16 on
 the same run. So that the speedup is shown not to cost learning, ``learning`` trains the latent
 model from the same seed for a fixed number of steps in each precision on a fixed synthetic
 dataset (a stable linear system driven by a noisy tanh policy, HalfCheetah's shapes) and
-reports the test loss of each, evaluated in fp32 on held-out episodes.
+reports the test loss of each, evaluated in fp32 on held-out episodes. On a CPU without native
+bf16 (common/precision.py) the bf16 rows are skipped and ``bf16_rows`` says why (``--force-bf16``
+times them anyway).
 
 The models take turns step by step and each rate comes from the median step, so that a slow
 spell of a shared machine hits them all alike. ``latent-autograd-loop`` is the straightforward
@@ -51,7 +53,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import command, emit, machine, now_iso  # noqa: E402
+from _common import bf16_rows, command, emit, machine, now_iso  # noqa: E402
 from zforce.common.model import ModelConfig, build_model  # noqa: E402
 from zforce.common.config import ElboConfig  # noqa: E402
 from zforce.learner.elbo import backpropagate, objective, precision_context  # noqa: E402
@@ -207,8 +209,10 @@ def main() -> None:
     parser.add_argument("--learn-steps", type=int, default=200,
                         help="training steps of the fp32-vs-bf16 learning comparison (0: skip it)")
     parser.add_argument("--learn-seeds", type=int, default=2, help="seeds of the learning comparison")
+    parser.add_argument("--force-bf16", action="store_true", help="bf16 rows on a CPU without native bf16 too")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    bf16 = bf16_rows("cpu", args.force_bf16)
     config = ModelConfig(obs_dim=17, act_dim=6, **SIZES[args.sizes])  # HalfCheetah-v5 state/action
     batch, steps, rounds = (8, 50, 3) if args.quick else (32, 250, args.rounds)
     seed = 0
@@ -217,7 +221,7 @@ def main() -> None:
     # The straightforward version: the same maths as a per-step autograd loop, and the cut as a
     # second backward pass (LatentModel.forward(fused=False); learner/elbo.py: backpropagate).
     trainers["latent-autograd-loop"] = Trainer("latent", config, batch, steps, seed, fused=False)
-    for kind in ("latent", "recurrent-decoder"):
+    for kind in ("latent", "recurrent-decoder") if bf16["run"] else ():
         trainers[f"{kind}-bf16"] = Trainer(kind, config, batch, steps, seed, precision="bfloat16")
     results = measure(trainers, rounds)
     for name, rate in results.items():
@@ -230,11 +234,13 @@ def main() -> None:
     # second channel: one more with each loop weight.
     flop_ratio_cut = (3 * flops["latent"] + loop_weights(config)) / (3 * flops["recurrent-decoder"])
     floor = recurrence_floor(config)
-    bf16_speedup = {kind: results[f"{kind}-bf16"] / results[kind] for kind in ("latent", "recurrent-decoder")}
-    print(f"[train_speed] bf16 / fp32: latent {bf16_speedup['latent']:.2f}x faster, recurrent-decoder "
-          f"{bf16_speedup['recurrent-decoder']:.2f}x (amx_bf16: {has_amx_bf16()})", file=sys.stderr, flush=True)
+    bf16_speedup = {kind: results[f"{kind}-bf16"] / results[kind] for kind in ("latent", "recurrent-decoder")
+                    if f"{kind}-bf16" in results} or None
+    if bf16_speedup:
+        print(f"[train_speed] bf16 / fp32: latent {bf16_speedup['latent']:.2f}x faster, recurrent-decoder "
+              f"{bf16_speedup['recurrent-decoder']:.2f}x (amx_bf16: {has_amx_bf16()})", file=sys.stderr, flush=True)
     learn_steps = 5 if args.quick else args.learn_steps
-    learned = (learning(config, ("float32", "bfloat16"), learn_steps, 16, 50 if args.quick else 100,
+    learned = (learning(config, ("float32", "bfloat16") if bf16["run"] else ("float32",), learn_steps, 16, 50 if args.quick else 100,
                         1 if args.quick else args.learn_seeds) if learn_steps else None)
     print(f"[train_speed] latent / recurrent-decoder: {ratio:.2f}x slower (autograd loop: "
           f"{slowdown['latent-autograd-loop']:.2f}x); {flop_ratio:.2f}x the multiply-adds per timestep "
@@ -249,7 +255,7 @@ def main() -> None:
         "time_per_flop_vs_baseline": ratio / flop_ratio, "flop_ratio_with_cut": flop_ratio_cut,
         "time_per_flop_with_cut_vs_baseline": ratio / flop_ratio_cut,
         "flop_ratio_floor_lstms_alone": floor,
-        "bf16_speedup_vs_fp32": bf16_speedup, "amx_bf16": has_amx_bf16(),
+        "bf16_speedup_vs_fp32": bf16_speedup, "amx_bf16": has_amx_bf16(), "bf16_rows": bf16,
         "bf16": "torch.autocast bf16 around forward + objective (learner/elbo.py: precision_context); "
                 "fp32 master weights, gradients and Adam state; the recurrence's cell state and the losses fp32",
         "learning": learned,

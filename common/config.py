@@ -212,7 +212,9 @@ class PlannerConfig:
     # task: the environment's reward written as a function of predicted observations
     # (planner/rewards.py); learned: the model's reward head (model.reward_head = true).
     reward: str = choice("task", "learned", doc="what scores a candidate")
-    precision: str = choice("float32", "bfloat16", doc="the rollout's matmul precision")
+    # auto: bf16 where the device multiplies in bf16 natively (AMX, AVX512-BF16, CUDA), else
+    # fp32 (common/precision.py: elsewhere a bf16 matmul runs 100x slower than fp32).
+    precision: str = choice("float32", "bfloat16", "auto", doc="the rollout's matmul precision")
     # On CPU the LSTM cell step, the prior's sample and the candidates' noise as compiled C loops
     # (planner/kernels.py), built on first use with the machine's C compiler; false, or no
     # compiler: torch ops (and torch.randn).
@@ -247,7 +249,8 @@ class MbrlConfig:
     starts_from_last: int = 64      # pick start states from the newest this-many MPC chunks
     # The exploration reward's terms: the learner's own per-step objective (learner/elbo.py).
     reward_scale: float = 1.0
-    precision: str = choice("float32", "bfloat16", doc="the model update's autocast precision")
+    # auto: bf16 autocast where the learner's device multiplies in bf16 natively, else fp32.
+    precision: str = choice("float32", "bfloat16", "auto", doc="the model update's autocast precision")
 
     def __post_init__(self):
         if not (self.explore_len >= 1 and self.batch_size >= 1 and self.seq_len >= 2

@@ -43,6 +43,7 @@ from zforce.common.config import ElboConfig, RunConfig, to_dict
 from zforce.common.envs import env_spec
 from zforce.common.imitation import NormalisedModel
 from zforce.common.model import ModelConfig
+from zforce.common.precision import resolve_precision
 from zforce.common.policy import make_policy
 from zforce.common.process import StopFlag, drain_until_quiet
 from zforce.common.protocol import ProtocolError, Starts, TrajectoryChunk, Weights, encode, peek
@@ -106,6 +107,8 @@ class MBRLMethod(Method):
         self.config = config
         self.run_dir = Path(run_dir)
         self.device = torch.device(config.learner.device)
+        # "auto": bf16 autocast where this device multiplies in bf16 natively (common/precision.py).
+        self.precision = resolve_precision(config.mbrl.precision, self.device, "mbrl.precision")
         torch.manual_seed(config.seed)
         self.spec = env_spec(config.env)
         if len(self.spec.obs_shape) != 1:
@@ -244,7 +247,7 @@ class MBRLMethod(Method):
         obs, actions, rewards, mask = (t.to(self.device) for t in
                                        (window.obs, window.actions, window.rewards, window.mask))
         extra = {"rewards": rewards} if self.config.model.reward_head else {}
-        with precision_context(cfg.precision, self.device):
+        with precision_context(self.precision, self.device):
             out = self.model(obs, actions, generator=self.generator, **extra)
             elbo_loss, aux_loss, metrics = objective(out, self.config.elbo, self.model_updates, mask)
         self.model_optimizer.zero_grad(set_to_none=True)
@@ -454,6 +457,7 @@ class MBRLMethod(Method):
             "mbrl/replay_fresh_steps": self.replay.fresh_steps,
             "mbrl/ppo_queued_steps": sum(c.steps for c in self.ppo_queue),
             "mbrl/starts_published": self.starts_published, "mbrl/seeded": self.frozen,
+            "mbrl/bf16": self.precision == "bfloat16",  # the model update's autocast (mbrl.precision)
             "mbrl/model_version": self.model_version, "mbrl/policy_version": self.policy_version,
             **self.metrics,
         }

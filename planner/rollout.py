@@ -56,6 +56,7 @@ import torch
 from torch.nn import functional as F
 
 from zforce.common.model import LatentModel
+from zforce.common.precision import resolve_precision
 from zforce.common.recurrence import LOG_VAR_CLAMP
 from zforce.planner import kernels
 
@@ -135,6 +136,8 @@ class FusedRollout:
     def __init__(self, model, precision: str = "float32", device="cpu", space: str = "latent",
                  prior: str = "sequential", learned: bool = False, native: bool = True):
         self.device = torch.device(device)
+        # "auto": bf16 where this device multiplies in it natively, else fp32 (common/precision.py).
+        precision = resolve_precision(precision, self.device, "planner.precision")
         self.dtype = torch.bfloat16 if precision == "bfloat16" else torch.float32
         self.space, self.prior, self.learned = space, prior, learned
         # On CPU the LSTM cell step and the prior's sample as compiled loops (planner/kernels.py)

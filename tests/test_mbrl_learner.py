@@ -342,6 +342,15 @@ def test_mbrl_model_update_in_bfloat16(tmp_path, rollout):
     feed(method, config, rollout[:30], steps_per_chunk=2)
     assert method.model_updates > 0 and np.isfinite(method.metrics["loss/total"])
     assert all(p.dtype == torch.float32 for p in method.model.parameters())  # fp32 master weights
+    assert method.stats()["mbrl/bf16"] is True
+
+
+@pytest.mark.parametrize("is_native,bf16", [(False, False), (True, True)])
+def test_mbrl_auto_precision_trains_in_bf16_only_where_native(tmp_path, monkeypatch, is_native, bf16):
+    from zforce.common import precision
+    monkeypatch.setattr(precision, "bf16_native", lambda device="cpu": is_native)
+    method = MBRLMethod(mbrl_config(precision="auto"), tmp_path)
+    assert method.precision == ("bfloat16" if bf16 else "float32") and method.stats()["mbrl/bf16"] is bf16
 
 
 def test_pi_omega_waits_for_the_model_and_explore_chunks_without_logp_train_the_model_only(tmp_path, rollout):

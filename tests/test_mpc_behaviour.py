@@ -83,6 +83,7 @@ def test_plans_every_k_real_steps_executes_its_latents_in_order_and_real_obs_dri
     segments = behaviour.metrics()
     assert segments["mpc/plans"] == 4 and segments["mpc/plan_ms_p50"] > 0
     assert segments["mpc/native"] is True  # the compiled loops (CI's machines have a C compiler)
+    assert segments["mpc/bf16"] is (behaviour.config.planner.precision == "bfloat16")
     assert segments["mpc/segment_real_return"] is not None and segments["mpc/segment_return_gap"] >= 0
 
 

@@ -16,7 +16,7 @@ recurrent state through the new model over its episode so far (the real observat
 latents executed), so h is the new model's own.
 
 Metrics (``mpc/...``): plan latency, plans made, whether the planner runs its compiled loops
-(``mpc/native``), and the model's honesty per executed segment:
+(``mpc/native``) and in bf16 (``mpc/bf16``), and the model's honesty per executed segment:
 the return the plan predicted for its first k steps against the real return of those steps.
 """
 
@@ -211,6 +211,8 @@ class MPCBehaviour(BaseBehaviour):
             "mpc/plan_ms_p50": latency[len(latency) // 2] if latency else None,
             # The planner's compiled loops (planner/kernels.py) in use, or its torch ops (slower).
             "mpc/native": self.planner is not None and self.planner.rollout.native is not None,
+            # The rollout in bf16 (planner.precision; "auto": where this device has native bf16).
+            "mpc/bf16": self.planner is not None and self.planner.rollout.dtype == torch.bfloat16,
             "mpc/segment_predicted_return": float(np.mean(predicted)) if predicted else None,
             "mpc/segment_real_return": float(np.mean(real)) if real else None,
             # The model's honesty: how far the plan's predicted return of the k executed steps
