@@ -59,7 +59,7 @@ from zforce.common.imitation import NormalisedModel  # noqa: E402
 from zforce.common.model import ModelConfig  # noqa: E402
 from zforce.planner import FusedRollout, Planner, macs_per_step, task_reward  # noqa: E402
 from zforce.planner import kernels  # noqa: E402
-from zforce.planner.rollout import _onednn_for  # noqa: E402
+from zforce.planner.rollout import _ONEDNN_LINEAR, _packed_linear_works  # noqa: E402
 
 SIZES = {"presets": {}, "authors": {"embed": 512, "hidden": 512, "latent": 256, "mlp": 256}}
 PRECISIONS = {"fp32": "float32", "bf16": "bfloat16"}
@@ -94,7 +94,9 @@ class MatmulProbe:
         self.out = torch.empty(rows, n, device=device, dtype=dtype)
         self.flop = 2 * rows * k * n
         self.ways = {"mm": lambda: torch.mm(self.x, self.w, out=self.out)}
-        if _onednn_for(dtype, torch.device(device)):
+        # oneDNN wherever its packed linear runs, also where the rollout takes BLAS (fp32 on AVX2):
+        # the faster of the two sets the bound.
+        if torch.device(device).type == "cpu" and _ONEDNN_LINEAR is not None and _packed_linear_works(dtype):
             packed = torch.ops.mkldnn._reorder_linear_weight(self.w.t().contiguous())
             self.ways["onednn_packed"] = lambda: torch.ops.mkldnn._linear_pointwise(self.x, packed, None, "none", [], "")
         for way in self.ways.values():

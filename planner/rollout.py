@@ -36,10 +36,11 @@ What makes it fast (all of it exact algebra on the model's weights, rebuilt by :
   tensors are transposed views of them. ``precision = bfloat16`` keeps bf16 copies of
   the fused weights (AMX on recent x86) with the LSTM cell state, z, the rewards and the
   returns in fp32.
-- On CPU the large layers (fp32, and bf16 where oneDNN runs it natively) run through oneDNN's
-  linear with the bias (and the leaky ReLU) fused, their weights packed once into oneDNN's
-  blocked layout at load (else every call reorders them: packed, a bf16 (2048, 576) x
-  (576, 1024) matmul took 4-10 % less here; in fp32 the packed oneDNN linear beat torch.mm).
+- On CPU the large layers (fp32 on CPUs with AVX-512, bf16 where oneDNN runs it natively) run
+  through oneDNN's linear with the bias (and the leaky ReLU) fused, their weights packed once
+  into oneDNN's blocked layout at load (else every call reorders them: packed, a bf16 (2048, 576)
+  x (576, 1024) matmul took 4-10 % less here; in fp32 the packed oneDNN linear beat torch.mm
+  with AVX-512, and lost to it on an AVX2 CPU: ``_onednn_fp32``).
 - On CPU the LSTM cell step and the prior's sample are compiled C loops (planner/kernels.py,
   ``native``): one pass each instead of chains of eager ops (``_cell_step`` and the prior's
   four lines stay, for CUDA and machines without a C compiler). There the loops also keep
@@ -76,14 +77,24 @@ def _onednn_bf16() -> bool:
         return False
 
 
+def _onednn_fp32() -> bool:
+    """Whether fp32 goes through oneDNN's packed linear rather than torch's BLAS (MKL): on CPUs
+    with AVX-512 only. Measured on two 2-core AMD EPYC VMs, interleaved plans: with AVX-512
+    (AVX512-BF16) oneDNN beat MKL's sgemm (22-25 against 25-37 ms for the authors' gates matmul,
+    2026-12-20; MKL's dispatch is known to skip its AVX-512 kernels on AMD CPUs, not checked
+    here); with AVX2 only, the plain path was 1.07-1.13x faster over whole plans (2026-12-21).
+    Intel's AVX-512 CPUs take oneDNN too, not compared there."""
+    return bool(torch.cpu._is_avx512_supported())
+
+
 def _onednn_for(dtype: torch.dtype, device: torch.device) -> bool:
     """Whether the rollout's large layers go through oneDNN's linear with packed weights: on
-    CPU, in fp32 wherever oneDNN is built in (it beat torch.mm's sgemm here: 22-25 against
-    25-37 ms for the (2048, 576) x (576, 1024) gates, 1 and 2 threads), in bf16 where oneDNN
-    runs bf16 natively. Elsewhere (CUDA; a CPU without native bf16) the plain path: addmm."""
+    CPU, in fp32 where :func:`_onednn_fp32` says it beats BLAS, in bf16 where oneDNN runs bf16
+    natively. Elsewhere (CUDA; other CPUs) the plain path: addmm."""
     if device.type != "cpu" or _ONEDNN_LINEAR is None:
         return False
-    return (dtype == torch.float32 or _onednn_bf16()) and _packed_linear_works(dtype)
+    wanted = _onednn_fp32() if dtype == torch.float32 else _onednn_bf16()
+    return wanted and _packed_linear_works(dtype)
 
 
 @functools.lru_cache(maxsize=None)

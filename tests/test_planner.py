@@ -99,6 +99,8 @@ def zero_state(model, n):
 def test_rollout_equals_repeated_imagine(space, prior, path, native, monkeypatch):
     if path == "plain":  # addmm, with the column of ones carrying the biases (as on CUDA)
         monkeypatch.setattr(rollout_module, "_onednn_for", lambda dtype, device: False)
+    else:  # oneDNN's packed linear, which fp32 takes only on CPUs with AVX-512
+        monkeypatch.setattr(rollout_module, "_onednn_fp32", lambda: True)
     model = random_model()
     rows, steps = 7, 5
     generator = torch.Generator().manual_seed(1)
