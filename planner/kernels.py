@@ -27,7 +27,8 @@ on CPU is one serial Mersenne Twister, 15-22 ms of a plan's 2.6 M draws.
   loop runs on torch's thread pool and ``torch.set_num_threads`` holds for it (a second OpenMP
   runtime would have its own threads competing for the cores). No libgomp in the process (a
   torch built on another runtime, a platform without /proc): built serial.
-- Checked against the torch ops on a small case before first use; no compiler, a failed build or
+- Checked before first use: the cell and the prior's sample against the torch ops on a small
+  case, the noise against Philox's published answer and a normal's moments; no compiler, a failed build or
   a failed check: ``load()`` is None, and the rollout runs the torch ops (one warning says why).
 """
 
@@ -277,8 +278,22 @@ def _open(compiler: str, libgomp: str) -> Kernels:
     return kernels
 
 
+# Random123's kat_vectors for philox4x32-10: (counter, key) -> the block.
+PHILOX_KNOWN_ANSWER = ([0x243F6A88, 0x85A308D3, 0x13198A2E, 0x03707344], [0xA4093822, 0x299F31D0],
+                       [0xD16CFE09, 0x94FDCCEB, 0x5001E420, 0x24126EA1])
+
+
 def _check(kernels: Kernels) -> None:
-    """The loop against the torch ops on odd sizes, a strided h and saturating inputs."""
+    """The loops against the torch ops on odd sizes, a strided h and saturating inputs; the
+    noise against Philox's published answer and the first two moments of a normal."""
+    counter, key, block = PHILOX_KNOWN_ANSWER
+    if kernels.philox(counter, key) != block:
+        raise RuntimeError("the compiled Philox4x32-10 is off Random123's known answer")
+    draws = kernels.normal(torch.empty(2 ** 14 + 3), seed=1).double()  # the tail past the last block too
+    # 6 and 9 standard errors: a sound loop never fails this, a broken one (zeros, uniforms) does.
+    if not (draws.isfinite().all() and abs(draws.mean()) < 0.05 and abs(draws.std() - 1) < 0.05):
+        raise RuntimeError(f"the compiled normal draws are not standard normal (mean {draws.mean():.3g}, "
+                           f"std {draws.std():.3g})")
     generator = torch.Generator().manual_seed(0)
     rows, hidden = 37, 19
     for dtype, tolerance in ((torch.float32, 1e-5), (torch.bfloat16, 1e-2)):

@@ -4,6 +4,8 @@ fallback to the torch ops where no compiler is at hand."""
 
 from __future__ import annotations
 
+import copy
+import ctypes
 import os
 import subprocess
 import sys
@@ -223,6 +225,28 @@ def test_philox_matches_the_published_known_answers(native):
               [0xD16CFE09, 0x94FDCCEB, 0x5001E420, 0x24126EA1])]
     for counter, key, want in cases:
         assert native.philox(counter, key) == want
+
+
+def test_the_load_time_check_refuses_a_wrong_noise_loop(native):
+    """kernels._check (run before the loops are used) covers the noise: a generator that gives
+    the wrong Philox block, or draws that are not standard normal, is refused."""
+    kernels._check(native)
+    wrong_block = copy.copy(native)
+    wrong_block._philox = lambda counter, key, out: None  # leaves the block zero
+    with pytest.raises(RuntimeError, match="Philox"):
+        kernels._check(wrong_block)
+    zeros = copy.copy(native)
+    zeros._normal = lambda pointer, count, seed: ctypes.memset(pointer, 0, count * 4)
+    with pytest.raises(RuntimeError, match="standard normal"):
+        kernels._check(zeros)
+    def fill_uniform(pointer, count, seed):
+        values = torch.rand(count)  # held until the copy is done
+        ctypes.memmove(pointer, values.data_ptr(), count * 4)
+
+    uniform = copy.copy(native)
+    uniform._normal = fill_uniform
+    with pytest.raises(RuntimeError, match="standard normal"):
+        kernels._check(uniform)
 
 
 def test_normal_draws_are_standard_normal(native):
