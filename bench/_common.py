@@ -39,26 +39,27 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def _cpu_model() -> str:
+def _cpuinfo(field: str) -> str:
+    """The first value of ``field`` in /proc/cpuinfo ("" where there is none: not Linux, not x86)."""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.lower().startswith("model name"):
+            if line.lower().startswith(field):
                 return line.split(":", 1)[1].strip()
     except OSError:
         pass
     return ""
 
 
-def _cpu_flags() -> list[str]:
+def _cpu_model() -> str:
+    return _cpuinfo("model name")
+
+
+MATMUL_FLAGS = ("avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile")
+
+
+def cpu_flags() -> list[str]:
     """The CPU's vector and matrix extensions that decide the matmuls' speed (x86 Linux)."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags"):
-                flags = set(line.split(":", 1)[1].split())
-                return sorted(f for f in flags if f in ("avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile"))
-    except OSError:
-        pass
-    return []
+    return sorted(set(_cpuinfo("flags").split()) & set(MATMUL_FLAGS))
 
 
 def machine() -> dict:
@@ -70,7 +71,7 @@ def machine() -> dict:
         load = None
     return {"platform": platform.platform(), "cpu_count": os.cpu_count(),
             "processor": platform.processor() or _cpu_model(), "cpu_model": _cpu_model(),
-            "cpu_flags": _cpu_flags(), "bf16_native": bf16_native("cpu"),
+            "cpu_flags": cpu_flags(), "bf16_native": bf16_native("cpu"),
             "python": platform.python_version(), "loadavg_at_end": load}
 
 

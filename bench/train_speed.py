@@ -53,7 +53,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import bf16_rows, command, emit, machine, now_iso  # noqa: E402
+from _common import bf16_rows, command, cpu_flags, emit, machine, now_iso  # noqa: E402
 from zforce.common.model import ModelConfig, build_model  # noqa: E402
 from zforce.common.config import ElboConfig  # noqa: E402
 from zforce.learner.elbo import backpropagate, objective, precision_context  # noqa: E402
@@ -188,13 +188,6 @@ def learning(config: ModelConfig, precisions: tuple[str, ...], iterations: int, 
             "evaluated_in": "float32", **result}
 
 
-def has_amx_bf16() -> bool:
-    try:
-        return "amx_bf16" in Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return False
-
-
 # Model sizes: this project's defaults (the presets'), and the authors' HalfCheetah model
 # (../shared/REFERENCE.md: embedding 512, LSTM 512, z 256, MLP 256).
 SIZES = {"default": {}, "authors": {"embed": 512, "hidden": 512, "latent": 256, "mlp": 256}}
@@ -213,6 +206,8 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     bf16 = bf16_rows("cpu", args.force_bf16)
+    precisions = ("float32", "bfloat16") if bf16["run"] else ("float32",)
+    amx_bf16 = "amx_bf16" in cpu_flags()
     config = ModelConfig(obs_dim=17, act_dim=6, **SIZES[args.sizes])  # HalfCheetah-v5 state/action
     batch, steps, rounds = (8, 50, 3) if args.quick else (32, 250, args.rounds)
     seed = 0
@@ -221,7 +216,7 @@ def main() -> None:
     # The straightforward version: the same maths as a per-step autograd loop, and the cut as a
     # second backward pass (LatentModel.forward(fused=False); learner/elbo.py: backpropagate).
     trainers["latent-autograd-loop"] = Trainer("latent", config, batch, steps, seed, fused=False)
-    for kind in ("latent", "recurrent-decoder") if bf16["run"] else ():
+    for kind in ("latent", "recurrent-decoder") if "bfloat16" in precisions else ():
         trainers[f"{kind}-bf16"] = Trainer(kind, config, batch, steps, seed, precision="bfloat16")
     results = measure(trainers, rounds)
     for name, rate in results.items():
@@ -234,13 +229,13 @@ def main() -> None:
     # second channel: one more with each loop weight.
     flop_ratio_cut = (3 * flops["latent"] + loop_weights(config)) / (3 * flops["recurrent-decoder"])
     floor = recurrence_floor(config)
-    bf16_speedup = {kind: results[f"{kind}-bf16"] / results[kind] for kind in ("latent", "recurrent-decoder")
-                    if f"{kind}-bf16" in results} or None
+    bf16_speedup = ({kind: results[f"{kind}-bf16"] / results[kind] for kind in ("latent", "recurrent-decoder")}
+                    if "bfloat16" in precisions else None)
     if bf16_speedup:
         print(f"[train_speed] bf16 / fp32: latent {bf16_speedup['latent']:.2f}x faster, recurrent-decoder "
-              f"{bf16_speedup['recurrent-decoder']:.2f}x (amx_bf16: {has_amx_bf16()})", file=sys.stderr, flush=True)
+              f"{bf16_speedup['recurrent-decoder']:.2f}x (amx_bf16: {amx_bf16})", file=sys.stderr, flush=True)
     learn_steps = 5 if args.quick else args.learn_steps
-    learned = (learning(config, ("float32", "bfloat16") if bf16["run"] else ("float32",), learn_steps, 16, 50 if args.quick else 100,
+    learned = (learning(config, precisions, learn_steps, 16, 50 if args.quick else 100,
                         1 if args.quick else args.learn_seeds) if learn_steps else None)
     print(f"[train_speed] latent / recurrent-decoder: {ratio:.2f}x slower (autograd loop: "
           f"{slowdown['latent-autograd-loop']:.2f}x); {flop_ratio:.2f}x the multiply-adds per timestep "
@@ -255,7 +250,7 @@ def main() -> None:
         "time_per_flop_vs_baseline": ratio / flop_ratio, "flop_ratio_with_cut": flop_ratio_cut,
         "time_per_flop_with_cut_vs_baseline": ratio / flop_ratio_cut,
         "flop_ratio_floor_lstms_alone": floor,
-        "bf16_speedup_vs_fp32": bf16_speedup, "amx_bf16": has_amx_bf16(), "bf16_rows": bf16,
+        "bf16_speedup_vs_fp32": bf16_speedup, "amx_bf16": amx_bf16, "bf16_rows": bf16,
         "bf16": "torch.autocast bf16 around forward + objective (learner/elbo.py: precision_context); "
                 "fp32 master weights, gradients and Adam state; the recurrence's cell state and the losses fp32",
         "learning": learned,
