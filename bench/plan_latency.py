@@ -59,7 +59,7 @@ from zforce.common.imitation import NormalisedModel  # noqa: E402
 from zforce.common.model import ModelConfig  # noqa: E402
 from zforce.planner import FusedRollout, Planner, macs_per_step, task_reward  # noqa: E402
 from zforce.planner import kernels  # noqa: E402
-from zforce.planner.rollout import _ONEDNN_LINEAR, _packed_linear_works  # noqa: E402
+from zforce.planner.rollout import _onednn_runs  # noqa: E402
 
 SIZES = {"presets": {}, "authors": {"embed": 512, "hidden": 512, "latent": 256, "mlp": 256}}
 PRECISIONS = {"fp32": "float32", "bf16": "bfloat16"}
@@ -96,7 +96,7 @@ class MatmulProbe:
         self.ways = {"mm": lambda: torch.mm(self.x, self.w, out=self.out)}
         # oneDNN wherever its packed linear runs, also where the rollout takes BLAS (fp32 on AVX2):
         # the faster of the two sets the bound.
-        if torch.device(device).type == "cpu" and _ONEDNN_LINEAR is not None and _packed_linear_works(dtype):
+        if _onednn_runs(dtype, torch.device(device)):
             packed = torch.ops.mkldnn._reorder_linear_weight(self.w.t().contiguous())
             self.ways["onednn_packed"] = lambda: torch.ops.mkldnn._linear_pointwise(self.x, packed, None, "none", [], "")
         for way in self.ways.values():

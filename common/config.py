@@ -19,6 +19,10 @@ from typing import Any
 
 from zforce.common.protocol import MAX_TRAJ_BYTES
 
+# The matmul precisions a component may ask for (common/precision.py resolves "auto").
+PRECISIONS = ("float32", "bfloat16", "auto")
+
+
 class ConfigError(ValueError):
     """A config a user wrote wrong; the message says which key and what is allowed."""
 
@@ -214,7 +218,7 @@ class PlannerConfig:
     reward: str = choice("task", "learned", doc="what scores a candidate")
     # auto: bf16 where the device multiplies in bf16 natively (AMX, AVX512-BF16, CUDA), else
     # fp32 (common/precision.py: elsewhere a bf16 matmul runs 100x slower than fp32).
-    precision: str = choice("float32", "bfloat16", "auto", doc="the rollout's matmul precision")
+    precision: str = choice(*PRECISIONS, doc="the rollout's matmul precision")
     # On CPU the LSTM cell step, the prior's sample and the candidates' noise as compiled C loops
     # (planner/kernels.py), built on first use with the machine's C compiler; false, or no
     # compiler: torch ops (and torch.randn).
@@ -250,7 +254,7 @@ class MbrlConfig:
     # The exploration reward's terms: the learner's own per-step objective (learner/elbo.py).
     reward_scale: float = 1.0
     # auto: bf16 autocast where the learner's device multiplies in bf16 natively, else fp32.
-    precision: str = choice("float32", "bfloat16", "auto", doc="the model update's autocast precision")
+    precision: str = choice(*PRECISIONS, doc="the model update's autocast precision")
 
     def __post_init__(self):
         if not (self.explore_len >= 1 and self.batch_size >= 1 and self.seq_len >= 2

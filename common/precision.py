@@ -25,9 +25,9 @@ import platform
 
 import torch
 
-log = logging.getLogger(__name__)
+from zforce.common.config import PRECISIONS
 
-PRECISIONS = ("float32", "bfloat16", "auto")
+log = logging.getLogger(__name__)
 
 
 def bf16_native(device="cpu") -> bool:
@@ -41,12 +41,18 @@ def bf16_native(device="cpu") -> bool:
 
 
 @functools.lru_cache(maxsize=None)
-def _cpu_bf16_native() -> bool:
+def onednn_bf16() -> bool:
+    """Whether oneDNN runs bf16 on this CPU at all: natively (AVX512-BF16, AMX, Arm's bf16) or
+    emulated through fp32 (AVX-512 without them). Without it torch's bf16 matmul has no fast kernel."""
     try:
-        onednn = torch.backends.mkldnn.is_available() and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+        return torch.backends.mkldnn.is_available() and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
     except (AttributeError, RuntimeError):
         return False
-    if not onednn:
+
+
+@functools.lru_cache(maxsize=None)
+def _cpu_bf16_native() -> bool:
+    if not onednn_bf16():
         return False
     if platform.machine().lower() in ("x86_64", "amd64", "i386", "i686"):
         return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
@@ -67,6 +73,7 @@ def resolve_precision(precision: str, device="cpu", key: str = "precision") -> s
 
 @functools.lru_cache(maxsize=None)
 def _warn_once(key: str, device: str) -> None:
-    log.warning("%s = 'bfloat16' on %s, which has no native bf16 (no AVX512-BF16 or AMX on this CPU): its bf16 "
-                "matmuls run far slower than fp32 (100x on an AVX2 CPU); set %s = 'auto' or 'float32'",
-                key, device, key)
+    why = ("this GPU does not support bf16" if device.startswith("cuda") else
+           "this CPU has no AVX512-BF16 or AMX" if device == "cpu" else "no native bf16 here")
+    log.warning("%s = 'bfloat16' on %s, which has no native bf16 (%s): its bf16 matmuls run far slower "
+                "than fp32 (100x on an AVX2 CPU); set %s = 'auto' or 'float32'", key, device, why, key)

@@ -57,7 +57,7 @@ import torch
 from torch.nn import functional as F
 
 from zforce.common.model import LatentModel
-from zforce.common.precision import resolve_precision
+from zforce.common.precision import onednn_bf16, resolve_precision
 from zforce.common.recurrence import LOG_VAR_CLAMP
 from zforce.planner import kernels
 
@@ -67,14 +67,6 @@ ONEDNN_LAYERS = ("gates", "heads", "prior1", "prior2", "embed", "act2", "rew2")
 # oneDNN's fused linear + pointwise op (what torch.compile emits on CPU); absent in builds without it.
 _ONEDNN_LINEAR = getattr(getattr(torch.ops, "mkldnn", None), "_linear_pointwise", None) \
     if torch.backends.mkldnn.is_available() else None
-
-
-def _onednn_bf16() -> bool:
-    """Whether oneDNN runs bf16 natively here (AVX512-BF16 or AMX); else the plain path."""
-    try:
-        return _ONEDNN_LINEAR is not None and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
-    except (AttributeError, RuntimeError):
-        return False
 
 
 def _onednn_fp32() -> bool:
@@ -87,14 +79,18 @@ def _onednn_fp32() -> bool:
     return bool(torch.cpu._is_avx512_supported())
 
 
+def _onednn_runs(dtype: torch.dtype, device: torch.device) -> bool:
+    """Whether oneDNN's packed linear runs here in ``dtype`` at all (CPU, built in, right on a tiny case)."""
+    return device.type == "cpu" and _ONEDNN_LINEAR is not None and _packed_linear_works(dtype)
+
+
 def _onednn_for(dtype: torch.dtype, device: torch.device) -> bool:
-    """Whether the rollout's large layers go through oneDNN's linear with packed weights: on
-    CPU, in fp32 where :func:`_onednn_fp32` says it beats BLAS, in bf16 where oneDNN runs bf16
-    natively. Elsewhere (CUDA; other CPUs) the plain path: addmm."""
-    if device.type != "cpu" or _ONEDNN_LINEAR is None:
-        return False
-    wanted = _onednn_fp32() if dtype == torch.float32 else _onednn_bf16()
-    return wanted and _packed_linear_works(dtype)
+    """Whether the rollout's large layers go through oneDNN's linear with packed weights: where
+    it runs (:func:`_onednn_runs`), in fp32 where :func:`_onednn_fp32` says it beats BLAS, in
+    bf16 where oneDNN runs bf16 (natively, or emulated on AVX-512 without AVX512-BF16:
+    common/precision.py, ``onednn_bf16``). Elsewhere (CUDA; other CPUs) the plain path: addmm."""
+    wanted = _onednn_fp32() if dtype == torch.float32 else onednn_bf16()
+    return wanted and _onednn_runs(dtype, device)
 
 
 @functools.lru_cache(maxsize=None)
