@@ -79,11 +79,23 @@ static inline float float_to_float(float f) { return f; }
 /* Each loop in bf16 (uint16_t storage) and in fp32, from one definition: `type` is the storage of
  * the gates, h and z, `load` and `store` convert it to and from fp32 registers. */
 
-/* One LSTM step over `rows` rows. gates (rows, 4H), contiguous; cell (rows, H) fp32,
- * contiguous, updated in place; h (rows, H) written with row stride h_stride (the row buffer's
- * h part), and into copy0 and copy1 (row strides in bytes; NULL: none). */
+/* One LSTM step over `rows` rows. gates (rows, 4H), contiguous, plus bias (4H, fp32: the gates'
+ * bias where their matmul left it out, else zeros; one loop, so that it vectorises); cell (rows, H) fp32, contiguous, updated in place; h
+ * (rows, H) written with row stride h_stride (the row buffer's h part), and into copy0 and copy1
+ * (row strides in bytes; NULL: none). */
 #define DEFINE_LSTM_CELL(suffix, type, load, store)                                                  \
-    void zforce_lstm_cell_##suffix(const type *restrict gates, float *restrict cell, type *restrict h, \
+    /* One row, its pointers restrict-qualified parameters (so is the prior's sample): inside the \
+     * OpenMP loop's outlined body the compiler could not tell the bias from the fp32 row written, \
+     * and did not vectorise the loop. */                                                          \
+    static inline void cell_row_##suffix(const type *restrict g, const float *restrict b, float *restrict c, \
+                                         type *restrict out, int64_t hidden) {                         \
+        for (int64_t j = 0; j < hidden; j++)                                                           \
+            out[j] = store(cell_update(load(g[j]) + b[j], load(g[hidden + j]) + b[hidden + j],          \
+                                       load(g[2 * hidden + j]) + b[2 * hidden + j],                    \
+                                       load(g[3 * hidden + j]) + b[3 * hidden + j], &c[j]));           \
+    }                                                                                                  \
+    void zforce_lstm_cell_##suffix(const type *restrict gates, const float *restrict bias,            \
+                                   float *restrict cell, type *restrict h,                             \
                                    int64_t rows, int64_t hidden, int64_t h_stride,                     \
                                    void *copy0, int64_t copy0_stride, void *copy1, int64_t copy1_stride) { \
         _Pragma("omp parallel for schedule(static) if (rows * hidden >= 32768)")                       \
@@ -91,39 +103,105 @@ static inline float float_to_float(float f) { return f; }
             const type *g = gates + r * 4 * hidden;                                                    \
             float *c = cell + r * hidden;                                                              \
             type *out = h + r * h_stride;                                                              \
-            for (int64_t j = 0; j < hidden; j++)                                                       \
-                out[j] = store(cell_update(load(g[j]), load(g[hidden + j]), load(g[2 * hidden + j]),  \
-                                           load(g[3 * hidden + j]), &c[j]));                           \
+            cell_row_##suffix(g, bias, c, out, hidden);                                                \
             copy_row(copy0, copy0_stride, r, out, hidden * sizeof *out);                               \
             copy_row(copy1, copy1_stride, r, out, hidden * sizeof *out);                               \
         }                                                                                              \
     }
 
 /* z_t = mean + exp(log_var / 2) eps_t from the prior's output layer, log_var clamped to
- * [-clamp, clamp] (as common/recurrence.py): prior (rows, 2Z) = [mean, log_var], contiguous;
- * eps (rows, Z) fp32 with row stride eps_stride; z (rows, Z) fp32, contiguous (the rollout's
- * z_t); z_row (rows, Z) with row stride row_stride (the row buffer's z part), and copy0 (row
- * stride in bytes; NULL: none). */
+ * [-clamp, clamp] (as common/recurrence.py): prior (rows, 2Z) = [mean, log_var], contiguous,
+ * plus bias (2Z, fp32: the layer's bias where its matmul left it out, else zeros); eps (rows, Z) fp32
+ * with row stride eps_stride; z (rows, Z) fp32, contiguous (the rollout's z_t); z_row (rows, Z)
+ * with row stride row_stride (the row buffer's z part), and copy0 (row stride in bytes; NULL:
+ * none). */
 #define DEFINE_PRIOR_SAMPLE(suffix, type, load, store)                                                 \
-    void zforce_prior_sample_##suffix(const type *restrict prior, const float *restrict eps, int64_t eps_stride, \
+    static inline void prior_row_##suffix(const type *restrict p, const float *restrict b,              \
+                                          const float *restrict e, float *restrict z, type *restrict out, \
+                                          int64_t latent, float clamp) {                                \
+        for (int64_t j = 0; j < latent; j++) {                                                          \
+            float log_var = load(p[latent + j]) + b[latent + j];                                        \
+            log_var = log_var > clamp ? clamp : log_var;                                                \
+            log_var = log_var < -clamp ? -clamp : log_var;                                              \
+            float z_t = load(p[j]) + b[j] + exp_neg(-0.5f * log_var) * e[j];                            \
+            z[j] = z_t;                                                                                 \
+            out[j] = store(z_t);                                                                        \
+        }                                                                                               \
+    }                                                                                                   \
+    void zforce_prior_sample_##suffix(const type *restrict prior, const float *restrict bias,           \
+                                      const float *restrict eps, int64_t eps_stride,                    \
                                       float *restrict z, type *restrict z_row, int64_t row_stride,       \
                                       int64_t rows, int64_t latent, float clamp, void *copy0,           \
                                       int64_t copy0_stride) {                                           \
         _Pragma("omp parallel for schedule(static) if (rows * latent >= 32768)")                        \
         for (int64_t r = 0; r < rows; r++) {                                                            \
-            const type *p = prior + r * 2 * latent;                                                     \
             type *out = z_row + r * row_stride;                                                         \
-            for (int64_t j = 0; j < latent; j++) {                                                      \
-                float log_var = load(p[latent + j]);                                                    \
-                log_var = log_var > clamp ? clamp : log_var;                                            \
-                log_var = log_var < -clamp ? -clamp : log_var;                                          \
-                float z_t = load(p[j]) + exp_neg(-0.5f * log_var) * eps[r * eps_stride + j];           \
-                z[r * latent + j] = z_t;                                                                \
-                out[j] = store(z_t);                                                                    \
-            }                                                                                           \
+            prior_row_##suffix(prior + r * 2 * latent, bias, eps + r * eps_stride, z + r * latent, out, \
+                               latent, clamp);                                                          \
             copy_row(copy0, copy0_stride, r, out, latent * sizeof *out);                                \
         }                                                                                               \
     }
+
+/* ------------------------------------------------------------------- the fp32 layers' ends
+ * On the rollout's fp32 BLAS path (planner/rollout.py, FusedRollout.folded) the matmuls run bare
+ * (sgemm, beta = 0) and each layer's bias, and its leaky ReLU, are applied by the loop that next
+ * reads its output: the cell step and the prior's sample take a bias (above), these two the rest.
+ * An addmm writes the broadcast bias into its output before the sgemm adds to it, and an
+ * in-place leaky ReLU is one more pass over it. */
+
+static inline float leaky(float v, float leak) { return v > 0.0f ? v : v * leak; }
+
+/* y = leaky(y + bias) in place: y (rows, n) with row stride y_stride (a column block of a buffer). */
+void zforce_bias_leaky_fp32(float *restrict y, int64_t y_stride, const float *restrict bias, int64_t rows,
+                            int64_t n, float leak) {
+#pragma omp parallel for schedule(static) if (rows * n >= 65536)
+    for (int64_t r = 0; r < rows; r++) {
+        float *row = y + r * y_stride;
+        for (int64_t j = 0; j < n; j++)
+            row[j] = leaky(row[j] + bias[j], leak);
+    }
+}
+
+/* Four outputs of two rows: y0[o + i], y1[o + i] = x0 . w_(o + i) + b2[o + i], i < count <= 4
+ * (a count under 4 repeats the first output's weights in the unused lanes). Each x and w vector
+ * loaded feeds two or four multiply-adds. */
+static inline void head_block(const float *restrict x0, const float *restrict x1, const float *restrict w,
+                              int64_t k, int64_t o, int64_t count, const float *restrict b2,
+                              float *restrict y0, float *restrict y1) {
+    const float *w0 = w + o * k;
+    const float *w1 = w0 + (count > 1) * k, *w2 = w0 + (count > 2) * 2 * k, *w3 = w0 + (count > 3) * 3 * k;
+    float a0 = 0.0f, a1 = 0.0f, a2 = 0.0f, a3 = 0.0f, c0 = 0.0f, c1 = 0.0f, c2 = 0.0f, c3 = 0.0f;
+#pragma omp simd reduction(+ : a0, a1, a2, a3, c0, c1, c2, c3)
+    for (int64_t j = 0; j < k; j++) {
+        float u = x0[j], v = x1[j];
+        a0 += u * w0[j], a1 += u * w1[j], a2 += u * w2[j], a3 += u * w3[j];
+        c0 += v * w0[j], c1 += v * w1[j], c2 += v * w2[j], c3 += v * w3[j];
+    }
+    float a[4] = {a0, a1, a2, a3}, c[4] = {c0, c1, c2, c3};
+    for (int64_t i = 0; i < count; i++)
+        y0[o + i] = a[i] + b2[o + i], y1[o + i] = c[i] + b2[o + i];
+}
+
+/* A head's narrow output layer on its first layer's bare output: y = leaky(x + b1) w^T + b2.
+ * x (rows, k) with row stride x_stride (the head's column block); b1 (k); w (n, k), contiguous
+ * (nn.Linear's layout); b2 (n); y (rows, n) with row stride y_stride. For the action decoder's
+ * and the reward head's few outputs, where a (rows, k) x (k, n) sgemm with n of 1-17 ran at a
+ * tenth of its speed (0.9 ms at (2048, 256) x (256, 6), fp32, one thread, 2026-12-21). */
+void zforce_head_fp32(const float *restrict x, int64_t x_stride, const float *restrict b1, const float *restrict w,
+                      const float *restrict b2, float *restrict y, int64_t y_stride, int64_t rows, int64_t k,
+                      int64_t n, float leak) {
+#pragma omp parallel for schedule(static) if (rows * k * n >= 262144)
+    for (int64_t pair = 0; pair < (rows + 1) / 2; pair++) {
+        int64_t r0 = 2 * pair, r1 = r0 + 1 < rows ? r0 + 1 : r0;  /* an odd last row pairs with itself */
+        float act[2][k];
+        for (int64_t j = 0; j < k; j++) {
+            act[0][j] = leaky(x[r0 * x_stride + j] + b1[j], leak);
+            act[1][j] = leaky(x[r1 * x_stride + j] + b1[j], leak);
+        }
+        for (int64_t o = 0; o < n; o += 4)
+            head_block(act[0], act[1], w, k, o, n - o < 4 ? n - o : 4, b2, y + r0 * y_stride, y + r1 * y_stride);
+    }
+}
 
 DEFINE_LSTM_CELL(bf16, uint16_t, bf16_to_float, float_to_bf16)
 DEFINE_LSTM_CELL(fp32, float, float_to_float, float_to_float)

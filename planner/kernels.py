@@ -10,6 +10,11 @@ h once. It is plain C (no torch headers): one compiler call of well under a seco
     native.lstm_cell(gates, cell, h)   # gates (B, 4H), cell (B, H) fp32 in place, h (B, H) out
     native.prior_sample(prior, eps, z, z_row)   # z_t = mean + sigma eps_t into z (fp32) and z_row
     native.normal(out, seed)           # out (fp32) filled with N(0, 1) draws: Philox4x32-10, Box-Muller
+    native.bias_leaky(y, bias, leak)   # y = leaky_relu(y + bias) in place (fp32, a column block)
+    native.head(x, b1, w, b2, out, leak)   # out = leaky_relu(x + b1) w^T + b2: a narrow output layer
+
+The cell step and the prior's sample also take the bias their matmul left out (``bias=``), and
+with the last two make the fp32 BLAS path's layer ends (planner/rollout.py, ``folded``).
 
 The prior's sample (a cast, a clamp, an exp, a multiply-add and a cast back, over (B, 2Z)) is
 one loop the same way. The candidates' noise comes from a counter-based generator (Philox4x32-10,
@@ -27,8 +32,8 @@ on CPU is one serial Mersenne Twister, 15-22 ms of a plan's 2.6 M draws.
   loop runs on torch's thread pool and ``torch.set_num_threads`` holds for it (a second OpenMP
   runtime would have its own threads competing for the cores). No libgomp in the process (a
   torch built on another runtime, a platform without /proc): built serial.
-- Checked before first use: the cell and the prior's sample against the torch ops on a small
-  case, the noise against Philox's published answer and a normal's moments; no compiler, a failed build or
+- Checked before first use: the cell and the prior's sample (with and without a bias), the
+  head and the bias pass against the torch ops on small cases, the noise against Philox's published answer and a normal's moments; no compiler, a failed build or
   a failed check: ``load()`` is None, and the rollout runs the torch ops (one warning says why).
 """
 
@@ -38,6 +43,7 @@ import contextlib
 import ctypes
 import functools
 import hashlib
+import itertools
 import logging
 import os
 import platform
@@ -48,14 +54,17 @@ import tempfile
 from pathlib import Path
 
 import torch
+from torch.nn import functional as F
 
-from zforce.common.recurrence import LOG_VAR_CLAMP
+from zforce.common.recurrence import LEAKY_SLOPE as LEAK, LOG_VAR_CLAMP
 
 log = logging.getLogger(__name__)
 
 SOURCE = Path(__file__).with_name("kernels.c")
 # No -ffast-math: NaN and inf keep their meaning; these two only let the loops vectorise.
-FLAGS = ["-O3", "-march=native", "-fPIC", "-fno-trapping-math", "-fno-math-errno"]
+# -fopenmp-simd: the heads' dot products are `omp simd` reductions (vectorised in any build, no
+# OpenMP runtime needed).
+FLAGS = ["-O3", "-march=native", "-fPIC", "-fno-trapping-math", "-fno-math-errno", "-fopenmp-simd"]
 BUILD_TIMEOUT_S = 120.0
 _unavailable = ""
 
@@ -73,21 +82,28 @@ class Kernels:
         self.path, self.openmp = path, openmp
         library = ctypes.CDLL(str(path))
         self._cell, self._prior = {}, {}
+        self._zeros: dict[int, torch.Tensor] = {}  # the cell's and the prior's bias where none is given
         pointer, size = ctypes.c_void_p, ctypes.c_int64
         for dtype, suffix in ((torch.bfloat16, "bf16"), (torch.float32, "fp32")):
             self._cell[dtype] = _declare(library, f"zforce_lstm_cell_{suffix}",
-                                         [pointer] * 3 + [size] * 3 + [pointer, size] * 2)
+                                         [pointer] * 4 + [size] * 3 + [pointer, size] * 2)
             self._prior[dtype] = _declare(library, f"zforce_prior_sample_{suffix}",
-                                          [pointer, pointer, size, pointer, pointer, size, size, size, ctypes.c_float,
-                                           pointer, size])
+                                          [pointer, pointer, pointer, size, pointer, pointer, size, size, size,
+                                           ctypes.c_float, pointer, size])
+        self._bias_leaky = _declare(library, "zforce_bias_leaky_fp32", [pointer, size, pointer, size, size,
+                                                                        ctypes.c_float])
+        self._head = _declare(library, "zforce_head_fp32", [pointer, size, pointer, pointer, pointer, pointer, size,
+                                                            size, size, size, ctypes.c_float])
         self._normal = _declare(library, "zforce_normal", [pointer, size, ctypes.c_uint64])
         self._philox = _declare(library, "zforce_philox4x32_10", [pointer] * 3)
 
-    def lstm_cell(self, gates: torch.Tensor, cell: torch.Tensor, h: torch.Tensor, *copies: torch.Tensor) -> None:
+    def lstm_cell(self, gates: torch.Tensor, cell: torch.Tensor, h: torch.Tensor, *copies: torch.Tensor,
+                  bias: torch.Tensor | None = None) -> None:
         """One LSTM cell step: gates (B, 4H) contiguous, in the rollout's (i, f, o, g) order with
-        the g pre-activations doubled, bf16 or fp32; ``cell`` (B, H) fp32 contiguous, updated in
-        place to c_t; ``h`` (B, H), the gates' dtype, unit column stride (any row stride), set to
-        h_t, and so is each of up to two ``copies`` like it. CPU tensors only."""
+        the g pre-activations doubled, bf16 or fp32, plus ``bias`` (4H,) fp32 contiguous if given
+        (the gates' matmul ran without it); ``cell`` (B, H) fp32 contiguous, updated in place to
+        c_t; ``h`` (B, H), the gates' dtype, unit column stride (any row stride), set to h_t, and
+        so is each of up to two ``copies`` like it. CPU tensors only."""
         rows, hidden = cell.shape
         function = self._cell.get(gates.dtype)
         _require(function is not None and cell.dtype == torch.float32
@@ -96,14 +112,17 @@ class Kernels:
         _require(gates.shape == (rows, 4 * hidden) and all(t.shape == (rows, hidden) for t in (h, *copies)),
                  f"lstm_cell: gates {tuple(gates.shape)}, cell {tuple(cell.shape)}, h {tuple(h.shape)}")
         _require(len(copies) <= 2, "lstm_cell: at most two copies of h")
+        _require_bias(bias, 4 * hidden, "lstm_cell")
         _require_cpu("lstm_cell: CPU tensors; gates and cell contiguous, h with unit column stride",
                      contiguous=(gates, cell), rows=(h, *copies))
-        function(gates.data_ptr(), cell.data_ptr(), h.data_ptr(), rows, hidden, h.stride(0), *_copies(copies, 2))
+        function(gates.data_ptr(), self._bias(bias, 4 * hidden), cell.data_ptr(), h.data_ptr(), rows, hidden, h.stride(0),
+                 *_copies(copies, 2))
 
     def prior_sample(self, prior: torch.Tensor, eps: torch.Tensor, z: torch.Tensor, z_row: torch.Tensor,
-                     *copies: torch.Tensor) -> None:
+                     *copies: torch.Tensor, bias: torch.Tensor | None = None) -> None:
         """z_t = mean + exp(clamp(log_var) / 2) eps_t: ``prior`` (B, 2Z) = [mean, log_var], bf16 or
-        fp32, contiguous; ``eps`` (B, Z) fp32, unit column stride; ``z`` (B, Z) fp32 contiguous and
+        fp32, contiguous, plus ``bias`` (2Z,) fp32 contiguous if given (the prior's matmul ran
+        without it); ``eps`` (B, Z) fp32, unit column stride; ``z`` (B, Z) fp32 contiguous and
         ``z_row`` (B, Z) in the prior's dtype, unit column stride: both set to z_t, and so is one
         copy like ``z_row`` if given."""
         rows, latent = z.shape
@@ -116,10 +135,48 @@ class Kernels:
                  f"prior_sample: prior {tuple(prior.shape)}, eps {tuple(eps.shape)}, z {tuple(z.shape)}, "
                  f"z_row {tuple(z_row.shape)}")
         _require(len(copies) <= 1, "prior_sample: at most one copy of z")
+        _require_bias(bias, 2 * latent, "prior_sample")
         _require_cpu("prior_sample: CPU tensors; prior and z contiguous, eps and z_row with unit column stride",
                      contiguous=(prior, z), rows=(eps, z_row, *copies))
-        function(prior.data_ptr(), eps.data_ptr(), eps.stride(0), z.data_ptr(), z_row.data_ptr(), z_row.stride(0),
-                 rows, latent, LOG_VAR_CLAMP, *_copies(copies, 1))
+        function(prior.data_ptr(), self._bias(bias, 2 * latent), eps.data_ptr(), eps.stride(0), z.data_ptr(), z_row.data_ptr(),
+                 z_row.stride(0), rows, latent, LOG_VAR_CLAMP, *_copies(copies, 1))
+
+    def _bias(self, bias: torch.Tensor | None, size: int) -> int:
+        """The bias's address, or that of zeros of ``size`` kept for the calls without one."""
+        if bias is not None:
+            return bias.data_ptr()
+        if size not in self._zeros:
+            self._zeros[size] = torch.zeros(size)
+        return self._zeros[size].data_ptr()
+
+    def bias_leaky(self, y: torch.Tensor, bias: torch.Tensor, leak: float) -> torch.Tensor:
+        """y = leaky_relu(y + bias, leak) in place, one pass: ``y`` (B, N) fp32 with unit column
+        stride (a column block of a buffer), ``bias`` (N,) fp32 contiguous. Returns ``y``."""
+        _require(y.dim() == 2 and y.dtype == torch.float32, f"bias_leaky: y (B, N) fp32, not {tuple(y.shape)} {y.dtype}")
+        _require_bias(bias, y.shape[1], "bias_leaky")
+        _require_cpu("bias_leaky: CPU tensors, y with unit column stride", contiguous=(bias,), rows=(y,))
+        self._bias_leaky(y.data_ptr(), y.stride(0), bias.data_ptr(), y.shape[0], y.shape[1], leak)
+        return y
+
+    def head(self, x: torch.Tensor, bias1: torch.Tensor, weight: torch.Tensor, bias2: torch.Tensor,
+             out: torch.Tensor, leak: float) -> torch.Tensor:
+        """A head's narrow output layer on its first layer's output taken without its bias:
+        out = leaky_relu(x + bias1, leak) @ weight^T + bias2. ``x`` (B, K) fp32, unit column stride;
+        ``bias1`` (K,); ``weight`` (N, K) contiguous (nn.Linear's layout); ``bias2`` (N,); ``out``
+        (B, N) fp32, unit column stride. Returns ``out``."""
+        rows, k = x.shape
+        n = weight.shape[0]
+        _require(all(t.dtype == torch.float32 for t in (x, bias1, weight, bias2, out)),
+                 "head: fp32 tensors")
+        _require(weight.shape == (n, k) and out.shape == (rows, n),
+                 f"head: x {tuple(x.shape)}, weight {tuple(weight.shape)}, out {tuple(out.shape)}")
+        _require_bias(bias1, k, "head")
+        _require_bias(bias2, n, "head")
+        _require_cpu("head: CPU tensors; weight contiguous, x and out with unit column stride",
+                     contiguous=(weight,), rows=(x, out))
+        self._head(x.data_ptr(), x.stride(0), bias1.data_ptr(), weight.data_ptr(), bias2.data_ptr(), out.data_ptr(),
+                   out.stride(0), rows, k, n, leak)
+        return out
 
     def normal(self, out: torch.Tensor, seed: int) -> torch.Tensor:
         """Fill ``out`` (fp32, contiguous, CPU) with standard normal draws, a function of
@@ -140,6 +197,14 @@ class Kernels:
 def _require(condition: bool, message: str) -> None:
     if not condition:
         raise ValueError(message)
+
+
+def _require_bias(bias: torch.Tensor | None, size: int, where: str) -> None:
+    """None, or a contiguous fp32 CPU vector of ``size``."""
+    if bias is not None:
+        _require(bias.shape == (size,) and bias.dtype == torch.float32 and bias.is_contiguous()
+                 and bias.device.type == "cpu",
+                 f"{where}: a contiguous fp32 CPU bias of ({size},), not {tuple(bias.shape)} {bias.dtype}")
 
 
 def _require_cpu(message: str, contiguous: tuple, rows: tuple) -> None:
@@ -167,6 +232,11 @@ def reference_prior_sample(prior: torch.Tensor, eps: torch.Tensor) -> torch.Tens
     """What :meth:`Kernels.prior_sample` computes, as torch ops in fp32: z_t (B, Z)."""
     mean, log_var = prior.float().chunk(2, dim=-1)
     return mean + (log_var.clamp(-LOG_VAR_CLAMP, LOG_VAR_CLAMP) / 2).exp() * eps
+
+
+def reference_head(x: torch.Tensor, bias1: torch.Tensor, weight: torch.Tensor, bias2: torch.Tensor) -> torch.Tensor:
+    """What :meth:`Kernels.head` computes, as torch ops."""
+    return F.linear(F.leaky_relu(x + bias1, LEAK), weight, bias2)
 
 
 def reference_lstm_cell(gates: torch.Tensor, cell: torch.Tensor) -> torch.Tensor:
@@ -295,28 +365,46 @@ def _check(kernels: Kernels) -> None:
         raise RuntimeError(f"the compiled normal draws are not standard normal (mean {draws.mean():.3g}, "
                            f"std {draws.std():.3g})")
     generator = torch.Generator().manual_seed(0)
-    rows, hidden = 37, 19
-    for dtype, tolerance in ((torch.float32, 1e-5), (torch.bfloat16, 1e-2)):
+    rows, hidden, latent = 37, 19, 11
+    for (dtype, tolerance), biased in itertools.product(((torch.float32, 1e-5), (torch.bfloat16, 1e-2)), (False, True)):
+        name = f"{dtype}{' with a bias' if biased else ''}"
         gates = (torch.randn(rows, 4 * hidden, generator=generator) * 4).to(dtype)
         gates[0, :8] = torch.tensor([-200.0, 200.0, -90.0, 90.0, 0.0, 1e-30, -1e-30, 40.0])
+        bias = torch.randn(4 * hidden, generator=generator) if biased else None
         cell = torch.randn(rows, hidden, generator=generator)
         want_cell = cell.clone()
-        want_h = reference_lstm_cell(gates, want_cell)
+        want_h = reference_lstm_cell(gates.float() + bias if biased else gates, want_cell)
         row = torch.zeros(rows, hidden + 5, dtype=dtype)
-        kernels.lstm_cell(gates, cell, row[:, :hidden])
+        kernels.lstm_cell(gates, cell, row[:, :hidden], bias=bias)
         error = max((row[:, :hidden].float() - want_h).abs().max().item(), (cell - want_cell).abs().max().item())
         if not error <= tolerance or row[:, hidden:].any():
-            raise RuntimeError(f"the compiled LSTM cell is off the torch ops by {error:.3g} in {dtype}")
-        latent = 11
+            raise RuntimeError(f"the compiled LSTM cell is off the torch ops by {error:.3g} in {name}")
         prior = (torch.randn(rows, 2 * latent, generator=generator) * 6).to(dtype)
+        bias = torch.randn(2 * latent, generator=generator) if biased else None
         eps = torch.randn(rows, 3, latent, generator=generator)[:, 1]
         z, row = torch.empty(rows, latent), torch.zeros(rows, latent + 5, dtype=dtype)
-        kernels.prior_sample(prior, eps, z, row[:, :latent])
-        want = reference_prior_sample(prior, eps)
+        kernels.prior_sample(prior, eps, z, row[:, :latent], bias=bias)
+        want = reference_prior_sample(prior.float() + bias if biased else prior, eps)
         error = max(((z - want).abs() / want.abs().clamp(min=1)).max().item(),
                     ((row[:, :latent].float() - want).abs() / want.abs().clamp(min=1)).max().item())
         if not error <= tolerance or row[:, latent:].any():
-            raise RuntimeError(f"the compiled prior sample is off the torch ops by {error:.3g} in {dtype}")
+            raise RuntimeError(f"the compiled prior sample is off the torch ops by {error:.3g} in {name}")
+    # The fp32 layers' ends, on column blocks, odd row counts and an output count that is not a
+    # multiple of the loop's four.
+    block = torch.randn(rows, 3 * hidden, generator=generator)
+    bias1, weight, bias2 = (torch.randn(*shape, generator=generator) for shape in ((hidden,), (7, hidden), (7,)))
+    out = torch.zeros(rows, 9)
+    kernels.head(block[:, hidden:2 * hidden], bias1, weight, bias2, out[:, 1:8], LEAK)
+    want = reference_head(block[:, hidden:2 * hidden], bias1, weight, bias2)
+    error = (out[:, 1:8] - want).abs().max().item()
+    if not error <= 1e-5 or out[:, [0, 8]].any():
+        raise RuntimeError(f"the compiled head is off the torch ops by {error:.3g}")
+    want = F.leaky_relu(block[:, hidden:2 * hidden] + bias1, LEAK)
+    untouched = block[:, [0, 2 * hidden]].clone()
+    kernels.bias_leaky(block[:, 1:2 * hidden], torch.cat([torch.zeros(hidden - 1), bias1]), LEAK)
+    error = (block[:, hidden:2 * hidden] - want).abs().max().item()
+    if not error <= 1e-6 or not torch.equal(block[:, [0, 2 * hidden]], untouched):
+        raise RuntimeError(f"the compiled bias and leaky ReLU are off the torch ops by {error:.3g}")
 
 
 @functools.lru_cache(maxsize=None)

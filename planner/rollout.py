@@ -46,6 +46,15 @@ What makes it fast (all of it exact algebra on the model's weights, rebuilt by :
   four lines stay, for CUDA and machines without a C compiler). There the loops also keep
   contiguous copies of h and [h, z] for the prior's and the heads' oneDNN linears, which
   copy a strided input first.
+- fp32 on BLAS with those loops (``folded``: CPUs without AVX-512) runs every matmul bare
+  (sgemm, beta = 0) and leaves each bias, and each leaky ReLU, to the loop that reads the
+  output next: the cell step adds the gates' bias, the prior's sample its output layer's; the
+  prior's hidden layer and the embedding take one pass for bias and activation (an addmm writes
+  the broadcast bias before the sgemm, then the activation is a second pass); and the heads'
+  narrow output layers (6 action, 17 observation outputs, 1 reward) are one compiled loop each
+  from the heads' bare output, leaky(x + b1) W^T + b2 (a (2048, 256) x (256, 6) sgemm ran at a
+  tenth of its speed). Whole plans ran 1.01-1.13x faster than on addmm (interleaved, presets'
+  and authors' sizes, 1 and 2 threads, AVX2 VM, 2026-12-21).
 """
 
 from __future__ import annotations
@@ -58,12 +67,15 @@ from torch.nn import functional as F
 
 from zforce.common.model import LatentModel
 from zforce.common.precision import onednn_bf16, resolve_precision
-from zforce.common.recurrence import LOG_VAR_CLAMP
+from zforce.common.recurrence import LEAKY_SLOPE as LEAK, LOG_VAR_CLAMP  # the heads' slope
 from zforce.planner import kernels
 
-LEAK = 0.01  # nn.LeakyReLU's default slope, as the model's heads use
 # The layers that run through oneDNN on CPU (see _onednn_for), weights packed at load.
 ONEDNN_LAYERS = ("gates", "heads", "prior1", "prior2", "embed", "act2", "rew2")
+# Where the rollout is ``folded`` (fp32 BLAS with the compiled loops): the layers whose bias the
+# loop that reads them next adds, and the heads' output layers that run as compiled loops.
+DEFERRED = ("gates", "prior2", "heads")
+SECOND_LAYERS = ("act2", "obs2", "rew2")
 # oneDNN's fused linear + pointwise op (what torch.compile emits on CPU); absent in builds without it.
 _ONEDNN_LINEAR = getattr(getattr(torch.ops, "mkldnn", None), "_linear_pointwise", None) \
     if torch.backends.mkldnn.is_available() else None
@@ -219,16 +231,23 @@ class FusedRollout:
         # action decoder's and the reward head's (6 and 1 outputs) through oneDNN, which copies
         # the block but beat the thin sgemm (0.30 against 0.87 ms at (2048, 256) x (256, 6),
         # fp32, one thread).
-        # The plain path in fp32 (CUDA): a column of ones leads the row buffer and the biases of
-        # the layers that read it lead their weights, so those matmuls add their own bias (no
-        # broadcast copy into the output, no read of it back). bf16 keeps K aligned instead.
+        # The plain path (CUDA; fp32 on CPUs without AVX-512): addmm, its bias in BLAS's beta = 1.
+        # A column of ones leading the row buffer, with the biases leading the weights, was this
+        # path's form until it lost on the AVX2 VM: it makes K odd (577, 321, 257), and whole plans
+        # ran faster with addmm (interleaved, 2026-12-21; medians of 2-3 runs: 1.05-1.08x at the
+        # presets' sizes on 1 thread, 1.02-1.07x on 2, 1.01-1.04x and 0.93-1.05x at the authors').
         onednn = _onednn_for(self.dtype, self.device)
-        self.ones = 1 if self.dtype == torch.float32 and not onednn else 0
-        if self.ones:
-            for name in ("gates", "heads", "prior1"):
-                self.w[name + "_aug"] = torch.cat([self.w[name + "_b"][None], self.w[name]], 0).contiguous()
         self.onednn = {k: torch.ops.mkldnn._reorder_linear_weight(w[k].contiguous().to(self.device, self.dtype))
                        for k in ONEDNN_LAYERS if k in w} if onednn else {}
+        # fp32 on BLAS with the compiled loops (CPUs without AVX-512): the matmuls run bare and the
+        # loops add the biases and take the leaky ReLUs (see kernels.c, "the fp32 layers' ends").
+        self.folded = self.native is not None and not onednn and self.dtype == torch.float32
+        # The biases the loop that reads the layer's output next adds: the cell step the gates',
+        # the prior's sample its output layer's, the heads' kernels the heads' (per block).
+        self.late = {k: self.w[k + "_b"] for k in DEFERRED} if self.folded else {}
+        self.head_bias = dict(zip(self.heads, self.w["heads_b"].split(self.head_widths))) if self.folded else {}
+        # The heads' narrow output layers for those kernels, in nn.Linear's (out, in) layout.
+        self.narrow = {k: self.w[k].t().contiguous() for k in SECOND_LAYERS if k in self.w} if self.folded else {}
         self._buffers.clear()
 
     @property
@@ -239,25 +258,33 @@ class FusedRollout:
 
     def _first(self, full: torch.Tensor, name: str, width: int, leaky: bool, out: torch.Tensor,
                copy: torch.Tensor | None = None) -> torch.Tensor:
-        """A layer on the row buffer's first ``width`` columns after the ones (h; [h, z]; all),
-        or on ``copy``, a contiguous copy of those columns where the compiled loops keep one."""
+        """A layer on the row buffer's first ``width`` columns (h; [h, z]; all), or on ``copy``,
+        a contiguous copy of those columns where the compiled loops keep one."""
         if copy is not None:
             return self._linear(copy, name, leaky)
-        if self.ones:
-            y = torch.mm(full[:, : 1 + width], self.w[name + "_aug"], out=out)
-            return F.leaky_relu_(y, LEAK) if leaky else y
         return self._linear(full[:, :width], name, leaky, out)
 
     def _linear(self, x: torch.Tensor, name: str, leaky: bool, out: torch.Tensor | None = None) -> torch.Tensor:
-        """x @ W + b, then leaky ReLU if ``leaky``: fused in oneDNN where it is set up, else
-        addmm (into ``out``) and an in-place activation."""
+        """x @ W + b, then leaky ReLU if ``leaky``: fused in oneDNN where it is set up; where
+        ``folded``, a bare sgemm (into ``out``) and one compiled pass for the bias and activation,
+        or the bias left to the next loop (``late``); else addmm and an in-place activation."""
         weight = self.onednn.get(name)
         if weight is not None:
             return _ONEDNN_LINEAR(x, weight, self.w[name + "_b"], "leaky_relu" if leaky else "none",
                                   [LEAK] if leaky else [], "")
+        if self.folded and (leaky or name in self.late):
+            y = torch.mm(x, self.w[name], out=out) if out is not None else torch.mm(x, self.w[name])
+            return self.native.bias_leaky(y, self.w[name + "_b"], LEAK) if leaky else y
         y = torch.addmm(self.w[name + "_b"], x, self.w[name], out=out) if out is not None else \
             torch.addmm(self.w[name + "_b"], x, self.w[name])
         return F.leaky_relu_(y, LEAK) if leaky else y
+
+    def _second(self, first: torch.Tensor, head: str, layer: str, out: torch.Tensor | None = None) -> torch.Tensor:
+        """A head's output layer on its block of the heads' output: leaky ReLU, then ``layer``;
+        where ``folded`` one compiled loop that also adds the block's bias (into ``out``)."""
+        if self.folded:
+            return self.native.head(first, self.head_bias[head], self.narrow[layer], self.w[layer + "_b"], out, LEAK)
+        return self._linear(F.leaky_relu_(first, LEAK), layer, False)
 
     # ----------------------------------------------------------------------- rollout
     def _buffers_for(self, rows: int, steps: int) -> dict:
@@ -269,7 +296,7 @@ class FusedRollout:
             # A layer's output buffer only where addmm runs it: oneDNN's linear returns its own.
             out = lambda name, *shape: None if name in self.onednn else new(*shape)  # noqa: E731
             self._buffers = {key: {
-                "row": new(rows, self.ones + H + Z + c.embed), "cell": new(rows, H, dtype=torch.float32),
+                "row": new(rows, H + Z + c.embed), "cell": new(rows, H, dtype=torch.float32),
                 "gates": out("gates", rows, 4 * H),
                 # With the compiled loops on oneDNN's path: contiguous copies of h and [h, z], which
                 # the loops write beside the row buffer (oneDNN's linear copies a strided input
@@ -282,6 +309,7 @@ class FusedRollout:
                 else None,
                 "prior1": out("prior1", rows, M), "prior2": out("prior2", rows, 2 * Z),
                 "heads": out("heads", rows, sum(self.head_widths)),
+                "obs": new(rows, c.obs_dim) if self.folded else None,   # the head kernels write into it
                 "latents": new(steps, rows, Z, dtype=torch.float32),
                 "actions": new(steps, rows, c.act_dim, dtype=torch.float32),
                 "rewards": new(steps, rows, dtype=torch.float32),
@@ -300,9 +328,7 @@ class FusedRollout:
         rows, steps = eps.shape[:2]
         b = self._buffers_for(rows, steps)
         full, cell = b["row"], b["cell"]
-        if self.ones:
-            full[:, 0] = 1.0
-        h_part, z_part, e_part = full[:, self.ones:].split([H, c.latent, c.embed], dim=1)
+        h_part, z_part, e_part = full.split([H, c.latent, c.embed], dim=1)
         width = H + c.latent
         h_part.copy_(recurrent[0])
         cell.copy_(recurrent[1])
@@ -320,7 +346,7 @@ class FusedRollout:
                 hidden = self._first(full, "prior1", H, True, b["prior1"], h_copy)
                 prior = self._linear(hidden, "prior2", False, b["prior2"])
                 if self.native is not None:  # the else branch, one loop
-                    self.native.prior_sample(prior, eps[:, t], z_t, z_part, *z_copies)
+                    self.native.prior_sample(prior, eps[:, t], z_t, z_part, *z_copies, bias=self.late.get("prior2"))
                 else:
                     # z_t in fp32 (bf16 elementwise kernels are slow here): one cast of (B, 2Z).
                     mean, log_var = (prior.float() if low else prior).chunk(2, dim=-1)
@@ -334,16 +360,18 @@ class FusedRollout:
             heads = dict(zip(self.heads, self._first(full, "heads", width, False, b["heads"], hz_copy)
                              .split(self.head_widths, dim=1)))
             if self.space == "latent":
-                action = self._linear(F.leaky_relu_(heads["act1"], LEAK), "act2", False)
-                b["actions"][t].copy_(action)
+                action = self._second(heads["act1"], "act1", "act2", b["actions"][t])
+                if action.data_ptr() != b["actions"][t].data_ptr():
+                    b["actions"][t].copy_(action)
             else:
                 b["actions"][t].copy_(planned[:, t])
                 action = b["actions"][t].to(self.dtype)
             obs1 = heads["obs1"].addmm_(action, w["obs1_act"])
-            obs = self._linear(F.leaky_relu_(obs1, LEAK), "obs2", False)
+            obs = self._second(obs1, "obs1", "obs2", b["obs"])
             if self.learned:
-                hidden = F.leaky_relu_(heads["rew1"], LEAK)
-                b["rewards"][t].copy_(self._linear(hidden, "rew2", False)[:, 0])
+                r = self._second(heads["rew1"], "rew1", "rew2", b["rewards"][t][:, None])
+                if r.data_ptr() != b["rewards"][t].data_ptr():
+                    b["rewards"][t].copy_(r[:, 0])
             else:
                 r, reward_state = reward.step(obs.float(), b["actions"][t], reward_state)
                 b["rewards"][t].copy_(r)
@@ -353,7 +381,8 @@ class FusedRollout:
                 e_part.copy_(embedded)                # oneDNN's linear has no out=
             gates = self._first(full, "gates", width + c.embed, False, b["gates"])
             if self.native is not None:
-                self.native.lstm_cell(gates, cell, h_part, *h_copies)  # what _cell_step does, as one loop
+                # what _cell_step does, as one loop
+                self.native.lstm_cell(gates, cell, h_part, *h_copies, bias=self.late.get("gates"))
             else:
                 self._cell_step(gates, cell, h_part, b)
         return RolloutResult(returns=b["rewards"].sum(0), rewards=b["rewards"].t(),

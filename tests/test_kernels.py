@@ -28,33 +28,64 @@ def native():
     return loaded
 
 
+@pytest.mark.parametrize("biased", [False, True], ids=["no-bias", "bias"])
 @pytest.mark.parametrize("dtype,tolerance", [(torch.float32, 2e-6), (torch.bfloat16, 4e-3)])
 @pytest.mark.parametrize("rows,hidden", [(1, 1), (5, 3), (64, 16), (300, 256)])
-def test_lstm_cell_equals_the_torch_ops(native, rows, hidden, dtype, tolerance):
+def test_lstm_cell_equals_the_torch_ops(native, rows, hidden, dtype, tolerance, biased):
     generator = torch.Generator().manual_seed(rows * hidden)
     gates = (torch.randn(rows, 4 * hidden, generator=generator) * 5).to(dtype)
+    bias = torch.randn(4 * hidden, generator=generator) * 2 if biased else None
     cell = torch.randn(rows, hidden, generator=generator) * 3
     want_cell = cell.clone()
-    want_h = reference_lstm_cell(gates, want_cell)
+    want_h = reference_lstm_cell(gates.float() + bias if biased else gates, want_cell)
     row = torch.full((rows, hidden + 7), 9.0, dtype=dtype)  # h is the leading columns of a wider row
-    native.lstm_cell(gates, cell, row[:, :hidden])
+    native.lstm_cell(gates, cell, row[:, :hidden], bias=bias)
     assert (row[:, :hidden].float() - want_h).abs().max() <= tolerance  # bf16: h rounded, |h| < 1
     assert (cell - want_cell).abs().max() <= 1e-5 * (1 + want_cell.abs().max())
     assert (row[:, hidden:] == 9.0).all()  # nothing written past h
 
 
+@pytest.mark.parametrize("biased", [False, True], ids=["no-bias", "bias"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
-def test_prior_sample_equals_the_torch_ops(native, dtype):
+def test_prior_sample_equals_the_torch_ops(native, dtype, biased):
     rows, latent, steps = 130, 24, 4
     generator = torch.Generator().manual_seed(7)
     prior = (torch.randn(rows, 2 * latent, generator=generator) * 8).to(dtype)  # log-variances past the clamp
+    bias = torch.randn(2 * latent, generator=generator) * 3 if biased else None
     eps = torch.randn(rows, steps, latent, generator=generator)
     z, row = torch.empty(rows, latent), torch.full((rows, latent + 3), 9.0, dtype=dtype)
-    native.prior_sample(prior, eps[:, 2], z, row[:, :latent])
-    want = reference_prior_sample(prior, eps[:, 2])
+    native.prior_sample(prior, eps[:, 2], z, row[:, :latent], bias=bias)
+    want = reference_prior_sample(prior.float() + bias if biased else prior, eps[:, 2])
     assert ((z - want).abs() / want.abs().clamp(min=1)).max() < 3e-6  # a few fp32 ulps
     assert torch.equal(row[:, :latent], z.to(dtype))  # the row holds z_t rounded as torch rounds
     assert (row[:, latent:] == 9.0).all()
+
+
+@pytest.mark.parametrize("rows,k,n", [(1, 1, 1), (2, 3, 4), (7, 19, 6), (130, 256, 17), (513, 64, 9)])
+def test_head_equals_the_torch_ops(native, rows, k, n):
+    """leaky(x + b1) W^T + b2 on a column block of a wider buffer, into the middle columns of
+    another: odd row counts (the last row pairs with itself), outputs not a multiple of four."""
+    generator = torch.Generator().manual_seed(rows + k + n)
+    buffer = torch.randn(rows, 2 * k + 3, generator=generator)
+    x = buffer[:, k + 1:2 * k + 1]
+    bias1, weight, bias2 = (torch.randn(*shape, generator=generator) for shape in ((k,), (n, k), (n,)))
+    out = torch.full((rows, n + 2), 9.0)
+    before = buffer.clone()
+    assert native.head(x, bias1, weight, bias2, out[:, 1:n + 1], kernels.LEAK).data_ptr() == out[:, 1:].data_ptr()
+    want = kernels.reference_head(x, bias1, weight, bias2)
+    assert (out[:, 1:n + 1] - want).abs().max() <= 2e-6 * (1 + want.abs().max())
+    assert (out[:, [0, n + 1]] == 9.0).all() and torch.equal(buffer, before)  # nothing else written
+
+
+def test_bias_leaky_is_one_pass_over_a_column_block(native):
+    generator = torch.Generator().manual_seed(3)
+    buffer = torch.randn(33, 40, generator=generator)
+    bias = torch.randn(17, generator=generator)
+    want = buffer.clone()
+    want[:, 5:22] = torch.nn.functional.leaky_relu(want[:, 5:22] + bias, kernels.LEAK)
+    native.bias_leaky(buffer[:, 5:22], bias, kernels.LEAK)
+    assert torch.allclose(buffer, want, atol=1e-6, rtol=0)
+    assert torch.equal(buffer[:, :5], want[:, :5]) and torch.equal(buffer[:, 22:], want[:, 22:])
 
 
 def test_nan_and_inf_stay_visible(native):
@@ -94,6 +125,26 @@ def test_bad_arguments_are_refused_before_any_pointer_is_read(native):
         native.prior_sample(torch.zeros(4, 3), torch.zeros(4, 2), torch.zeros(4, 2), torch.zeros(4, 2))
     with pytest.raises(ValueError, match="eps and z fp32"):
         native.prior_sample(torch.zeros(4, 4), torch.zeros(4, 2).double(), torch.zeros(4, 2), torch.zeros(4, 2))
+    with pytest.raises(ValueError, match=r"bias of \(8,\)"):
+        native.lstm_cell(gates, cell, h, bias=torch.zeros(7))             # one short: the loop would read past it
+    with pytest.raises(ValueError, match=r"bias of \(4,\)"):
+        native.prior_sample(torch.zeros(4, 4), torch.zeros(4, 2), torch.zeros(4, 2), torch.zeros(4, 2),
+                            bias=torch.zeros(4).double())
+    x, b1, w, b2, out = torch.zeros(4, 3), torch.zeros(3), torch.zeros(2, 3), torch.zeros(2), torch.zeros(4, 2)
+    with pytest.raises(ValueError, match="head: x"):
+        native.head(x, b1, torch.zeros(3, 2), b2, out, 0.01)              # (in, out), not nn.Linear's (out, in)
+    with pytest.raises(ValueError, match="head: x"):
+        native.head(x, b1, w, b2, torch.zeros(3, 2), 0.01)
+    with pytest.raises(ValueError, match=r"bias of \(3,\)"):
+        native.head(x, torch.zeros(2), w, b2, out, 0.01)
+    with pytest.raises(ValueError, match="fp32"):
+        native.head(x.double(), b1, w, b2, out, 0.01)
+    with pytest.raises(ValueError, match="unit column stride"):
+        native.head(torch.zeros(3, 4).t(), b1, w, b2, out, 0.01)
+    with pytest.raises(ValueError, match=r"bias of \(2,\)"):
+        native.bias_leaky(out, torch.zeros(3), 0.01)
+    with pytest.raises(ValueError, match="unit column stride"):
+        native.bias_leaky(torch.zeros(2, 4).t(), torch.zeros(2), 0.01)
 
 
 def test_it_runs_on_torchs_openmp_runtime_and_its_thread_count(native):
@@ -247,6 +298,26 @@ def test_the_load_time_check_refuses_a_wrong_noise_loop(native):
     uniform._normal = fill_uniform
     with pytest.raises(RuntimeError, match="standard normal"):
         kernels._check(uniform)
+
+
+def test_the_load_time_check_refuses_wrong_layer_ends(native):
+    """_check covers the fp32 path's loops: a cell step or a prior sample that drops the bias,
+    a head without its activation, a bias pass that skips the leaky ReLU are each refused."""
+    def without_bias(method):
+        return lambda *args, bias=None: method(*args)
+
+    def linear_head(x, bias1, weight, bias2, out, leak):
+        return out.copy_(torch.nn.functional.linear(x + bias1, weight, bias2))
+
+    breakages = {"LSTM cell": ("lstm_cell", without_bias(native.lstm_cell)),
+                 "prior sample": ("prior_sample", without_bias(native.prior_sample)),
+                 "head": ("head", linear_head),
+                 "bias and leaky": ("bias_leaky", lambda y, bias, leak: y.add_(bias))}
+    for message, (name, broken) in breakages.items():
+        wrong = copy.copy(native)
+        setattr(wrong, name, broken)
+        with pytest.raises(RuntimeError, match=message):
+            kernels._check(wrong)
 
 
 def test_normal_draws_are_standard_normal(native):

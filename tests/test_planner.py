@@ -97,7 +97,7 @@ def zero_state(model, n):
 @pytest.mark.parametrize("path", ["onednn", "plain"])
 @pytest.mark.parametrize("space,prior", [("latent", "sequential"), ("latent", "fixed"), ("action", "sequential")])
 def test_rollout_equals_repeated_imagine(space, prior, path, native, monkeypatch):
-    if path == "plain":  # addmm, with the column of ones carrying the biases (as on CUDA)
+    if path == "plain":  # addmm (as on CUDA, and fp32 on CPUs without AVX-512)
         monkeypatch.setattr(rollout_module, "_onednn_for", lambda dtype, device: False)
     else:  # oneDNN's packed linear, which fp32 takes only on CPUs with AVX-512
         monkeypatch.setattr(rollout_module, "_onednn_fp32", lambda: True)
@@ -111,7 +111,7 @@ def test_rollout_equals_repeated_imagine(space, prior, path, native, monkeypatch
     fused = FusedRollout(model, space=space, prior=prior, native=native)
     assert (fused.native is not None) == native, kernels.unavailable()  # CI's machines have a C compiler
     assert bool(fused.onednn) == (path == "onednn" and rollout_module._ONEDNN_LINEAR is not None)
-    assert fused.ones == (path == "plain")
+    assert fused.folded == (path == "plain" and native)  # bare sgemms, the biases in the compiled loops
     result = fused.run((h, c), eps, planned, reward)
     recurrent, worst = (h, c), 0.0
     for t in range(steps):
@@ -131,12 +131,21 @@ def test_rollout_equals_repeated_imagine(space, prior, path, native, monkeypatch
     assert torch.allclose(result.returns, result.rewards.sum(1))
 
 
-def test_learned_reward_reads_the_head_on_h_and_z():
+@pytest.mark.parametrize("native", [True, False], ids=["compiled-loops", "torch-ops"])
+@pytest.mark.parametrize("path", ["onednn", "plain"])
+def test_learned_reward_reads_the_head_on_h_and_z(path, native, monkeypatch):
+    if path == "plain":
+        monkeypatch.setattr(rollout_module, "_onednn_for", lambda dtype, device: False)
+    else:
+        monkeypatch.setattr(rollout_module, "_onednn_fp32", lambda: True)
     model = random_model(reward_head=True)
-    rows, steps = 4, 3
-    h, c = model.model.initial_state(rows)
-    eps = torch.randn(rows, steps, 6)
-    result = FusedRollout(model, learned=True).run((h, c), eps)
+    rows, steps = 5, 3
+    generator = torch.Generator().manual_seed(2)
+    h, c = (0.5 * torch.randn(rows, 16, generator=generator) for _ in range(2))
+    eps = torch.randn(rows, steps, 6, generator=generator)
+    fused = FusedRollout(model, learned=True, native=native)
+    assert fused.folded == (path == "plain" and native)
+    result = fused.run((h, c), eps)
     recurrent = (h, c)
     for t in range(steps):
         z = result.latents[:, t]
