@@ -80,9 +80,9 @@ static inline float float_to_float(float f) { return f; }
  * the gates, h and z, `load` and `store` convert it to and from fp32 registers. */
 
 /* One LSTM step over `rows` rows. gates (rows, 4H), contiguous, plus bias (4H, fp32: the gates'
- * bias where their matmul left it out, else zeros; one loop, so that it vectorises); cell (rows, H) fp32, contiguous, updated in place; h
- * (rows, H) written with row stride h_stride (the row buffer's h part), and into copy0 and copy1
- * (row strides in bytes; NULL: none). */
+ * bias where their matmul left it out, else zeros: one loop, so that it vectorises); cell
+ * (rows, H) fp32, contiguous, updated in place; h (rows, H) written with row stride h_stride (the
+ * row buffer's h part), and into copy0 and copy1 (row strides in bytes; NULL: none). */
 #define DEFINE_LSTM_CELL(suffix, type, load, store)                                                  \
     /* One row, its pointers restrict-qualified parameters (so is the prior's sample): inside the \
      * OpenMP loop's outlined body the compiler could not tell the bias from the fp32 row written, \
@@ -111,10 +111,10 @@ static inline float float_to_float(float f) { return f; }
 
 /* z_t = mean + exp(log_var / 2) eps_t from the prior's output layer, log_var clamped to
  * [-clamp, clamp] (as common/recurrence.py): prior (rows, 2Z) = [mean, log_var], contiguous,
- * plus bias (2Z, fp32: the layer's bias where its matmul left it out, else zeros); eps (rows, Z) fp32
- * with row stride eps_stride; z (rows, Z) fp32, contiguous (the rollout's z_t); z_row (rows, Z)
- * with row stride row_stride (the row buffer's z part), and copy0 (row stride in bytes; NULL:
- * none). */
+ * plus bias (2Z, fp32: the layer's bias where its matmul left it out, else zeros); eps (rows, Z)
+ * fp32 with row stride eps_stride; z (rows, Z) fp32, contiguous (the rollout's z_t); z_row
+ * (rows, Z) with row stride row_stride (the row buffer's z part), and copy0 (row stride in
+ * bytes; NULL: none). */
 #define DEFINE_PRIOR_SAMPLE(suffix, type, load, store)                                                 \
     static inline void prior_row_##suffix(const type *restrict p, const float *restrict b,              \
                                           const float *restrict e, float *restrict z, type *restrict out, \
@@ -184,22 +184,24 @@ static inline void head_block(const float *restrict x0, const float *restrict x1
 
 /* A head's narrow output layer on its first layer's bare output: y = leaky(x + b1) w^T + b2.
  * x (rows, k) with row stride x_stride (the head's column block); b1 (k); w (n, k), contiguous
- * (nn.Linear's layout); b2 (n); y (rows, n) with row stride y_stride. For the action decoder's
- * and the reward head's few outputs, where a (rows, k) x (k, n) sgemm with n of 1-17 ran at a
- * tenth of its speed (0.9 ms at (2048, 256) x (256, 6), fp32, one thread, 2026-12-21). */
+ * (nn.Linear's layout); b2 (n); y (rows, n) with row stride y_stride. For the heads' few outputs
+ * (the action decoder's 6, the observation decoder's 17, the reward head's 1), where MKL's sgemm
+ * ran the (2048, 256) x (256, 6) product at a tenth of its speed (0.9 ms, fp32, one thread,
+ * 2026-12-21). Two activated rows live on the stack (kernels.py bounds k). */
 void zforce_head_fp32(const float *restrict x, int64_t x_stride, const float *restrict b1, const float *restrict w,
                       const float *restrict b2, float *restrict y, int64_t y_stride, int64_t rows, int64_t k,
                       int64_t n, float leak) {
 #pragma omp parallel for schedule(static) if (rows * k * n >= 262144)
     for (int64_t pair = 0; pair < (rows + 1) / 2; pair++) {
         int64_t r0 = 2 * pair, r1 = r0 + 1 < rows ? r0 + 1 : r0;  /* an odd last row pairs with itself */
-        float act[2][k];
+        float act[2][k], spare[n];
+        float *y1 = r1 == r0 ? spare : y + r1 * y_stride;          /* ... and its twin's outputs go to spare */
         for (int64_t j = 0; j < k; j++) {
             act[0][j] = leaky(x[r0 * x_stride + j] + b1[j], leak);
             act[1][j] = leaky(x[r1 * x_stride + j] + b1[j], leak);
         }
         for (int64_t o = 0; o < n; o += 4)
-            head_block(act[0], act[1], w, k, o, n - o < 4 ? n - o : 4, b2, y + r0 * y_stride, y + r1 * y_stride);
+            head_block(act[0], act[1], w, k, o, n - o < 4 ? n - o : 4, b2, y + r0 * y_stride, y1);
     }
 }
 

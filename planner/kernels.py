@@ -66,6 +66,7 @@ SOURCE = Path(__file__).with_name("kernels.c")
 # OpenMP runtime needed).
 FLAGS = ["-O3", "-march=native", "-fPIC", "-fno-trapping-math", "-fno-math-errno", "-fopenmp-simd"]
 BUILD_TIMEOUT_S = 120.0
+HEAD_MAX_WIDTH = 1 << 14  # Kernels.head: at most this many inputs and outputs (two input rows and one output row on a thread's stack: 192 KiB)
 _unavailable = ""
 
 
@@ -170,6 +171,9 @@ class Kernels:
                  "head: fp32 tensors")
         _require(weight.shape == (n, k) and out.shape == (rows, n),
                  f"head: x {tuple(x.shape)}, weight {tuple(weight.shape)}, out {tuple(out.shape)}")
+        _require(k <= HEAD_MAX_WIDTH and n <= HEAD_MAX_WIDTH,
+                 f"head: at most {HEAD_MAX_WIDTH} inputs and outputs (the loop keeps a row of each on its stack), "
+                 f"not {k} and {n}")
         _require_bias(bias1, k, "head")
         _require_bias(bias2, n, "head")
         _require_cpu("head: CPU tensors; weight contiguous, x and out with unit column stride",

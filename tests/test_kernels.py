@@ -141,6 +141,9 @@ def test_bad_arguments_are_refused_before_any_pointer_is_read(native):
         native.head(x.double(), b1, w, b2, out, 0.01)
     with pytest.raises(ValueError, match="unit column stride"):
         native.head(torch.zeros(3, 4).t(), b1, w, b2, out, 0.01)
+    wide = kernels.HEAD_MAX_WIDTH + 1
+    with pytest.raises(ValueError, match="at most"):
+        native.head(torch.zeros(1, wide), torch.zeros(wide), torch.zeros(2, wide), b2, torch.zeros(1, 2), 0.01)
     with pytest.raises(ValueError, match=r"bias of \(2,\)"):
         native.bias_leaky(out, torch.zeros(3), 0.01)
     with pytest.raises(ValueError, match="unit column stride"):
