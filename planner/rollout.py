@@ -234,7 +234,7 @@ class FusedRollout:
         # The plain path (CUDA; fp32 on CPUs without AVX-512): addmm, its bias in BLAS's beta = 1.
         # A column of ones leading the row buffer, with the biases leading the weights, was this
         # path's form until it lost on the AVX2 VM: it makes K odd (577, 321, 257), and whole plans
-        # ran faster with addmm (interleaved, 2026-12-21; medians of 2-3 runs: 1.05-1.08x at the
+        # ran faster with addmm (interleaved, 2026-12-21; medians of 2 runs: 1.05-1.08x at the
         # presets' sizes on 1 thread, 1.02-1.07x on 2, 1.01-1.04x and 0.93-1.05x at the authors').
         onednn = _onednn_for(self.dtype, self.device)
         self.onednn = {k: torch.ops.mkldnn._reorder_linear_weight(w[k].contiguous().to(self.device, self.dtype))
