@@ -280,11 +280,15 @@ class FusedRollout:
         return F.leaky_relu_(y, LEAK) if leaky else y
 
     def _second(self, first: torch.Tensor, head: str, layer: str, out: torch.Tensor | None = None) -> torch.Tensor:
-        """A head's output layer on its block of the heads' output: leaky ReLU, then ``layer``;
-        where ``folded`` one compiled loop that also adds the block's bias (into ``out``)."""
+        """A head's output layer on its block of the heads' output: leaky ReLU, then ``layer``,
+        written into ``out`` (fp32) if given; returned in the compute precision. Where ``folded``,
+        one compiled loop that also adds the block's bias."""
         if self.folded:
             return self.native.head(first, self.head_bias[head], self.narrow[layer], self.w[layer + "_b"], out, LEAK)
-        return self._linear(F.leaky_relu_(first, LEAK), layer, False)
+        y = self._linear(F.leaky_relu_(first, LEAK), layer, False)
+        if out is not None:
+            out.copy_(y)
+        return y
 
     # ----------------------------------------------------------------------- rollout
     def _buffers_for(self, rows: int, steps: int) -> dict:
@@ -361,17 +365,13 @@ class FusedRollout:
                              .split(self.head_widths, dim=1)))
             if self.space == "latent":
                 action = self._second(heads["act1"], "act1", "act2", b["actions"][t])
-                if action.data_ptr() != b["actions"][t].data_ptr():
-                    b["actions"][t].copy_(action)
             else:
                 b["actions"][t].copy_(planned[:, t])
                 action = b["actions"][t].to(self.dtype)
             obs1 = heads["obs1"].addmm_(action, w["obs1_act"])
             obs = self._second(obs1, "obs1", "obs2", b["obs"])
             if self.learned:
-                r = self._second(heads["rew1"], "rew1", "rew2", b["rewards"][t][:, None])
-                if r.data_ptr() != b["rewards"][t].data_ptr():
-                    b["rewards"][t].copy_(r[:, 0])
+                self._second(heads["rew1"], "rew1", "rew2", b["rewards"][t][:, None])
             else:
                 r, reward_state = reward.step(obs.float(), b["actions"][t], reward_state)
                 b["rewards"][t].copy_(r)

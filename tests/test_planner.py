@@ -93,14 +93,21 @@ def zero_state(model, n):
 
 
 # ----------------------------------------------------------------------------------- rollout
+def take_path(path: str, monkeypatch) -> None:
+    """Make FusedRollout take ``path`` on this CPU, whatever its flags: "plain" is addmm (as on
+    CUDA, and fp32 on CPUs without AVX-512), "onednn" oneDNN's packed linear (which fp32 takes
+    only on CPUs with AVX-512)."""
+    if path == "plain":
+        monkeypatch.setattr(rollout_module, "_onednn_for", lambda dtype, device: False)
+    else:
+        monkeypatch.setattr(rollout_module, "_onednn_fp32", lambda: True)
+
+
 @pytest.mark.parametrize("native", [True, False], ids=["compiled-cell", "torch-cell"])
 @pytest.mark.parametrize("path", ["onednn", "plain"])
 @pytest.mark.parametrize("space,prior", [("latent", "sequential"), ("latent", "fixed"), ("action", "sequential")])
 def test_rollout_equals_repeated_imagine(space, prior, path, native, monkeypatch):
-    if path == "plain":  # addmm (as on CUDA, and fp32 on CPUs without AVX-512)
-        monkeypatch.setattr(rollout_module, "_onednn_for", lambda dtype, device: False)
-    else:  # oneDNN's packed linear, which fp32 takes only on CPUs with AVX-512
-        monkeypatch.setattr(rollout_module, "_onednn_fp32", lambda: True)
+    take_path(path, monkeypatch)
     model = random_model()
     rows, steps = 7, 5
     generator = torch.Generator().manual_seed(1)
@@ -134,10 +141,7 @@ def test_rollout_equals_repeated_imagine(space, prior, path, native, monkeypatch
 @pytest.mark.parametrize("native", [True, False], ids=["compiled-loops", "torch-ops"])
 @pytest.mark.parametrize("path", ["onednn", "plain"])
 def test_learned_reward_reads_the_head_on_h_and_z(path, native, monkeypatch):
-    if path == "plain":
-        monkeypatch.setattr(rollout_module, "_onednn_for", lambda dtype, device: False)
-    else:
-        monkeypatch.setattr(rollout_module, "_onednn_fp32", lambda: True)
+    take_path(path, monkeypatch)
     model = random_model(reward_head=True)
     rows, steps = 5, 3
     generator = torch.Generator().manual_seed(2)
