@@ -13,7 +13,8 @@ of a shared machine hits them all alike:
   between spells, and a bound measured in another spell than its plans can give a fraction
   above 1. The faster of torch.mm and oneDNN's linear with a packed weight (what the rollout
   runs on CPU) sets it;
-- the plan's multiply-adds, counted from the fused layers' shapes (``macs_per_step``);
+- the plan's multiply-adds, counted from the fused layers' shapes (``macs_per_plan``: T steps less
+  the last one's recurrence, which the rollout skips);
 
 so ``compute_bound_fraction`` = (2 x MACs / matmul GFLOP/s) / plan time (medians;
 ``compute_bound_fraction_min``: the fastest plan against the fastest matmul burst): 1.0 would be a plan
@@ -57,7 +58,7 @@ from _common import bf16_rows, command, emit, machine, now_iso, progress  # noqa
 from zforce.common.config import ModelSizes, PlannerConfig  # noqa: E402
 from zforce.common.imitation import NormalisedModel  # noqa: E402
 from zforce.common.model import ModelConfig  # noqa: E402
-from zforce.planner import FusedRollout, Planner, macs_per_step, task_reward  # noqa: E402
+from zforce.planner import FusedRollout, Planner, macs_per_plan, task_reward  # noqa: E402
 from zforce.planner import kernels  # noqa: E402
 from zforce.planner.rollout import _onednn_runs  # noqa: E402
 
@@ -192,7 +193,7 @@ def main() -> None:
     for size_name in args.sizes.split(","):
         model = build_model(SIZES[size_name]).to(args.device)
         config = model.config
-        macs = macs_per_step(config) * candidates * horizon
+        macs = macs_per_plan(config, horizon) * candidates
         planners = {p: Planner(model, planner_config[p], reward=reward, device=args.device) for p in precisions}
         if args.compare_native:  # the same plans with the torch ops instead of planner/kernels.py
             planners.update({f"{p}-torch-ops": Planner(model, dataclasses.replace(planner_config[p], native=False),

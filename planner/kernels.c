@@ -76,6 +76,99 @@ static inline void copy_row(void *to, int64_t stride_bytes, int64_t r, const voi
 
 static inline float float_to_float(float f) { return f; }
 
+/* ------------------------------------------------------------------ fp32 in explicit vectors
+ * The fp32 cell and prior rows in eight-lane vectors (GCC's and Clang's vector extensions; one
+ * AVX register, two NEON ones), the scalar loops below taking the last hidden % 8 columns and
+ * the bf16 rows. Written out because GCC compiles the clamps of the scalar exp_neg, inside the
+ * vectorised loop, into compares and blends that carry exp_neg's value at the clamp bounds (12
+ * more instructions an exp): here they are one min and one max, and n = round(t) comes from the
+ * shifter 1.5 x 2^23 (an add and a subtract, its integer in the low mantissa bits) instead of a
+ * round and a conversion. The same polynomial, so the same accuracy. One fp32 cell step over
+ * (2048, 4 x 256) gates took 2.1-3.1 ms against 2.7-4.4 for the scalar loop, 1.3-1.4x (one
+ * thread, AVX2 VM, 2026-12-21). */
+#if defined(__GNUC__) && !defined(__clang__)
+#pragma GCC diagnostic ignored "-Wpsabi"  /* without AVX: a note that v8's calling convention changed in GCC 4.6 */
+#endif
+typedef float v8 __attribute__((vector_size(32)));
+typedef int32_t v8i __attribute__((vector_size(32)));
+
+static inline v8 splat(float f) { return (v8){f, f, f, f, f, f, f, f}; }
+static inline v8 load8(const float *p) { v8 v; memcpy(&v, p, sizeof v); return v; }
+static inline void store8(float *p, v8 v) { memcpy(p, &v, sizeof v); }
+
+/* a < b ? a : b and a > b ? a : b per lane, b where either is NaN (x86's minps and maxps: with
+ * the bound as a, a NaN x passes through) */
+static inline v8 min8(v8 a, v8 b) {
+#if defined(__AVX__)
+    return __builtin_ia32_minps256(a, b);
+#else
+    v8i less = a < b;
+    return (v8)((less & (v8i)a) | (~less & (v8i)b));
+#endif
+}
+
+static inline v8 max8(v8 a, v8 b) {
+#if defined(__AVX__)
+    return __builtin_ia32_maxps256(a, b);
+#else
+    v8i more = a > b;
+    return (v8)((more & (v8i)a) | (~more & (v8i)b));
+#endif
+}
+
+/* exp_neg, eight lanes at a time */
+static inline v8 exp_neg8(v8 x) {
+    const v8 shifter = splat(12582912.0f);  /* 1.5 x 2^23 */
+    x = max8(splat(-29.0f), min8(splat(29.0f), x));
+    v8 shifted = x * splat(-1.44269504088896341f) + shifter;
+    v8 n = shifted - shifter;
+    v8 r = -x - n * splat(0.693359375f) + n * splat(2.12194440e-4f);
+    v8 p = splat(1.9875691500e-4f);
+    p = p * r + splat(1.3981999507e-3f);
+    p = p * r + splat(8.3334519073e-3f);
+    p = p * r + splat(4.1665795894e-2f);
+    p = p * r + splat(1.6666665459e-1f);
+    p = p * r + splat(5.0000001201e-1f);
+    p = p * r * r + r + splat(1.0f);
+    /* 2^n: the low bits of `shifted` hold n (two's complement); the shift drops the rest */
+    return p * (v8)(((v8i)shifted + 127) << 23);
+}
+
+/* cell_update over the columns [0, hidden - hidden % 8) of one fp32 row; returns where it stopped. */
+static inline int64_t cell_vectors_fp32(const float *restrict g, const float *restrict b, float *restrict c,
+                                        float *restrict out, int64_t hidden) {
+    const v8 one = splat(1.0f);
+    int64_t j = 0;
+    for (; j + 8 <= hidden; j += 8) {
+        v8 den_i = one + exp_neg8(load8(g + j) + load8(b + j));
+        v8 den_f = one + exp_neg8(load8(g + hidden + j) + load8(b + hidden + j));
+        v8 den_o = one + exp_neg8(load8(g + 2 * hidden + j) + load8(b + 2 * hidden + j));
+        v8 e_g = exp_neg8(load8(g + 3 * hidden + j) + load8(b + 3 * hidden + j)), den_g = one + e_g;
+        v8 c_t = (load8(c + j) * den_i * den_g + (one - e_g) * den_f) / (den_f * den_i * den_g);
+        store8(c + j, c_t);
+        v8 e_c = exp_neg8(splat(2.0f) * c_t);
+        store8(out + j, (one - e_c) / (den_o * (one + e_c)));
+    }
+    return j;
+}
+
+/* The prior's sample over the columns [0, latent - latent % 8) of one fp32 row; returns where it stopped. */
+static inline int64_t prior_vectors_fp32(const float *restrict p, const float *restrict b, const float *restrict e,
+                                         float *restrict z, float *restrict out, int64_t latent, float clamp) {
+    int64_t j = 0;
+    for (; j + 8 <= latent; j += 8) {
+        v8 log_var = max8(splat(-clamp), min8(splat(clamp), load8(p + latent + j) + load8(b + latent + j)));
+        v8 z_t = load8(p + j) + load8(b + j) + exp_neg8(splat(-0.5f) * log_var) * load8(e + j);
+        store8(z + j, z_t);
+        store8(out + j, z_t);
+    }
+    return j;
+}
+
+/* bf16: the scalar loops throughout */
+#define cell_vectors_bf16(g, b, c, out, hidden) 0
+#define prior_vectors_bf16(p, b, e, z, out, latent, clamp) 0
+
 /* Each loop in bf16 (uint16_t storage) and in fp32, from one definition: `type` is the storage of
  * the gates, h and z, `load` and `store` convert it to and from fp32 registers. */
 
@@ -89,7 +182,7 @@ static inline float float_to_float(float f) { return f; }
      * and did not vectorise the loop. */                                                          \
     static inline void cell_row_##suffix(const type *restrict g, const float *restrict b, float *restrict c, \
                                          type *restrict out, int64_t hidden) {                         \
-        for (int64_t j = 0; j < hidden; j++)                                                           \
+        for (int64_t j = cell_vectors_##suffix(g, b, c, out, hidden); j < hidden; j++)                  \
             out[j] = store(cell_update(load(g[j]) + b[j], load(g[hidden + j]) + b[hidden + j],          \
                                        load(g[2 * hidden + j]) + b[2 * hidden + j],                    \
                                        load(g[3 * hidden + j]) + b[3 * hidden + j], &c[j]));           \
@@ -119,7 +212,7 @@ static inline float float_to_float(float f) { return f; }
     static inline void prior_row_##suffix(const type *restrict p, const float *restrict b,              \
                                           const float *restrict e, float *restrict z, type *restrict out, \
                                           int64_t latent, float clamp) {                                \
-        for (int64_t j = 0; j < latent; j++) {                                                          \
+        for (int64_t j = prior_vectors_##suffix(p, b, e, z, out, latent, clamp); j < latent; j++) {     \
             float log_var = load(p[latent + j]) + b[latent + j];                                        \
             log_var = log_var > clamp ? clamp : log_var;                                                \
             log_var = log_var < -clamp ? -clamp : log_var;                                              \

@@ -24,7 +24,9 @@ What makes it fast (all of it exact algebra on the model's weights, rebuilt by :
 - The normalisation is folded into the weights: the decoders' output layers emit real units,
   the embedding and the decoder's action input take them.
 - Outputs nobody reads are not computed: only the prior keeps its log-variance; the decoders
-  keep their means; the action decoder is skipped when the actions are planned.
+  keep their means; the action decoder is skipped when the actions are planned; the last
+  step stops at its reward (h_T, the last embedding and gates, about 3 % of a plan's
+  multiply-adds, feed no output).
 - Gates are reordered to (i, f, o, g), and the g rows of the gate weights are doubled (exact:
   a power of two), so one sigmoid over the whole contiguous (B, 4H) buffer gives i, f, o and
   sigmoid(2 x_g), and tanh(x) = 2 sigmoid(2x) - 1 for g and for the cell: torch's CPU tanh
@@ -142,6 +144,15 @@ def macs_per_step(config, space: str = "latent", prior: str = "sequential", lear
     if learned:
         macs += c.mlp * hz + c.mlp                            # reward head, mean only
     return macs
+
+
+def macs_per_plan(config, steps: int, space: str = "latent", prior: str = "sequential", learned: bool = False) -> int:
+    """Multiply-adds of a ``steps``-step rollout for one row, as :meth:`FusedRollout.run` does
+    them: ``steps`` steps, less the last step's recurrence (embed(o_T) and the gates), whose h_T
+    no output reads."""
+    c = config
+    last_recurrence = c.embed * c.obs_dim + 4 * c.hidden * (c.hidden + c.latent + c.embed)
+    return steps * macs_per_step(config, space, prior, learned) - (last_recurrence if steps else 0)
 
 
 def _mean_rows(linear: torch.nn.Linear, outputs: int):
@@ -375,6 +386,8 @@ class FusedRollout:
             else:
                 r, reward_state = reward.step(obs.float(), b["actions"][t], reward_state)
                 b["rewards"][t].copy_(r)
+            if t + 1 == steps:
+                break  # h_T: no output reads it (macs_per_plan counts the plan without it)
             # e_t = embed(o_t) into the row, then the gates over [h_{t-1}, z_t, e_t] in one matmul.
             embedded = self._linear(obs, "embed", True, e_part)
             if embedded.data_ptr() != e_part.data_ptr():

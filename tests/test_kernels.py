@@ -7,6 +7,7 @@ from __future__ import annotations
 import copy
 import ctypes
 import os
+import platform
 import subprocess
 import sys
 from pathlib import Path
@@ -30,7 +31,7 @@ def native():
 
 @pytest.mark.parametrize("biased", [False, True], ids=["no-bias", "bias"])
 @pytest.mark.parametrize("dtype,tolerance", [(torch.float32, 2e-6), (torch.bfloat16, 4e-3)])
-@pytest.mark.parametrize("rows,hidden", [(1, 1), (5, 3), (64, 16), (300, 256)])
+@pytest.mark.parametrize("rows,hidden", [(1, 1), (5, 3), (64, 16), (33, 19), (300, 256)])  # 19: vectors and a tail
 def test_lstm_cell_equals_the_torch_ops(native, rows, hidden, dtype, tolerance, biased):
     generator = torch.Generator().manual_seed(rows * hidden)
     gates = (torch.randn(rows, 4 * hidden, generator=generator) * 5).to(dtype)
@@ -47,8 +48,9 @@ def test_lstm_cell_equals_the_torch_ops(native, rows, hidden, dtype, tolerance, 
 
 @pytest.mark.parametrize("biased", [False, True], ids=["no-bias", "bias"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
-def test_prior_sample_equals_the_torch_ops(native, dtype, biased):
-    rows, latent, steps = 130, 24, 4
+@pytest.mark.parametrize("latent", [24, 11])  # 11: a vector and a tail
+def test_prior_sample_equals_the_torch_ops(native, dtype, biased, latent):
+    rows, steps = 130, 4
     generator = torch.Generator().manual_seed(7)
     prior = (torch.randn(rows, 2 * latent, generator=generator) * 8).to(dtype)  # log-variances past the clamp
     bias = torch.randn(2 * latent, generator=generator) * 3 if biased else None
@@ -88,10 +90,13 @@ def test_bias_leaky_is_one_pass_over_a_column_block(native):
     assert torch.equal(buffer[:, :5], want[:, :5]) and torch.equal(buffer[:, 22:], want[:, 22:])
 
 
-def test_nan_and_inf_stay_visible(native):
-    hidden = 4
+@pytest.mark.parametrize("hidden,latent", [(4, 2), (12, 10)], ids=["scalar", "vector-and-tail"])
+def test_nan_and_inf_stay_visible(native, hidden, latent):
+    """In the scalar loops and in the fp32 rows' eight-lane vectors (kernels.c), whose clamps are
+    min/max: a NaN at the first unit (a vector lane where hidden >= 8) and at the last (the tail)."""
     gates = torch.zeros(3, 4 * hidden)
     gates[0, 0] = float("nan")                 # input gate of row 0, unit 0
+    gates[0, 2 * hidden - 1] = float("nan")    # forget gate of row 0, the last unit
     gates[1, 2 * hidden + 1] = float("inf")    # output gate saturates: h = tanh(c)
     gates[2, 3 * hidden + 2] = -float("inf")   # g = tanh(-inf / 2) = -1
     cell = torch.ones(3, hidden)
@@ -99,14 +104,31 @@ def test_nan_and_inf_stay_visible(native):
     want_h = reference_lstm_cell(gates, want_cell)
     h = torch.empty(3, hidden)
     native.lstm_cell(gates, cell, h)
-    assert h[0, 0].isnan() and cell[0, 0].isnan()
+    assert h[0, 0].isnan() and cell[0, 0].isnan() and h[0, -1].isnan() and cell[0, -1].isnan()
     finite = ~want_h.isnan()
+    assert finite.sum() == 3 * hidden - 2
     assert torch.allclose(h[finite], want_h[finite], atol=1e-6) and torch.allclose(cell[finite], want_cell[finite], atol=1e-6)
-    prior = torch.zeros(2, 4)
-    prior[1, 3] = float("nan")
-    z = torch.empty(2, 2)
-    native.prior_sample(prior, torch.ones(2, 2), z, torch.empty(2, 2))
-    assert z[1, 1].isnan() and not z[0].isnan().any()
+    prior = torch.zeros(2, 2 * latent)
+    prior[1, latent] = float("nan")            # the first log-variance: the clamp keeps it NaN
+    prior[1, latent - 1] = float("nan")        # a mean, the last unit
+    z = torch.empty(2, latent)
+    native.prior_sample(prior, torch.ones(2, latent), z, torch.empty(2, latent))
+    assert z[1, 0].isnan() and z[1, -1].isnan() and z[1].isnan().sum() == 2 and not z[0].isnan().any()
+
+
+@pytest.mark.skipif(platform.machine() not in ("x86_64", "AMD64"), reason="the AVX-less build is an x86 question")
+def test_the_build_without_avx_takes_the_portable_vector_ops(monkeypatch, tmp_path):
+    """The fp32 rows' min/max are x86's minps/maxps where AVX is on and a compare-and-select
+    elsewhere (ARM, x86 without AVX): that build passes the load-time check (odd sizes, vectors
+    and tails, saturating inputs) and keeps NaN."""
+    monkeypatch.setenv("ZFORCE_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(kernels, "FLAGS", [f for f in kernels.FLAGS if f != "-march=native"] + ["-march=x86-64"])
+    portable = kernels._open(kernels._compiler(), "")  # builds, loads and runs _check, or raises
+    gates, cell = torch.zeros(2, 4 * 12), torch.ones(2, 12)
+    gates[0, 11] = float("nan")
+    h = torch.empty(2, 12)
+    portable.lstm_cell(gates, cell, h)
+    assert h[0, 11].isnan() and h.isnan().sum() == 1
 
 
 def test_bad_arguments_are_refused_before_any_pointer_is_read(native):

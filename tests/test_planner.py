@@ -8,12 +8,14 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
 from zforce.common.config import PlannerConfig
 from zforce.common.imitation import NormalisedModel
 from zforce.common.model import GaussianHead, ModelConfig
 from zforce.common.wheeled import REACH
-from zforce.planner import FusedRollout, Planner, Reward, kernels, require_task_reward, task_reward
+from zforce.planner import (FusedRollout, Planner, Reward, kernels, macs_per_plan, macs_per_step,
+                            require_task_reward, task_reward)
 from zforce.planner import rollout as rollout_module
 from zforce.planner.rewards import WheeledReward
 
@@ -158,6 +160,28 @@ def test_learned_reward_reads_the_head_on_h_and_z(path, native, monkeypatch):
         recurrent = model.imagine(recurrent, z=z).recurrent
     planner = Planner(model, PlannerConfig(candidates=16, horizon=3, execute=2, reward="learned"))
     assert planner.plan(model.model.initial_state(2)).rewards.shape == (2, 3)
+
+
+@pytest.mark.parametrize("space,prior,learned", [("latent", "sequential", False), ("latent", "fixed", False),
+                                                 ("action", "sequential", False), ("latent", "sequential", True)])
+def test_the_plans_multiply_adds_are_the_ones_the_rollout_does(space, prior, learned, monkeypatch):
+    """macs_per_plan (the bench's compute bound counts it) against torch's FLOP counter over the
+    rollout's matmuls on the plain path: T steps less the last one's recurrence, which it skips."""
+    take_path("plain", monkeypatch)
+
+    def addmm_in_place(self_shape, a_shape, b_shape, *args, out_shape=None, **kwargs):  # not in torch's table
+        return 2 * a_shape[0] * a_shape[1] * b_shape[1]
+
+    model = random_model(reward_head=learned, embed=24, hidden=12, latent=5, mlp=20)
+    rows, steps = 3, 4
+    fused = FusedRollout(model, space=space, prior=prior, learned=learned, native=False)
+    recurrent = model.model.initial_state(rows)
+    eps, planned = torch.randn(rows, steps, 5), torch.randn(rows, steps, 2) if space == "action" else None
+    with FlopCounterMode(display=False, custom_mapping={torch.ops.aten.addmm_: addmm_in_place}) as counter:
+        fused.run(recurrent, eps, planned, None if learned else Recording())
+    assert counter.get_total_flops() == 2 * rows * macs_per_plan(model.config, steps, space, prior, learned)
+    full = steps * macs_per_step(model.config, space, prior, learned)
+    assert macs_per_plan(model.config, steps, space, prior, learned) == full - 24 * 5 - 4 * 12 * (12 + 5 + 24)
 
 
 def test_refused_models_and_rewards():
