@@ -23,6 +23,7 @@ import dataclasses
 import json
 import logging
 import math
+import os
 import re
 import struct
 import threading
@@ -120,9 +121,23 @@ def tls_files(tls_dir: str, role: str) -> tuple[Path, Path, Path]:
     if (key.public_key().public_bytes(serialization.Encoding.DER, spki)
             != cert.public_key().public_bytes(serialization.Encoding.DER, spki)):
         raise BusSecurityError(f"{key_path}: not the private key of {cert_path}")
-    if key_path.stat().st_mode & 0o077:
-        log.warning("%s is readable by other users (chmod 600 it)", key_path)
+    exposure = key_exposure(key_path.stat(), os.getuid())
+    if exposure:
+        log.warning("%s is readable by %s (chmod 600 it)", key_path, exposure)
     return ca_path, cert_path, key_path
+
+
+def key_exposure(st: os.stat_result, uid: int) -> str:
+    """Who else a private key's mode lets read it, "" for nobody worth a warning: every user
+    (any "other" bit), or its group where the key is this user's own file (chmod can fix it).
+    A group-readable file of another owner is a platform's provision, not a slip: Kubernetes
+    mounts a Secret as root's files, and with the pod's fsGroup, 0440 (deploy/k8s) is the mode
+    that lets a non-root pod user, and only it, read the key."""
+    if st.st_mode & 0o007:
+        return "every user of this machine"
+    if st.st_mode & 0o070 and st.st_uid == uid:
+        return "its group"
+    return ""
 
 
 def usrpwd_login(path: str) -> tuple[str, str]:

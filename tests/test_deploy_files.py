@@ -141,6 +141,10 @@ def test_the_kustomization_holds_every_manifest_and_the_secrets_and_claims_they_
         role = CERT_ROLE[argv[0]]
         files = secrets[mounts["/certs"]["secret"]["secretName"]]
         assert sorted(Path(f).name for f in files) == sorted(["ca.pem", f"{role}.pem", f"{role}.key"]), where
+        # ... root's files, readable by the pod's user alone (common/bus.py: key_exposure), not 0644.
+        context = spec["securityContext"]
+        assert mounts["/certs"]["secret"].get("defaultMode") == 0o440, where
+        assert context.get("fsGroup") == context["runAsUser"], where
         if argv[0] in ("learner", "record"):  # the run folder on the persistent volume
             assert mounts["/runs"]["persistentVolumeClaim"]["claimName"] in claims, where
             assert argv[argv.index("--run-dir") + 1].startswith("/runs/"), where

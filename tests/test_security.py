@@ -7,6 +7,7 @@ learner, recorder; host B: the actor, or an intruder) and skip where namespaces 
 from __future__ import annotations
 
 import json
+import logging
 import os
 import shutil
 import subprocess
@@ -19,7 +20,7 @@ import zenoh
 from cryptography import x509
 from cryptography.x509.oid import NameOID
 
-from zforce.common.bus import Bus, BusOpenError, BusSecurityError, tls_files
+from zforce.common.bus import Bus, BusOpenError, BusSecurityError, key_exposure, tls_files
 from zforce.common.config import BusConfig, ConfigError, RunConfig
 from zforce.common.process import drain_until_quiet
 from zforce.common.protocol import Stats, decode, encode
@@ -72,6 +73,28 @@ def test_bad_certificate_files_are_named_in_one_line(tmp_path):
                         "--run-dir", str(tmp_path / "run"), timeout=60)
     assert result.returncode == 2, result.stderr
     assert "learner.key: no such file" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_a_key_others_can_read_is_named_unless_the_platform_provisioned_it(tmp_path, caplog):
+    """World-readable: a warning; group-readable and this user's own: a warning (chmod fixes it);
+    group-readable and another owner's, as Kubernetes mounts a Secret with defaultMode 0440 and
+    the pod's fsGroup (deploy/k8s): no warning, since the pod user cannot change it and nobody
+    outside its group reads it."""
+    make_certs(tmp_path)
+    key = tmp_path / "actor.key"
+    for mode, warned in ((0o600, None), (0o640, "its group"), (0o644, "every user of this machine")):
+        key.chmod(mode)
+        caplog.clear()
+        with caplog.at_level(logging.WARNING, logger="zforce.common.bus"):
+            tls_files(str(tmp_path), "actor")
+        messages = [r.getMessage() for r in caplog.records if "actor.key" in r.getMessage()]
+        assert messages == ([f"{key} is readable by {warned} (chmod 600 it)"] if warned else []), oct(mode)
+    me, root = os.getuid(), 0 if os.getuid() else 10001
+    as_mounted = lambda mode, owner: os.stat_result((0o100000 | mode, 0, 0, 1, owner, 10001, 0, 0, 0, 0))  # noqa: E731
+    assert key_exposure(as_mounted(0o440, root), me) == ""                   # a Secret's key, with fsGroup
+    assert key_exposure(as_mounted(0o444, root), me) == "every user of this machine"  # the Secret default (0644)
+    assert key_exposure(as_mounted(0o440, me), me) == "its group"
+    assert key_exposure(as_mounted(0o400, me), me) == ""
 
 
 def test_tls_refuses_plain_endpoints_and_peer_mode(tmp_path):

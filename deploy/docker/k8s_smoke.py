@@ -4,10 +4,11 @@ would start it, without a cluster. What it takes from the manifests, and how:
 - each container's ``args`` after the kubelet's ``$(VAR)`` expansion, from its ``env``
   (``configMapKeyRef`` from the ConfigMap, ``fieldRef: metadata.name`` a pod name like a
   Deployment's, ``<deployment>-<hash>-<suffix>``);
-- its ``volumeMounts``: a Secret as a folder of the kustomization's ``secretGenerator`` files
-  (mode 0644, root's, as a Secret volume's default), the PersistentVolumeClaim as one Docker
-  volume;
-- ``runAsUser`` as ``--user``; the containers of one pod share its network (``--network
+- its ``volumeMounts``: a Secret as a folder of the kustomization's ``secretGenerator`` files,
+  root's, in the volume's ``defaultMode`` (0644 where it names none) and, with the pod's
+  ``fsGroup``, of that group, as the kubelet mounts them; the PersistentVolumeClaim as one
+  Docker volume;
+- ``runAsUser`` as ``--user``, ``fsGroup`` as ``--group-add``; the containers of one pod share its network (``--network
   container:``); the Service ``router`` as the router pod's network alias.
 
 It checks what the files promise: a run over TLS with the ACL, the learner and the recorder in
@@ -73,13 +74,14 @@ class Pods:
             folder.mkdir()
             for name in secret["files"]:
                 shutil.copy(K8S / name, folder / Path(name).name)
-                os.chmod(folder / Path(name).name, 0o644)  # a Secret volume's defaultMode
+                os.chmod(folder / Path(name).name, 0o644)  # a Secret volume's default mode (start() sets the volume's)
             self.secrets[secret["name"]] = folder
 
     def start(self, deployment: str, pod: str) -> list[str]:
         """The pod ``pod`` of Deployment ``deployment``: its containers, running."""
         spec = self.docs[f"Deployment/{deployment}"]["spec"]["template"]["spec"]
         user = spec.get("securityContext", {}).get("runAsUser")
+        group = spec.get("securityContext", {}).get("fsGroup")
         volumes = {v["name"]: v for v in spec.get("volumes", [])}
         names = []
         for n, container in enumerate(spec["containers"]):
@@ -99,11 +101,22 @@ class Pods:
                 ["--network", f"container:{names[0]}"]  # one pod, one network namespace
             if user is not None:
                 cmd += ["--user", str(user)]
+            if group is not None:
+                cmd += ["--group-add", str(group)]
             for mount in container.get("volumeMounts", []):
                 volume = volumes[mount["name"]]
                 ro = ":ro" if mount.get("readOnly") else ""
                 if "secret" in volume:
-                    cmd += ["-v", f"{self.secrets[volume['secret']['secretName']]}:{mount['mountPath']}{ro}"]
+                    folder = self.secrets[volume["secret"]["secretName"]]
+                    for file in folder.iterdir():  # as the kubelet: the volume's mode, the pod's fsGroup
+                        mode = volume["secret"].get("defaultMode", 0o644)
+                        if group is not None:
+                            try:
+                                os.chown(file, -1, group)
+                            except PermissionError:  # not root: readable by all instead (the key warning shows)
+                                mode |= 0o444
+                        os.chmod(file, mode)
+                    cmd += ["-v", f"{folder}:{mount['mountPath']}{ro}"]
                 elif "persistentVolumeClaim" in volume:
                     cmd += ["-v", f"{self.volume}:{mount['mountPath']}{ro}"]
             for key, value in env.items():

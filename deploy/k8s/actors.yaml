@@ -14,7 +14,7 @@ spec:
     metadata:
       labels: {app.kubernetes.io/name: zforce, app.kubernetes.io/component: actor}
     spec:
-      securityContext: {runAsNonRoot: true, runAsUser: 10001}
+      securityContext: {runAsNonRoot: true, runAsUser: 10001, fsGroup: 10001}
       # Flush the open chunks and wait for the recorder to have them (actor.flush_timeout_s).
       terminationGracePeriodSeconds: 60
       containers:
@@ -33,6 +33,8 @@ spec:
           securityContext: {allowPrivilegeEscalation: false}
           volumeMounts:
             - {name: certs, mountPath: /certs, readOnly: true}
+      # The TLS key: root's file in a Secret volume, 0440 with the pod's fsGroup (readable by this
+      # pod's user only; a Secret volume's default mode, 0644, lets every user read it).
       volumes:
         - name: certs
-          secret: {secretName: zforce-tls-actor}
+          secret: {secretName: zforce-tls-actor, defaultMode: 0440}

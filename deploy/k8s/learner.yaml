@@ -57,10 +57,12 @@ spec:
           volumeMounts:
             - {name: runs, mountPath: /runs}
             - {name: recorder-certs, mountPath: /certs, readOnly: true}
+      # The TLS key: root's file in a Secret volume, 0440 with the pod's fsGroup (readable by this
+      # pod's user only; a Secret volume's default mode, 0644, lets every user read it).
       volumes:
         - name: runs
           persistentVolumeClaim: {claimName: zforce-runs}
         - name: learner-certs
-          secret: {secretName: zforce-tls-learner}
+          secret: {secretName: zforce-tls-learner, defaultMode: 0440}
         - name: recorder-certs
-          secret: {secretName: zforce-tls-recorder}
+          secret: {secretName: zforce-tls-recorder, defaultMode: 0440}

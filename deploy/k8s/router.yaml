@@ -12,7 +12,7 @@ spec:
     metadata:
       labels: {app.kubernetes.io/name: zforce, app.kubernetes.io/component: router}
     spec:
-      securityContext: {runAsNonRoot: true, runAsUser: 10001}
+      securityContext: {runAsNonRoot: true, runAsUser: 10001, fsGroup: 10001}
       containers:
         - name: router
           image: zforce:cpu
@@ -29,9 +29,11 @@ spec:
           securityContext: {allowPrivilegeEscalation: false}
           volumeMounts:
             - {name: certs, mountPath: /certs, readOnly: true}
+      # The TLS key: root's file in a Secret volume, 0440 with the pod's fsGroup (readable by this
+      # pod's user only; a Secret volume's default mode, 0644, lets every user read it).
       volumes:
         - name: certs
-          secret: {secretName: zforce-tls-router}
+          secret: {secretName: zforce-tls-router, defaultMode: 0440}
 ---
 apiVersion: v1
 kind: Service
