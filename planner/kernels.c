@@ -135,20 +135,25 @@ static inline v8 exp_neg8(v8 x) {
 }
 
 /* cell_update over the columns [0, hidden - hidden % 8) of one fp32 row; returns where it stopped. */
+/* cell_update for eight units: the pre-activations (their biases added), c in place; returns h. */
+static inline v8 cell8(v8 gate_i, v8 gate_f, v8 gate_o, v8 gate_g, float *restrict c) {
+    const v8 one = splat(1.0f);
+    v8 den_i = one + exp_neg8(gate_i), den_f = one + exp_neg8(gate_f), den_o = one + exp_neg8(gate_o);
+    v8 e_g = exp_neg8(gate_g), den_g = one + e_g;
+    v8 c_t = (load8(c) * den_i * den_g + (one - e_g) * den_f) / (den_f * den_i * den_g);
+    store8(c, c_t);
+    v8 e_c = exp_neg8(splat(2.0f) * c_t);
+    return (one - e_c) / (den_o * (one + e_c));
+}
+
+/* cell_update over the columns [0, hidden - hidden % 8) of one fp32 row; returns where it stopped. */
 static inline int64_t cell_vectors_fp32(const float *restrict g, const float *restrict b, float *restrict c,
                                         float *restrict out, int64_t hidden) {
-    const v8 one = splat(1.0f);
     int64_t j = 0;
-    for (; j + 8 <= hidden; j += 8) {
-        v8 den_i = one + exp_neg8(load8(g + j) + load8(b + j));
-        v8 den_f = one + exp_neg8(load8(g + hidden + j) + load8(b + hidden + j));
-        v8 den_o = one + exp_neg8(load8(g + 2 * hidden + j) + load8(b + 2 * hidden + j));
-        v8 e_g = exp_neg8(load8(g + 3 * hidden + j) + load8(b + 3 * hidden + j)), den_g = one + e_g;
-        v8 c_t = (load8(c + j) * den_i * den_g + (one - e_g) * den_f) / (den_f * den_i * den_g);
-        store8(c + j, c_t);
-        v8 e_c = exp_neg8(splat(2.0f) * c_t);
-        store8(out + j, (one - e_c) / (den_o * (one + e_c)));
-    }
+    for (; j + 8 <= hidden; j += 8)
+        store8(out + j, cell8(load8(g + j) + load8(b + j), load8(g + hidden + j) + load8(b + hidden + j),
+                              load8(g + 2 * hidden + j) + load8(b + 2 * hidden + j),
+                              load8(g + 3 * hidden + j) + load8(b + 3 * hidden + j), c + j));
     return j;
 }
 
