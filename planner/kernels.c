@@ -80,12 +80,13 @@ static inline float float_to_float(float f) { return f; }
  * The fp32 cell and prior rows in eight-lane vectors (GCC's and Clang's vector extensions; one
  * AVX register, two NEON ones), the scalar loops below taking the last hidden % 8 columns and
  * the bf16 rows. Written out because GCC compiles the clamps of the scalar exp_neg, inside the
- * vectorised loop, into compares and blends that carry exp_neg's value at the clamp bounds (12
- * more instructions an exp): here they are one min and one max, and n = round(t) comes from the
+ * vectorised loop, into compares and blends that carry exp_neg's value at the clamp bounds (about
+ * eight more instructions an exp, by its assembly): here they are one min and one max, and n = round(t) comes from the
  * shifter 1.5 x 2^23 (an add and a subtract, its integer in the low mantissa bits) instead of a
- * round and a conversion. The same polynomial, so the same accuracy. One fp32 cell step over
- * (2048, 4 x 256) gates took 2.1-3.1 ms against 2.7-4.4 for the scalar loop, 1.3-1.4x (one
- * thread, AVX2 VM, 2026-12-21). */
+ * round and a conversion. The same polynomial; equal results to the bit in every whole-plan A/B
+ * (a tie in the rounding of n may move a result by an ulp). One fp32 cell
+ * step over (2048, 4 x 256) gates ran 1.17x faster than the scalar loop on one thread and 1.27x
+ * on two (medians of 300 interleaved calls, AVX2 VM, 2026-12-21). */
 #if defined(__GNUC__) && !defined(__clang__)
 #pragma GCC diagnostic ignored "-Wpsabi"  /* without AVX: a note that v8's calling convention changed in GCC 4.6 */
 #endif
@@ -134,7 +135,6 @@ static inline v8 exp_neg8(v8 x) {
     return p * (v8)(((v8i)shifted + 127) << 23);
 }
 
-/* cell_update over the columns [0, hidden - hidden % 8) of one fp32 row; returns where it stopped. */
 /* cell_update for eight units: the pre-activations (their biases added), c in place; returns h. */
 static inline v8 cell8(v8 gate_i, v8 gate_f, v8 gate_o, v8 gate_g, float *restrict c) {
     const v8 one = splat(1.0f);
