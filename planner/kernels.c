@@ -14,24 +14,28 @@
 #include <stdint.h>
 #include <string.h>
 
+/* The reduction's and the polynomial's constants, and exp(r) for |r| <= ln2 / 2, shared with
+ * exp_neg8 below: the same lines for a float and for a vector of them. */
+#define EXP_BOUND 29.0f
+#define LOG2E 1.44269504088896341f
+#define LN2_HI 0.693359375f     /* ln2 split in two for precision: ln2 = LN2_HI - LN2_LO */
+#define LN2_LO 2.12194440e-4f
+#define EXP_OF_REDUCED(r)                                                                          \
+    ((((((1.9875691500e-4f * (r) + 1.3981999507e-3f) * (r) + 8.3334519073e-3f) * (r) + 4.1665795894e-2f) \
+        * (r) + 1.6666665459e-1f) * (r) + 5.0000001201e-1f) * (r) * (r) + (r) + 1.0f)
+
 /* exp(-x) for x clamped to [-29, 29], |relative error| < 2e-7: -x = n ln2 + r with |r| <= ln2 / 2,
  * exp(r) by Cephes' degree-6 polynomial, 2^n built in the exponent bits. Plain arithmetic, so
  * that the compiler vectorises the loops that call it; NaN stays NaN. The clamp keeps a product
  * of three (1 + exp(-x)) finite (cell_update); it moves sigmoid(x) by under 3e-13 and tanh by
  * under 1e-12. */
 static inline float exp_neg(float x) {
-    x = x > 29.0f ? 29.0f : x;
-    x = x < -29.0f ? -29.0f : x;
+    x = x > EXP_BOUND ? EXP_BOUND : x;
+    x = x < -EXP_BOUND ? -EXP_BOUND : x;
     x = -x;
-    float n = __builtin_floorf(x * 1.44269504088896341f + 0.5f);
-    float r = x - n * 0.693359375f + n * 2.12194440e-4f;  /* ln2 split in two for precision */
-    float p = 1.9875691500e-4f;
-    p = p * r + 1.3981999507e-3f;
-    p = p * r + 8.3334519073e-3f;
-    p = p * r + 4.1665795894e-2f;
-    p = p * r + 1.6666665459e-1f;
-    p = p * r + 5.0000001201e-1f;
-    p = p * r * r + r + 1.0f;
+    float n = __builtin_floorf(x * LOG2E + 0.5f);
+    float r = x - n * LN2_HI + n * LN2_LO;
+    float p = EXP_OF_REDUCED(r);
     n = n < 64.0f ? n : 64.0f;  /* NaN x: a finite n (p stays NaN); fminf would not vectorise */
     int32_t bits = ((int32_t)n + 127) << 23;
     float scale;
@@ -120,17 +124,11 @@ static inline v8 max8(v8 a, v8 b) {
 /* exp_neg, eight lanes at a time */
 static inline v8 exp_neg8(v8 x) {
     const v8 shifter = splat(12582912.0f);  /* 1.5 x 2^23 */
-    x = max8(splat(-29.0f), min8(splat(29.0f), x));
-    v8 shifted = x * splat(-1.44269504088896341f) + shifter;
+    x = max8(splat(-EXP_BOUND), min8(splat(EXP_BOUND), x));
+    v8 shifted = x * splat(-LOG2E) + shifter;
     v8 n = shifted - shifter;
-    v8 r = -x - n * splat(0.693359375f) + n * splat(2.12194440e-4f);
-    v8 p = splat(1.9875691500e-4f);
-    p = p * r + splat(1.3981999507e-3f);
-    p = p * r + splat(8.3334519073e-3f);
-    p = p * r + splat(4.1665795894e-2f);
-    p = p * r + splat(1.6666665459e-1f);
-    p = p * r + splat(5.0000001201e-1f);
-    p = p * r * r + r + splat(1.0f);
+    v8 r = -x - n * splat(LN2_HI) + n * splat(LN2_LO);
+    v8 p = EXP_OF_REDUCED(r);
     /* 2^n: the low bits of `shifted` hold n (two's complement); the shift drops the rest */
     return p * (v8)(((v8i)shifted + 127) << 23);
 }

@@ -128,15 +128,20 @@ class RolloutResult:
     actions: torch.Tensor        # (B, T, A) fp32, real units: decoded (latent space) or planned
 
 
+def _recurrence_macs(config) -> int:
+    """Multiply-adds of a step's recurrence for one row: embed(o_t), then the gates over [h, z, e]."""
+    c = config
+    return c.embed * c.obs_dim + 4 * c.hidden * (c.hidden + c.latent + c.embed)
+
+
 def macs_per_step(config, space: str = "latent", prior: str = "sequential", learned: bool = False) -> int:
     """Multiply-adds of one rollout step for one row, counted from the fused layers' shapes."""
     c = config
     hz = c.hidden + c.latent
-    macs = 4 * c.hidden * hz                                  # gates from [h, z]
+    macs = _recurrence_macs(c)                                # embed(o_t), the gates from [h, z, e]
     macs += c.mlp * hz                                        # observation decoder hidden from [h, z]
     macs += c.act_dim * c.mlp                                 # ... plus its action input
     macs += c.obs_dim * c.mlp                                 # observation mean
-    macs += c.embed * c.obs_dim + 4 * c.hidden * c.embed      # embed(o_t), then into the gates
     if prior == "sequential":
         macs += c.mlp * c.hidden + 2 * c.latent * c.mlp       # prior: mean and log-variance
     if space == "latent":
@@ -148,11 +153,8 @@ def macs_per_step(config, space: str = "latent", prior: str = "sequential", lear
 
 def macs_per_plan(config, steps: int, space: str = "latent", prior: str = "sequential", learned: bool = False) -> int:
     """Multiply-adds of a ``steps``-step rollout for one row, as :meth:`FusedRollout.run` does
-    them: ``steps`` steps, less the last step's recurrence (embed(o_T) and the gates), whose h_T
-    no output reads."""
-    c = config
-    last_recurrence = c.embed * c.obs_dim + 4 * c.hidden * (c.hidden + c.latent + c.embed)
-    return steps * macs_per_step(config, space, prior, learned) - (last_recurrence if steps else 0)
+    them: ``steps`` steps, less the last step's recurrence, whose h_T no output reads."""
+    return steps * macs_per_step(config, space, prior, learned) - (_recurrence_macs(config) if steps else 0)
 
 
 def _mean_rows(linear: torch.nn.Linear, outputs: int):
