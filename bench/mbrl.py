@@ -24,6 +24,11 @@ prior), ``ppo`` (the runtime's PPO on the task's reward).
     python bench/mbrl.py                                # both tasks, 5 variants, seeds 0 1 2, 20k steps
     python bench/mbrl.py --tasks HalfCheetah-v5 --env-steps 30000 --seeds 0
     python bench/mbrl.py --quick                        # debug-mbrl sizes on Reacher-v5, seed 0
+    python bench/mbrl.py --table a.json b.json          # the README's table of saved lines, merged
+
+Beside the model updates, the ratio as run (updates per chunk taken, ``updates_per_chunk``) and
+what the learner still owed at the end (``updates_owed``): the learner holds the preset's
+``mbrl.model_updates_per_chunk`` by making exploration wait (``mbrl.max_updates_owed``).
 """
 
 from __future__ import annotations
@@ -127,6 +132,7 @@ def run_one(env_id: str, variant: str, env_steps: int, seed: int, out_dir: Path,
            "goal_index_reached": goals_reached(run_dir),
            "wall_s": round(wall, 1), "env_steps_mpc": steps.get("mbrl/steps/mpc"),
            "env_steps_explore": steps.get("mbrl/steps/explore"), "model_updates": steps.get("learner/updates"),
+           "updates_per_chunk": steps.get("mbrl/updates_per_chunk"), "updates_owed": steps.get("mbrl/updates_owed"),
            "lost": summary.get("lost"), "run_dir": portable(str(run_dir))}
     print(f"[mbrl] {name}: reward/step {row['reward_per_step']}, return {row['return_last']} over "
           f"{len(played)} episodes, gap {row['gap']}, "
@@ -153,13 +159,18 @@ def random_reward_per_step(env_id: str, episodes: int = 5, seed: int = 0) -> flo
     return total / steps
 
 
-def table(path: str) -> str:
-    """The README's table from a saved result line (the random baseline is measured here if
-    the line lacks it: seeded, 5 episodes)."""
-    line = json.loads(Path(path).read_text())
-    out = ["| task | variant | real reward per step (mean ± std over seeds) | per seed | |predicted - real| per 19-step segment | MPC / explore env steps | model updates | wall per run |",
+def table(paths: list[str]) -> str:
+    """The README's table from saved result lines, one or several (their tasks and variants in
+    order; the random baseline is measured here if no line has it: seeded, 5 episodes)."""
+    lines = [json.loads(Path(path).read_text()) for path in paths]
+    merged: dict = {}
+    for line in lines:
+        for env_id, variants in line["results"].items():
+            merged.setdefault(env_id, {}).update(variants)
+    baselines = {k: v for line in lines for k, v in line.get("baseline_random_reward_per_step", {}).items()}
+    out = ["| task | variant | real reward per step (mean ± std over seeds) | per seed | |predicted - real| per 19-step segment | MPC / explore env steps | model updates (a chunk) | wall per run |",
            "|---|---|---|---|---|---|---|---|"]
-    for env_id, variants in line["results"].items():
+    for env_id, variants in merged.items():
         for variant, result in variants.items():
             runs = result["runs"]
             per_seed = " / ".join("–" if r["reward_per_step"] is None else f"{r['reward_per_step']:.3f}" for r in runs)
@@ -168,12 +179,15 @@ def table(path: str) -> str:
             steps = "–" if variant == "ppo" else " / ".join(
                 f"{statistics.mean(r[k] or 0 for r in runs):,.0f}" for k in ("env_steps_mpc", "env_steps_explore"))
             updates = "–" if variant == "ppo" else f"{statistics.mean(r['model_updates'] or 0 for r in runs):.0f}"
+            ratios = [r.get("updates_per_chunk") for r in runs]
+            if variant != "ppo" and all(isinstance(x, (int, float)) for x in ratios):
+                updates += f" ({statistics.mean(ratios):.2f})"
             walls = [r["wall_s"] for r in runs]
             score = "–" if mean is None else f"**{mean:.3f} ± {result['reward_per_step_std']:.3f}**"
             gap_text = "–" if gap is None else f"{gap:.2f}"
             out.append(f"| {env_id} | {variant} | {score} | {per_seed} | {gap_text} | {steps} | {updates} | "
                        f"{min(walls):.0f}–{max(walls):.0f} s |")
-        baseline = line.get("baseline_random_reward_per_step", {}).get(env_id)
+        baseline = baselines.get(env_id)
         baseline = random_reward_per_step(env_id) if baseline is None else baseline
         out.append(f"| {env_id} | uniform-random policy | {baseline:.3f} | | | | | |")
     return "\n".join(out)
@@ -189,7 +203,8 @@ def main() -> None:
     parser.add_argument("--last", type=int, default=5, help="score the last N episodes of each run")
     parser.add_argument("--out", default=str(REPO / "bench" / "out" / "mbrl"))
     parser.add_argument("--json", default="", help="also write the result line here")
-    parser.add_argument("--table", default="", help="print the README table of a saved result line and exit")
+    parser.add_argument("--table", nargs="+", default=[], help="print the README table of saved result lines "
+                                                             "(one or several files) and exit")
     args = parser.parse_args()
     if args.table:
         print(table(args.table))

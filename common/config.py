@@ -247,6 +247,11 @@ class MbrlConfig:
     seq_len: int = 50               # steps per training sequence (a window of an episode)
     fresh_fraction: float = 0.5     # share of each batch from chunks not trained on yet
     model_updates_per_chunk: float = 0.5  # model updates per arriving chunk (the replay ratio)
+    # The model updates the learner may owe (arrived chunks x model_updates_per_chunk, not yet
+    # made) before it holds the next starts message back: exploration then waits for the model,
+    # so the replay ratio holds within this many updates even where the learner is slower than
+    # its actors (a large value: exploration paced by starts_every alone).
+    max_updates_owed: int = 32
     publish_every: int = 10         # model updates between weights/model broadcasts
     starts_every: int = 10          # model updates between start-state broadcasts
     starts_per_message: int = 64    # states per starts message
@@ -265,6 +270,9 @@ class MbrlConfig:
                 and self.starts_from_last >= 1 and self.model_updates_per_chunk > 0):
             raise ConfigError("mbrl.publish_every: publish_every, starts_every, starts_per_message and "
                               "starts_from_last >= 1, model_updates_per_chunk > 0")
+        if self.max_updates_owed < 1:
+            raise ConfigError(f"mbrl.max_updates_owed: >= 1 (the model updates the learner may owe before "
+                              f"exploration waits for it), got {self.max_updates_owed}")
 
 
 @dataclass

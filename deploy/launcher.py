@@ -452,6 +452,11 @@ class Launcher:
             print("zforce: lost 0 (no process reported lost data)", flush=True)
         actors = self.view.actors()
         ls, rs = self.view.stats_of("learner"), self.view.stats_of("recorder")
+        owed = ls.get("mbrl/updates_owed")
+        if isinstance(owed, (int, float)) and owed >= 1:  # not data lost: training the run asked for and did not get
+            print(f"zforce: the learner ends owing {owed:,.0f} model updates "
+                  f"({ls.get('learner/updates', 0):,} made, {ls.get('mbrl/updates_per_chunk', 0):.2f} a chunk)",
+                  flush=True)
         summary = {
             "run_dir": str(self.run_dir), "stop_reason": self.stop_reason, "exit_code": self.code,
             "lost": lost, "restarts": self.restarts, "instances": self.instances,

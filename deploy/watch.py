@@ -266,12 +266,15 @@ def _lag_and_losses(ls: dict) -> str:
 
 def _model_based_progress(view: RunView, actors: dict, ls: dict) -> str:
     """The model-based loop's part of the progress line: returns per behaviour, the model's
-    loss, plan latency and the planner's predicted-vs-real return gap (its honesty)."""
+    loss (and the model updates the learner owes its chunks, where it owes any), plan latency
+    and the planner's predicted-vs-real return gap (its honesty)."""
     if len(view.returns_by) < 2 and "loss/neg_elbo_per_step" not in ls:
         return ""
     parts = [" ".join(f"{name} {sum(r) / len(r):.2f}" for name, r in sorted(view.returns_by.items()) if r)]
     if ls.get("loss/neg_elbo_per_step") is not None:
-        parts.append(f"model -elbo/step {ls['loss/neg_elbo_per_step']:.3f}")
+        owed = ls.get("mbrl/updates_owed")
+        parts.append(f"model -elbo/step {ls['loss/neg_elbo_per_step']:.3f}"
+                     + (f" owed {owed:.0f}" if isinstance(owed, (int, float)) and owed >= 1 else ""))
     planning = [s for s in actors.values() if s.get("mpc/plan_ms_p50") is not None]
     if planning:
         parts.append(f"plan {max(s['mpc/plan_ms_p50'] for s in planning):.0f} ms")

@@ -10,7 +10,10 @@ The shell (``learner/shell.py``) runs it; what :class:`MBRLMethod` does there::
         them touching chunks not trained on yet; the ELBO (learner/elbo.py), Adam, grad clip
         every mbrl.publish_every updates: weights/model version + 1
         after the first update, then every mbrl.starts_every: a Starts message (start states
-        picked from the newest mbrl.starts_from_last MPC chunks) on <run>/starts
+        picked from the newest mbrl.starts_from_last MPC chunks) on <run>/starts, held back
+        while more than mbrl.max_updates_owed updates are owed: the exploration actors, which
+        play only from starts once seeded, wait for the model, so the replay ratio holds where
+        the learner is slower than its actors (what is owed is in the stats, mbrl/updates_owed)
     explore chunks with log-probs queue for PPO; once the model has trained and ppo.batch_steps
     are queued, their reward is the negative regularised ELBO per step under the current model
     (``exploration_rewards``) and PPO updates pi_omega: weights/policy version + 1
@@ -141,6 +144,7 @@ class MBRLMethod(Method):
         self.starts_id = 0          # per incarnation, from 0 (protocol.Starts)
         self.last_starts: Starts | None = None
         self._starts_due = False
+        self._starts_held = False   # the due message waits for the model (max_updates_owed)
         self._starts_pub = None
         self.resumed_from: int | None = None
         self.resolved_before: dict[str, int] = {}
@@ -216,7 +220,12 @@ class MBRLMethod(Method):
             self.metrics.update(self._model_update())
             did = True
         if self._starts_due:
-            self._publish_starts()
+            if self.credit <= self.config.mbrl.max_updates_owed:
+                self._publish_starts()
+            elif not self._starts_held:
+                # Exploration waits for the model: the replay ratio holds (mbrl.max_updates_owed).
+                self._starts_held = True
+                self.intake.counts["starts_held"] += 1
         ppo_metrics = self._ppo_update(idle_s)
         if ppo_metrics is not None:
             self.metrics.update(ppo_metrics)
@@ -327,7 +336,7 @@ class MBRLMethod(Method):
         starts = self.pick_starts()
         if starts is None:
             return  # stays due: the first MPC chunk gives the next message its states
-        self._starts_due = False
+        self._starts_due = self._starts_held = False
         self.last_starts = starts
         if self._starts_pub is not None:
             self._starts_pub.put(encode(starts))
@@ -459,6 +468,9 @@ class MBRLMethod(Method):
             "mbrl/starts_published": self.starts_published, "mbrl/seeded": self.frozen,
             "mbrl/bf16": self.precision == "bfloat16",  # the model update's autocast (mbrl.precision)
             "mbrl/model_version": self.model_version, "mbrl/policy_version": self.policy_version,
+            # The replay ratio as run: updates made per chunk taken, and those still owed.
+            "mbrl/updates_owed": int(self.credit),
+            "mbrl/updates_per_chunk": self.model_updates / max(self.intake.counts["consumed_chunks"], 1),
             **self.metrics,
         }
 
@@ -466,6 +478,11 @@ class MBRLMethod(Method):
         drain_until_quiet(drain)  # what is still on its way: actors stop before the learner
         # Every chunk was booked on arrival; the explore chunks PPO did not get to are counted.
         self.intake.counts["ppo_unused_chunks"] += len(self.ppo_queue)
+        if self.credit >= 1.0:
+            log.warning("mbrl: the run ends owing %d model updates: %d made for %d chunks (%.2f a chunk; "
+                        "mbrl.model_updates_per_chunk = %g)", int(self.credit), self.model_updates,
+                        self.intake.counts["consumed_chunks"], self.model_updates /
+                        max(self.intake.counts["consumed_chunks"], 1), self.config.mbrl.model_updates_per_chunk)
 
     def ledger_header(self) -> dict:
         return {"version": self.model_version, "versions": self.versions(), "updates": self.model_updates,

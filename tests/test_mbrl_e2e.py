@@ -77,6 +77,11 @@ def test_debug_mbrl_runs_the_whole_loop_and_loses_nothing(tmp_path):
         assert len(versions) >= 2 and versions == sorted(versions), (stream, versions)
     learner = summary["learner"]
     assert learner["learner/updates"] > 0 and learner["mbrl/starts_published"] >= 1
+    # The replay ratio as run (mbrl.model_updates_per_chunk = 0.5): exploration waits for the
+    # model (mbrl.max_updates_owed); with starts on the update count alone this run made 0.18.
+    assert learner["mbrl/updates_per_chunk"] > 0.35, learner["mbrl/updates_per_chunk"]
+    owed = learner["mbrl/updates_owed"]
+    assert ("the learner ends owing" in log_path.read_text()) == (owed >= 1), owed
     mpc_stats = [s for s in summary["actors"].values() if s.get("mpc/plans")]
     assert mpc_stats and mpc_stats[0]["mpc/plan_ms_p50"] > 0
     assert all(s["mpc/native"] is True for s in mpc_stats)  # the planner's compiled loops, in the actor process

@@ -203,7 +203,7 @@ def feed(method, config, chunks, versions=None, steps_per_chunk=1, losses=None):
 
 
 def test_mbrl_method_trains_publishes_starts_and_books_every_chunk(tmp_path, rollout):
-    config = mbrl_config()
+    config = mbrl_config(max_updates_owed=10**6)  # starts never held: counted exactly below
     method = MBRLMethod(config, tmp_path)
     capture = Capture()
     method._starts_pub = capture
@@ -277,6 +277,44 @@ def test_mbrl_method_trains_publishes_starts_and_books_every_chunk(tmp_path, rol
     assert stats["mbrl/steps/mpc"] + stats["mbrl/steps/explore"] == total and stats["mbrl/steps/mpc"] > 0
     assert stats["learner/ppo_updates"] == method.policy_version and "loss/policy" in stats
     assert np.isfinite(stats["mbrl/explore_reward"])
+
+
+def test_starts_wait_while_the_model_owes_updates_so_the_replay_ratio_holds(tmp_path, rollout, caplog):
+    config = mbrl_config(max_updates_owed=6)
+    method = MBRLMethod(config, tmp_path)
+    capture = Capture()
+    method._starts_pub = capture
+    seed_chunks = config.mbrl.seed_steps // CHUNK
+    for chunk in rollout[:seed_chunks]:                    # the seed phase: 2 updates owed a chunk
+        assert method.offer(encode(chunk), key=key_of(config, chunk)) is not None
+    owed = 2 * seed_chunks
+    published_at = []
+    while method.model_updates < owed:                     # a learner catching up, no new data
+        method.step()
+        assert method.stats()["mbrl/updates_owed"] == owed - method.model_updates
+        if len(capture.payloads) > len(published_at):
+            published_at.append(method.model_updates)
+    # The first message was due at the first update; it went out once 6 or fewer were owed,
+    # held once (counted); after it, one every starts_every updates as before.
+    first = owed - config.mbrl.max_updates_owed
+    assert published_at[0] == first and method.intake.counts["starts_held"] == 1
+    assert published_at[1:] == [u for u in range(first + 1, owed + 1) if u % config.mbrl.starts_every == 0]
+    # A learner slower than its actors: chunks come faster than it trains, so the next starts
+    # wait (exploration waits for the model) and what is owed is in the stats.
+    # (One update a step, two owed a chunk: after the i-th chunk i are owed. The message due at
+    # update owed + 5 goes out, 5 owed; the one due at owed + 10 waits, 10 owed.)
+    before = len(capture.payloads)
+    for chunk in rollout[seed_chunks: seed_chunks + 10]:
+        assert method.offer(encode(chunk), key=key_of(config, chunk)) is not None
+        method.step()
+    stats = method.stats()
+    assert method.model_updates == owed + 10 and stats["mbrl/updates_owed"] == 10
+    assert stats["mbrl/updates_per_chunk"] == method.model_updates / (seed_chunks + 10)
+    assert len(capture.payloads) == before + 1 and method.intake.counts["starts_held"] == 2
+    assert method._starts_due                              # still due: it goes once the model catches up
+    with caplog.at_level("WARNING", logger="zforce.learner.mbrl"):
+        method.finish(lambda: 0)
+    assert f"owing {stats['mbrl/updates_owed']} model updates" in caplog.text
 
 
 def test_mbrl_resume_rebuilds_the_replay_buffer_from_the_log(tmp_path, rollout):
