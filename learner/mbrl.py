@@ -161,6 +161,12 @@ class MBRLMethod(Method):
         return self.intake.received_steps >= self.config.learner.env_steps
 
     @property
+    def updates_per_chunk(self) -> float:
+        """The replay ratio as run: model updates per chunk taken, over the whole run (both
+        counts come back from the checkpoint on --resume)."""
+        return self.model_updates / max(self.intake.received_chunks, 1)
+
+    @property
     def trained(self) -> bool:
         """The model has had an update: the exploration reward exists."""
         return self.model_updates > 0
@@ -470,7 +476,7 @@ class MBRLMethod(Method):
             "mbrl/model_version": self.model_version, "mbrl/policy_version": self.policy_version,
             # The replay ratio as run: updates made per chunk taken, and those still owed.
             "mbrl/updates_owed": int(self.credit),
-            "mbrl/updates_per_chunk": self.model_updates / max(self.intake.counts["consumed_chunks"], 1),
+            "mbrl/updates_per_chunk": self.updates_per_chunk,
             **self.metrics,
         }
 
@@ -481,8 +487,7 @@ class MBRLMethod(Method):
         if self.credit >= 1.0:
             log.warning("mbrl: the run ends owing %d model updates: %d made for %d chunks (%.2f a chunk; "
                         "mbrl.model_updates_per_chunk = %g)", int(self.credit), self.model_updates,
-                        self.intake.counts["consumed_chunks"], self.model_updates /
-                        max(self.intake.counts["consumed_chunks"], 1), self.config.mbrl.model_updates_per_chunk)
+                        self.intake.received_chunks, self.updates_per_chunk, self.config.mbrl.model_updates_per_chunk)
 
     def ledger_header(self) -> dict:
         return {"version": self.model_version, "versions": self.versions(), "updates": self.model_updates,

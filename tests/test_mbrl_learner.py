@@ -364,6 +364,10 @@ def test_mbrl_resume_rebuilds_the_replay_buffer_from_the_log(tmp_path, rollout):
     assert booked == expected
     assert resumed.replay.fresh_steps == sum(c.steps for c in rollout[half:])
     assert resumed.intake.received_steps == sum(c.steps for c in rollout)
+    # The ratio as run is the whole run's, and what the checkpoint owed is owed still, with the
+    # recovered chunks' share on top.
+    assert resumed.stats()["mbrl/updates_per_chunk"] == resumed.model_updates / len(rollout)
+    assert resumed.credit == first.credit + 2 * (len(rollout) - half)
     # A live copy of a chunk the checkpoint had booked is a duplicate, not booked again.
     assert resumed.offer(encode(rollout[0]), key=key_of(config, rollout[0])) is None
     assert resumed.intake.rejected["duplicate"] == 1
