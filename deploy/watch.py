@@ -264,6 +264,13 @@ def _lag_and_losses(ls: dict) -> str:
     return out
 
 
+def updates_owed(ls: dict) -> float:
+    """The model updates the mbrl learner's stats say it owes its chunks (``mbrl/updates_owed``),
+    0 where it owes none or the value is not a number."""
+    owed = ls.get("mbrl/updates_owed")
+    return owed if isinstance(owed, (int, float)) and owed >= 1 else 0
+
+
 def _model_based_progress(view: RunView, actors: dict, ls: dict) -> str:
     """The model-based loop's part of the progress line: returns per behaviour, the model's
     loss (and the model updates the learner owes its chunks, where it owes any), plan latency
@@ -272,9 +279,8 @@ def _model_based_progress(view: RunView, actors: dict, ls: dict) -> str:
         return ""
     parts = [" ".join(f"{name} {sum(r) / len(r):.2f}" for name, r in sorted(view.returns_by.items()) if r)]
     if ls.get("loss/neg_elbo_per_step") is not None:
-        owed = ls.get("mbrl/updates_owed")
-        parts.append(f"model -elbo/step {ls['loss/neg_elbo_per_step']:.3f}"
-                     + (f" owed {owed:.0f}" if isinstance(owed, (int, float)) and owed >= 1 else ""))
+        owed = updates_owed(ls)
+        parts.append(f"model -elbo/step {ls['loss/neg_elbo_per_step']:.3f}" + (f" owed {owed:.0f}" if owed else ""))
     planning = [s for s in actors.values() if s.get("mpc/plan_ms_p50") is not None]
     if planning:
         parts.append(f"plan {max(s['mpc/plan_ms_p50'] for s in planning):.0f} ms")
