@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import re
 import tomllib
 import types
@@ -252,6 +253,10 @@ class MbrlConfig:
     # so the replay ratio holds within this many updates even where the learner is slower than
     # its actors (a large value: exploration paced by starts_every alone).
     max_updates_owed: int = 32
+    # At the budget's end (learner.env_steps reached) the learner makes the updates still owed,
+    # for up to this many seconds, before its final weights and checkpoint: the ratio then holds
+    # to the end. 0: none. A stop before the budget (Ctrl-C) does not wait; --resume pays them.
+    finish_updates_s: float = 15.0
     publish_every: int = 10         # model updates between weights/model broadcasts
     starts_every: int = 10          # model updates between start-state broadcasts
     starts_per_message: int = 64    # states per starts message
@@ -273,6 +278,9 @@ class MbrlConfig:
         if self.max_updates_owed < 1:
             raise ConfigError(f"mbrl.max_updates_owed: >= 1 (the model updates the learner may owe before "
                               f"exploration waits for it), got {self.max_updates_owed}")
+        if not (math.isfinite(self.finish_updates_s) and 0 <= self.finish_updates_s <= 40):
+            raise ConfigError(f"mbrl.finish_updates_s: in [0, 40] seconds (the launcher gives a stopping learner "
+                              f"60 s), got {self.finish_updates_s}")
 
 
 @dataclass

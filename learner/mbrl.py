@@ -14,6 +14,8 @@ The shell (``learner/shell.py``) runs it; what :class:`MBRLMethod` does there::
         while more than mbrl.max_updates_owed updates are owed: the exploration actors, which
         play only from starts once seeded, wait for the model, so the replay ratio holds where
         the learner is slower than its actors (what is owed is in the stats, mbrl/updates_owed)
+    at the budget's end, the updates still owed (up to mbrl.finish_updates_s), then the final
+    weights as a version of their own and the final checkpoint
     explore chunks with log-probs queue for PPO; once the model has trained and ppo.batch_steps
     are queued, their reward is the negative regularised ELBO per step under the current model
     (``exploration_rewards``) and PPO updates pi_omega: weights/policy version + 1
@@ -136,6 +138,7 @@ class MBRLMethod(Method):
         self.mpc_recent: collections.deque[TrajectoryChunk] = collections.deque(maxlen=config.mbrl.starts_from_last)
         self.model_version = self.policy_version = 0
         self.model_updates = 0      # model updates (learner/updates), also the KL schedule's iteration
+        self._updates_at_version = 0  # model_updates when model_version last moved
         self.ppo_updates = 0
         self.frozen = False         # normalisation fixed from the first seed_steps
         self.credit = 0.0           # model updates owed to arrived chunks
@@ -273,6 +276,7 @@ class MBRLMethod(Method):
         self.model_updates += 1
         if self.model_updates % cfg.publish_every == 0:
             self.model_version += 1
+            self._updates_at_version = self.model_updates
         if self.model_updates == 1 or self.model_updates % cfg.starts_every == 0:
             self._starts_due = True
         if self.model_updates % self.config.learner.checkpoint_every == 0:
@@ -404,6 +408,7 @@ class MBRLMethod(Method):
         if meta.get("numpy_rng"):
             self.rng.bit_generator.state = meta["numpy_rng"]
         self.model_updates, self.ppo_updates = meta["updates"], meta["ppo_updates"]
+        self._updates_at_version = self.model_updates  # published from the restored weights on
         self.frozen, self.credit = meta["frozen"], meta.get("credit", 0.0)
         self.intake.received_steps = meta.get("received_steps", 0)
         self.intake.received_chunks = meta.get("received_chunks", 0)
@@ -484,10 +489,31 @@ class MBRLMethod(Method):
         drain_until_quiet(drain)  # what is still on its way: actors stop before the learner
         # Every chunk was booked on arrival; the explore chunks PPO did not get to are counted.
         self.intake.counts["ppo_unused_chunks"] += len(self.ppo_queue)
+        if self.done:  # a stop before the budget does not wait: the credit is checkpointed
+            self.pay_owed(self.config.mbrl.finish_updates_s)
+        if self.model_updates != self._updates_at_version:
+            # The final weights go out as a version of their own: the final checkpoint (named
+            # by it) then holds what was published under that version.
+            self.model_version += 1
+            self._updates_at_version = self.model_updates
         if self.credit >= 1.0:
             log.warning("mbrl: the run ends owing %d model updates: %d made for %d chunks (%.2f a chunk; "
                         "mbrl.model_updates_per_chunk = %g)", int(self.credit), self.model_updates,
                         self.intake.received_chunks, self.updates_per_chunk, self.config.mbrl.model_updates_per_chunk)
+
+    def pay_owed(self, seconds: float) -> int:
+        """Make the model updates still owed, for up to ``seconds``; how many were made
+        (``count/updates_at_finish``). The run's replay ratio then holds to its end."""
+        deadline = time.monotonic() + seconds
+        made = 0
+        while self.frozen and self.credit >= 1.0 and len(self.replay) and time.monotonic() < deadline:
+            self.credit -= 1.0
+            self.metrics.update(self._model_update())
+            made += 1
+        self.intake.counts["updates_at_finish"] += made
+        if made:
+            log.info("mbrl: %d model updates owed made before stopping (%.1f s at most)", made, seconds)
+        return made
 
     def ledger_header(self) -> dict:
         return {"version": self.model_version, "versions": self.versions(), "updates": self.model_updates,

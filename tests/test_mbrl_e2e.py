@@ -78,10 +78,12 @@ def test_debug_mbrl_runs_the_whole_loop_and_loses_nothing(tmp_path):
     learner = summary["learner"]
     assert learner["learner/updates"] > 0 and learner["mbrl/starts_published"] >= 1
     # The replay ratio as run (mbrl.model_updates_per_chunk = 0.5): exploration waits for the
-    # model (mbrl.max_updates_owed); with starts on the update count alone this run made 0.18.
-    assert learner["mbrl/updates_per_chunk"] > 0.35, learner["mbrl/updates_per_chunk"]
-    owed = learner["mbrl/updates_owed"]
-    assert ("the learner ends owing" in log_path.read_text()) == (owed >= 1), owed
+    # model (mbrl.max_updates_owed), and at the budget's end the learner makes what it still
+    # owes (mbrl.finish_updates_s); with starts on the update count alone this run made 0.18.
+    owed, chunks = learner["mbrl/updates_owed"], learner["learner/received_chunks"]
+    assert owed == 0 and learner["count/updates_at_finish"] >= 0, learner
+    assert 0.5 - 1 / chunks < learner["mbrl/updates_per_chunk"] <= 0.5, (learner["mbrl/updates_per_chunk"], chunks)
+    assert "the learner ends owing" not in log_path.read_text()
     mpc_stats = [s for s in summary["actors"].values() if s.get("mpc/plans")]
     assert mpc_stats and mpc_stats[0]["mpc/plan_ms_p50"] > 0
     assert all(s["mpc/native"] is True for s in mpc_stats)  # the planner's compiled loops, in the actor process

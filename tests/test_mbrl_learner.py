@@ -313,8 +313,38 @@ def test_starts_wait_while_the_model_owes_updates_so_the_replay_ratio_holds(tmp_
     assert len(capture.payloads) == before + 1 and method.intake.counts["starts_held"] == 2
     assert method._starts_due                              # still due: it goes once the model catches up
     with caplog.at_level("WARNING", logger="zforce.learner.mbrl"):
-        method.finish(lambda: 0)
+        method.finish(lambda: 0)                           # a stop before the budget: no wait
     assert f"owing {stats['mbrl/updates_owed']} model updates" in caplog.text
+    assert method.intake.counts["updates_at_finish"] == 0 and method.stats()["mbrl/updates_owed"] == 10
+
+
+@pytest.mark.parametrize("seconds", [40.0, 0.0])
+def test_at_the_budget_the_learner_makes_the_updates_it_owes_and_publishes_its_final_weights(
+        tmp_path, rollout, caplog, seconds):
+    config = mbrl_config(max_updates_owed=10**6, finish_updates_s=seconds)
+    chunks = rollout[:config.mbrl.seed_steps // CHUNK + 6]
+    config.learner.env_steps = sum(c.steps for c in chunks)
+    method = MBRLMethod(config, tmp_path)
+    for chunk in chunks:                                   # the budget arrives faster than it trains
+        assert method.offer(encode(chunk), key=key_of(config, chunk)) is not None
+    method.step()
+    owed = 2 * len(chunks)
+    assert method.done and method.model_updates == 1 and method.stats()["mbrl/updates_owed"] == owed - 1
+    assert method.model_version == 0                       # publish_every = 5
+    with caplog.at_level("WARNING", logger="zforce.learner.mbrl"):
+        method.finish(lambda: 0)                           # 0 s: the time bound, reached at once
+    made = owed - 1 if seconds else 0
+    stats = method.stats()
+    assert method.intake.counts["updates_at_finish"] == made and method.model_updates == 1 + made
+    assert stats["mbrl/updates_owed"] == owed - 1 - made
+    assert stats["mbrl/updates_per_chunk"] == (1 + made) / len(chunks)
+    assert ("the run ends owing" in caplog.text) == (made < owed - 1)
+    # The updates since the last broadcast go out as one more version: the final checkpoint,
+    # named by it, holds what was published under it.
+    assert method.model_version == (1 + made) // 5 + ((1 + made) % 5 > 0)
+    assert method.weights("model").version == method.model_version
+    method.finish(lambda: 0)                               # nothing new: the version stays
+    assert method.model_version == (1 + made) // 5 + ((1 + made) % 5 > 0)
 
 
 def test_mbrl_resume_rebuilds_the_replay_buffer_from_the_log(tmp_path, rollout):
