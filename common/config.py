@@ -278,9 +278,9 @@ class MbrlConfig:
         if self.max_updates_owed < 1:
             raise ConfigError(f"mbrl.max_updates_owed: >= 1 (the model updates the learner may owe before "
                               f"exploration waits for it), got {self.max_updates_owed}")
-        if not (math.isfinite(self.finish_updates_s) and 0 <= self.finish_updates_s <= 40):
-            raise ConfigError(f"mbrl.finish_updates_s: in [0, 40] seconds (the launcher gives a stopping learner "
-                              f"60 s), got {self.finish_updates_s}")
+        if not (math.isfinite(self.finish_updates_s) and 0 <= self.finish_updates_s <= 30):
+            raise ConfigError(f"mbrl.finish_updates_s: in [0, 30] seconds (the launcher gives a stopping learner "
+                              f"60 s, its drain 10 s of them), got {self.finish_updates_s}")
 
 
 @dataclass

@@ -318,7 +318,7 @@ def test_starts_wait_while_the_model_owes_updates_so_the_replay_ratio_holds(tmp_
     assert method.intake.counts["updates_at_finish"] == 0 and method.stats()["mbrl/updates_owed"] == 10
 
 
-@pytest.mark.parametrize("seconds", [40.0, 0.0])
+@pytest.mark.parametrize("seconds", [30.0, 0.0])
 def test_at_the_budget_the_learner_makes_the_updates_it_owes_and_publishes_its_final_weights(
         tmp_path, rollout, caplog, seconds):
     config = mbrl_config(max_updates_owed=10**6, finish_updates_s=seconds)
