@@ -1,7 +1,9 @@
 """The fault matrix: one real ``zforce launch debug`` run per fault, and what each one lost.
 
 Each row starts a whole run (learner, recorder, 2 actors over Zenoh on 127.0.0.1), waits until
-it trains, injects one fault, lets the run finish, and then checks the run folder against itself:
+it trains, injects one fault, lets the run finish, and then checks the run folder against itself
+(``--preset debug-mbrl``: the model-based loop, one MPC and one exploration actor, the model
+and the policy stream; "actor" faults hit the MPC actor, the first started):
 
 - ``published``: per actor incarnation, the chunks it says it published (its last stats message
   in the log, ``actor/chunks_published``; a killed incarnation's last report is a lower bound);
@@ -10,11 +12,13 @@ it trains, injects one fault, lets the run finish, and then checks the run folde
 - ``lost``: published but not in the log, plus in the log but in no ledger. Goal: 0 in every row.
 
 The outcome column is the launcher's exit code and stop reason, the restarts it made, and what
-it reported as lost (``summary.json["lost"]``).
+it reported as lost (``summary.json["lost"]``); for debug-mbrl also the replay ratio as run
+(``mbrl/updates_per_chunk``, the preset asks 0.5) and the model updates still owed at the end.
 
     python bench/faults.py             # every fault (about 6 minutes on 2 cores)
     python bench/faults.py --quick     # kill -9 of an actor and a junk burst (about 30 s)
     python bench/faults.py --only "SIGSTOP recorder 20 s"
+    python bench/faults.py --preset debug-mbrl --env-steps 20000
 
 Progress on stderr; the last stdout line is one JSON object (bench/results/faults.json); ``--table``
 prints the README's markdown table from such a file.
@@ -47,7 +51,8 @@ from zforce.common.weights import bytes_to_state, state_to_bytes
 from zforce.learner.journal import journal_paths, read_journal
 
 REPO = Path(__file__).resolve().parent.parent
-RUN = "debug"
+PRESETS = ("debug", "debug-mbrl")  # each preset's run name is its own name (the topics' <run>)
+RUN = "debug"                      # the preset of this invocation (main sets it)
 STOP_S = 20.0
 
 
@@ -109,18 +114,21 @@ def junk_burst(bus: Bus, puts: int = 200_000) -> None:
 
 
 def poisoned_weights(bus: Bus) -> None:
-    """Well-formed weights messages that lie: NaN tensors with a correct digest, wrong shapes."""
-    reply = bus.query(bus.topics.latest("policy"), timeout_s=5.0)
-    held = decode(reply[0].payload)
-    state = bytes_to_state(held.data)
-    publisher = bus.publisher(bus.topics.weights("policy"))
-    nan = {k: (v * float("nan")) if v.is_floating_point() else v for k, v in state.items()}
-    wrong = {k: v.reshape(-1)[:1].clone() for k, v in state.items()}
-    for forged in (nan, wrong):
-        data = state_to_bytes(forged)
-        publisher.put(encode(Weights(name="policy", version=held.version + 1000, data=data,
-                                     sha256=hashlib.sha256(data).hexdigest(), config=held.config)))
-        time.sleep(0.2)
+    """Well-formed weights messages that lie, on every stream the run has (debug: policy;
+    debug-mbrl: the model the MPC actor plans with, and the policy): NaN tensors with a correct
+    digest, wrong shapes."""
+    for stream in ("policy", "model") if RUN == "debug-mbrl" else ("policy",):
+        reply = bus.query(bus.topics.latest(stream), timeout_s=5.0)
+        held = decode(reply[0].payload)
+        state = bytes_to_state(held.data)
+        publisher = bus.publisher(bus.topics.weights(stream))
+        nan = {k: (v * float("nan")) if v.is_floating_point() else v for k, v in state.items()}
+        wrong = {k: v.reshape(-1)[:1].clone() for k, v in state.items()}
+        for forged in (nan, wrong):
+            data = state_to_bytes(forged)
+            publisher.put(encode(Weights(name=stream, version=held.version + 1000, data=data,
+                                         sha256=hashlib.sha256(data).hexdigest(), config=held.config)))
+            time.sleep(0.2)
 
 
 def poisoned_stats(bus: Bus) -> None:
@@ -224,7 +232,7 @@ def run_row(fault: str, out_dir: Path, env_steps: int, settle_s: float) -> dict:
     shutil.rmtree(run_dir, ignore_errors=True)
     port = free_port()
     log_path = out_dir / f"{run_dir.name}.log"
-    argv = [sys.executable, "-m", "zforce.deploy.cli", "launch", "debug", "--run-dir", str(run_dir),
+    argv = [sys.executable, "-m", "zforce.deploy.cli", "launch", RUN, "--run-dir", str(run_dir),
             "--env-steps", str(env_steps), "--set", f"launch.port={port}", "--set", "launch.max_wall_s=240"]
     progress(f"{fault}: starting {run_dir}")
     started = time.monotonic()
@@ -261,9 +269,16 @@ def run_row(fault: str, out_dir: Path, env_steps: int, settle_s: float) -> dict:
                 os.kill(pid, signal.SIGKILL)
     wall = time.monotonic() - started
     summary = json.loads((run_dir / "summary.json").read_text()) if (run_dir / "summary.json").exists() else {}
+    learner = summary.get("learner") or {}
     row = {"fault": fault, "exit_code": code, "stop_reason": summary.get("stop_reason"),
            "restarts": summary.get("restarts"), "reported_lost": summary.get("lost"),
            "wall_s": round(wall, 1), **injected, **account(run_dir)}
+    if "mbrl/updates_per_chunk" in learner:  # the model-based loop: the replay ratio as run
+        row.update({"updates_per_chunk": learner["mbrl/updates_per_chunk"],
+                    "updates_owed": learner.get("mbrl/updates_owed"),
+                    "updates_at_finish": learner.get("count/updates_at_finish", 0),
+                    "rejected_by_actors": {name: {k: v for k, v in stats.items() if k.startswith("rejected/") and v}
+                                           for name, stats in (summary.get("actors") or {}).items()}})
     # What the run itself reported lost counts even where this script's own reading finds less.
     row["lost"] = max(row["lost"], sum((row["reported_lost"] or {}).values()))
     progress(f"{fault}: exit {code}, lost {row['lost']} ({row['published']} published, {row['in_log']} in log, "
@@ -273,8 +288,10 @@ def run_row(fault: str, out_dir: Path, env_steps: int, settle_s: float) -> dict:
 
 # ------------------------------------------------------------------------------- table
 def table(result: dict) -> str:
-    lines = ["| fault | outcome | restarts | published | in log | booked by the learner | lost |",
-             "|---|---|---|---|---|---|---|"]
+    ratio = any("updates_per_chunk" in row for row in result["rows"])
+    lines = ["| fault | outcome | restarts | published | in log | booked by the learner | lost |"
+             + (" model updates a chunk (owed at the end) |" if ratio else ""),
+             "|---|---|---|---|---|---|---|" + ("---|" if ratio else "")]
     for row in result["rows"]:
         made = row.get("restarts") or {}
         restarts = ", ".join([f"actor slot {slot}: {n}" for slot, n in (made.get("actors") or {}).items()]
@@ -285,18 +302,23 @@ def table(result: dict) -> str:
         if row.get("error"):
             outcome += f"; {row['error']}"
         lines.append(f"| {row['fault']} | {outcome} | {restarts} | {row['published']} | {row['in_log']} | "
-                     f"{row['in_ledgers']} | {row['lost']} |")
+                     f"{row['in_ledgers']} | {row['lost']} |"
+                     + (f" {row['updates_per_chunk']:.2f} ({row['updates_owed']}) |" if ratio else ""))
     return "\n".join(lines)
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help=f"only {', '.join(QUICK)}, smaller budget")
+    parser.add_argument("--preset", choices=PRESETS, default="debug",
+                        help="the run each fault hits (debug-mbrl: the model-based loop)")
     parser.add_argument("--only", action="append", default=[], help="run only this fault (repeatable)")
     parser.add_argument("--env-steps", type=int, default=0, help="budget per run (default 100000; quick 12000)")
     parser.add_argument("--out", help="scratch folder for the run folders (default: a temporary one)")
     parser.add_argument("--table", metavar="JSON", help="print the README table from a result file and exit")
     args = parser.parse_args()
+    global RUN
+    RUN = args.preset
     if args.table:
         print(table(json.loads(Path(args.table).read_text().strip().splitlines()[-1])))
         return 0
@@ -309,7 +331,7 @@ def main() -> int:
     out_dir.mkdir(parents=True, exist_ok=True)
     rows = [run_row(fault, out_dir, env_steps, settle_s=2.0 if args.quick else 5.0) for fault in faults]
     emit({"benchmark": "faults", "command": command(), "date": now_iso(), "machine": machine(),
-          "env_steps": env_steps, "preset": "debug", "rows": rows,
+          "env_steps": env_steps, "preset": RUN, "rows": rows,
           "lost_total": sum(row["lost"] for row in rows),
           "all_completed": all(row["exit_code"] == 0 for row in rows)})
     return 0
