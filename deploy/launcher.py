@@ -51,7 +51,7 @@ from zforce.common.bus import Bus, BusOpenError
 from zforce.common.config import BusConfig, RunConfig, dumps_toml, to_dict
 from zforce.common.files import atomic_write_text
 from zforce.deploy.processes import log_tail, signal_group, spawn_role, stop_processes
-from zforce.deploy.watch import RunView, progress_line, updates_owed
+from zforce.deploy.watch import RunView, progress_line
 
 log = logging.getLogger(__name__)
 
@@ -452,7 +452,7 @@ class Launcher:
             print("zforce: lost 0 (no process reported lost data)", flush=True)
         actors = self.view.actors()
         ls, rs = self.view.stats_of("learner"), self.view.stats_of("recorder")
-        owed = updates_owed(ls)
+        owed = ls.get("mbrl/updates_owed", 0)  # the mbrl learner's; a count, as its ratio is a rate (watch.READ)
         if owed:  # not data lost: training the run asked for and did not get
             print(f"zforce: the learner ends owing {owed:,.0f} model updates "
                   f"({ls.get('learner/updates', 0):,} made, {ls.get('mbrl/updates_per_chunk', 0):.2f} a chunk)",

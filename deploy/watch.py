@@ -82,6 +82,7 @@ READ: dict[str, Callable[[object], bool]] = {
     # The model-based loop's progress (mpc behaviour, mbrl learner): shown, never acted on.
     "mpc/plan_ms_p50": _finite_or_none, "mpc/segment_return_gap": _finite_or_none,
     "loss/neg_elbo_per_step": _finite_or_none,
+    "mbrl/updates_owed": _count, "mbrl/updates_per_chunk": _rate,  # the replay ratio: also the end-of-run line
     # PPO's policy lag (in versions) and losses: shown in the progress line, never acted on.
     "lag/mean": _finite_or_none, "lag/max": _finite_or_none,
     "loss/policy": _finite_or_none, "loss/value": _finite_or_none,
@@ -264,13 +265,6 @@ def _lag_and_losses(ls: dict) -> str:
     return out
 
 
-def updates_owed(ls: dict) -> float:
-    """The model updates the mbrl learner's stats say it owes its chunks (``mbrl/updates_owed``),
-    0 where it owes none or the value is not a number."""
-    owed = ls.get("mbrl/updates_owed")
-    return owed if isinstance(owed, (int, float)) and owed >= 1 else 0
-
-
 def _model_based_progress(view: RunView, actors: dict, ls: dict) -> str:
     """The model-based loop's part of the progress line: returns per behaviour, the model's
     loss (and the model updates the learner owes its chunks, where it owes any), plan latency
@@ -279,7 +273,7 @@ def _model_based_progress(view: RunView, actors: dict, ls: dict) -> str:
         return ""
     parts = [" ".join(f"{name} {sum(r) / len(r):.2f}" for name, r in sorted(view.returns_by.items()) if r)]
     if ls.get("loss/neg_elbo_per_step") is not None:
-        owed = updates_owed(ls)
+        owed = ls.get("mbrl/updates_owed", 0)  # a count (READ)
         parts.append(f"model -elbo/step {ls['loss/neg_elbo_per_step']:.3f}" + (f" owed {owed:.0f}" if owed else ""))
     planning = [s for s in actors.values() if s.get("mpc/plan_ms_p50") is not None]
     if planning:

@@ -65,6 +65,9 @@ def test_run_view_rejects_every_poisoned_stats_message_and_keeps_the_last_good_o
         stats_payload("learner", "1-aa", learner__done="true"),                    # not a bool
         stats_payload("learner", "1-aa", lost__x=-3),                              # a negative loss
         stats_payload("learner", "1-aa", lost__x=True),                            # a bool loss
+        stats_payload("learner", "1-aa", mbrl__updates_owed=True),                 # a bool count
+        stats_payload("learner", "1-aa", mbrl__updates_per_chunk="0.5"),           # a ratio the end line formats
+        stats_payload("learner", "1-aa", mbrl__updates_per_chunk=math.nan),
         stats_payload("actor", "1-aa", learner__done=True),                        # another role's body
         encode(EpisodeSummary("a0.0", 0, 0, 1.0, 5, "ppo", 0, "Reacher-v5")),      # wrong kind
         b"\x00garbage", os.urandom(64), b"",
