@@ -51,7 +51,8 @@ from zforce.common.weights import bytes_to_state, state_to_bytes
 from zforce.learner.journal import journal_paths, read_journal
 
 REPO = Path(__file__).resolve().parent.parent
-PRESETS = ("debug", "debug-mbrl")  # each preset's run name is its own name (the topics' <run>)
+# Each preset's weight streams; its run name (the topics' <run>) is its own name.
+PRESETS = {"debug": ("policy",), "debug-mbrl": ("policy", "model")}
 RUN = "debug"                      # the preset of this invocation (main sets it)
 STOP_S = 20.0
 
@@ -117,7 +118,7 @@ def poisoned_weights(bus: Bus) -> None:
     """Well-formed weights messages that lie, on every stream the run has (debug: policy;
     debug-mbrl: the model the MPC actor plans with, and the policy): NaN tensors with a correct
     digest, wrong shapes."""
-    for stream in ("policy", "model") if RUN == "debug-mbrl" else ("policy",):
+    for stream in PRESETS[RUN]:
         reply = bus.query(bus.topics.latest(stream), timeout_s=5.0)
         held = decode(reply[0].payload)
         state = bytes_to_state(held.data)

@@ -221,13 +221,9 @@ class MBRLMethod(Method):
         return to_message("policy", self.policy_version, self.policy, self.policy.model_config)
 
     def step(self, idle_s: float = 0.0) -> dict | None:
-        did = False
         if not self.frozen and self.intake.received_steps >= self.config.mbrl.seed_steps and len(self.replay):
             self._freeze_normalisation()
-        if self.frozen and self.credit >= 1.0 and len(self.replay):
-            self.credit -= 1.0
-            self.metrics.update(self._model_update())
-            did = True
+        did = self._owed_update()
         if self._starts_due:
             if self.credit <= self.config.mbrl.max_updates_owed:
                 self._publish_starts()
@@ -240,6 +236,14 @@ class MBRLMethod(Method):
             self.metrics.update(ppo_metrics)
             did = True
         return self.metrics if did else None
+
+    def _owed_update(self) -> bool:
+        """One model update if one is owed and the model trains (seeded, data in the buffer)."""
+        if not (self.frozen and self.credit >= 1.0 and len(self.replay)):
+            return False
+        self.credit -= 1.0
+        self.metrics.update(self._model_update())
+        return True
 
     def _freeze_normalisation(self) -> None:
         """The model's normalisation from the data of the seed phase, fixed for the run (it
@@ -506,9 +510,7 @@ class MBRLMethod(Method):
         (``count/updates_at_finish``). The run's replay ratio then holds to its end."""
         deadline = time.monotonic() + seconds
         made = 0
-        while self.frozen and self.credit >= 1.0 and len(self.replay) and time.monotonic() < deadline:
-            self.credit -= 1.0
-            self.metrics.update(self._model_update())
+        while time.monotonic() < deadline and self._owed_update():
             made += 1
         self.intake.counts["updates_at_finish"] += made
         if made:

@@ -81,7 +81,7 @@ def test_debug_mbrl_runs_the_whole_loop_and_loses_nothing(tmp_path):
     # model (mbrl.max_updates_owed), and at the budget's end the learner makes what it still
     # owes (mbrl.finish_updates_s); with starts on the update count alone this run made 0.18.
     owed, chunks = learner["mbrl/updates_owed"], learner["learner/received_chunks"]
-    assert owed == 0 and learner["count/updates_at_finish"] >= 0, learner
+    assert owed == 0 and "count/updates_at_finish" in learner, learner
     assert 0.5 - 1 / chunks < learner["mbrl/updates_per_chunk"] <= 0.5, (learner["mbrl/updates_per_chunk"], chunks)
     assert "the learner ends owing" not in log_path.read_text()
     mpc_stats = [s for s in summary["actors"].values() if s.get("mpc/plans")]
