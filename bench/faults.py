@@ -133,9 +133,10 @@ def poisoned_weights(bus: Bus) -> None:
 
 
 def poisoned_stats(bus: Bus) -> None:
-    """Stats with strings, NaN and infinities where numbers belong, and a forged learner/done."""
+    """Stats with strings, NaN and infinities where numbers belong, a forged learner/done, and
+    a learner/hold that is no bool (the actors refuse it: rejected/hold_bad_value)."""
     lies = {"learner/received_steps": "many", "learner/updates": float("nan"), "learner/version": float("inf"),
-            "learner/done": True, "actor/env_steps": "x", "rate/env_steps_per_s": -1e308,
+            "learner/done": True, "learner/hold": 1, "actor/env_steps": "x", "rate/env_steps_per_s": -1e308,
             "lost/recorder/traj/a0.0": "none"}
     for role, id in (("learner", "0"), ("actor", "a0.0"), ("recorder", "0")):
         publisher = bus.publisher(bus.topics.stats(role, id), reliable=False)
@@ -278,6 +279,11 @@ def run_row(fault: str, out_dir: Path, env_steps: int, settle_s: float) -> dict:
         row.update({"updates_per_chunk": learner["mbrl/updates_per_chunk"],
                     "updates_owed": learner.get("mbrl/updates_owed"),
                     "updates_at_finish": learner.get("count/updates_at_finish", 0),
+                    # the most owed since the learner first caught up (None: it never did), and how
+                    # long each actor waited for it (learner/hold)
+                    "updates_owed_max": learner.get("mbrl/updates_owed_max"),
+                    "hold_waited_s": {name: stats.get("mpc/hold_waited_s", stats.get("explore/hold_waited_s"))
+                                      for name, stats in (summary.get("actors") or {}).items()},
                     "rejected_by_actors": {name: {k: v for k, v in stats.items() if k.startswith("rejected/") and v}
                                            for name, stats in (summary.get("actors") or {}).items()}})
     # What the run itself reported lost counts even where this script's own reading finds less.
@@ -291,7 +297,7 @@ def run_row(fault: str, out_dir: Path, env_steps: int, settle_s: float) -> dict:
 def table(result: dict) -> str:
     ratio = any("updates_per_chunk" in row for row in result["rows"])
     lines = ["| fault | outcome | restarts | published | in log | booked by the learner | lost |"
-             + (" model updates a chunk (owed at the end) |" if ratio else ""),
+             + (" model updates a chunk (owed at the end; most owed during the run) |" if ratio else ""),
              "|---|---|---|---|---|---|---|" + ("---|" if ratio else "")]
     for row in result["rows"]:
         made = row.get("restarts") or {}
@@ -304,7 +310,8 @@ def table(result: dict) -> str:
             outcome += f"; {row['error']}"
         lines.append(f"| {row['fault']} | {outcome} | {restarts} | {row['published']} | {row['in_log']} | "
                      f"{row['in_ledgers']} | {row['lost']} |"
-                     + (f" {row['updates_per_chunk']:.2f} ({row['updates_owed']}) |" if ratio else ""))
+                     + (f" {row['updates_per_chunk']:.2f} ({row['updates_owed']}; {row.get('updates_owed_max')}) |"
+                        if ratio else ""))
     return "\n".join(lines)
 
 

@@ -28,7 +28,9 @@ prior), ``ppo`` (the runtime's PPO on the task's reward).
 
 Beside the model updates, the ratio as run (updates per chunk taken, ``updates_per_chunk``) and
 what the learner still owed at the end (``updates_owed``): the learner holds the preset's
-``mbrl.model_updates_per_chunk`` by making exploration wait (``mbrl.max_updates_owed``).
+``mbrl.model_updates_per_chunk`` by making its MPC and exploration actors wait while it owes
+more than ``mbrl.max_updates_owed`` (``learner/hold``; ``updates_owed_max``, the most it owed
+once caught up, and ``hold_waited_s``, the seconds each behaviour's actors waited).
 """
 
 from __future__ import annotations
@@ -133,6 +135,11 @@ def run_one(env_id: str, variant: str, env_steps: int, seed: int, out_dir: Path,
            "wall_s": round(wall, 1), "env_steps_mpc": steps.get("mbrl/steps/mpc"),
            "env_steps_explore": steps.get("mbrl/steps/explore"), "model_updates": steps.get("learner/updates"),
            "updates_per_chunk": steps.get("mbrl/updates_per_chunk"), "updates_owed": steps.get("mbrl/updates_owed"),
+           # the most owed since the learner first caught up, and how long the MPC and the
+           # exploration actors waited for it (learner/hold; absent in runs before 2026-12-23)
+           "updates_owed_max": steps.get("mbrl/updates_owed_max"),
+           "hold_waited_s": {b: round(sum(s.get(f"{b}/hold_waited_s") or 0 for s in summary.get("actors", {}).values()), 1)
+                             for b in ("mpc", "explore")},
            "lost": summary.get("lost"), "run_dir": portable(str(run_dir))}
     print(f"[mbrl] {name}: reward/step {row['reward_per_step']}, return {row['return_last']} over "
           f"{len(played)} episodes, gap {row['gap']}, "

@@ -200,12 +200,14 @@ def role_rules(role: str) -> dict[str, dict[str, list[str]]]:
                 QUERYABLE: [*internals, f"{RUN}/history/traj/{me}"],
                 REPLY: [*own, f"{RUN}/history/traj/{me}"],
                 TOKEN: [f"{RUN}/alive/actor/{me}", *internals],
-                SUBSCRIBE: [f"{RUN}/weights/*", f"{RUN}/starts", f"{RUN}/stats/recorder/**"],
+                # The recorder's stats: what it has of this actor, at stop; the learner's: its
+                # hold (actors/hold.py).
+                SUBSCRIBE: [f"{RUN}/weights/*", f"{RUN}/starts", f"{RUN}/stats/recorder/**", f"{RUN}/stats/learner/**"],
                 QUERY: [f"{RUN}/weights/*/latest"],
                 LIVELINESS_QUERY: [f"{RUN}/alive/recorder/**"],
             },
             "egress": {
-                PUT: [f"{RUN}/weights/*", f"{RUN}/starts", f"{RUN}/stats/recorder/**"],
+                PUT: [f"{RUN}/weights/*", f"{RUN}/starts", f"{RUN}/stats/recorder/**", f"{RUN}/stats/learner/**"],
                 REPLY: [f"{RUN}/weights/*/latest"],
                 # Queries that reach its queryables: the advanced subscribers' history and
                 # recovery queries name every publisher of a segment (traj/**/@adv/...).

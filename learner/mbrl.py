@@ -10,10 +10,11 @@ The shell (``learner/shell.py``) runs it; what :class:`MBRLMethod` does there::
         them touching chunks not trained on yet; the ELBO (learner/elbo.py), Adam, grad clip
         every mbrl.publish_every updates: weights/model version + 1
         after the first update, then every mbrl.starts_every: a Starts message (start states
-        picked from the newest mbrl.starts_from_last MPC chunks) on <run>/starts, held back
-        while more than mbrl.max_updates_owed updates are owed: the exploration actors, which
-        play only from starts once seeded, wait for the model, so the replay ratio holds where
-        the learner is slower than its actors (what is owed is in the stats, mbrl/updates_owed)
+        picked from the newest mbrl.starts_from_last MPC chunks) on <run>/starts
+    while more than mbrl.max_updates_owed updates are owed (until half of that is left), the
+    learner holds (``holding``): learner/hold in its stats makes its MPC and exploration actors
+    wait (actors/hold.py) and the next starts message waits, so the replay ratio holds where the
+    learner is slower than its actors (what is owed is in the stats, mbrl/updates_owed)
     at the budget's end, the updates still owed (up to mbrl.finish_updates_s), then the final
     weights as a version of their own and the final checkpoint
     explore chunks with log-probs queue for PPO; once the model has trained and ppo.batch_steps
@@ -148,6 +149,11 @@ class MBRLMethod(Method):
         self.last_starts: Starts | None = None
         self._starts_due = False
         self._starts_held = False   # the due message waits for the model (max_updates_owed)
+        self._holding = False       # the actors wait for the model (``holding``)
+        # The most owed since this incarnation first owed no more than mbrl.max_updates_owed
+        # (before: the seed phase's backlog being made); a restarted one's includes the outage's
+        # chunks that Zenoh's recovery brings after its first steps.
+        self.owed_max: int | None = None
         self._starts_pub = None
         self.resumed_from: int | None = None
         self.resolved_before: dict[str, int] = {}
@@ -170,6 +176,24 @@ class MBRLMethod(Method):
         return self.model_updates / max(self.intake.received_chunks, 1)
 
     @property
+    def holding(self) -> bool:
+        """The learner asks its actors to wait (``learner/hold`` in the stats, actors/hold.py)
+        and holds its next starts message back: from when more than mbrl.max_updates_owed model
+        updates are owed while the model trains (seeded, data in the buffer: it can make them
+        without new data) until half of that, or less than one update, is left (hysteresis:
+        the actors then play on for a while instead of stopping at every update)."""
+        return self._holding
+
+    def _update_hold(self) -> None:
+        limit = self.config.mbrl.max_updates_owed
+        can_train = self.frozen and len(self.replay) > 0
+        # credit >= 1: a hold never outlasts the last whole update owed (0.8 owed at a release
+        # level of 0.5 would hold the actors, whose next chunk is what the next update needs).
+        self._holding = can_train and self.credit >= 1 and self.credit > (limit / 2 if self._holding else limit)
+        if self.owed_max is None and can_train and self.credit <= limit:
+            self.owed_max = int(self.credit)   # caught up: from here on, offer() keeps the most
+
+    @property
     def trained(self) -> bool:
         """The model has had an update: the exploration reward exists."""
         return self.model_updates > 0
@@ -188,6 +212,9 @@ class MBRLMethod(Method):
         self.intake.counts["consumed_steps"] += chunk.steps
         self.behaviour_steps[chunk.behaviour] += chunk.steps
         self.credit += self.config.mbrl.model_updates_per_chunk
+        if self.owed_max is not None:
+            self.owed_max = max(self.owed_max, int(self.credit))
+        self._update_hold()   # a hold begins as the chunk that makes it arrives
         if chunk.behaviour == "explore":
             if chunk.logp is None:
                 self.intake.counts["explore_without_logp"] += 1  # trains the model, not pi_omega
@@ -224,8 +251,9 @@ class MBRLMethod(Method):
         if not self.frozen and self.intake.received_steps >= self.config.mbrl.seed_steps and len(self.replay):
             self._freeze_normalisation()
         did = self._owed_update()
+        self._update_hold()
         if self._starts_due:
-            if self.credit <= self.config.mbrl.max_updates_owed:
+            if not self.holding:
                 self._publish_starts()
             elif not self._starts_held:
                 # Exploration waits for the model: the replay ratio holds (mbrl.max_updates_owed).
@@ -486,6 +514,8 @@ class MBRLMethod(Method):
             # The replay ratio as run: updates made per chunk taken, and those still owed.
             "mbrl/updates_owed": int(self.credit),
             "mbrl/updates_per_chunk": self.updates_per_chunk,
+            # How far the hold kept it: the most owed since it first caught up (None: not yet).
+            "mbrl/updates_owed_max": self.owed_max,
             **self.metrics,
         }
 

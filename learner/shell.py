@@ -14,7 +14,7 @@ shell does the rest, the same way for each. The loop (``run``)::
         metrics = method.step(idle_s)
         per stream whose version moved: note, serve, put its weights
         method.checkpoint_due(): fsync the journal, then write method.state() as a checkpoint
-        every learner.stats_interval_s (and when ``done`` turns true): stats
+        every learner.stats_interval_s (and when ``done`` or ``holding`` turns): stats
     method.finish(drain); final checkpoint; the merged ledger file; final stats
 
 Errors the operator must fix (a file that cannot be written: full disk, read-only folder) end
@@ -68,6 +68,13 @@ class Method(Protocol):
     @property
     def done(self) -> bool:
         """True once its budget is met: said in the stats (learner/done); the launcher stops the run."""
+        return False
+
+    @property
+    def holding(self) -> bool:
+        """True while it asks its actors to wait (the mbrl learner while it owes more model
+        updates than it may): said in the stats (learner/hold), at once when it changes;
+        actors/hold.py."""
         return False
 
     @property
@@ -295,7 +302,8 @@ def _run(cls, config: RunConfig, run_dir: Path, learner_id: str, resume: bool) -
                        "learner/version": versions[method.streams[0]],
                        "learner/resumed_from": -1 if method.resumed_from is None else method.resumed_from,
                        "learner/uptime_s": time.monotonic() - started,
-                       "learner/final": final, "learner/done": method.done}
+                       "learner/final": final, "learner/done": method.done,
+                       "learner/hold": method.holding and not final}
             if len(versions) > 1:
                 metrics.update({f"learner/version/{s}": v for s, v in versions.items()})
             for subscription, _ in subscriptions:
@@ -320,11 +328,15 @@ def _run(cls, config: RunConfig, run_dir: Path, learner_id: str, resume: bool) -
 
         last_stats = last_journal = 0.0
         last_activity = time.monotonic()
-        was_done = False
+        said = (False, False)   # (done, holding) as the last stats said them
         while not stop:
             got = drain()
             if got:
                 last_activity = time.monotonic()
+                if method.holding != said[1]:   # arrivals began a hold: say it before training on
+                    said = (method.done, method.holding)
+                    publish_stats()
+                    last_stats = time.monotonic()
             metrics = method.step(idle_s=time.monotonic() - last_activity)
             if metrics is not None:
                 last_activity = time.monotonic()
@@ -339,8 +351,9 @@ def _run(cls, config: RunConfig, run_dir: Path, learner_id: str, resume: bool) -
             if journal is not None and now - last_journal >= JOURNAL_INTERVAL_S:
                 journal.write(method.ledger)
                 last_journal = now
-            if now - last_stats >= config.learner.stats_interval_s or method.done != was_done:
-                was_done = method.done
+            state = (method.done, method.holding)
+            if now - last_stats >= config.learner.stats_interval_s or state != said:
+                said = state
                 publish_stats()
                 last_stats = now
         if refill is not None:  # what is still on its way first, then what never came, from the log

@@ -82,6 +82,9 @@ def test_debug_mbrl_runs_the_whole_loop_and_loses_nothing(tmp_path):
     # owes (mbrl.finish_updates_s); with starts on the update count alone this run made 0.18.
     owed, chunks = learner["mbrl/updates_owed"], learner["learner/received_chunks"]
     assert owed == 0 and "count/updates_at_finish" in learner, learner
+    # The learner caught up after the seed phase (its MPC and exploration actors wait while it
+    # owes more than mbrl.max_updates_owed, 32: learner/hold) and stayed near it.
+    assert learner["mbrl/updates_owed_max"] is not None and learner["mbrl/updates_owed_max"] <= 8 * 32, learner
     assert 0.5 - 1 / chunks < learner["mbrl/updates_per_chunk"] <= 0.5, (learner["mbrl/updates_per_chunk"], chunks)
     assert "the learner ends owing" not in log_path.read_text()
     mpc_stats = [s for s in summary["actors"].values() if s.get("mpc/plans")]
@@ -96,6 +99,36 @@ def test_debug_mbrl_runs_the_whole_loop_and_loses_nothing(tmp_path):
     plotted = run_zforce("plot", str(run_dir), "--out", str(tmp_path / "curves.png"))
     assert plotted.returncode == 0, plotted.stderr
     assert (tmp_path / "curves.png").stat().st_size > 10_000
+
+
+def test_a_learner_slower_than_its_actors_holds_them_and_the_replay_ratio_holds(tmp_path):
+    """4 model updates a chunk (8x the preset's): the learner cannot keep up, so it holds
+    (learner/hold) and both the MPC and the exploration actor wait for it. Without the hold on
+    the MPC actor the owed count grew for the whole run (409 at its end, 357 made at finish,
+    and the MPC actor took 3,662 of the 4,000 steps); with it the learner caught up after
+    the seed phase and stayed within about 3x mbrl.max_updates_owed (100, limit 32)."""
+    run_dir, log_path = tmp_path / "run", tmp_path / "launch.log"
+    launcher = start_mbrl(run_dir, log_path, "--set", "mbrl.model_updates_per_chunk=4", env_steps=4000)
+    try:
+        assert launcher.wait(240) == 0, log_path.read_text()
+    finally:
+        kill_group(launcher) if launcher.poll() is None else None
+    summary = launcher_summary(run_dir)
+    assert summary["lost"] == {}
+    check_every_chunk_accounted(run_dir)
+    learner = summary["learner"]
+    assert learner["mbrl/updates_owed"] == 0 and learner["mbrl/updates_per_chunk"] == 4.0, learner
+    limit = 32   # debug-mbrl's mbrl.max_updates_owed
+    # Caught up after the seed phase (None: never owed <= the limit again), and bounded since:
+    # the limit, and what the actors send while the learner makes one update (a hold begins as
+    # the chunk that makes it arrives, and is said at once).
+    assert learner["mbrl/updates_owed_max"] is not None and learner["mbrl/updates_owed_max"] <= 8 * limit, learner
+    held = {name: (s.get("mpc/hold_waits") or s.get("explore/hold_waits") or 0, s["actor/env_steps"])
+            for name, s in summary["actors"].items()}
+    assert len(held) == 2 and all(waits > 0 for waits, _ in held.values()), held   # both waited
+    # The hold is said in the learner's stats, which the log has: it began and it ended.
+    said = [m.metrics.get("learner/hold") for _, m in messages(run_dir, "stats") if m.role == "learner"]
+    assert True in said and said[-1] is False, said
 
 
 def test_mpc_actor_killed_mid_plan_and_learner_killed_the_run_completes(tmp_path):

@@ -288,15 +288,23 @@ def test_starts_wait_while_the_model_owes_updates_so_the_replay_ratio_holds(tmp_
     for chunk in rollout[:seed_chunks]:                    # the seed phase: 2 updates owed a chunk
         assert method.offer(encode(chunk), key=key_of(config, chunk)) is not None
     owed = 2 * seed_chunks
-    published_at = []
+    assert owed > config.mbrl.max_updates_owed and not method.holding   # nothing trains before the seed
+    published_at, holding = [], []
     while method.model_updates < owed:                     # a learner catching up, no new data
         method.step()
-        assert method.stats()["mbrl/updates_owed"] == owed - method.model_updates
+        stats = method.stats()
+        assert stats["mbrl/updates_owed"] == owed - method.model_updates
+        # The most owed counts from when it first owed no more than it may (the seed's backlog is not in it).
+        caught_up = stats["mbrl/updates_owed"] <= config.mbrl.max_updates_owed
+        assert stats["mbrl/updates_owed_max"] == (config.mbrl.max_updates_owed if caught_up else None)
+        holding.append(method.holding)
         if len(capture.payloads) > len(published_at):
             published_at.append(method.model_updates)
-    # The first message was due at the first update; it went out once 6 or fewer were owed,
-    # held once (counted); after it, one every starts_every updates as before.
-    first = owed - config.mbrl.max_updates_owed
+    # It held (its actors wait: learner/hold) from the first step, seeded, until half of
+    # max_updates_owed (3) was left; the first message was due at the first update and went
+    # out then, held once (counted); after it, one every starts_every updates as before.
+    first = owed - config.mbrl.max_updates_owed // 2
+    assert holding == [True] * (first - 1) + [False] * (owed - first + 1)
     assert published_at[0] == first and method.intake.counts["starts_held"] == 1
     assert published_at[1:] == [u for u in range(first + 1, owed + 1) if u % config.mbrl.starts_every == 0]
     # A learner slower than its actors: chunks come faster than it trains, so the next starts
@@ -304,11 +312,15 @@ def test_starts_wait_while_the_model_owes_updates_so_the_replay_ratio_holds(tmp_
     # (One update a step, two owed a chunk: after the i-th chunk i are owed. The message due at
     # update owed + 5 goes out, 5 owed; the one due at owed + 10 waits, 10 owed.)
     before = len(capture.payloads)
+    holding = []
     for chunk in rollout[seed_chunks: seed_chunks + 10]:
         assert method.offer(encode(chunk), key=key_of(config, chunk)) is not None
         method.step()
+        holding.append(method.holding)
+    assert holding == [False] * 5 + [True] * 5             # from the chunk that makes 7 owed (> 6) on
     stats = method.stats()
     assert method.model_updates == owed + 10 and stats["mbrl/updates_owed"] == 10
+    assert stats["mbrl/updates_owed_max"] == 11          # the 10th chunk's 2, before its step's update
     assert stats["mbrl/updates_per_chunk"] == method.model_updates / (seed_chunks + 10)
     assert len(capture.payloads) == before + 1 and method.intake.counts["starts_held"] == 2
     assert method._starts_due                              # still due: it goes once the model catches up
@@ -316,6 +328,26 @@ def test_starts_wait_while_the_model_owes_updates_so_the_replay_ratio_holds(tmp_
         method.finish(lambda: 0)                           # a stop before the budget: no wait
     assert f"owing {stats['mbrl/updates_owed']} model updates" in caplog.text
     assert method.intake.counts["updates_at_finish"] == 0 and method.stats()["mbrl/updates_owed"] == 10
+
+
+@pytest.mark.parametrize("limit, per_chunk", [(1, 0.35), (1, 0.65), (5, 2.0)])   # 7.7, 14.3, 44 owed
+def test_a_hold_always_ends_by_the_learners_own_updates(tmp_path, rollout, limit, per_chunk):
+    """Held actors send nothing, so the learner must be able to end a hold on its own: it
+    holds only while it owes a whole update (0.8 owed at a release level of 0.5 would wait
+    for a chunk that a held actor never sends)."""
+    config = mbrl_config(max_updates_owed=limit, model_updates_per_chunk=per_chunk)
+    method = MBRLMethod(config, tmp_path)
+    for chunk in rollout[:config.mbrl.seed_steps // CHUNK + 2]:
+        assert method.offer(encode(chunk), key=key_of(config, chunk)) is not None
+    method.step()
+    assert method.holding, method.credit                   # the backlog of the seed phase
+    for _ in range(100):
+        if not method.holding:
+            break
+        updates = method.model_updates
+        method.step()
+        assert method.model_updates == updates + 1         # every held step pays one
+    assert not method.holding and method.credit <= max(limit / 2, 1), method.credit
 
 
 @pytest.mark.parametrize("seconds", [30.0, 0.0])

@@ -145,10 +145,12 @@ NEEDED = {
         ingress declare_subscriber weights/policy
         ingress declare_subscriber starts
         ingress declare_subscriber stats/recorder/**
+        ingress declare_subscriber stats/learner/**
         ingress query weights/policy/latest
         ingress liveliness_query alive/recorder/**
         egress put weights/policy
         egress put starts
+        egress put stats/learner/0-ab
         egress reply weights/model/latest
         egress query traj/**/@adv/**
         egress query history/traj/a0.1

@@ -28,6 +28,7 @@ import numpy as np
 
 from zforce.actors.behaviours import register
 from zforce.actors.behaviours.policy import PolicyBehaviour, _check_obs
+from zforce.actors.hold import LearnerHold, hold_times
 from zforce.common.protocol import ProtocolError, Starts, decode
 
 log = logging.getLogger(__name__)
@@ -38,7 +39,8 @@ MAX_STATE = 1e4   # |qpos|, |qvel| of a start state: far beyond what the MuJoCo 
 class ExploreBehaviour(PolicyBehaviour):
     record_state = True
 
-    def __init__(self, policy_behaviour: PolicyBehaviour, explore_len: int, seed: int, seed_steps: int = 0):
+    def __init__(self, policy_behaviour: PolicyBehaviour, explore_len: int, seed: int, seed_steps: int = 0,
+                 hold: tuple[float, float] | None = None):
         super().__init__("explore", policy_behaviour.policy, seed, deterministic=False, weights_stream="policy")
         self.version, self.sha = policy_behaviour.version, policy_behaviour.sha
         self.explore_len = explore_len
@@ -54,6 +56,8 @@ class ExploreBehaviour(PolicyBehaviour):
         self.env_id = ""
         self.counts = {"restores": 0, "starts_messages": 0}
         self.rejected: dict[str, int] = {}
+        self.hold_times = hold          # (ttl_s, max_wait_s) of the learner's hold; None: never waits for it
+        self.hold: LearnerHold | None = None
 
     def attach(self, pool, bus) -> None:
         self.segment_steps = np.zeros(pool.num_envs, np.int64)
@@ -64,6 +68,8 @@ class ExploreBehaviour(PolicyBehaviour):
             raise SystemExit(f"behaviour 'explore' restores MuJoCo states; {pool.spec.env_id} has none")
         self.sizes = (model.nq, model.nv)
         self.subscription = bus.subscribe(bus.topics.starts(), capacity=4, ring=True)
+        if self.hold_times is not None:
+            self.hold = LearnerHold(bus, *self.hold_times)
 
     def _take_starts(self) -> None:
         for received in self.subscription.drain():
@@ -93,10 +99,13 @@ class ExploreBehaviour(PolicyBehaviour):
 
     def ready(self) -> bool:
         """Called after ``restores`` (which took in any new starts message): False while an env
-        waits for a start state, or (before the first starts) once the seed share is played."""
+        waits for a start state, or (before the first starts) once the seed share is played, or
+        while the learner holds (it owes more model updates than mbrl.max_updates_owed)."""
         if self.starts is None:
-            return not self.seed_steps or self.plain_steps < self.seed_steps
-        return not self.waiting.any()
+            ready = not self.seed_steps or self.plain_steps < self.seed_steps
+        else:
+            ready = not self.waiting.any()
+        return ready and (self.hold is None or not self.hold.waiting())
 
     def observe(self, next_obs: np.ndarray, done: np.ndarray, rewards: np.ndarray) -> None:
         if self.starts is None:
@@ -128,10 +137,12 @@ class ExploreBehaviour(PolicyBehaviour):
         return {"explore/restores": self.counts["restores"],
                 "explore/starts_messages": self.counts["starts_messages"],
                 "explore/starts_id": self.starts.id if self.starts else None,
+                **(self.hold.metrics("explore") if self.hold is not None else {}),
                 **{f"rejected/{k}": v for k, v in self.rejected.items()}}
 
 
 @register("explore")
 def explore_behaviour(config, spec, seed: int, fetch) -> ExploreBehaviour:
     policy = _check_obs(PolicyBehaviour.from_learner(fetch("policy"), config.actor.device, seed), spec)
-    return ExploreBehaviour(policy, config.mbrl.explore_len, seed, seed_steps=config.mbrl.seed_steps)
+    return ExploreBehaviour(policy, config.mbrl.explore_len, seed, seed_steps=config.mbrl.seed_steps,
+                            hold=hold_times(config))

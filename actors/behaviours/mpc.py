@@ -15,6 +15,10 @@ boundary of any env after the weights were held for 2k steps. Adopting re-runs e
 recurrent state through the new model over its episode so far (the real observations and the
 latents executed), so h is the new model's own.
 
+While the learner holds (``learner/hold`` in its stats: it owes more model updates than
+``mbrl.max_updates_owed``), a plan that is due waits (actors/hold.py), so the model-based
+learner's replay ratio holds while planners outrun it.
+
 Metrics (``mpc/...``): plan latency, plans made, whether the planner runs its compiled loops
 (``mpc/native``) and in bf16 (``mpc/bf16``), and the model's honesty per executed segment:
 the return the plan predicted for its first k steps against the real return of those steps.
@@ -31,6 +35,7 @@ import torch
 
 from zforce.actors.adoption import WeightsRejected, checked_state
 from zforce.actors.behaviours import BaseBehaviour, register
+from zforce.actors.hold import LearnerHold, hold_times
 from zforce.common.imitation import NormalisedModel
 from zforce.common.protocol import Weights
 
@@ -59,6 +64,7 @@ class MPCBehaviour(BaseBehaviour):
         self.version, self.sha = -1, ""
         self._load(weights, checked_state(weights, self.model))
         self.planner = None           # a zforce.planner.Planner, built in attach
+        self.hold: LearnerHold | None = None   # the learner's ask to wait (actors/hold.py)
         self.pool = None
         self.recurrent = None
         self.z = None
@@ -94,6 +100,17 @@ class MPCBehaviour(BaseBehaviour):
         self.predicted = np.zeros(n)   # the plan's predicted return of its first k steps
         self.real = np.zeros(n)        # the real return so far of the segment being executed
         self.history: list[list] = [[] for _ in range(n)]   # per env: (obs, z) of the episode so far
+        self.hold = None if bus is None else LearnerHold(bus, *hold_times(self.config))
+
+    def ready(self) -> bool:
+        """False while a plan is due and the learner holds (it owes more model updates than
+        mbrl.max_updates_owed): the next plan is then made with the model it catches up to."""
+        if self.hold is None:
+            return True
+        if not (self.step_in_plan >= self.k).any():
+            self.hold.listen()
+            return True
+        return not self.hold.waiting()
 
     # ------------------------------------------------------------------ weights
     @property
@@ -218,6 +235,7 @@ class MPCBehaviour(BaseBehaviour):
             # The model's honesty: how far the plan's predicted return of the k executed steps
             # is from what the environment paid for them (mean absolute gap).
             "mpc/segment_return_gap": float(np.mean(np.abs(np.subtract(predicted, real)))) if real else None,
+            **(self.hold.metrics("mpc") if self.hold is not None else {}),
         }
 
 

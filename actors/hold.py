@@ -1,0 +1,114 @@
+"""The learner's hold, as its actors see it: ``learner/hold`` in the learner's stats.
+
+The model-based learner holds while it owes more model updates than ``mbrl.max_updates_owed``
+(learner/mbrl.py, ``holding``): then the chunks its actors send would only add to what it owes,
+and the replay ratio the config sets would become what the machine's speed makes it. So the
+``mpc`` behaviour waits before its next plan, and ``explore`` before its next step, while the
+newest learner stats say ``learner/hold = true``::
+
+    hold = LearnerHold(bus, *hold_times(config))   # in Behaviour.attach
+    ...
+    if hold.waiting():   # in Behaviour.ready(): the actor sleeps and polls its weights instead
+        return False
+
+A hold lasts ``ttl_s`` from the stats message that said it: the learner says it again in every
+stats message (every ``learner.stats_interval_s``, and at once when it changes), so a learner that
+dies, is stopped (SIGSTOP) or whose release is lost does not stop its actors for longer than that.
+One wait lasts at most ``max_wait_s``; past it the actor plays on (``<behaviour>/hold_timeouts``) until a
+stats message releases it. Every stats message is checked where it arrives (its time-stamp
+attachment, decode, kind, the role and id of its key, ``learner/hold`` a bool): a bad one is
+counted under ``rejected/hold_<reason>`` and ignored. Without TLS anyone on the bus can put a
+well-formed hold there; with it, only the learner's certificate may (deploy/security.py).
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import time
+from typing import Callable
+
+from zforce.common.protocol import ProtocolError, Stats, decode
+
+log = logging.getLogger(__name__)
+
+KEY = "learner/hold"
+TTL_STATS = 3   # a hold lasts this many learner stats intervals from the message that said it
+
+
+def hold_times(config) -> tuple[float, float]:
+    """(ttl_s, max_wait_s) of a run's config: 3 learner stats intervals, actor.max_wait_s."""
+    return TTL_STATS * config.learner.stats_interval_s, config.actor.max_wait_s
+
+
+class LearnerHold:
+    def __init__(self, bus, ttl_s: float, max_wait_s: float, clock: Callable[[], float] = time.monotonic):
+        self.subscription = bus.subscribe_dropping(bus.topics.stats("learner"), capacity=16)
+        self.prefix = bus.topics.key("stats", "learner", "")   # + the id the message names
+        self.ttl_s, self.max_wait_s, self.clock = ttl_s, max_wait_s, clock
+        self.until = 0.0            # the newest hold's end (clock)
+        self.since: float | None = None   # the current wait's start
+        self.overridden = False     # a wait ran past max_wait_s: play on until a release
+        self.waits = 0
+        self.waited_s = 0.0
+        self.timeouts = 0
+        self.rejected: collections.Counter[str] = collections.Counter()
+
+    def listen(self) -> None:
+        """Take in the learner's stats that came (``waiting`` does too): call it where the actor
+        does not ask, so the queue (16 deep, the newest dropped when full) stays fresh."""
+        for received in self.subscription.drain():
+            try:
+                if received.attachment_error:
+                    raise ProtocolError(received.attachment_error)
+                message = decode(received.payload)
+                if not isinstance(message, Stats) or message.role != "learner":
+                    raise ProtocolError("wrong_kind")
+                if received.key != self.prefix + message.id:
+                    raise ProtocolError("wrong_key", f"{message.id} on {received.key}")
+                hold = message.metrics.get(KEY)   # the shell says it in every learner's stats
+                if hold is None:
+                    raise ProtocolError("missing", f"no {KEY}")
+                if type(hold) is not bool:
+                    raise ProtocolError("bad_value", f"{KEY} = {hold!r}")
+            except ProtocolError as exc:
+                self.rejected[f"hold_{exc.reason}"] += 1
+                continue
+            if hold:
+                self.until = self.clock() + self.ttl_s
+            else:
+                self.until, self.overridden = 0.0, False
+
+    def waiting(self) -> bool:
+        """True while the actor should wait for the learner; call it where the actor would go on."""
+        self.listen()
+        now = self.clock()
+        if now >= self.until or self.overridden:
+            self._end(now)
+            return False
+        if self.since is None:
+            self.since = now
+            self.waits += 1
+        elif now - self.since >= self.max_wait_s:
+            self.timeouts += 1
+            self.overridden = True
+            log.warning("the learner's hold lasted past %.0f s (actor.max_wait_s): playing on until it "
+                        "releases", self.max_wait_s)
+            self._end(now)
+            return False
+        return True
+
+    def _end(self, now: float) -> None:
+        if self.since is not None:
+            self.waited_s += now - self.since
+            self.since = None
+
+    def metrics(self, prefix: str) -> dict:
+        """``<prefix>/hold_waits`` (waits begun), ``_waited_s`` (their total), ``_timeouts``."""
+        waited = self.waited_s + (self.clock() - self.since if self.since is not None else 0.0)
+        return {f"{prefix}/hold_waits": self.waits, f"{prefix}/hold_waited_s": round(waited, 3),
+                f"{prefix}/hold_timeouts": self.timeouts,
+                **{f"rejected/{reason}": n for reason, n in self.rejected.items()}}
+
+    def close(self) -> None:
+        self.subscription.close()
