@@ -175,8 +175,11 @@ def table(paths: list[str]) -> str:
         for env_id, variants in line["results"].items():
             merged.setdefault(env_id, {}).update(variants)
     baselines = {k: v for line in lines for k, v in line.get("baseline_random_reward_per_step", {}).items()}
-    out = ["| task | variant | real reward per step (mean ± std over seeds) | per seed | |predicted - real| per 19-step segment | MPC / explore env steps | model updates (a chunk) | wall per run |",
-           "|---|---|---|---|---|---|---|---|"]
+    # Runs since the learner holds its actors (2026-12-23) say how far: one more column.
+    held = any("updates_owed_max" in r for variants in merged.values() for v in variants.values() for r in v["runs"])
+    out = ["| task | variant | real reward per step (mean ± std over seeds) | per seed | |predicted - real| per 19-step segment | MPC / explore env steps | model updates (a chunk) | wall per run |"
+           + (" most owed; MPC waited |" if held else ""),
+           "|---|---|---|---|---|---|---|---|" + ("---|" if held else "")]
     for env_id, variants in merged.items():
         for variant, result in variants.items():
             runs = result["runs"]
@@ -192,11 +195,17 @@ def table(paths: list[str]) -> str:
             walls = [r["wall_s"] for r in runs]
             score = "–" if mean is None else f"**{mean:.3f} ± {result['reward_per_step_std']:.3f}**"
             gap_text = "–" if gap is None else f"{gap:.2f}"
+            hold = ""
+            if held:
+                most = [r.get("updates_owed_max") for r in runs]
+                waited = [(r.get("hold_waited_s") or {}).get("mpc") for r in runs]
+                hold = (" – |" if variant == "ppo" or None in most or None in waited else
+                        f" {max(most)}; {min(waited):.0f}–{max(waited):.0f} s |")
             out.append(f"| {env_id} | {variant} | {score} | {per_seed} | {gap_text} | {steps} | {updates} | "
-                       f"{min(walls):.0f}–{max(walls):.0f} s |")
+                       f"{min(walls):.0f}–{max(walls):.0f} s |" + hold)
         baseline = baselines.get(env_id)
         baseline = random_reward_per_step(env_id) if baseline is None else baseline
-        out.append(f"| {env_id} | uniform-random policy | {baseline:.3f} | | | | | |")
+        out.append(f"| {env_id} | uniform-random policy | {baseline:.3f} | | | | | |" + (" |" if held else ""))
     return "\n".join(out)
 
 
