@@ -15,8 +15,9 @@ A hold lasts ``ttl_s`` from the stats message that said it: the learner says it 
 stats message (every ``learner.stats_interval_s``, and at once when it changes), so a learner that
 dies, is stopped (SIGSTOP) or whose release is lost does not stop its actors for longer than that.
 One wait lasts at most ``max_wait_s``; past it the actor plays on (``<behaviour>/hold_timeouts``) until a
-stats message releases it. Every stats message is checked where it arrives (its time-stamp
-attachment, decode, kind, the role and id of its key, ``learner/hold`` a bool): a bad one is
+stats message releases it. Every stats message is checked where it arrives (``check_stats``,
+as the launcher checks stats: its time-stamp attachment, key, decode, kind, the role and id of
+its key; then ``learner/hold`` present and a bool): a bad one is
 counted under ``rejected/hold_<reason>`` and ignored. Without TLS anyone on the bus can put a
 well-formed hold there; with it, only the learner's certificate may (deploy/security.py).
 """
@@ -28,7 +29,7 @@ import logging
 import time
 from typing import Callable
 
-from zforce.common.protocol import ProtocolError, Stats, decode
+from zforce.common.protocol import ProtocolError, check_stats
 
 log = logging.getLogger(__name__)
 
@@ -44,7 +45,6 @@ def hold_times(config) -> tuple[float, float]:
 class LearnerHold:
     def __init__(self, bus, ttl_s: float, max_wait_s: float, clock: Callable[[], float] = time.monotonic):
         self.subscription = bus.subscribe_dropping(bus.topics.stats("learner"), capacity=16)
-        self.prefix = bus.topics.key("stats", "learner", "")   # + the id the message names
         self.ttl_s, self.max_wait_s, self.clock = ttl_s, max_wait_s, clock
         self.until = 0.0            # the newest hold's end (clock)
         self.since: float | None = None   # the current wait's start
@@ -58,14 +58,8 @@ class LearnerHold:
         """Take in the learner's stats that came (``waiting`` does too): call it where the actor
         does not ask, so the queue (16 deep, the newest dropped when full) stays fresh."""
         for received in self.subscription.drain():
-            try:
-                if received.attachment_error:
-                    raise ProtocolError(received.attachment_error)
-                message = decode(received.payload)
-                if not isinstance(message, Stats) or message.role != "learner":
-                    raise ProtocolError("wrong_kind")
-                if received.key != self.prefix + message.id:
-                    raise ProtocolError("wrong_key", f"{message.id} on {received.key}")
+            try:   # the subscription is stats/learner/**: a good message names role learner
+                message = check_stats(received.payload, received.key, received.attachment_error)
                 hold = message.metrics.get(KEY)   # the shell says it in every learner's stats
                 if hold is None:
                     raise ProtocolError("missing", f"no {KEY}")
@@ -109,6 +103,3 @@ class LearnerHold:
         return {f"{prefix}/hold_waits": self.waits, f"{prefix}/hold_waited_s": round(waited, 3),
                 f"{prefix}/hold_timeouts": self.timeouts,
                 **{f"rejected/{reason}": n for reason, n in self.rejected.items()}}
-
-    def close(self) -> None:
-        self.subscription.close()

@@ -461,6 +461,24 @@ def decode_from_actor(payload: bytes, key: str | None, attachment_error: str, ki
     return message
 
 
+def check_stats(payload: bytes, key: str, attachment_error: str = "") -> Stats:
+    """Decode one ``stats/<role>/<id>`` sample: its attachment, its key, the payload, its kind,
+    and the role and id it names, which must be its key's; raise :class:`ProtocolError` with the
+    first reason (``bad_key``, ``wrong_kind``, ``wrong_identity``, or decoding's)."""
+    if attachment_error:
+        raise ProtocolError(attachment_error, key)
+    parts = split(key)
+    if parts is None or parts[1] != "stats" or len(parts[2]) != 2:
+        raise ProtocolError("bad_key", key[:MAX_STR])
+    role, id = parts[2]
+    message = decode(payload)
+    if not isinstance(message, Stats):
+        raise ProtocolError("wrong_kind", message.kind)
+    if message.role != role or message.id != id:
+        raise ProtocolError("wrong_identity", f"{message.role[:MAX_STR]}/{message.id[:MAX_STR]} on {key[:MAX_STR]}")
+    return message
+
+
 def check_episode(payload: bytes, key: str | None, attachment_error: str = "") -> EpisodeSummary:
     """Decode one ``episodes/<actor>`` sample; raise :class:`ProtocolError` with the reason
     (the same checks as a trajectory chunk's: attachment, decoding, kind, sender)."""

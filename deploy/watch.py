@@ -40,7 +40,7 @@ import zenoh
 from zforce.common.bus import Bus, Received
 from zforce.common.config import BusConfig
 from zforce.common.process import StopFlag
-from zforce.common.protocol import ProtocolError, Stats, check_episode, decode
+from zforce.common.protocol import ProtocolError, check_episode, check_stats
 from zforce.common.topics import ANY_RUN, Topics, split
 
 log = logging.getLogger(__name__)
@@ -145,20 +145,11 @@ class RunView:
             self.rejected[reason] += 1
 
     def _stats_error(self, received: Received) -> str:
-        if received.attachment_error:
-            return received.attachment_error
-        parts = split(received.key)
-        if parts is None or parts[1] != "stats" or len(parts[2]) != 2:
-            return "bad_key"
-        role, id = parts[2]
-        try:
-            message = decode(received.payload)
+        try:   # the body must name the key it came on
+            message = check_stats(received.payload, received.key, received.attachment_error)
         except ProtocolError as exc:
             return exc.reason
-        if not isinstance(message, Stats):
-            return "wrong_kind"
-        if message.role != role or message.id != id:
-            return "wrong_identity"   # the body must name the key it came on
+        role, id = message.role, message.id
         source = self.sources.get((role, id))
         if source is None or (role != "actor" and self.current.get(role) != id):
             self.ignored += 1         # not an incarnation this launcher started (or not its current one)

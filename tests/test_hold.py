@@ -126,8 +126,8 @@ def test_a_wait_past_the_longest_plays_on_until_a_release():
     ({"payload": b"\x00junk"}, None),
     ({"payload": encode(EpisodeSummary(actor="a0.0", env_index=0, episode=0, episode_return=1.0, length=1,
                                        behaviour="mpc", policy_version=0, env_id="Reacher-v5"))}, "hold_wrong_kind"),
-    ({"role": "actor"}, "hold_wrong_kind"),
-    ({"key": TOPICS.stats("learner", "7")}, "hold_wrong_key"),   # says it is learner 0, came as 7
+    ({"role": "actor"}, "hold_wrong_identity"),                  # an actor's stats on the learner's key
+    ({"key": TOPICS.stats("learner", "7")}, "hold_wrong_identity"),   # says it is learner 0, came as 7
     ({"hold": 1}, "hold_bad_value"),
     ({"hold": None}, "hold_missing"),
     ({"payload": encode(Stats(role="learner", id="0", metrics={"learner/updates": 3}))}, "hold_missing"),
