@@ -1,12 +1,14 @@
-"""The learner's hold, as its actors see it: ``learner/hold`` in the learner's stats.
+"""The learner's hold, as its actors see it: ``learner/hold/<behaviour>`` in the learner's stats.
 
-The model-based learner holds while it owes more model updates than ``mbrl.max_updates_owed``
-(learner/mbrl.py, ``holding``): then the chunks its actors send would only add to what it owes,
-and the replay ratio the config sets would become what the machine's speed makes it. So the
-``mpc`` behaviour waits before its next plan, and ``explore`` before its next step, while the
-newest learner stats say ``learner/hold = true``::
+The model-based learner holds while it owes more model updates than it may (learner/mbrl.py,
+``holds``): then the chunks its actors send would only add to what it owes, and the replay ratio
+the config sets would become what the machine's speed makes it. It holds its exploration actors
+past ``mbrl.max_updates_owed`` and its MPC actors only past ``mbrl.mpc_hold_factor`` times that,
+each named in its stats. So ``explore`` waits before its next step while the newest learner
+stats say ``learner/hold/explore = true``, and ``mpc`` before its next plan while they say
+``learner/hold/mpc = true``::
 
-    hold = LearnerHold(bus, *hold_times(config))   # in Behaviour.attach
+    hold = LearnerHold(bus, "mpc", *hold_times(config))   # in Behaviour.attach
     ...
     if hold.waiting():   # in Behaviour.ready(): the actor sleeps and polls its weights instead
         return False
@@ -17,7 +19,7 @@ dies, is stopped (SIGSTOP) or whose release is lost does not stop its actors for
 One wait lasts at most ``max_wait_s``; past it the actor plays on (``<behaviour>/hold_timeouts``) until a
 stats message releases it. Every stats message is checked where it arrives (``check_stats``,
 as the launcher checks stats: its time-stamp attachment, key, decode, kind, the role and id of
-its key; then ``learner/hold`` present and a bool): a bad one is
+its key; then ``learner/hold/<behaviour>`` present and a bool): a bad one is
 counted under ``rejected/hold_<reason>`` and ignored. Without TLS anyone on the bus can put a
 well-formed hold there; with it, only the learner's certificate may (deploy/security.py).
 """
@@ -33,7 +35,7 @@ from zforce.common.protocol import ProtocolError, check_stats
 
 log = logging.getLogger(__name__)
 
-KEY = "learner/hold"
+KEY = "learner/hold/"   # + the behaviour
 TTL_STATS = 3   # a hold lasts this many learner stats intervals from the message that said it
 
 
@@ -43,8 +45,10 @@ def hold_times(config) -> tuple[float, float]:
 
 
 class LearnerHold:
-    def __init__(self, bus, ttl_s: float, max_wait_s: float, clock: Callable[[], float] = time.monotonic):
+    def __init__(self, bus, behaviour: str, ttl_s: float, max_wait_s: float,
+                 clock: Callable[[], float] = time.monotonic):
         self.subscription = bus.subscribe_dropping(bus.topics.stats("learner"), capacity=16)
+        self.key = KEY + behaviour
         self.ttl_s, self.max_wait_s, self.clock = ttl_s, max_wait_s, clock
         self.until = 0.0            # the newest hold's end (clock)
         self.since: float | None = None   # the current wait's start
@@ -60,11 +64,11 @@ class LearnerHold:
         for received in self.subscription.drain():
             try:   # the subscription is stats/learner/**: a good message names role learner
                 message = check_stats(received.payload, received.key, received.attachment_error)
-                hold = message.metrics.get(KEY)   # the shell says it in every learner's stats
+                hold = message.metrics.get(self.key)   # the mbrl learner says it in all its stats
                 if hold is None:
-                    raise ProtocolError("missing", f"no {KEY}")
+                    raise ProtocolError("missing", f"no {self.key}")
                 if type(hold) is not bool:
-                    raise ProtocolError("bad_value", f"{KEY} = {hold!r}")
+                    raise ProtocolError("bad_value", f"{self.key} = {hold!r}")
             except ProtocolError as exc:
                 self.rejected[f"hold_{exc.reason}"] += 1
                 continue

@@ -134,9 +134,9 @@ def poisoned_weights(bus: Bus) -> None:
 
 def poisoned_stats(bus: Bus) -> None:
     """Stats with strings, NaN and infinities where numbers belong, a forged learner/done, and
-    a learner/hold that is no bool (the actors refuse it: rejected/hold_bad_value)."""
+    learner/hold/<behaviour> that is no bool (the actors refuse it: rejected/hold_bad_value)."""
     lies = {"learner/received_steps": "many", "learner/updates": float("nan"), "learner/version": float("inf"),
-            "learner/done": True, "learner/hold": 1, "actor/env_steps": "x", "rate/env_steps_per_s": -1e308,
+            "learner/done": True, "learner/hold/mpc": 1, "learner/hold/explore": 1, "actor/env_steps": "x", "rate/env_steps_per_s": -1e308,
             "lost/recorder/traj/a0.0": "none"}
     for role, id in (("learner", "0"), ("actor", "a0.0"), ("recorder", "0")):
         publisher = bus.publisher(bus.topics.stats(role, id), reliable=False)
@@ -280,7 +280,7 @@ def run_row(fault: str, out_dir: Path, env_steps: int, settle_s: float) -> dict:
                     "updates_owed": learner.get("mbrl/updates_owed"),
                     "updates_at_finish": learner.get("count/updates_at_finish", 0),
                     # the most owed since the learner first caught up (None: it never did), and how
-                    # long each actor waited for it (learner/hold)
+                    # long each actor waited for it (learner/hold/<behaviour>)
                     "updates_owed_max": learner.get("mbrl/updates_owed_max"),
                     "hold_waited_s": {name: stats.get("mpc/hold_waited_s", stats.get("explore/hold_waited_s"))
                                       for name, stats in (summary.get("actors") or {}).items()},

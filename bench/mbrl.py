@@ -28,9 +28,10 @@ prior), ``ppo`` (the runtime's PPO on the task's reward).
 
 Beside the model updates, the ratio as run (updates per chunk taken, ``updates_per_chunk``) and
 what the learner still owed at the end (``updates_owed``): the learner holds the preset's
-``mbrl.model_updates_per_chunk`` by making its MPC and exploration actors wait while it owes
-more than ``mbrl.max_updates_owed`` (``learner/hold``; ``updates_owed_max``, the most it owed
-once caught up, and ``hold_waited_s``, the seconds each behaviour's actors waited).
+``mbrl.model_updates_per_chunk`` by making its exploration actors wait while it owes more than
+``mbrl.max_updates_owed``, and its MPC actors past ``mbrl.mpc_hold_factor`` times that
+(``learner/hold/<behaviour>``; ``updates_owed_max``, the most it owed once caught up, and
+``hold_waited_s``, the seconds each behaviour's actors waited).
 """
 
 from __future__ import annotations
@@ -136,7 +137,7 @@ def run_one(env_id: str, variant: str, env_steps: int, seed: int, out_dir: Path,
            "env_steps_explore": steps.get("mbrl/steps/explore"), "model_updates": steps.get("learner/updates"),
            "updates_per_chunk": steps.get("mbrl/updates_per_chunk"), "updates_owed": steps.get("mbrl/updates_owed"),
            # the most owed since the learner first caught up, and how long the MPC and the
-           # exploration actors waited for it (learner/hold; absent in runs before 2026-12-23)
+           # exploration actors waited for it (learner/hold/<behaviour>; absent in runs before 2026-12-23)
            "updates_owed_max": steps.get("mbrl/updates_owed_max"),
            "hold_waited_s": {b: round(sum(s.get(f"{b}/hold_waited_s") or 0 for s in summary.get("actors", {}).values()), 1)
                              for b in ("mpc", "explore")},

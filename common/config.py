@@ -249,10 +249,15 @@ class MbrlConfig:
     fresh_fraction: float = 0.5     # share of each batch from chunks not trained on yet
     model_updates_per_chunk: float = 0.5  # model updates per arriving chunk (the replay ratio)
     # The model updates the learner may owe (arrived chunks x model_updates_per_chunk, not yet
-    # made) before it holds the next starts message back: exploration then waits for the model,
-    # so the replay ratio holds within this many updates even where the learner is slower than
-    # its actors (a large value: exploration paced by starts_every alone).
+    # made) before it holds its exploration actors and the next starts message (until half is
+    # left): exploration then waits for the model, so the replay ratio holds even where the
+    # learner is slower than its actors (a large value: exploration paced by starts_every alone).
     max_updates_owed: int = 32
+    # The MPC actors wait only past this many times max_updates_owed (until half of
+    # max_updates_owed is left, as exploration): the exploration actors are held first, so the
+    # planners keep their share of the data unless they alone outrun the learner. 1: both
+    # behaviours held from max_updates_owed.
+    mpc_hold_factor: float = 2.0
     # At the budget's end (learner.env_steps reached) the learner makes the updates still owed,
     # for up to this many seconds, before its final weights and checkpoint: the ratio then holds
     # to the end. 0: none. A stop before the budget (Ctrl-C) does not wait; --resume pays them.
@@ -278,6 +283,9 @@ class MbrlConfig:
         if self.max_updates_owed < 1:
             raise ConfigError(f"mbrl.max_updates_owed: >= 1 (the model updates the learner may owe before "
                               f"exploration waits for it), got {self.max_updates_owed}")
+        if not (math.isfinite(self.mpc_hold_factor) and self.mpc_hold_factor >= 1):
+            raise ConfigError(f"mbrl.mpc_hold_factor: >= 1 (the MPC actors wait past this many times max_updates_owed, "
+                              f"the exploration actors at it), got {self.mpc_hold_factor}")
         if not (math.isfinite(self.finish_updates_s) and 0 <= self.finish_updates_s <= 30):
             raise ConfigError(f"mbrl.finish_updates_s: in [0, 30] seconds (the launcher gives a stopping learner "
                               f"60 s, its drain 10 s of them), got {self.finish_updates_s}")

@@ -12,9 +12,11 @@ The shell (``learner/shell.py``) runs it; what :class:`MBRLMethod` does there::
         after the first update, then every mbrl.starts_every: a Starts message (start states
         picked from the newest mbrl.starts_from_last MPC chunks) on <run>/starts
     while more than mbrl.max_updates_owed updates are owed (until half of that is left), the
-    learner holds (``holding``): learner/hold in its stats makes its MPC and exploration actors
-    wait (actors/hold.py) and the next starts message waits, so the replay ratio holds where the
-    learner is slower than its actors (what is owed is in the stats, mbrl/updates_owed)
+    learner holds its exploration actors (``holds``: learner/hold/explore in its stats,
+    actors/hold.py) and the next starts message waits; past mbrl.mpc_hold_factor times that
+    its MPC actors too (learner/hold/mpc), until the same level. So the replay ratio
+    holds where the learner is slower than its actors, and the planners keep their share of the
+    data unless they alone outrun it (what is owed is in the stats, mbrl/updates_owed)
     at the budget's end, the updates still owed (up to mbrl.finish_updates_s), then the final
     weights as a version of their own and the final checkpoint
     explore chunks with log-probs queue for PPO; once the model has trained and ppo.batch_steps
@@ -63,6 +65,8 @@ from zforce.learner.replay import ReplayBuffer
 from zforce.learner.shell import Method
 
 log = logging.getLogger(__name__)
+
+HELD = ("explore", "mpc")   # the behaviours this learner can hold (``holds``), first held first
 
 
 # ------------------------------------------------------------------------ exploration reward
@@ -149,7 +153,7 @@ class MBRLMethod(Method):
         self.last_starts: Starts | None = None
         self._starts_due = False
         self._starts_held = False   # the due message waits for the model (max_updates_owed)
-        self._holding = False       # the actors wait for the model (``holding``)
+        self._holds = {b: False for b in HELD}   # which actors wait for the model (``holds``)
         # The most owed since this incarnation first owed no more than mbrl.max_updates_owed
         # (before: the seed phase's backlog being made); a restarted one's includes the outage's
         # chunks that Zenoh's recovery brings after its first steps.
@@ -176,21 +180,31 @@ class MBRLMethod(Method):
         return self.model_updates / max(self.intake.received_chunks, 1)
 
     @property
-    def holding(self) -> bool:
-        """The learner asks its actors to wait (``learner/hold`` in the stats, actors/hold.py)
-        and holds its next starts message back: from when more than mbrl.max_updates_owed model
-        updates are owed while the model trains (seeded, data in the buffer: it can make them
-        without new data) until half of that, or less than one update, is left (hysteresis:
-        the actors then play on for a while instead of stopping at every update)."""
-        return self._holding
+    def holds(self) -> dict[str, bool]:
+        """Which behaviours' actors the learner asks to wait (``learner/hold/<behaviour>`` in
+        the stats, actors/hold.py), while the model trains (seeded, data in the buffer: it can
+        make what it owes without new data):
+        - ``explore`` from when more than mbrl.max_updates_owed model updates are owed; the
+          next starts message waits with it;
+        - ``mpc`` only past mbrl.mpc_hold_factor times that: the exploration actors, the bulk
+          of the data, are held first, and the planners only where they alone outrun the learner;
+        each until half of max_updates_owed, or less than one update, is left. The hysteresis
+        lets the actors play on for a while instead of stopping at every update."""
+        return dict(self._holds)
 
     def _update_hold(self) -> None:
-        limit = self.config.mbrl.max_updates_owed
+        cfg = self.config.mbrl
         can_train = self.frozen and len(self.replay) > 0
-        # credit >= 1: a hold never outlasts the last whole update owed (0.8 owed at a release
-        # level of 0.5 would hold the actors, whose next chunk is what the next update needs).
-        self._holding = can_train and self.credit >= 1 and self.credit > (limit / 2 if self._holding else limit)
-        if self.owed_max is None and can_train and self.credit <= limit:
+        for behaviour, begin in (("explore", cfg.max_updates_owed),
+                                 ("mpc", cfg.max_updates_owed * cfg.mpc_hold_factor)):
+            # Both end at one level: an MPC hold that ended above exploration's end would let the
+            # planners fill the learner again before exploration is released (starved: its next
+            # start states wait with it). credit >= 1: a hold never outlasts the last whole update
+            # owed (0.8 owed at an end of 0.5 would hold the actors, whose next chunk is what the
+            # next update needs).
+            limit = cfg.max_updates_owed / 2 if self._holds[behaviour] else begin
+            self._holds[behaviour] = can_train and self.credit >= 1 and self.credit > limit
+        if self.owed_max is None and can_train and self.credit <= cfg.max_updates_owed:
             self.owed_max = int(self.credit)   # caught up: from here on, offer() keeps the most
 
     @property
@@ -253,7 +267,7 @@ class MBRLMethod(Method):
         did = self._owed_update()
         self._update_hold()
         if self._starts_due:
-            if not self.holding:
+            if not self._holds["explore"]:
                 self._publish_starts()
             elif not self._starts_held:
                 # Exploration waits for the model: the replay ratio holds (mbrl.max_updates_owed).

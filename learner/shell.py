@@ -14,7 +14,7 @@ shell does the rest, the same way for each. The loop (``run``)::
         metrics = method.step(idle_s)
         per stream whose version moved: note, serve, put its weights
         method.checkpoint_due(): fsync the journal, then write method.state() as a checkpoint
-        every learner.stats_interval_s (and when ``done`` or ``holding`` turns): stats
+        every learner.stats_interval_s (and when ``done`` or ``holds`` turns): stats
     method.finish(drain); final checkpoint; the merged ledger file; final stats
 
 Errors the operator must fix (a file that cannot be written: full disk, read-only folder) end
@@ -71,11 +71,12 @@ class Method(Protocol):
         return False
 
     @property
-    def holding(self) -> bool:
-        """True while it asks its actors to wait (the mbrl learner while it owes more model
-        updates than it may): said in the stats (learner/hold), at once when it changes;
-        actors/hold.py."""
-        return False
+    def holds(self) -> dict[str, bool]:
+        """Per behaviour it can hold, whether it asks that behaviour's actors to wait (the mbrl
+        learner while it owes more model updates than it may): said in every stats message
+        (learner/hold/<behaviour>, False in the final one), at once when one changes;
+        actors/hold.py. None by default."""
+        return {}
 
     @property
     def ledger(self) -> Ledger | None:
@@ -303,7 +304,7 @@ def _run(cls, config: RunConfig, run_dir: Path, learner_id: str, resume: bool) -
                        "learner/resumed_from": -1 if method.resumed_from is None else method.resumed_from,
                        "learner/uptime_s": time.monotonic() - started,
                        "learner/final": final, "learner/done": method.done,
-                       "learner/hold": method.holding and not final}
+                       **{f"learner/hold/{b}": held and not final for b, held in method.holds.items()}}
             if len(versions) > 1:
                 metrics.update({f"learner/version/{s}": v for s, v in versions.items()})
             for subscription, _ in subscriptions:
@@ -328,13 +329,13 @@ def _run(cls, config: RunConfig, run_dir: Path, learner_id: str, resume: bool) -
 
         last_stats = last_journal = 0.0
         last_activity = time.monotonic()
-        said = (False, False)   # (done, holding) as the last stats said them
+        said = (False, dict.fromkeys(method.holds, False))   # (done, holds) as the last stats said them
         while not stop:
             got = drain()
             if got:
                 last_activity = time.monotonic()
-                if method.holding != said[1]:   # arrivals began a hold: say it before training on
-                    said = (method.done, method.holding)
+                if method.holds != said[1]:   # arrivals began a hold: say it before training on
+                    said = (method.done, method.holds)
                     publish_stats()
                     last_stats = time.monotonic()
             metrics = method.step(idle_s=time.monotonic() - last_activity)
@@ -351,7 +352,7 @@ def _run(cls, config: RunConfig, run_dir: Path, learner_id: str, resume: bool) -
             if journal is not None and now - last_journal >= JOURNAL_INTERVAL_S:
                 journal.write(method.ledger)
                 last_journal = now
-            state = (method.done, method.holding)
+            state = (method.done, method.holds)
             if now - last_stats >= config.learner.stats_interval_s or state != said:
                 said = state
                 publish_stats()

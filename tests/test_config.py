@@ -149,6 +149,8 @@ def test_value_outside_choices_names_the_allowed_values():
     (["env.obs=pixels"], "env.obs"),                         # the debug preset is PPO: it trains on states
     (["env.image_size=4"], "env.image_size"),
     (["mbrl.max_updates_owed=0"], "mbrl.max_updates_owed"),
+    (["mbrl.mpc_hold_factor=0.5"], "mbrl.mpc_hold_factor"),
+    (["mbrl.mpc_hold_factor=nan"], "mbrl.mpc_hold_factor"),
     (["mbrl.finish_updates_s=50"], "mbrl.finish_updates_s"),
     (["mbrl.finish_updates_s=nan"], "mbrl.finish_updates_s"),
     (["model.conv_channels=[]"], "model.conv_channels"),

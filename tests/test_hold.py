@@ -1,7 +1,8 @@
-"""The learner's hold as actors see it (actors/hold.py): ``learner/hold`` in the learner's stats
-makes the ``mpc`` behaviour wait before its next plan and ``explore`` before its next step; a hold
-ends with a release, after its time to live (a learner that vanished), or after the longest wait;
-every bad stats message is counted and ignored."""
+"""The learner's hold as actors see it (actors/hold.py): ``learner/hold/mpc`` in the learner's
+stats makes the ``mpc`` behaviour wait before its next plan, ``learner/hold/explore`` makes
+``explore`` wait before its next step; each reads its own; a hold ends with a release, after its
+time to live (a learner that vanished), or after the longest wait; every bad stats message is
+counted and ignored."""
 
 from __future__ import annotations
 
@@ -57,15 +58,17 @@ class FakeBus:
         return self.starts
 
     def say(self, hold, id: str = "0", role: str = "learner", key: str | None = None,
-            attachment_error: str = "", payload: bytes | None = None) -> None:
+            attachment_error: str = "", payload: bytes | None = None, **others) -> None:
+        """A learner's stats saying ``hold`` for both behaviours, or ``others`` for the one named."""
         if payload is None:
-            payload = encode(Stats(role=role, id=id, metrics={"learner/hold": hold, "learner/updates": 3}))
+            holds = {f"learner/hold/{b}": others.get(b, hold) for b in ("mpc", "explore")}
+            payload = encode(Stats(role=role, id=id, metrics={**holds, "learner/updates": 3}))
         self.stats.items.append(Received(key or TOPICS.stats("learner", id), payload, 1, 1, attachment_error))
 
 
-def make_hold() -> tuple[LearnerHold, FakeBus, Clock]:
+def make_hold(behaviour: str = "mpc") -> tuple[LearnerHold, FakeBus, Clock]:
     bus, clock = FakeBus(), Clock()
-    return LearnerHold(bus, TTL, MAX_WAIT, clock=clock), bus, clock
+    return LearnerHold(bus, behaviour, TTL, MAX_WAIT, clock=clock), bus, clock
 
 
 def test_a_hold_lasts_until_the_learner_releases_it_and_the_wait_is_counted():
@@ -86,6 +89,19 @@ def test_a_hold_lasts_until_the_learner_releases_it_and_the_wait_is_counted():
     assert m["mpc/hold_waits"] == 1 and m["mpc/hold_waited_s"] == pytest.approx(3.5) and m["mpc/hold_timeouts"] == 0
     bus.say(True)
     assert hold.waiting() and hold.metrics("mpc")["mpc/hold_waits"] == 2
+
+
+@pytest.mark.parametrize("behaviour, other", [("mpc", "explore"), ("explore", "mpc")])
+def test_each_behaviour_waits_on_its_own_hold_alone(behaviour, other):
+    """The learner holds exploration first and the planners only past a higher level: an actor
+    reads the key of its own behaviour, whatever the other says."""
+    hold, bus, clock = make_hold(behaviour)
+    bus.say(False, **{other: True})
+    assert not hold.waiting()
+    bus.say(True, **{other: False})
+    assert hold.waiting()
+    bus.say(False, **{other: True})
+    assert not hold.waiting() and hold.metrics("x")["x/hold_waits"] == 1
 
 
 def test_a_hold_no_stats_message_renews_ends_after_its_time_to_live():

@@ -82,8 +82,9 @@ def test_debug_mbrl_runs_the_whole_loop_and_loses_nothing(tmp_path):
     # owes (mbrl.finish_updates_s); with starts on the update count alone this run made 0.18.
     owed, chunks = learner["mbrl/updates_owed"], learner["learner/received_chunks"]
     assert owed == 0 and "count/updates_at_finish" in learner, learner
-    # The learner caught up after the seed phase (its MPC and exploration actors wait while it
-    # owes more than mbrl.max_updates_owed, 32: learner/hold) and stayed near it.
+    # The learner caught up after the seed phase (its exploration actors wait while it owes more
+    # than mbrl.max_updates_owed, 32, its MPC actors past twice that: learner/hold/<behaviour>)
+    # and stayed near it.
     assert learner["mbrl/updates_owed_max"] is not None and learner["mbrl/updates_owed_max"] <= 8 * 32, learner
     assert 0.5 - 1 / chunks < learner["mbrl/updates_per_chunk"] <= 0.5, (learner["mbrl/updates_per_chunk"], chunks)
     assert "the learner ends owing" not in log_path.read_text()
@@ -102,8 +103,9 @@ def test_debug_mbrl_runs_the_whole_loop_and_loses_nothing(tmp_path):
 
 
 def test_a_learner_slower_than_its_actors_holds_them_and_the_replay_ratio_holds(tmp_path):
-    """4 model updates a chunk (8x the preset's): the learner cannot keep up, so it holds
-    (learner/hold) and both the MPC and the exploration actor wait for it. Without the hold on
+    """4 model updates a chunk (8x the preset's): the learner cannot keep up even with the MPC
+    actor alone, so it holds both (learner/hold/explore past 32 owed, learner/hold/mpc past 64)
+    and both wait for it. Without the hold on
     the MPC actor the owed count grew for the whole run (409 at its end, 357 made at finish,
     and the MPC actor took 3,662 of the 4,000 steps); with it the learner caught up after
     the seed phase and stayed within about 3x mbrl.max_updates_owed (100, limit 32)."""
@@ -126,9 +128,13 @@ def test_a_learner_slower_than_its_actors_holds_them_and_the_replay_ratio_holds(
     held = {name: (s.get("mpc/hold_waits") or s.get("explore/hold_waits") or 0, s["actor/env_steps"])
             for name, s in summary["actors"].items()}
     assert len(held) == 2 and all(waits > 0 for waits, _ in held.values()), held   # both waited
-    # The hold is said in the learner's stats, which the log has: it began and it ended.
-    said = [m.metrics.get("learner/hold") for _, m in messages(run_dir, "stats") if m.role == "learner"]
-    assert True in said and said[-1] is False, said
+    # The holds are said in the learner's stats, which the log has: each began and ended, and
+    # the MPC actors were never held without the exploration actors (theirs is the higher level).
+    said = [(m.metrics.get("learner/hold/explore"), m.metrics.get("learner/hold/mpc"))
+            for _, m in messages(run_dir, "stats") if m.role == "learner"]
+    for i in (0, 1):
+        assert True in [s[i] for s in said] and said[-1][i] is False, said
+    assert all(explore for explore, mpc in said if mpc), said
 
 
 def test_mpc_actor_killed_mid_plan_and_learner_killed_the_run_completes(tmp_path):

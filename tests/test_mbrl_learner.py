@@ -288,8 +288,8 @@ def test_starts_wait_while_the_model_owes_updates_so_the_replay_ratio_holds(tmp_
     for chunk in rollout[:seed_chunks]:                    # the seed phase: 2 updates owed a chunk
         assert method.offer(encode(chunk), key=key_of(config, chunk)) is not None
     owed = 2 * seed_chunks
-    assert owed > config.mbrl.max_updates_owed and not method.holding   # nothing trains before the seed
-    published_at, holding = [], []
+    assert owed > 2 * config.mbrl.max_updates_owed and not any(method.holds.values())   # nothing trains before the seed
+    published_at, explore, mpc = [], [], []
     while method.model_updates < owed:                     # a learner catching up, no new data
         method.step()
         stats = method.stats()
@@ -297,14 +297,18 @@ def test_starts_wait_while_the_model_owes_updates_so_the_replay_ratio_holds(tmp_
         # The most owed counts from when it first owed no more than it may (the seed's backlog is not in it).
         caught_up = stats["mbrl/updates_owed"] <= config.mbrl.max_updates_owed
         assert stats["mbrl/updates_owed_max"] == (config.mbrl.max_updates_owed if caught_up else None)
-        holding.append(method.holding)
+        explore.append(method.holds["explore"])
+        mpc.append(method.holds["mpc"])
         if len(capture.payloads) > len(published_at):
             published_at.append(method.model_updates)
-    # It held (its actors wait: learner/hold) from the first step, seeded, until half of
-    # max_updates_owed (3) was left; the first message was due at the first update and went
-    # out then, held once (counted); after it, one every starts_every updates as before.
+    # It held exploration (learner/hold/explore) and, past 2 x 6 owed, the MPC actors too
+    # (learner/hold/mpc) from the first step, seeded, until half of max_updates_owed (3) was
+    # left (both: an MPC hold ending higher would let the planners refill the learner before
+    # exploration is released); the first message was due at the first update and went out
+    # when exploration was released, held once (counted); then one every starts_every updates.
     first = owed - config.mbrl.max_updates_owed // 2
-    assert holding == [True] * (first - 1) + [False] * (owed - first + 1)
+    assert explore == [True] * (first - 1) + [False] * (owed - first + 1)
+    assert mpc == explore
     assert published_at[0] == first and method.intake.counts["starts_held"] == 1
     assert published_at[1:] == [u for u in range(first + 1, owed + 1) if u % config.mbrl.starts_every == 0]
     # A learner slower than its actors: chunks come faster than it trains, so the next starts
@@ -312,12 +316,14 @@ def test_starts_wait_while_the_model_owes_updates_so_the_replay_ratio_holds(tmp_
     # (One update a step, two owed a chunk: after the i-th chunk i are owed. The message due at
     # update owed + 5 goes out, 5 owed; the one due at owed + 10 waits, 10 owed.)
     before = len(capture.payloads)
-    holding = []
+    explore, mpc = [], []
     for chunk in rollout[seed_chunks: seed_chunks + 10]:
         assert method.offer(encode(chunk), key=key_of(config, chunk)) is not None
+        explore.append(method.holds["explore"])            # a hold begins as the chunk arrives
         method.step()
-        holding.append(method.holding)
-    assert holding == [False] * 5 + [True] * 5             # from the chunk that makes 7 owed (> 6) on
+        mpc.append(method.holds["mpc"])
+    assert explore == [False] * 5 + [True] * 5             # from the chunk that makes 7 owed (> 6) on
+    assert mpc == [False] * 10                             # 11 owed at most: the planners play on
     stats = method.stats()
     assert method.model_updates == owed + 10 and stats["mbrl/updates_owed"] == 10
     assert stats["mbrl/updates_owed_max"] == 11          # the 10th chunk's 2, before its step's update
@@ -330,6 +336,38 @@ def test_starts_wait_while_the_model_owes_updates_so_the_replay_ratio_holds(tmp_
     assert method.intake.counts["updates_at_finish"] == 0 and method.stats()["mbrl/updates_owed"] == 10
 
 
+def test_planners_that_alone_outrun_the_learner_are_held_and_exploration_is_not_starved(tmp_path, rollout):
+    """Exploration is held first (past 6 owed), the MPC actors past 12; both until 3 are left.
+    Where the planners alone send faster than the learner trains (two MPC chunks, 4 owed, per
+    update here), each MPC hold drains the learner to where exploration is released too, so its
+    start states go out. (An MPC hold that ended at 6 let the planners refill the learner before
+    exploration's end at 3: no starts message went out after the seed phase.)"""
+    config = mbrl_config(max_updates_owed=6, mpc_hold_factor=2.0)
+    method = MBRLMethod(config, tmp_path)
+    capture = Capture()
+    method._starts_pub = capture
+    for chunk in rollout[:config.mbrl.seed_steps // CHUNK]:
+        assert method.offer(encode(chunk), key=key_of(config, chunk)) is not None
+    while any(method.holds.values()) or not method.frozen:   # the seed phase's backlog
+        method.step()
+    mpc = [c for c in rollout if c.behaviour == "mpc"]
+    seq, held, explore_free, published = 10_000, [], 0, len(capture.payloads)
+    for _ in range(150):
+        for _ in range(2):
+            if not method.holds["mpc"]:     # a held planner sends nothing until released
+                chunk = dataclasses.replace(mpc[seq % len(mpc)], seq=seq)
+                assert method.offer(encode(chunk), key=key_of(config, chunk)) is not None
+                seq += 1
+        method.step()
+        holds = method.holds
+        held.append(holds["mpc"])
+        assert holds["explore"] or not holds["mpc"]          # the planners never held alone
+        assert method.credit <= 2 * 6 + 2 * 2                # the MPC level and one step's chunks
+        explore_free += not holds["explore"]
+    assert sum(held) > 50 and held.count(False) > 20, held   # held and released, over and over
+    assert explore_free > 10 and len(capture.payloads) > published + 3, (explore_free, len(capture.payloads))
+
+
 @pytest.mark.parametrize("limit, per_chunk", [(1, 0.35), (1, 0.65), (5, 2.0)])   # 7.7, 14.3, 44 owed
 def test_a_hold_always_ends_by_the_learners_own_updates(tmp_path, rollout, limit, per_chunk):
     """Held actors send nothing, so the learner must be able to end a hold on its own: it
@@ -340,14 +378,14 @@ def test_a_hold_always_ends_by_the_learners_own_updates(tmp_path, rollout, limit
     for chunk in rollout[:config.mbrl.seed_steps // CHUNK + 2]:
         assert method.offer(encode(chunk), key=key_of(config, chunk)) is not None
     method.step()
-    assert method.holding, method.credit                   # the backlog of the seed phase
+    assert all(method.holds.values()), method.credit       # the backlog of the seed phase
     for _ in range(100):
-        if not method.holding:
+        if not any(method.holds.values()):
             break
         updates = method.model_updates
         method.step()
         assert method.model_updates == updates + 1         # every held step pays one
-    assert not method.holding and method.credit <= max(limit / 2, 1), method.credit
+    assert not any(method.holds.values()) and method.credit <= max(limit / 2, 1), method.credit
 
 
 @pytest.mark.parametrize("seconds", [30.0, 0.0])

@@ -69,7 +69,7 @@ class ExploreBehaviour(PolicyBehaviour):
         self.sizes = (model.nq, model.nv)
         self.subscription = bus.subscribe(bus.topics.starts(), capacity=4, ring=True)
         if self.hold_times is not None:
-            self.hold = LearnerHold(bus, *self.hold_times)
+            self.hold = LearnerHold(bus, "explore", *self.hold_times)
 
     def _take_starts(self) -> None:
         for received in self.subscription.drain():
@@ -100,7 +100,7 @@ class ExploreBehaviour(PolicyBehaviour):
     def ready(self) -> bool:
         """Called after ``restores`` (which took in any new starts message): False while an env
         waits for a start state, or (before the first starts) once the seed share is played, or
-        while the learner holds (it owes more model updates than mbrl.max_updates_owed)."""
+        while the learner holds exploration (it owes more model updates than mbrl.max_updates_owed)."""
         if self.starts is None:
             ready = not self.seed_steps or self.plain_steps < self.seed_steps
         else:

@@ -15,9 +15,10 @@ boundary of any env after the weights were held for 2k steps. Adopting re-runs e
 recurrent state through the new model over its episode so far (the real observations and the
 latents executed), so h is the new model's own.
 
-While the learner holds (``learner/hold`` in its stats: it owes more model updates than
-``mbrl.max_updates_owed``), a plan that is due waits (actors/hold.py), so the model-based
-learner's replay ratio holds while planners outrun it.
+While the learner holds its MPC actors (``learner/hold/mpc`` in its stats: it owes more model
+updates than ``mbrl.mpc_hold_factor`` x ``mbrl.max_updates_owed``, with its exploration actors
+already held), a plan that is due waits (actors/hold.py), so the model-based learner's replay
+ratio holds even where the planners alone outrun it.
 
 Metrics (``mpc/...``): plan latency, plans made, whether the planner runs its compiled loops
 (``mpc/native``) and in bf16 (``mpc/bf16``), and the model's honesty per executed segment:
@@ -100,11 +101,12 @@ class MPCBehaviour(BaseBehaviour):
         self.predicted = np.zeros(n)   # the plan's predicted return of its first k steps
         self.real = np.zeros(n)        # the real return so far of the segment being executed
         self.history: list[list] = [[] for _ in range(n)]   # per env: (obs, z) of the episode so far
-        self.hold = None if bus is None else LearnerHold(bus, *hold_times(self.config))
+        self.hold = None if bus is None else LearnerHold(bus, "mpc", *hold_times(self.config))
 
     def ready(self) -> bool:
-        """False while a plan is due and the learner holds (it owes more model updates than
-        mbrl.max_updates_owed): the next plan is then made with the model it catches up to."""
+        """False while a plan is due and the learner holds MPC actors (it owes more model updates
+        than mbrl.mpc_hold_factor x max_updates_owed): the next plan is then made with the model
+        it catches up to."""
         if self.hold is None:
             return True
         if not (self.step_in_plan >= self.k).any():
