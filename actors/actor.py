@@ -32,7 +32,7 @@ from zforce.common.config import RunConfig
 from zforce.common.envs import EnvPool, env_spec
 from zforce.common.process import StopFlag
 from zforce.common.history import ChunkHistory
-from zforce.common.protocol import EpisodeSummary, ProtocolError, Stats, TrajectoryChunk, Weights, decode, encode
+from zforce.common.protocol import EpisodeSummary, ProtocolError, Stats, TrajectoryChunk, Weights, check_stats, decode, encode
 
 log = logging.getLogger(__name__)
 
@@ -292,28 +292,44 @@ def wait_until_recorded(bus: Bus, name: str, chunks: int, timeout_s: float) -> b
     """Stay on the bus, serving this actor's history, until a recorder of the run reports
     ``recorder/chunks/<name>`` >= ``chunks`` (at most ``timeout_s``; not at all when no recorder
     is alive). A recorder restarted just before the end fetches what it missed from that
-    history, which would leave with the actor. True when the recorder confirmed."""
+    history, which would leave with the actor. True when the recorder confirmed.
+
+    Each stats message is checked as the launcher checks stats (``check_stats``: attachment,
+    key, decode, kind, the role and id of its key: the subscription is stats/recorder/**); a bad
+    one, or one whose count is no integer >= 0, confirms nothing and is counted in the warning this logs at the end."""
     if chunks == 0 or timeout_s <= 0 or not bus.alive(bus.topics.alive("recorder"), timeout_s=0.5):
         return chunks == 0
     subscription = bus.subscribe_dropping(bus.topics.stats("recorder"), capacity=64)
     key = f"recorder/chunks/{name}"
     deadline = time.monotonic() + timeout_s
+    rejected: collections.Counter[str] = collections.Counter()
     try:
         while time.monotonic() < deadline:
             for received in subscription.drain():
                 try:
-                    message = decode(received.payload)
-                except ProtocolError:
+                    message = check_stats(received.payload, received.key, received.attachment_error)
+                except ProtocolError as exc:
+                    rejected[exc.reason] += 1
                     continue
-                count = message.metrics.get(key) if isinstance(message, Stats) else None
-                if isinstance(count, int) and not isinstance(count, bool) and count >= chunks:
+                count = message.metrics.get(key)
+                if count is not None and (type(count) is not int or count < 0):
+                    rejected["bad_value"] += 1
+                elif count is not None and count >= chunks:
+                    _say_rejected(name, rejected)
                     return True
             time.sleep(0.02)
     finally:
         subscription.close()
+    _say_rejected(name, rejected)
     log.warning("actor %s: no recorder confirmed all %d chunks within %.0f s (actor.flush_timeout_s); "
                 "the recorder counts what it lacks", name, chunks, timeout_s)
     return False
+
+
+def _say_rejected(name: str, rejected: collections.Counter) -> None:
+    if rejected:
+        log.warning("actor %s: refused %d recorder stats messages at stop (%s)", name, sum(rejected.values()),
+                    ", ".join(f"{reason} {n}" for reason, n in sorted(rejected.items())))
 
 
 def check_certificate_name(config: RunConfig, name: str) -> None:

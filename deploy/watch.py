@@ -83,6 +83,7 @@ READ: dict[str, Callable[[object], bool]] = {
     "mpc/plan_ms_p50": _finite_or_none, "mpc/segment_return_gap": _finite_or_none,
     "loss/neg_elbo_per_step": _finite_or_none,
     "mbrl/updates_owed": _count, "mbrl/updates_per_chunk": _rate,  # the replay ratio: also the end-of-run line
+    "learner/hold/explore": _flag, "learner/hold/mpc": _flag,      # which actors the learner holds
     # PPO's policy lag (in versions) and losses: shown in the progress line, never acted on.
     "lag/mean": _finite_or_none, "lag/max": _finite_or_none,
     "loss/policy": _finite_or_none, "loss/value": _finite_or_none,
@@ -258,14 +259,17 @@ def _lag_and_losses(ls: dict) -> str:
 
 def _model_based_progress(view: RunView, actors: dict, ls: dict) -> str:
     """The model-based loop's part of the progress line: returns per behaviour, the model's
-    loss (and the model updates the learner owes its chunks, where it owes any), plan latency
-    and the planner's predicted-vs-real return gap (its honesty)."""
+    loss (and the model updates the learner owes its chunks, where it owes any, and which
+    behaviours' actors it holds for them), plan latency and the planner's predicted-vs-real
+    return gap (its honesty)."""
     if len(view.returns_by) < 2 and "loss/neg_elbo_per_step" not in ls:
         return ""
     parts = [" ".join(f"{name} {sum(r) / len(r):.2f}" for name, r in sorted(view.returns_by.items()) if r)]
     if ls.get("loss/neg_elbo_per_step") is not None:
         owed = ls.get("mbrl/updates_owed", 0)  # a count (READ)
-        parts.append(f"model -elbo/step {ls['loss/neg_elbo_per_step']:.3f}" + (f" owed {owed:.0f}" if owed else ""))
+        held = [b for b in ("explore", "mpc") if ls.get(f"learner/hold/{b}") is True]   # flags (READ)
+        parts.append(f"model -elbo/step {ls['loss/neg_elbo_per_step']:.3f}" + (f" owed {owed:.0f}" if owed else "")
+                     + (f" holding {'+'.join(held)}" if held else ""))
     planning = [s for s in actors.values() if s.get("mpc/plan_ms_p50") is not None]
     if planning:
         parts.append(f"plan {max(s['mpc/plan_ms_p50'] for s in planning):.0f} ms")

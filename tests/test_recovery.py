@@ -412,3 +412,45 @@ def test_a_stopping_actor_stays_until_the_recorder_has_its_chunks():
     finally:
         actor.close()
         recorder.close()
+
+
+def test_a_stopping_actor_is_not_confirmed_by_bad_recorder_stats(caplog):
+    """Forged or broken recorder stats (another role's or id's message on the recorder's key,
+    a count that is no integer, junk) confirm nothing: the actor waits out its timeout and
+    says how many it refused, by reason."""
+    from zforce.actors.actor import wait_until_recorded
+    from zforce.common.protocol import Stats, encode
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    recorder = Bus(BusConfig(listen=[endpoint]), "debug")
+    actor = client_bus(endpoint)
+    key = "recorder/chunks/a0.0"
+    lies = [encode(Stats(role="actor", id="0-x", metrics={key: 5})),        # wrong_identity
+            encode(Stats(role="recorder", id="9", metrics={key: 5})),       # wrong_identity
+            encode(Stats(role="recorder", id="0-x", metrics={key: True})),  # bad_value
+            encode(Stats(role="recorder", id="0-x", metrics={key: 5.0})),   # bad_value
+            b"\x00junk"]
+    try:
+        recorder.token(recorder.topics.alive("recorder", "0-x"))
+        stats = recorder.publisher(recorder.topics.stats("recorder", "0-x"), reliable=False)
+        wait_for(lambda: actor.alive(actor.topics.alive("recorder"), timeout_s=0.5), 30, "the token")
+        done = threading.Event()
+
+        def lie():
+            while not done.is_set():
+                for payload in lies:
+                    stats.put(payload)
+                time.sleep(0.05)
+
+        thread = threading.Thread(target=lie, daemon=True)
+        thread.start()
+        with caplog.at_level("WARNING", logger="zforce.actors.actor"):
+            assert wait_until_recorded(actor, "a0.0", 5, timeout_s=1.5) is False
+        done.set()
+        thread.join()
+        refused = next(r.getMessage() for r in caplog.records if "refused" in r.getMessage())
+        assert "bad_value" in refused and "wrong_identity" in refused, refused
+        assert "no recorder confirmed all 5 chunks" in caplog.text
+    finally:
+        actor.close()
+        recorder.close()

@@ -68,6 +68,7 @@ def test_run_view_rejects_every_poisoned_stats_message_and_keeps_the_last_good_o
         stats_payload("learner", "1-aa", mbrl__updates_owed=True),                 # a bool count
         stats_payload("learner", "1-aa", mbrl__updates_per_chunk="0.5"),           # a ratio the end line formats
         stats_payload("learner", "1-aa", mbrl__updates_per_chunk=math.nan),
+        stats_payload("learner", "1-aa", learner__hold__mpc=1),                    # a hold that is no bool
         stats_payload("actor", "1-aa", learner__done=True),                        # another role's body
         encode(EpisodeSummary("a0.0", 0, 0, 1.0, 5, "ppo", 0, "Reacher-v5")),      # wrong kind
         b"\x00garbage", os.urandom(64), b"",
@@ -83,6 +84,24 @@ def test_run_view_rejects_every_poisoned_stats_message_and_keeps_the_last_good_o
     assert view.rejected["missing_attachment"] == 1 and view.rejected["wrong_kind"] == 1
     assert view.stats_of("learner") == {"learner/received_steps": 10, "learner/done": False}
     assert view.counters()["launcher/rejected_stats"] == len(poisons) + 5
+
+
+def test_the_progress_line_says_what_the_model_based_learner_owes_and_whom_it_holds():
+    from zforce.deploy.watch import progress_line
+
+    view = RunView(time.monotonic)
+    view.expect("learner", "0-aa")
+    key = "zforce/r/stats/learner/0-aa"
+
+    def line(**metrics) -> str:
+        view.take_stats(received(key, stats_payload("learner", "0-aa", loss__neg_elbo_per_step=1.5, **metrics)))
+        return progress_line(view, 1.0, set())
+
+    assert line(mbrl__updates_owed=0, learner__hold__explore=False, learner__hold__mpc=False).endswith("-elbo/step 1.500")
+    assert line(mbrl__updates_owed=40, learner__hold__explore=True, learner__hold__mpc=False).endswith(
+        "owed 40 holding explore")
+    assert line(mbrl__updates_owed=70, learner__hold__explore=True, learner__hold__mpc=True).endswith(
+        "owed 70 holding explore+mpc")
 
 
 def test_run_view_acts_only_on_the_incarnations_it_started():
