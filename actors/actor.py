@@ -296,7 +296,8 @@ def wait_until_recorded(bus: Bus, name: str, chunks: int, timeout_s: float) -> b
 
     Each stats message is checked as the launcher checks stats (``check_stats``: attachment,
     key, decode, kind, the role and id of its key: the subscription is stats/recorder/**); a bad
-    one, or one whose count is no integer >= 0, confirms nothing and is counted in the warning this logs at the end."""
+    one, or one whose count is no integer >= 0, confirms nothing and is counted in the warning
+    logged at the end."""
     if chunks == 0 or timeout_s <= 0 or not bus.alive(bus.topics.alive("recorder"), timeout_s=0.5):
         return chunks == 0
     subscription = bus.subscribe_dropping(bus.topics.stats("recorder"), capacity=64)
