@@ -137,6 +137,31 @@ def test_a_learner_slower_than_its_actors_holds_them_and_the_replay_ratio_holds(
     assert all(explore for explore, mpc in said if mpc), said
 
 
+def test_the_model_based_loop_runs_under_tls_and_its_actors_hear_the_learners_hold(tmp_path):
+    """``zforce launch debug-mbrl --tls`` (the router's ACL in force), with the learner too slow
+    for its actors (4 updates a chunk): start states reach the exploration actor, both weight
+    streams the actors, and the learner's holds (stats/learner/**, which the ACL lets actors read)
+    reach both behaviours, so both wait and the ratio holds. An ACL that denied any of these
+    would leave exploration at its seed steps, or the actors never waiting."""
+    run_dir, log_path = tmp_path / "run", tmp_path / "launch.log"
+    launcher = start_mbrl(run_dir, log_path, "--tls", "--set", "mbrl.model_updates_per_chunk=4", env_steps=3000)
+    try:
+        assert launcher.wait(240) == 0, log_path.read_text()[-3000:]
+    finally:
+        kill_group(launcher) if launcher.poll() is None else None
+    assert "mutual TLS" in log_path.read_text()
+    summary = launcher_summary(run_dir)
+    assert summary["lost"] == {}
+    learner = summary["learner"]
+    assert learner["mbrl/updates_owed"] == 0 and learner["mbrl/updates_per_chunk"] == 4.0, learner
+    assert learner["mbrl/starts_published"] >= 1 and learner["mbrl/steps/explore"] > 400, learner   # past its seed share
+    assert learner["mbrl/model_version"] >= 2 and learner["mbrl/policy_version"] >= 1, learner
+    waits = {name: s.get("mpc/hold_waits") or s.get("explore/hold_waits") or 0 for name, s in summary["actors"].items()}
+    assert len(waits) == 2 and all(n > 0 for n in waits.values()), waits
+    rejected = {name: {k: v for k, v in s.items() if k.startswith("rejected/") and v} for name, s in summary["actors"].items()}
+    assert not any(rejected.values()), rejected
+
+
 def test_mpc_actor_killed_mid_plan_and_learner_killed_the_run_completes(tmp_path):
     """kill -9 the MPC actor, then the learner: both are restarted (the learner with --resume,
     rebuilding its replay buffer from the MCAP log), the run completes, nothing lost."""
