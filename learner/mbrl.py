@@ -66,8 +66,6 @@ from zforce.learner.shell import Method
 
 log = logging.getLogger(__name__)
 
-HELD = ("explore", "mpc")   # the behaviours this learner can hold (``holds``), first held first
-
 
 # ------------------------------------------------------------------------ exploration reward
 @torch.no_grad()
@@ -153,7 +151,11 @@ class MBRLMethod(Method):
         self.last_starts: Starts | None = None
         self._starts_due = False
         self._starts_held = False   # the due message waits for the model (max_updates_owed)
-        self._holds = {b: False for b in HELD}   # which actors wait for the model (``holds``)
+        # The owed count past which each behaviour's actors wait for the model (``holds``):
+        # exploration first, the planners past mbrl.mpc_hold_factor times that.
+        self._hold_begins = {"explore": config.mbrl.max_updates_owed,
+                             "mpc": config.mbrl.max_updates_owed * config.mbrl.mpc_hold_factor}
+        self._holds = dict.fromkeys(self._hold_begins, False)
         # The most owed since this incarnation first owed no more than mbrl.max_updates_owed
         # (before: the seed phase's backlog being made); a restarted one's includes the outage's
         # chunks that Zenoh's recovery brings after its first steps.
@@ -189,14 +191,14 @@ class MBRLMethod(Method):
         - ``mpc`` only past mbrl.mpc_hold_factor times that: the exploration actors, the bulk
           of the data, are held first, and the planners only where they alone outrun the learner;
         each until half of max_updates_owed, or less than one update, is left. The hysteresis
-        lets the actors play on for a while instead of stopping at every update."""
+        lets the actors play on for a while instead of stopping at every update. A copy: the
+        shell keeps what it last said to compare with."""
         return dict(self._holds)
 
     def _update_hold(self) -> None:
         cfg = self.config.mbrl
         can_train = self.frozen and len(self.replay) > 0
-        for behaviour, begin in (("explore", cfg.max_updates_owed),
-                                 ("mpc", cfg.max_updates_owed * cfg.mpc_hold_factor)):
+        for behaviour, begin in self._hold_begins.items():
             # Both end at one level: an MPC hold that ended above exploration's end would let the
             # planners fill the learner again before exploration is released (starved: its next
             # start states wait with it). credit >= 1: a hold never outlasts the last whole update

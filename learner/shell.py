@@ -75,7 +75,7 @@ class Method(Protocol):
         """Per behaviour it can hold, whether it asks that behaviour's actors to wait (the mbrl
         learner while it owes more model updates than it may): said in every stats message
         (learner/hold/<behaviour>, False in the final one), at once when one changes;
-        actors/hold.py. None by default."""
+        actors/hold.py. By default it holds no behaviour (no keys)."""
         return {}
 
     @property
