@@ -32,7 +32,7 @@ from zforce.common.config import RunConfig
 from zforce.common.envs import EnvPool, env_spec
 from zforce.common.process import StopFlag
 from zforce.common.history import ChunkHistory
-from zforce.common.protocol import EpisodeSummary, ProtocolError, Stats, TrajectoryChunk, Weights, check_stats, decode, encode
+from zforce.common.protocol import EpisodeSummary, ProtocolError, Stats, TrajectoryChunk, Weights, check_stats, decode, encode, is_count
 
 log = logging.getLogger(__name__)
 
@@ -296,8 +296,8 @@ def wait_until_recorded(bus: Bus, name: str, chunks: int, timeout_s: float) -> b
 
     Each stats message is checked as the launcher checks stats (``check_stats``: attachment,
     key, decode, kind, the role and id of its key: the subscription is stats/recorder/**); a bad
-    one, or one whose count is no integer >= 0, confirms nothing and is counted in the warning
-    logged at the end."""
+    one, or one whose count is not a count as the launcher reads it (``is_count``), confirms
+    nothing and is counted in the warning logged at the end."""
     if chunks == 0 or timeout_s <= 0 or not bus.alive(bus.topics.alive("recorder"), timeout_s=0.5):
         return chunks == 0
     subscription = bus.subscribe_dropping(bus.topics.stats("recorder"), capacity=64)
@@ -313,24 +313,19 @@ def wait_until_recorded(bus: Bus, name: str, chunks: int, timeout_s: float) -> b
                     rejected[exc.reason] += 1
                     continue
                 count = message.metrics.get(key)
-                if count is not None and (type(count) is not int or count < 0):
+                if count is not None and not is_count(count):
                     rejected["bad_value"] += 1
                 elif count is not None and count >= chunks:
-                    _say_rejected(name, rejected)
                     return True
             time.sleep(0.02)
     finally:
         subscription.close()
-    _say_rejected(name, rejected)
+        if rejected:
+            log.warning("actor %s: refused %d recorder stats messages at stop (%s)", name, sum(rejected.values()),
+                        ", ".join(f"{reason} {n}" for reason, n in sorted(rejected.items())))
     log.warning("actor %s: no recorder confirmed all %d chunks within %.0f s (actor.flush_timeout_s); "
                 "the recorder counts what it lacks", name, chunks, timeout_s)
     return False
-
-
-def _say_rejected(name: str, rejected: collections.Counter) -> None:
-    if rejected:
-        log.warning("actor %s: refused %d recorder stats messages at stop (%s)", name, sum(rejected.values()),
-                    ", ".join(f"{reason} {n}" for reason, n in sorted(rejected.items())))
 
 
 def check_certificate_name(config: RunConfig, name: str) -> None:

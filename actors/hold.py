@@ -31,11 +31,10 @@ import logging
 import time
 from typing import Callable
 
-from zforce.common.protocol import ProtocolError, check_stats
+from zforce.common.protocol import HOLD, ProtocolError, check_stats
 
 log = logging.getLogger(__name__)
 
-KEY = "learner/hold/"   # + the behaviour
 TTL_STATS = 3   # a hold lasts this many learner stats intervals from the message that said it
 
 
@@ -48,7 +47,7 @@ class LearnerHold:
     def __init__(self, bus, behaviour: str, ttl_s: float, max_wait_s: float,
                  clock: Callable[[], float] = time.monotonic):
         self.subscription = bus.subscribe_dropping(bus.topics.stats("learner"), capacity=16)
-        self.key = KEY + behaviour
+        self.key = HOLD + behaviour
         self.ttl_s, self.max_wait_s, self.clock = ttl_s, max_wait_s, clock
         self.until = 0.0            # the newest hold's end (clock)
         self.since: float | None = None   # the current wait's start

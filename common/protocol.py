@@ -461,6 +461,15 @@ def decode_from_actor(payload: bytes, key: str | None, attachment_error: str, ki
     return message
 
 
+MAX_COUNT = 1 << 53   # the largest count a float still holds exactly; above it a value is junk
+HOLD = "learner/hold/"   # + a behaviour: a learner's stats say whether it holds those actors (actors/hold.py)
+
+
+def is_count(value) -> bool:
+    """A count as stats carry it: an int (not a bool) in [0, MAX_COUNT]."""
+    return type(value) is int and 0 <= value <= MAX_COUNT
+
+
 def check_stats(payload: bytes, key: str, attachment_error: str = "") -> Stats:
     """Decode one ``stats/<role>/<id>`` sample: its attachment, its key, the payload, its kind,
     and the role and id it names, which must be its key's; raise :class:`ProtocolError` with the

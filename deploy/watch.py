@@ -40,18 +40,13 @@ import zenoh
 from zforce.common.bus import Bus, Received
 from zforce.common.config import BusConfig
 from zforce.common.process import StopFlag
-from zforce.common.protocol import ProtocolError, check_episode, check_stats
+from zforce.common.protocol import HOLD, ProtocolError, check_episode, check_stats, is_count as _count
 from zforce.common.topics import ANY_RUN, Topics, split
 
 log = logging.getLogger(__name__)
 
-MAX_COUNT = 1 << 53      # the largest count a float still holds exactly; above it a value is junk
 MAX_RATE = 1e12
 MAX_TEXT = 256
-
-
-def _count(value) -> bool:
-    return type(value) is int and 0 <= value <= MAX_COUNT
 
 
 def _rate(value) -> bool:
@@ -83,7 +78,7 @@ READ: dict[str, Callable[[object], bool]] = {
     "mpc/plan_ms_p50": _finite_or_none, "mpc/segment_return_gap": _finite_or_none,
     "loss/neg_elbo_per_step": _finite_or_none,
     "mbrl/updates_owed": _count, "mbrl/updates_per_chunk": _rate,  # the replay ratio: also the end-of-run line
-    "learner/hold/explore": _flag, "learner/hold/mpc": _flag,      # which actors the learner holds
+    HOLD + "explore": _flag, HOLD + "mpc": _flag,      # which behaviours' actors the learner holds
     # PPO's policy lag (in versions) and losses: shown in the progress line, never acted on.
     "lag/mean": _finite_or_none, "lag/max": _finite_or_none,
     "loss/policy": _finite_or_none, "loss/value": _finite_or_none,
@@ -267,7 +262,7 @@ def _model_based_progress(view: RunView, actors: dict, ls: dict) -> str:
     parts = [" ".join(f"{name} {sum(r) / len(r):.2f}" for name, r in sorted(view.returns_by.items()) if r)]
     if ls.get("loss/neg_elbo_per_step") is not None:
         owed = ls.get("mbrl/updates_owed", 0)  # a count (READ)
-        held = [b for b in ("explore", "mpc") if ls.get(f"learner/hold/{b}") is True]   # flags (READ)
+        held = [key[len(HOLD):] for key in READ if key.startswith(HOLD) and ls.get(key) is True]   # flags (READ)
         parts.append(f"model -elbo/step {ls['loss/neg_elbo_per_step']:.3f}" + (f" owed {owed:.0f}" if owed else "")
                      + (f" holding {'+'.join(held)}" if held else ""))
     planning = [s for s in actors.values() if s.get("mpc/plan_ms_p50") is not None]

@@ -35,7 +35,7 @@ import torch
 from zforce.common.bus import Bus, Received
 from zforce.common.config import RunConfig
 from zforce.common.process import StopFlag, drain_until_quiet
-from zforce.common.protocol import Stats, Weights, encode
+from zforce.common.protocol import HOLD, Stats, Weights, encode
 from zforce.common.weights import (CheckpointError, load_checkpoint, note_published,
                                    save_checkpoint, version_after)
 from zforce.learner.intake import Ledger
@@ -304,7 +304,7 @@ def _run(cls, config: RunConfig, run_dir: Path, learner_id: str, resume: bool) -
                        "learner/resumed_from": -1 if method.resumed_from is None else method.resumed_from,
                        "learner/uptime_s": time.monotonic() - started,
                        "learner/final": final, "learner/done": method.done,
-                       **{f"learner/hold/{b}": held and not final for b, held in method.holds.items()}}
+                       **{HOLD + b: held and not final for b, held in method.holds.items()}}
             if len(versions) > 1:
                 metrics.update({f"learner/version/{s}": v for s, v in versions.items()})
             for subscription, _ in subscriptions:
