@@ -230,6 +230,11 @@ class PlannerConfig:
             raise ConfigError("planner.execute: need candidates >= 1, horizon >= 1 and 1 <= execute <= horizon")
         if not (self.iterations >= 1 and self.candidates // self.iterations >= max(2, min(self.elites, 2))):
             raise ConfigError("planner.iterations: >= 1, with at least 2 candidates per round")
+        if self.method != "shooting" and self.candidates % self.iterations:
+            # m // iterations a round would spend less than shooting's m x T (the remainder dropped)
+            raise ConfigError(f"planner.iterations: {self.method} splits the {self.candidates} candidates into "
+                              f"{self.iterations} equal rounds, so iterations must divide candidates "
+                              f"(the same rollout budget as shooting)")
         if self.context < 0:
             raise ConfigError("planner.context: >= 0 (0: the whole episode)")
         if not (self.elites >= 1 and self.temperature > 0 and self.min_std >= 0):

@@ -11,7 +11,11 @@ fixed prior, mu(h) + sigma(h) eps_t under the sequential one); round one draws e
 so shooting is Algorithm 1 exactly. In action space the action sequences: round one uniform in
 the box act_mean +- 3 act_std (the model's action statistics), clipped to the env's bounds when
 given; later rounds Gaussian from the refit, clipped to the same box; z_t comes from the prior
-as in latent space, not searched.
+as in latent space, not searched; the best candidate's z_1..z_k come back with its actions,
+so that the actor's h follows the latents the candidate was scored under.
+
+The task reward's action is clipped to the env's bounds (``action_bounds``), as the env clips
+the action before charging its control cost; the model's decoder reads the decoded one.
 
 ``Plan.rollouts`` counts one-step model evaluations per environment: rounds x candidates per
 round x horizon (m x T for shooting). Every variant spends the same at the same config.
@@ -31,7 +35,7 @@ from zforce.planner.rollout import FusedRollout
 class Plan:
     """One plan for N envs; tensors on the planner's device, float32."""
 
-    latents: torch.Tensor | None   # (N, k, Z): the best candidate's z_1..z_k (None in action space)
+    latents: torch.Tensor          # (N, k, Z): the best candidate's z_1..z_k
     actions: torch.Tensor          # (N, k, A) real units: to execute (action space) / decoded (latent)
     rewards: torch.Tensor          # (N, T): the best candidate's predicted rewards
     predicted_return: torch.Tensor  # (N,) = rewards[:, :k].sum(1)
@@ -43,7 +47,8 @@ class Planner:
 
     ``reward``: a planner/rewards.py Reward; None picks from ``config.reward`` ("learned": the
     model's reward head; "task": an error, since the task's reward needs the env id).
-    ``action_bounds``: (low, high) arrays of the env's action space, used by space = action."""
+    ``action_bounds``: (low, high) arrays of the env's action space: the box of space = action,
+    and what the task reward's action is clipped to."""
 
     def __init__(self, model, config, reward: Reward | None = None, device="cpu", action_bounds=None):
         if reward is None:
@@ -68,9 +73,11 @@ class Planner:
         mean = model.act_mean.detach().float().to(self.device)
         half = 3 * model.act_std.detach().float().to(self.device)
         low, high = mean - half, mean + half
+        self.bounds = None
         if self.action_bounds is not None:
             bound_low, bound_high = (torch.as_tensor(v, dtype=torch.float32, device=self.device).reshape(-1)
                                      for v in self.action_bounds)
+            self.bounds = bound_low, bound_high
             low, high = torch.maximum(low, bound_low), torch.minimum(high, bound_high)
             high = torch.maximum(high, low)  # a box wholly outside the bounds collapses onto them
         self.low, self.high = low, high
@@ -142,7 +149,7 @@ class Planner:
             else:
                 eps = self.noise((n * m, steps, c.latent), generator)
                 planned = flat
-            result = self.rollout.run((h_rows, c_rows), eps, planned, self.reward, state_rows)
+            result = self.rollout.run((h_rows, c_rows), eps, planned, self.reward, state_rows, self.bounds)
             scores = result.returns.reshape(n, m)
             score, index = scores.max(1)
             rows = torch.arange(n, device=self.device) * m + index
@@ -154,7 +161,7 @@ class Planner:
             if round_index + 1 < self.rounds:
                 mean, std = self._refit(candidates, scores)
         k = cfg.execute
-        return Plan(latents=best_latents[:, :k].clone() if latent else None,
+        return Plan(latents=best_latents[:, :k].clone(),
                     actions=best_actions[:, :k].clone(), rewards=best_rewards,
                     predicted_return=best_rewards[:, :k].sum(1),
                     rollouts=self.rounds * m * steps)

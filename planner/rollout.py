@@ -330,16 +330,21 @@ class FusedRollout:
                 "latents": new(steps, rows, Z, dtype=torch.float32),
                 "actions": new(steps, rows, c.act_dim, dtype=torch.float32),
                 "rewards": new(steps, rows, dtype=torch.float32),
+                "clipped": new(rows, c.act_dim, dtype=torch.float32),   # the action the reward is charged
             }}
         return self._buffers[key]
 
     @torch.no_grad()
     def run(self, recurrent, eps: torch.Tensor, planned: torch.Tensor | None = None,
-            reward=None, reward_state=None) -> RolloutResult:
+            reward=None, reward_state=None, bounds=None) -> RolloutResult:
         """Roll B rows forward T steps. ``recurrent`` (h, c) (B, H) each; ``eps`` (B, T, Z) the
         standard-normal noise of z_t; ``planned`` (B, T, A) real-unit actions (space = action);
         ``reward`` a planner/rewards.py Reward (ignored when learned), ``reward_state`` its (B, ...)
-        state. The returned tensors are views of reused buffers: copy what you keep."""
+        state; ``bounds`` (low, high) (A,) fp32: the env's action bounds, the action ``reward``
+        is given clipped to them, as the env charges its control cost on the action it clips
+        (common/envs.py), while the observation decoder reads the decoded one, as the model was
+        trained on the actions the actors recorded. The returned tensors are views of reused
+        buffers: copy what you keep."""
         w, c = self.w, self.config
         H = c.hidden
         rows, steps = eps.shape[:2]
@@ -386,7 +391,9 @@ class FusedRollout:
             if self.learned:
                 self._second(heads["rew1"], "rew1", "rew2", b["rewards"][t][:, None])
             else:
-                r, reward_state = reward.step(obs.float(), b["actions"][t], reward_state)
+                charged = b["actions"][t] if bounds is None else \
+                    torch.clamp(b["actions"][t], bounds[0], bounds[1], out=b["clipped"])
+                r, reward_state = reward.step(obs.float(), charged, reward_state)
                 b["rewards"][t].copy_(r)
             if t + 1 == steps:
                 break  # h_T: no output reads it (macs_per_plan counts the plan without it)

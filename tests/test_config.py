@@ -151,6 +151,8 @@ def test_value_outside_choices_names_the_allowed_values():
     (["mbrl.max_updates_owed=0"], "mbrl.max_updates_owed"),
     (["mbrl.mpc_hold_factor=0.5"], "mbrl.mpc_hold_factor"),
     (["mbrl.mpc_hold_factor=nan"], "mbrl.mpc_hold_factor"),
+    (["planner.method=cem", "planner.candidates=2048", "planner.iterations=3"], "planner.iterations"),  # 2048 % 3
+    (["planner.method=mppi", "planner.candidates=100", "planner.iterations=8"], "planner.iterations"),
     (["mbrl.finish_updates_s=50"], "mbrl.finish_updates_s"),
     (["mbrl.finish_updates_s=nan"], "mbrl.finish_updates_s"),
     (["model.conv_channels=[]"], "model.conv_channels"),
@@ -160,6 +162,12 @@ def test_value_outside_choices_names_the_allowed_values():
 def test_cross_field_checks(overrides, key):
     message = refused(*overrides)
     assert message.startswith(key), message
+
+
+def test_refinement_rounds_that_divide_the_candidates_are_accepted():
+    planner = load("debug", ["planner.method=cem", "planner.candidates=2048", "planner.iterations=4"]).planner
+    assert (planner.candidates, planner.iterations) == (2048, 4)
+    assert load("debug", ["planner.candidates=2048", "planner.iterations=3"]).planner.iterations == 3  # shooting: 1 round
 
 
 def test_good_devices_are_accepted():

@@ -87,28 +87,42 @@ def test_plans_every_k_real_steps_executes_its_latents_in_order_and_real_obs_dri
     assert segments["mpc/segment_real_return"] is not None and segments["mpc/segment_return_gap"] >= 0
 
 
+def run_steps(behaviour, pool, count: int, seen: list) -> None:
+    """``count`` real steps; ``seen`` gets env 0's (observation, executed z) of each, copied here,
+    outside the behaviour (the pool overwrites its observation array every step)."""
+    if not seen:
+        seen.append((pool.obs[0].copy(), None))
+    for _ in range(count):
+        actions, _ = behaviour.act(pool.obs)
+        next_obs, rewards, term, trunc, _ = pool.step(actions)
+        behaviour.observe(next_obs, term | trunc, rewards)
+        seen.append((next_obs[0].copy(), behaviour.z[0].clone()))
+
+
+def refiltered(model, seen: list) -> torch.Tensor:
+    """h of env 0 run through ``model`` over the (observation, z) pairs of ``seen``."""
+    recurrent = model.start(torch.as_tensor(seen[0][0])[None])
+    for obs, z in seen[1:]:
+        recurrent = model.observe(recurrent, torch.as_tensor(obs)[None], z[None])
+    return recurrent[0]
+
+
 def test_new_weights_wait_for_the_plan_boundary_and_h_is_refiltered_under_them():
     cfg = config()
     behaviour, pool = build(cfg)
     k = cfg.planner.execute
-    for _ in range(2):  # mid-segment
-        actions, _ = behaviour.act(pool.obs)
-        next_obs, rewards, term, trunc, _ = pool.step(actions)
-        behaviour.observe(next_obs, term | trunc, rewards)
+    seen = []
+    run_steps(behaviour, pool, 2, seen)  # mid-segment
     new, new_model = weights(cfg, pool, version=5, seed=1)
     assert behaviour.offer_weights(new) is False and behaviour.holds_weights  # held: mid-plan
     for _ in range(k - 2):
         assert behaviour.poll() is False
-        actions, _ = behaviour.act(pool.obs)
-        next_obs, rewards, term, trunc, _ = pool.step(actions)
-        behaviour.observe(next_obs, term | trunc, rewards)
+        run_steps(behaviour, pool, 1, seen)
     assert behaviour.poll() is True and behaviour.version == 5   # at the boundary: adopted
-    # h is the new model's own: the episode's real observations and executed latents re-run.
-    steps = behaviour.history[0]
-    recurrent = new_model.start(steps[0][0][None])
-    for obs, z in steps[1:]:
-        recurrent = new_model.observe(recurrent, obs[None], z[None])
-    torch.testing.assert_close(behaviour.recurrent[0][:1], recurrent[0], rtol=1e-5, atol=1e-6)
+    # h is the new model's own: the episode's real observations (as the env gave them, copied
+    # outside the behaviour) and executed latents re-run.
+    assert len({obs.tobytes() for obs, _ in seen}) == len(seen) == k + 1   # k + 1 distinct observations
+    torch.testing.assert_close(behaviour.recurrent[0][:1], refiltered(new_model, seen), rtol=1e-5, atol=1e-6)
 
 
 def test_bad_weights_are_refused_and_the_held_ones_stay():
@@ -130,26 +144,22 @@ def test_action_space_baseline_executes_the_planned_actions(space):
     behaviour, pool = build(cfg)
     actions, _ = behaviour.act(pool.obs)
     _, plan = behaviour.planner.calls[-1]
-    assert plan.latents is None
     np.testing.assert_allclose(actions, plan.actions[:, 0].numpy(), rtol=1e-6)
+    # h follows the z its best candidate was scored under, not a fresh draw from the prior.
+    torch.testing.assert_close(behaviour.z, plan.latents[:, 0])
 
 
 def test_with_a_context_each_plan_starts_from_the_last_real_steps_only():
     cfg = config(context=3)
     behaviour, pool = build(cfg)
     k = cfg.planner.execute
-    for _ in range(2 * k):
-        actions, _ = behaviour.act(pool.obs)
-        next_obs, rewards, term, trunc, _ = pool.step(actions)
-        behaviour.observe(next_obs, term | trunc, rewards)
-    model = behaviour.model
-    steps = behaviour.history[0][-4:]   # the plan about to be made reads the last 3 real steps
-    expected = model.start(steps[0][0][None])
-    for obs, z in steps[1:]:
-        expected = model.observe(expected, obs[None], z[None])
+    seen = []
+    run_steps(behaviour, pool, 2 * k, seen)
+    # the plan about to be made reads the last 3 real steps (copied outside the behaviour)
+    expected = refiltered(behaviour.model, seen[-4:])
     full = behaviour.recurrent[0][:1].clone()
     behaviour.act(pool.obs)   # plans now
     torch.testing.assert_close(behaviour.planner.calls[-1][1].latents.shape[1], k)
     windowed = behaviour.recurrent[0][:1]
-    torch.testing.assert_close(windowed, expected[0], rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(windowed, expected, rtol=1e-5, atol=1e-6)
     assert not torch.allclose(windowed, full)   # not the whole episode's state

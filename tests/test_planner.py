@@ -282,8 +282,8 @@ def test_every_variant_spends_the_same_rollouts():
         plan = planner.plan(zero_state(model, n))
         assert counted["steps"] == n * plan.rollouts
         spent[name] = plan.rollouts
+        assert plan.latents.shape == (n, 3, model.config.latent)   # the best candidate's z, both spaces
         if fields.get("space") == "action":
-            assert plan.latents is None
             assert (plan.actions.abs() <= 1 + 1e-6).all()  # inside the env's bounds
     assert set(spent.values()) == {96 * 5}, spent
 
@@ -301,6 +301,60 @@ def test_action_space_plans_the_actions_it_returns():
     plan = planner.plan(zero_state(model, 1), generator=torch.Generator().manual_seed(0))
     assert torch.allclose(plan.rewards[0], plan.actions[0, :, 0], atol=1e-5)
     assert plan.actions.min() > 0.8 and plan.actions.max() <= 1.0  # near the top of the clipped box
+
+
+@pytest.mark.parametrize("prior", ["sequential", "fixed"])
+def test_action_space_returns_the_latents_its_best_candidate_was_scored_under(prior):
+    """The actor executes them (actors/behaviours/mpc.py), so h follows the plan's z: under the
+    fixed prior z_t = eps_t, the N(0, I) noise, not a draw from p(z | h)."""
+    model = random_model()
+    planner = Planner(model, PlannerConfig(candidates=32, horizon=4, execute=3, space="action", prior=prior),
+                      reward=ObsReward([1.0, -1.0]), action_bounds=(-np.ones(2), np.ones(2)))
+    runs = []
+    run = planner.rollout.run
+
+    def recorded(*args):
+        runs.append((args[1], _kept(run(*args))))
+        return runs[-1][1]
+
+    planner.rollout.run = recorded
+    plan = planner.plan(zero_state(model, 2), generator=torch.Generator().manual_seed(0))
+    (eps, result), = runs
+    best = result.returns.reshape(2, 32).argmax(1) + torch.arange(2) * 32
+    torch.testing.assert_close(plan.latents, result.latents[best, :3])
+    torch.testing.assert_close(plan.actions, result.actions[best, :3])
+    if prior == "fixed":
+        torch.testing.assert_close(plan.latents, eps[best, :3])
+
+
+def _kept(result):
+    """A copy of a rollout's result (its tensors are views of buffers the next run reuses)."""
+    return type(result)(*(t.clone() for t in (result.returns, result.rewards, result.latents, result.actions)))
+
+
+@pytest.mark.parametrize("space", ["latent", "action"])
+def test_the_task_reward_is_charged_the_action_the_env_would_clip(space):
+    """The env clips an action to its bounds before charging its control cost (common/envs.py),
+    so the reward reads the decoded (or planned) action clipped to the planner's bounds, while
+    the observation decoder reads it as decoded (rollout and ``imagine`` still agree)."""
+    model = random_model()
+    bound = 0.2
+    reward = Recording()
+    planner = Planner(model, PlannerConfig(candidates=16, horizon=3, execute=3, space=space), reward=reward,
+                      action_bounds=(-bound * np.ones(2), bound * np.ones(2)))
+    h, c = zero_state(model, 16)
+    eps = torch.randn(16, 3, 6)
+    planned = 3 * torch.randn(16, 3, 2) if space == "action" else None   # far outside: the rollout takes them as given
+    result = planner.rollout.run((h, c), eps, planned, reward, None, planner.bounds)
+    actions = result.actions.transpose(0, 1)
+    assert actions.abs().max() > 2 * bound                        # the model's actions leave the bounds
+    for t, (_, charged) in enumerate(reward.seen):
+        torch.testing.assert_close(charged, actions[t].clamp(-bound, bound))
+    # The decoder read the unclipped action: the same observations as a rollout with no bounds.
+    unbounded = Recording()
+    planner.rollout.run((h, c), eps, planned, unbounded, None)
+    for (obs, _), (want, _) in zip(reward.seen, unbounded.seen):
+        torch.testing.assert_close(obs, want)
 
 
 def test_bf16_chooses_as_well_as_fp32():

@@ -96,7 +96,7 @@ class MPCBehaviour(BaseBehaviour):
         self.planner = Planner(self.model, self.config.planner, reward=self.reward, device=self.device,
                                action_bounds=(self.spec.act_low, self.spec.act_high))
         self.step_in_plan = np.full(n, self.k, np.int64)   # k: needs a plan
-        self.latents = None            # (N, k, Z) the executed plans' latents
+        self.latents = None            # (N, k, Z) the executed plans' latents (both spaces)
         self.actions = None            # (N, k, A) their actions (space = action: executed)
         self.predicted = np.zeros(n)   # the plan's predicted return of its first k steps
         self.real = np.zeros(n)        # the real return so far of the segment being executed
@@ -172,17 +172,15 @@ class MPCBehaviour(BaseBehaviour):
         if self.latents is None:
             n = self.pool.num_envs
             self.actions = torch.zeros(n, self.k, plan.actions.shape[-1], device=self.device)
-            if plan.latents is not None:
-                self.latents = torch.zeros(n, self.k, plan.latents.shape[-1], device=self.device)
-        if plan.latents is not None:
-            self.latents[index] = plan.latents[:, : self.k]
+            self.latents = torch.zeros(n, self.k, plan.latents.shape[-1], device=self.device)
+        self.latents[index] = plan.latents[:, : self.k]
         self.actions[index] = plan.actions[:, : self.k]
         self.predicted[rows] = plan.predicted_return.cpu().numpy()
         self.real[rows] = 0.0
         self.step_in_plan[rows] = 0
 
     def act(self, obs: np.ndarray):
-        obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
+        obs_t = _own(obs, self.device)
         if self.recurrent is None:
             self.recurrent = self.model.start(obs_t)
             self.history = [[(obs_t[i], None)] for i in range(len(obs_t))]
@@ -191,17 +189,18 @@ class MPCBehaviour(BaseBehaviour):
             self._plan(rows)
         step = torch.as_tensor(self.step_in_plan, device=self.device)
         arange = torch.arange(len(step), device=self.device)
+        # The plan's z_t in both spaces: in action space the z its best candidate was scored
+        # under (drawn from the prior in the rollout), so that h follows what was planned.
+        self.z = self.latents[arange, step]
         if self.space == "latent":
-            self.z = self.latents[arange, step]
             action = self.model.imagine(self.recurrent, z=self.z).action
         else:
             action = self.actions[arange, step]
-            _, self.z = self.model.act(self.recurrent, generator=self.generator)
         return action.cpu().numpy().astype(np.float32), None
 
     def observe(self, next_obs: np.ndarray, done: np.ndarray, rewards: np.ndarray) -> None:
         """h_t from the REAL o_t; a fresh state (and a new plan) where an episode restarted."""
-        obs_t = torch.as_tensor(next_obs, dtype=torch.float32, device=self.device)
+        obs_t = _own(next_obs, self.device)
         self.recurrent = self.model.observe(self.recurrent, obs_t, self.z)
         self.real += rewards
         self.step_in_plan += 1
@@ -239,6 +238,13 @@ class MPCBehaviour(BaseBehaviour):
             "mpc/segment_return_gap": float(np.mean(np.abs(np.subtract(predicted, real)))) if real else None,
             **(self.hold.metrics("mpc") if self.hold is not None else {}),
         }
+
+
+def _own(obs: np.ndarray, device) -> torch.Tensor:
+    """The observations as a tensor of their own: the env pool hands out one array that its next
+    step overwrites (common/envs.py), and ``torch.as_tensor`` would share it on CPU, so the
+    history that adoption and ``planner.context`` re-run would hold only the latest step."""
+    return torch.tensor(obs, dtype=torch.float32, device=device)
 
 
 @register("mpc")
