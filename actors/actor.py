@@ -45,6 +45,7 @@ class ChunkBuilder:
         self.t0 = 0
         self.episode_return = 0.0
         self.episode_length = 0
+        self.last_version = 0   # the version of the episode's last action (its chunk may be out already)
         self.start(first_obs, sim_state)
 
     def start(self, obs: np.ndarray, sim_state) -> None:
@@ -197,6 +198,7 @@ class Actor:
             if logp is not None:
                 b.logp.append(float(logp[i]))
             b.versions.append(int(versions[i]))
+            b.last_version = int(versions[i])
             b.obs.append(final_obs[i].copy())
             b.episode_return += float(rewards[i])
             b.episode_length += 1
@@ -228,9 +230,13 @@ class Actor:
         b = self.builders[index]
         if len(b):
             self.publish_chunk(index, False, True)
+        # An episode under way ends here, also one whose last chunk just went out at
+        # actor.chunk_length (that chunk is not marked truncated: it was cut, and the learners
+        # bootstrap it as they do a truncated one). An episode that just ended was summarised,
+        # and the new one starts here instead.
+        if b.episode_length:
             self.finish_episode(index)
             b.episode += 1
-        # else: the env's episode just ended and was summarised; the new one starts here instead
         b.t0 = 0
         b.start(self.pool.obs[index], self._sim_state(self.pool.sim_states, index))
 
@@ -238,7 +244,7 @@ class Actor:
         b = self.builders[index]
         summary = EpisodeSummary(actor=self.name, env_index=index, episode=b.episode,
                                  episode_return=b.episode_return, length=b.episode_length,
-                                 behaviour=self.behaviour.name, policy_version=b.versions[-1],
+                                 behaviour=self.behaviour.name, policy_version=b.last_version,
                                  env_id=self.spec.env_id)
         self.episode_pub.put(encode(summary))
         self.returns.append(b.episode_return)

@@ -271,7 +271,8 @@ class MbrlConfig:
     starts_every: int = 10          # model updates between start-state broadcasts
     starts_per_message: int = 64    # states per starts message
     starts_from_last: int = 64      # pick start states from the newest this-many MPC chunks
-    # The exploration reward's terms: the learner's own per-step objective (learner/elbo.py).
+    # The exploration reward: the negative regularised ELBO per step (the learner's own per-step
+    # loss terms, learner/elbo.py) times this.
     reward_scale: float = 1.0
     # auto: bf16 autocast where the learner's device multiplies in bf16 natively, else fp32.
     precision: str = choice(*PRECISIONS, doc="the model update's autocast precision")

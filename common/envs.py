@@ -61,6 +61,7 @@ class EnvSpec:
     state_shape: tuple = ()   # the environment's own observation (the state vector)
     pixels: bool = False
     act_n: int = 0            # Discrete(n) actions: n; 0 for a Box
+    sim_sizes: tuple = ()     # a MuJoCo env's (nq, nv): the widths of recorded qpos / qvel; () otherwise
 
     @property
     def discrete(self) -> bool:
@@ -125,8 +126,10 @@ def _spec_for(env_id: str, max_episode_steps: int, obs: str, image_size: int) ->
             low, high, act_n = np.zeros((), np.float32), np.full((), space.n - 1, np.float32), int(space.n)
         else:
             low, high, act_n = space.low.astype(np.float32), space.high.astype(np.float32), 0
+        model = getattr(env.unwrapped, "model", None)
+        sim_sizes = (int(model.nq), int(model.nv)) if hasattr(model, "nq") and hasattr(model, "nv") else ()
         return EnvSpec(env_id, (image_size, image_size, 3) if pixels else state_shape,
-                       tuple(space.shape), low, high, limit, state_shape, pixels, act_n)
+                       tuple(space.shape), low, high, limit, state_shape, pixels, act_n, sim_sizes)
     finally:
         env.close()
 

@@ -227,11 +227,12 @@ class NormalisedModel(nn.Module):
             return actions.argmax(-1)
         return actions * self.act_std + self.act_mean
 
-    def forward(self, obs, actions, state=None, generator=None, rewards=None) -> ModelOutput:
+    def forward(self, obs, actions, state=None, generator=None, rewards=None, mask=None) -> ModelOutput:
         """The inner model's forward on normalised observations and actions; ``rewards`` (B, T)
-        pass through un-normalised: the reward head learns and predicts the task's real units."""
+        pass through un-normalised: the reward head learns and predicts the task's real units.
+        ``mask`` (B, T): the real steps of padded rows (LatentModel.forward)."""
         return self.model(self.normalise_obs(obs), self.normalise_actions(actions), state=state, generator=generator,
-                          rewards=rewards)
+                          rewards=rewards, mask=mask)
 
     @torch.no_grad()
     def start(self, obs: torch.Tensor):

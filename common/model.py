@@ -343,27 +343,45 @@ class LatentModel(nn.Module):
         z0 = obs0.new_zeros(obs0.shape[0], self.config.latent)
         return self.cell(torch.cat([self.embed(obs0), z0], -1), state)
 
-    def backward_states(self, obs: torch.Tensor) -> torch.Tensor:
-        """b_t for t = 1..T from o_1..o_T: one fused LSTM over the time-reversed sequence."""
-        reversed_obs = obs[:, 1:].flip(1)                                  # (B, T, *obs)
-        out, _ = self.backward_lstm(self.backward_embed(reversed_obs))
-        return out.flip(1)                                                 # (B, T, H)
+    def backward_states(self, obs: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """b_t for t = 1..T from o_1..o_T: one fused LSTM over the time-reversed sequence.
+
+        ``mask`` (B, T): the real steps of each row, padding at the end. Each row is then
+        reversed within its own length (its padding stays behind, where the LSTM reads it
+        after every real step), so b_t of a real step summarises that row's real future
+        o_t..o_L only. Reversing the first L steps is its own inverse, so the same gather puts
+        the states back in time order. Without a mask (or with no padding) every row is whole."""
+        future = obs[:, 1:]                                                # (B, T, *obs)
+        if mask is None or bool(mask.all()):
+            out, _ = self.backward_lstm(self.backward_embed(future.flip(1)))
+            return out.flip(1)                                             # (B, T, H)
+        steps = future.shape[1]
+        t = torch.arange(steps, device=obs.device)
+        # A row's length: one past its last real step.
+        lengths = ((mask > 0) * (t + 1)).amax(1, keepdim=True)            # (B, 1)
+        order = torch.where(t < lengths, lengths - 1 - t, t)              # (B, T)
+        rows = torch.arange(future.shape[0], device=obs.device)[:, None]
+        out, _ = self.backward_lstm(self.backward_embed(future[rows, order]))
+        return out[rows, order]                                            # (B, T, H)
 
     def forward(self, obs: torch.Tensor, actions: torch.Tensor, state=None,
                 generator: torch.Generator | None = None, fused: bool = True,
-                rewards: torch.Tensor | None = None) -> ModelOutput:
+                rewards: torch.Tensor | None = None, mask: torch.Tensor | None = None) -> ModelOutput:
         """obs (B, T+1, obs_dim), actions (B, T, act_dim); ``state`` carries the forward LSTM
         across consecutive chunks of one episode (pass it detached). ``fused``: the time loop
         as one autograd node with a hand-written backward (common/recurrence.py); False runs
         the same maths as a plain autograd loop (the reference it is tested against).
         ``rewards`` (B, T): r_t, the reward of a_{t-1} (a chunk's ``rewards[t - 1]``); with a
-        reward head, ``reward_nll`` is its -log p(r_t | h_{t-1}, z_t), else zeros."""
+        reward head, ``reward_nll`` is its -log p(r_t | h_{t-1}, z_t), else zeros. ``mask``
+        (B, T): the real steps of rows padded at their end, so that the backward LSTM runs from
+        each row's own last real observation (:meth:`backward_states`); the terms of padded
+        steps are still computed (the objective masks them out)."""
         batch, steps = actions.shape[:2]
         c = self.config
         # A chunk that continues an episode starts from the previous chunk's final state, which
         # has already seen o_0 (that chunk's last observation).
         h, cell_state = self.start(obs[:, 0]) if state is None else state
-        b = self.backward_states(obs)                                      # (B, T, H)
+        b = self.backward_states(obs, mask)                                # (B, T, H)
         # The o_t part of the LSTM input projection, for every step at once.
         w_embed, w_latent = self.cell.weight_ih.split([c.embed, c.latent], dim=1)
         embedded = self.embed(obs[:, 1:])                                  # (B, T, E)
@@ -492,8 +510,10 @@ class RecurrentBaseline(nn.Module):
         self.obs_decoder = obs_decoder(c, c.hidden + c.act_dim) if c.kind == "recurrent-decoder" else None
 
     def forward(self, obs: torch.Tensor, actions: torch.Tensor, state=None,
-                generator: torch.Generator | None = None, rewards: torch.Tensor | None = None) -> ModelOutput:
-        """As :meth:`LatentModel.forward`; ``rewards`` is accepted and ignored (no reward head)."""
+                generator: torch.Generator | None = None, rewards: torch.Tensor | None = None,
+                mask: torch.Tensor | None = None) -> ModelOutput:
+        """As :meth:`LatentModel.forward`; ``rewards`` and ``mask`` are accepted and ignored (no
+        reward head; a forward-only recurrence reads no step after its own)."""
         lstm_state = None if state is None else tuple(s.unsqueeze(0) for s in state)
         h, (h_n, c_n) = self.lstm(self.embed(obs[:, :-1]), lstm_state)    # h_t for t = 0..T-1
         zeros = actions.new_zeros(actions.shape[:2])

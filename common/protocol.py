@@ -413,10 +413,17 @@ def peek(payload: bytes) -> Header | None:
     return header
 
 
-def check_chunk_against_space(chunk: TrajectoryChunk, obs_shape: tuple, act_shape: tuple, act_n: int = 0) -> None:
+def check_chunk_against_space(chunk: TrajectoryChunk, obs_shape: tuple, act_shape: tuple, act_n: int = 0,
+                              sim_sizes: tuple = ()) -> None:
     """Reject a chunk whose arrays do not fit the environment the receiver expects: the shapes,
-    and the actions' kind: integer indices in [0, ``act_n``) for a Discrete(act_n) space (``act_n``
-    > 0), floats for a Box."""
+    the actions' kind (integer indices in [0, ``act_n``) for a Discrete(act_n) space (``act_n``
+    > 0), floats for a Box), and where ``sim_sizes`` = (nq, nv) is given, the widths of the
+    recorded qpos / qvel (the learner restores them in its exploration actors' envs)."""
+    if sim_sizes:
+        for name, width in zip(("qpos", "qvel"), sim_sizes):
+            array = getattr(chunk, name)
+            if array is not None and array.shape[1] != width:
+                raise ProtocolError("wrong_state_shape", f"{name} of width {array.shape[1]}, the env's is {width}")
     if tuple(chunk.obs.shape[1:]) != tuple(obs_shape):
         raise ProtocolError("wrong_obs_shape", f"{chunk.obs.shape[1:]} != {tuple(obs_shape)}")
     if tuple(chunk.actions.shape[1:]) != tuple(act_shape):

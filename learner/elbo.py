@@ -139,10 +139,10 @@ def train_on_sequences(model: torch.nn.Module, optimizer: torch.optim.Optimizer,
                 state = None if state is None else tuple(s[kept] for s in state)
         pick = (lambda t: t) if rows is None else (lambda t: t[rows])
         chunk_rewards = None if rewards is None else pick(rewards[:, start:end])
+        chunk_mask = None if mask is None else pick(mask[:, start:end])
         out = model(pick(obs[:, start: end + 1]), pick(actions[:, start:end]), state=state, generator=generator,
-                    rewards=chunk_rewards)
-        elbo_loss, aux_loss, metrics = objective(out, config, iteration,
-                                                 None if mask is None else pick(mask[:, start:end]), batch=batch)
+                    rewards=chunk_rewards, mask=chunk_mask)
+        elbo_loss, aux_loss, metrics = objective(out, config, iteration, chunk_mask, batch=batch)
         optimizer.zero_grad(set_to_none=True)
         backpropagate(model, elbo_loss, aux_loss)
         metrics["grad/norm"] = float(torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip))

@@ -87,8 +87,8 @@ def trajectory_nll(wrapper: NormalisedModel, dataset: Dataset, chunk_length: int
             state = None
             for s in range(0, actions.shape[1], chunk_length):
                 e = min(s + chunk_length, actions.shape[1])
-                out = wrapper(obs[:, s: e + 1], actions[:, s:e], state=state, generator=generator)
                 chunk_mask = mask[:, s:e]
+                out = wrapper(obs[:, s: e + 1], actions[:, s:e], state=state, generator=generator, mask=chunk_mask)
                 totals["obs"] += (out.obs_nll * chunk_mask).sum(1)
                 totals["act"] += (out.act_nll * chunk_mask).sum(1)
                 totals["kl"] += (out.kl * chunk_mask).sum(1)

@@ -67,7 +67,7 @@ def test_metrics(model: NormalisedModel, dataset: Dataset | None, config: ElboCo
         state = None
         for s in range(0, actions.shape[1], config.chunk_length):
             e = min(s + config.chunk_length, actions.shape[1])
-            out = model(obs[:, s: e + 1], actions[:, s:e], state=state, generator=generator)
+            out = model(obs[:, s: e + 1], actions[:, s:e], state=state, generator=generator, mask=mask[:, s:e])
             _, _, metrics = objective(out, config, 10**9, mask[:, s:e])
             weight = float(mask[:, s:e].sum())
             for key in ("loss/neg_elbo_per_step", "loss/obs_nll", "loss/act_nll", "loss/kl", "loss/aux_nll"):

@@ -137,7 +137,8 @@ class Intake:
         """Every check a chunk passes (sender, decoding, shapes, env, logp where needed, not
         seen before), counting and marking nothing; ProtocolError with the reason otherwise."""
         message = decode_from_actor(payload, key, attachment_error, TrajectoryChunk, "traj", MAX_TRAJ_BYTES)
-        check_chunk_against_space(message, self.spec.obs_shape, self.spec.act_shape, self.spec.act_n)
+        check_chunk_against_space(message, self.spec.obs_shape, self.spec.act_shape, self.spec.act_n,
+                                  self.spec.sim_sizes)
         if message.env_id != self.spec.env_id:
             raise ProtocolError("wrong_env", f"{message.env_id} != {self.spec.env_id}")
         if self.need_logp and message.logp is None:

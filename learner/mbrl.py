@@ -72,14 +72,18 @@ log = logging.getLogger(__name__)
 def exploration_rewards(model: NormalisedModel, chunks: list[TrajectoryChunk], elbo_config: ElboConfig,
                         iteration: int, generator: torch.Generator | None = None,
                         scale: float = 1.0) -> list[np.ndarray]:
-    """Per chunk, r_t = -scale * (obs_nll_t + act_nll_t + w_kl * kl_t + beta * aux_nll_t): the
-    per-step terms of the model's own loss (learner/elbo.py: ``objective`` at ``iteration``),
-    each chunk run as a sequence from its o_0.
+    """Per chunk, r_t = scale * (obs_nll_t + act_nll_t + w_kl * kl_t + beta * aux_nll_t): the
+    negative regularised ELBO per step, -L_t (paper, section 3.2.2: pi_omega maximises E[-L],
+    "collecting trajectories that are not likely under the model"), that is the per-step terms
+    of the model's own loss (learner/elbo.py: ``objective`` at ``iteration``), each chunk run as
+    a sequence from its o_0. A trajectory the model explains badly pays more.
 
     Chunks of one length run as one batch (no padding: the backward LSTM would read the
     padding into b_t), the lengths in order of first appearance, each batch drawing its noise
     from ``generator``; so for chunks of one length, ``-sum`` of the rewards over the batch
-    size equals ``objective``'s ELBO + auxiliary loss for the same forward pass."""
+    size equals ``objective``'s ELBO + auxiliary loss for the same forward pass (until
+    2026-12-23 the reward was the negative of this, +L: pi_omega was trained towards what the
+    model already explained)."""
     weight = kl_weight(elbo_config, iteration)
     device = model.obs_mean.device
     groups: dict[int, list[int]] = {}
@@ -95,7 +99,7 @@ def exploration_rewards(model: NormalisedModel, chunks: list[TrajectoryChunk], e
                                       device=device)
             terms = model(obs, actions, generator=generator)
             per_step = terms.obs_nll + terms.act_nll + weight * terms.kl + elbo_config.aux_weight * terms.aux_nll
-            rewards = (-scale * per_step).float().cpu().numpy()
+            rewards = (scale * per_step).float().cpu().numpy()
             for row, i in enumerate(indices):
                 out[i] = rewards[row].astype(np.float32)
     finally:
@@ -314,7 +318,7 @@ class MBRLMethod(Method):
                                        (window.obs, window.actions, window.rewards, window.mask))
         extra = {"rewards": rewards} if self.config.model.reward_head else {}
         with precision_context(self.precision, self.device):
-            out = self.model(obs, actions, generator=self.generator, **extra)
+            out = self.model(obs, actions, generator=self.generator, mask=mask, **extra)
             elbo_loss, aux_loss, metrics = objective(out, self.config.elbo, self.model_updates, mask)
         self.model_optimizer.zero_grad(set_to_none=True)
         backpropagate(self.model, elbo_loss, aux_loss)

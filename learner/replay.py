@@ -10,9 +10,12 @@ run loses its chunk at that end; a chunk taken from inside a run splits it).
 
 :meth:`ReplayBuffer.sample` returns ``batch`` windows of ``seq_len`` steps: a share
 ``fresh_fraction`` touch at least one chunk not yet trained on (while there are any), the rest
-are uniform over every window of the buffer. A run shorter than ``seq_len`` gives one window,
-padded (the last observation repeated, zero actions and rewards) and masked. Every chunk a
-window touches counts as trained on from then on.
+cover the buffer's env steps uniformly (a run drawn with weight max(1, steps / seq_len), then a
+start uniform over its start positions), so short exploration runs are replayed per step as
+often as long MPC ones. A run shorter than ``seq_len`` gives one window, padded (the last
+observation repeated, zero actions and rewards) and masked; the model reads the mask, so the
+padding reaches no real step (common/model.py: ``backward_states``). Every chunk a window
+touches counts as trained on from then on.
 """
 
 from __future__ import annotations
@@ -169,8 +172,11 @@ class ReplayBuffer:
         for _ in range(n_fresh):
             entry = untrained[rng.integers(len(untrained))]
             picks.append((entry.run, self._start_touching(entry, seq_len, rng)))
-        # Uniform over windows: a run weighs as many windows as it has start positions.
-        weights = np.array([max(1, run.steps - seq_len + 1) for run in runs], np.float64)
+        # Uniform over env steps: a window covers min(steps, L) of its run's steps, so a run
+        # weighs max(1, steps / L) and each of its steps is drawn as often as any other run's.
+        # (Uniform over windows, before 2026-12-23, weighed a run by its start positions, and
+        # drew a step of a 19-step exploration run about L times less often than an MPC step.)
+        weights = np.array([max(1.0, run.steps / seq_len) for run in runs], np.float64)
         for index in rng.choice(len(runs), size=batch - n_fresh, p=weights / weights.sum()):
             run = runs[index]
             picks.append((run, int(rng.integers(max(1, run.steps - seq_len + 1)))))

@@ -71,6 +71,21 @@ def test_replay_pads_and_masks_short_runs():
     np.testing.assert_array_equal(window.rewards[0, :3].numpy(), [0, 100, 200])
 
 
+def test_replay_draws_the_steps_of_short_and_long_runs_alike():
+    """Half the buffer's steps in one long (MPC-like) run, half in 20-step (exploration-like)
+    runs: the uniform windows' real steps come half from each."""
+    buffer = ReplayBuffer(capacity_steps=100_000)
+    for seq in range(40):
+        buffer.add(toy_chunk(seq, 25 * seq, steps=25, episode=0), trained=True)     # 1,000 steps
+    for episode in range(1, 51):
+        buffer.add(toy_chunk(100 + episode, 0, steps=20, episode=episode), trained=True)   # 50 x 20
+    window = buffer.sample(4000, 50, np.random.default_rng(0))
+    real = window.mask.sum(1).numpy()
+    long_run = window.obs[:, 0, 0].numpy() == 0
+    share = real[~long_run].sum() / real.sum()
+    assert 0.45 < share < 0.55, share   # uniform over windows gave 0.02
+
+
 def test_replay_fresh_share_touches_untrained_chunks_then_they_count_as_trained():
     buffer = ReplayBuffer(capacity_steps=10_000)
     for seq in range(40):                         # one long trained-on episode ...
@@ -90,7 +105,7 @@ def test_replay_fresh_share_touches_untrained_chunks_then_they_count_as_trained(
 
 
 # ------------------------------------------------------------------------ exploration reward
-def test_exploration_reward_is_the_negative_per_step_objective():
+def test_exploration_reward_is_the_negative_elbo_per_step():
     torch.manual_seed(0)
     model = NormalisedModel(ModelConfig(embed=8, hidden=8, latent=3, mlp=8, obs_dim=OBS, act_dim=ACT))
     model.set_statistics({"obs_mean": np.array([1.0, 10.0]), "obs_std": np.array([1.0, 5.0]),
@@ -105,11 +120,12 @@ def test_exploration_reward_is_the_negative_per_step_objective():
         out = model(obs, actions, generator=torch.Generator().manual_seed(5))
         elbo_loss, aux_loss, _ = objective(out, config, iteration)
     weight = min(1.0, 0.3 + 0.01 * iteration)
-    expected = -(out.obs_nll + out.act_nll + weight * out.kl + config.aux_weight * out.aux_nll)
+    # -L_t: the per-step terms of the loss (the loss is the negative regularised ELBO)
+    expected = out.obs_nll + out.act_nll + weight * out.kl + config.aux_weight * out.aux_nll
     for row, reward in enumerate(rewards):
         assert reward.shape == (6,) and reward.dtype == np.float32
         np.testing.assert_allclose(reward, expected[row].numpy(), rtol=1e-5, atol=1e-5)
-    assert -sum(r.sum() for r in rewards) / len(chunks) == pytest.approx(float(elbo_loss + aux_loss), rel=1e-5)
+    assert sum(r.sum() for r in rewards) / len(chunks) == pytest.approx(float(elbo_loss + aux_loss), rel=1e-5)
     assert float(out.kl.abs().sum()) > 0 and float(out.aux_nll.abs().sum()) > 0  # every term takes part
     # A chunk of another length runs as its own batch; the scale multiplies.
     mixed = exploration_rewards(model, chunks[:1] + [toy_chunk(9, 0, steps=4)], config, iteration,
@@ -117,6 +133,36 @@ def test_exploration_reward_is_the_negative_per_step_objective():
     alone = exploration_rewards(model, chunks[:1], config, iteration, torch.Generator().manual_seed(5))
     np.testing.assert_allclose(mixed[0], 2 * alone[0], rtol=1e-5, atol=1e-5)
     assert mixed[1].shape == (4,)
+
+
+def test_exploration_pays_more_for_trajectories_the_model_does_not_explain():
+    """The paper's intent (section 3.2.2): pi_omega maximises -L, so trajectories unlike the
+    model's training data must pay more than those it was trained on."""
+    torch.manual_seed(0)
+    model = NormalisedModel(ModelConfig(embed=16, hidden=16, latent=4, mlp=16, obs_dim=OBS, act_dim=ACT))
+    config = ElboConfig(kl_start=1.0, aux_weight=0.1)
+    rng = np.random.default_rng(0)
+
+    def chunks(offset: float, count: int = 16, steps: int = 8):
+        out = []
+        for i in range(count):
+            walk = np.cumsum(rng.normal(0.0, 0.1, (steps + 1, OBS)), 0).astype(np.float32) + offset
+            chunk = toy_chunk(i, 0, steps=steps, episode=i)
+            out.append(dataclasses.replace(chunk, obs=walk, actions=np.diff(walk[:, :ACT], axis=0)))
+        return out
+
+    trained = chunks(0.0)
+    obs = torch.as_tensor(np.stack([c.obs for c in trained]))
+    actions = torch.as_tensor(np.stack([c.actions for c in trained]))
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-2)
+    for iteration in range(150):
+        elbo_loss, aux_loss, _ = objective(model(obs, actions), config, iteration)
+        optimizer.zero_grad()
+        (elbo_loss + aux_loss).backward()
+        optimizer.step()
+    familiar = np.concatenate(exploration_rewards(model, chunks(0.0), config, 150, torch.Generator().manual_seed(1)))
+    novel = np.concatenate(exploration_rewards(model, chunks(3.0), config, 150, torch.Generator().manual_seed(1)))
+    assert novel.mean() > familiar.mean() + 1.0, (novel.mean(), familiar.mean())
 
 
 # ------------------------------------------------------------------------ the method, offline
@@ -218,7 +264,7 @@ def test_mbrl_method_trains_publishes_starts_and_books_every_chunk(tmp_path, rol
     def seed_loss():  # the model's loss on the seed phase's data (fixed noise)
         rewards = exploration_rewards(method.model, rollout[:seed_chunks], config.elbo, 0,
                                       torch.Generator().manual_seed(0))
-        return -float(np.mean([r.sum() for r in rewards]))
+        return float(np.mean([r.sum() for r in rewards]))   # the reward is the loss's per-step terms
 
     before = seed_loss()
     feed(method, config, rollout[seed_chunks:], versions, steps_per_chunk=3, losses=losses)
@@ -252,7 +298,15 @@ def test_mbrl_method_trains_publishes_starts_and_books_every_chunk(tmp_path, rol
     assert method.offer(encode(rollout[1]), key=key_of(config, rollout[1])) is None
     wrong = dataclasses.replace(rollout[2], seq=10_000, obs=np.zeros((CHUNK + 1, 3), np.float32))
     assert method.offer(encode(wrong), key=key_of(config, wrong)) is None
-    assert dict(method.intake.rejected) == {"impersonation": 1, "duplicate": 1, "wrong_obs_shape": 1}
+    # MuJoCo states of the wrong width would reach a starts message (and the explore actors'
+    # set_state): refused where they arrive, and the start states go on being picked.
+    mpc = next(c for c in rollout if c.behaviour == "mpc")
+    for seq, field in ((10_001, "qpos"), (10_002, "qvel")):
+        narrow = dataclasses.replace(mpc, seq=seq, **{field: getattr(mpc, field)[:, :-1]})
+        assert method.offer(encode(narrow), key=key_of(config, narrow)) is None
+    assert method.pick_starts().qpos.shape == (4, 4)
+    assert dict(method.intake.rejected) == {"impersonation": 1, "duplicate": 1, "wrong_obs_shape": 1,
+                                            "wrong_state_shape": 2}
     book = method.ledger.to_json()
     for actor in ("m0.0", "e0.0"):
         expected = sorted(c.seq for c in rollout if c.actor == actor)

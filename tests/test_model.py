@@ -150,6 +150,39 @@ def test_objective_masks_padding():
     assert metrics["schedule/kl_weight"] == pytest.approx(0.2)
 
 
+@pytest.mark.parametrize("fused", [True, False])
+def test_padding_reaches_no_real_step_when_the_mask_is_given(fused):
+    """b_t = g(o_t, b_{t+1}) over a row's real future only: rows padded at their end (replay
+    windows of short runs, episodes of a batch of several lengths) give, on their real steps,
+    the same terms whatever the padding holds; without the mask the backward LSTM reads it."""
+    torch.manual_seed(0)
+    model = LatentModel(ModelConfig(**SMALL))
+    obs, actions = _batch(steps=7)
+    mask = torch.ones(3, 7)
+    mask[0, 3:] = 0     # 3 real steps
+    mask[2, 6:] = 0     # 6 real steps; row 1 whole
+    other_obs, other_actions = obs.clone(), actions.clone()
+    other_obs[0, 4:] += 5.0 * torch.randn(4, SMALL["obs_dim"])    # o_4.. of row 0 are padding
+    other_obs[2, 7:] -= 3.0
+    other_actions[0, 3:] = 7.0
+    runs = {}
+    for name, (o, a) in {"one": (obs, actions), "other": (other_obs, other_actions)}.items():
+        for masked in (True, False):
+            runs[name, masked] = model(o, a, generator=torch.Generator().manual_seed(1), fused=fused,
+                                       mask=mask if masked else None)
+    real = mask.bool()
+    for term in ("obs_nll", "act_nll", "kl", "aux_nll"):
+        torch.testing.assert_close(getattr(runs["one", True], term)[real], getattr(runs["other", True], term)[real])
+        # Row 1 has no padding: the mask changes nothing there.
+        torch.testing.assert_close(getattr(runs["one", True], term)[1], getattr(runs["one", False], term)[1])
+    assert not torch.allclose(runs["one", False].kl[0, :3], runs["other", False].kl[0, :3])  # unmasked: it leaks
+    # Against each row alone, unpadded: the backward states of the real steps are the same.
+    for row, length in ((0, 3), (2, 6)):
+        alone = model.backward_states(obs[row: row + 1, : length + 1])
+        padded = model.backward_states(obs, mask)[row: row + 1, :length]
+        torch.testing.assert_close(padded, alone)
+
+
 # ------------------------------------------------------------ the fused recurrence (common/recurrence.py)
 def _clamping(model: LatentModel) -> LatentModel:
     """Push two posterior log-variances past the clamp (one above, one below), so that both

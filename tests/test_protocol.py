@@ -529,6 +529,14 @@ def test_check_chunk_against_space():
         with pytest.raises(ProtocolError) as info:
             check_chunk_against_space(chunk, (OBS_DIM,), act_shape)
         assert info.value.reason == "wrong_action_shape"
+    nq, nv = chunk.qpos.shape[1], chunk.qvel.shape[1]
+    check_chunk_against_space(chunk, (OBS_DIM,), (ACT_DIM,), sim_sizes=(nq, nv))
+    for sizes in [(nq + 1, nv), (nq, nv - 1)]:
+        with pytest.raises(ProtocolError) as info:
+            check_chunk_against_space(chunk, (OBS_DIM,), (ACT_DIM,), sim_sizes=sizes)
+        assert info.value.reason == "wrong_state_shape"
+    bare = decode(encode(make_chunk(optional=False)))   # no states recorded: nothing to check
+    check_chunk_against_space(bare, (OBS_DIM,), (ACT_DIM,), sim_sizes=(nq + 1, nv + 1))
 
 
 # ----------------------------------------------------------------------------------- episode

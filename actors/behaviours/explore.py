@@ -114,9 +114,11 @@ class ExploreBehaviour(PolicyBehaviour):
         self.segment_steps[done] = 0  # a natural episode end also begins a new segment
 
     def restores(self) -> list[tuple[int, np.ndarray, np.ndarray]]:
-        """Before each step: envs whose segment is over (or that never started from a start
-        state) take the next unused state of the newest starts message; with none left they
-        wait (``ready`` is False) for the next message."""
+        """Before each step: envs whose segment is over (``explore_len`` steps since their last
+        restore or episode start) take the next unused state of the newest starts message;
+        with none left they wait (``ready`` is False) for the next message. An env whose
+        episode ended naturally (mid-segment, or its seed episode just after the first starts
+        arrived) plays that new episode's first ``explore_len`` steps from the env's reset."""
         if self.subscription is not None:
             self._take_starts()
         if self.starts is None:
