@@ -13,13 +13,17 @@ A ``duplicate`` (a seq already booked: after a restart the refill from the log a
 history both bring some chunks twice) is refused the same way, but the stats count it apart
 (``learner/duplicates``) from ``learner/rejected``, which is what was bad.
 The ledger also keeps the outcomes booked since the journal last took them
-(``take_fresh``, ``learner/journal.py``), so that they outlive the process.
+(``take_fresh``, ``learner/journal.py``), so that they outlive the process, and each checkpoint
+records which seqs it booked (``Booked``), so that a resumed learner takes again exactly the rest.
 """
 
 from __future__ import annotations
 
+import bisect
 import collections
 import logging
+
+import numpy as np
 
 from zforce.common.envs import EnvSpec
 from zforce.common.protocol import (MAX_TRAJ_BYTES, ProtocolError, TrajectoryChunk, check_chunk_against_space,
@@ -54,11 +58,82 @@ class Ledger:
         fresh, self._fresh = self._fresh, []
         return fresh
 
-    def last_seq(self) -> dict[str, int]:
-        return {actor: max(seqs) for actor, seqs in self.seen.items() if seqs}
+    def booked(self) -> dict[str, list[int]]:
+        """Per actor, every seq booked here (under any outcome); a chunk still queued is not."""
+        return {actor: [seq for seqs in outcomes.values() for seq in seqs] for actor, outcomes in self.actors.items()}
+
+    def seen_before(self, booked: Booked) -> None:
+        """Mark seen what an earlier incarnation booked above its through-seq, so that a copy is
+        a duplicate and the refill (which starts from ``seen``) does not ask for it again."""
+        for actor, spans in booked.above().items():
+            self.seen.setdefault(actor, set()).update(seq for first, last in spans for seq in range(first, last + 1))
 
     def to_json(self) -> dict:
         return {actor: {k: sorted(v) for k, v in outcomes.items()} for actor, outcomes in self.actors.items()}
+
+
+class Booked:
+    """Per actor, the seqs a run's learners have booked, as sorted spans [first, last]: what a
+    checkpoint records, and what the learner resumed from it takes as booked before it.
+
+    A checkpoint says it in two fields: ``last_seq``, per actor the seq through which every seq
+    is booked (the refill's gap bookkeeping starts above it), and ``booked_above``, the spans
+    booked above that, past a gap still open when it was written (a chunk not arrived, or not
+    refetched, yet). The highest seq alone passed a gap's chunks off as booked: the resumed
+    learner then neither took them from the log nor missed them. Spans keep a gap that never
+    closes (a chunk lost for good) from costing the checkpoint a seq per chunk after it."""
+
+    def __init__(self, spans: dict[str, list[list[int]]] | None = None):
+        self.spans: dict[str, list[list[int]]] = {}
+        for actor, actor_spans in (spans or {}).items():
+            merged: list[list[int]] = []
+            for first, last in sorted(actor_spans):
+                if merged and first <= merged[-1][1] + 1:
+                    merged[-1][1] = max(merged[-1][1], last)
+                else:
+                    merged.append([first, last])
+            if merged:
+                self.spans[actor] = merged
+
+    @classmethod
+    def from_checkpoint(cls, meta: dict) -> Booked:
+        """The ``last_seq`` and ``booked_above`` a checkpoint's metadata holds (an older
+        checkpoint has no ``booked_above``: its ``last_seq`` is taken as it was written)."""
+        spans = {actor: [[0, seq]] for actor, seq in meta.get("last_seq", {}).items() if seq >= 0}
+        for actor, above in meta.get("booked_above", {}).items():
+            spans.setdefault(actor, []).extend(above)
+        return cls(spans)
+
+    def union(self, booked: dict[str, list[int]]) -> Booked:
+        """These spans and the seqs ``booked`` per actor (a ledger's ``booked()``)."""
+        spans = {actor: [list(span) for span in actor_spans] for actor, actor_spans in self.spans.items()}
+        for actor, seqs in booked.items():
+            # Runs of consecutive seqs in numpy: a long run's ledger holds 10^5 seqs per actor,
+            # and every checkpoint takes the union.
+            seqs = np.unique(np.asarray(seqs, dtype=np.int64))
+            if len(seqs):
+                cuts = np.flatnonzero(np.diff(seqs) != 1)
+                firsts, lasts = np.append(seqs[0], seqs[cuts + 1]), np.append(seqs[cuts], seqs[-1])
+                spans.setdefault(actor, []).extend([int(a), int(b)] for a, b in zip(firsts, lasts))
+        return Booked(spans)
+
+    def __contains__(self, item: tuple[str, int]) -> bool:
+        actor, seq = item
+        spans = self.spans.get(actor, [])
+        i = bisect.bisect_right(spans, seq, key=lambda span: span[0]) - 1
+        return i >= 0 and seq <= spans[i][1]
+
+    def through(self) -> dict[str, int]:
+        """Per actor with seq 0 booked, the seq through which every one is."""
+        return {actor: spans[0][1] for actor, spans in self.spans.items() if spans[0][0] == 0}
+
+    def above(self) -> dict[str, list[list[int]]]:
+        """Per actor, the spans booked above its through-seq (past its first gap)."""
+        above = {actor: spans[1:] if spans[0][0] == 0 else spans for actor, spans in self.spans.items()}
+        return {actor: spans for actor, spans in above.items() if spans}
+
+    def checkpoint(self) -> dict:
+        return {"last_seq": self.through(), "booked_above": self.above()}
 
 
 class VersionMap:
@@ -199,15 +274,6 @@ class Intake:
             total += chunk.steps
             out.append(chunk)
         return out
-
-    def resolved_through(self) -> dict[str, int]:
-        """Per actor, the highest seq such that it and every seq before it are resolved
-        (consumed or dropped): what a checkpoint records, so that a resumed learner re-reads
-        from the log exactly the chunks still queued or not yet arrived."""
-        through = self.ledger.last_seq()
-        for chunk in self.queue:  # FIFO in arrival order, which is seq order per actor
-            through[chunk.actor] = min(through[chunk.actor], chunk.seq - 1)
-        return through
 
     def consumed(self, chunks: list[TrajectoryChunk]) -> None:
         for chunk in chunks:

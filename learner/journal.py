@@ -10,9 +10,9 @@ appends them, in batches, to its own file::
     ...
 
 Lines are flushed to the OS as they are written (a killed process loses nothing written), and
-the file is fsynced before every checkpoint (a lost machine loses nothing a checkpoint's
-``last_seq`` covers: what lies above it is re-read from the MCAP log by the next learner). A
-line cut short by a kill is skipped when read back.
+the file is fsynced before every checkpoint (a lost machine loses nothing a checkpoint records
+as booked, ``last_seq`` and ``booked_above``: the rest is re-read from the MCAP log by the next
+learner). A line cut short by a kill is skipped when read back.
 
 :func:`merge_journals` joins every incarnation's journal, oldest first; where two booked the
 same (actor, seq) the later one wins: a chunk re-read from the log after a kill is booked

@@ -32,7 +32,7 @@ from zforce.common.topics import Topics
 from zforce.common.weights import load_optimizer, optimizer_tensors, to_message
 from zforce.learner import ppo
 from zforce.learner.curriculum import Curriculum
-from zforce.learner.intake import Intake, Ledger, VersionMap
+from zforce.learner.intake import Booked, Intake, Ledger, VersionMap
 from zforce.learner.shell import Method
 
 log = logging.getLogger(__name__)
@@ -65,9 +65,9 @@ class PPOMethod(Method):
         self.updates = 0
         self.metrics: dict = {}
         self.resumed_from: int | None = None
-        # Per actor, the seq through which earlier incarnations resolved every chunk: carried
-        # into this one's checkpoints for the actors it has seen nothing of since.
-        self.resolved_before: dict[str, int] = {}
+        # What earlier incarnations resolved (a restored checkpoint's): carried into this one's
+        # checkpoints, with what it resolves itself.
+        self.booked_before = Booked()
         self._checkpoint_due = False
         self.total_updates = max(1, config.learner.env_steps // config.ppo.batch_steps)
 
@@ -82,7 +82,7 @@ class PPOMethod(Method):
                 self.intake.versions.resume(0, self.version)
             log.info("resumed with no checkpoint: initial weights as version %d; re-reading the whole log",
                      self.version)
-            self.recover_from_log({})
+            self.recover_from_log(Booked())
             return
         self.policy.load_state_dict(states["policy"])
         load_optimizer(self.optimizer, states.get("optimizer", {}), meta["optimizer_groups"])
@@ -93,14 +93,20 @@ class PPOMethod(Method):
         self.resumed_from = meta["version"]
         self.intake.versions = VersionMap(meta.get("version_segments"))
         self.intake.versions.resume(meta["version"], self.version)
-        self.resolved_before = dict(meta.get("last_seq", {}))
+        self.booked_before = Booked.from_checkpoint(meta)
         self.curriculum.load(meta.get("curriculum"), self.version)
         log.info("resumed from checkpoint version %d (%d updates); publishing as version %d",
                  self.resumed_from, self.updates, self.version)
-        self.recover_from_log(self.resolved_before)
+        self.recover_from_log(self.booked_before)
+        self.intake.ledger.seen_before(self.booked_before)
 
-    def recover_from_log(self, last_seq: dict[str, int]) -> int:
-        """Re-read from the run's MCAP log every chunk the checkpoint had not consumed.
+    @property
+    def resolved_before(self) -> dict[str, int]:
+        """Per actor, the seq through which earlier incarnations resolved every chunk."""
+        return self.booked_before.through()
+
+    def recover_from_log(self, booked: Booked) -> int:
+        """Re-read from the run's MCAP log every chunk the checkpoint had not resolved (not in ``booked``).
 
         The recorder's log is the durable copy of the trajectories: what reached the learner
         after its last checkpoint, and what was published while it was down, is there. Each
@@ -115,7 +121,7 @@ class PPOMethod(Method):
             header = peek(message.payload)
             if header is None or header.actor is None or header.seq is None:
                 continue  # the live intake counted this payload when it first came
-            if header.seq <= last_seq.get(header.actor, -1):
+            if (header.actor, header.seq) in booked:
                 continue
             if self.intake.offer(message.payload, self.version, key=message.key) is not None:
                 recovered += 1
@@ -124,20 +130,21 @@ class PPOMethod(Method):
                  " (a file was cut short)" if reader.truncated else "")
         return recovered
 
+    def booked(self) -> Booked:
+        """What a checkpoint records: every chunk resolved (consumed or dropped; a queued one is
+        not), by this incarnation or the ones before it."""
+        return self.booked_before.union(self.intake.ledger.booked())
+
     def last_seq(self) -> dict[str, int]:
-        """What a checkpoint records: per actor, the seq through which every chunk is resolved,
-        by this incarnation or (actors it has seen nothing of since) the ones before it."""
-        through = dict(self.resolved_before)
-        for actor, seq in self.intake.resolved_through().items():
-            through[actor] = max(seq, through.get(actor, -1))
-        return through
+        """Per actor, the seq through which every chunk is resolved."""
+        return self.booked().through()
 
     def state(self) -> tuple[dict, dict]:
         tensors, groups = optimizer_tensors(self.optimizer)
         meta = {
             "updates": self.updates, "received_steps": self.intake.received_steps,
             "model_config": self.policy.model_config, "run_config": to_dict(self.config),
-            "optimizer_groups": groups, "last_seq": self.last_seq(),
+            "optimizer_groups": groups, **self.booked().checkpoint(),
             "reward_scaler": self.scaler.state() if self.scaler else None,
             "version_segments": self.intake.versions.segments,
             "curriculum": self.curriculum.state() if self.curriculum.active else None,

@@ -29,8 +29,9 @@ PPOMethod's intake does), and the first update scores them under the trained mod
 
 On ``--resume`` the checkpoint's model, policy, both optimisers, the frozen normalisation,
 counters, versions and the reward scaler come back, and the replay buffer is rebuilt from the
-run's MCAP log: every chunk there goes into the buffer; those above the checkpoint's
-``last_seq`` are new to the ledger and booked (and queue for PPO).
+run's MCAP log: every chunk there goes into the buffer; those the checkpoint had not booked
+(``last_seq`` and ``booked_above``: a gap's chunks too) are new to the ledger and booked (and
+queue for PPO), and those it had queued for PPO queue again.
 """
 
 from __future__ import annotations
@@ -60,7 +61,7 @@ from zforce.common.topics import Topics
 from zforce.common.weights import load_optimizer, optimizer_tensors, to_message
 from zforce.learner import ppo
 from zforce.learner.elbo import backpropagate, kl_weight, objective, precision_context
-from zforce.learner.intake import Intake, Ledger, VersionMap
+from zforce.learner.intake import Booked, Intake, Ledger, VersionMap
 from zforce.learner.replay import ReplayBuffer
 from zforce.learner.shell import Method
 
@@ -162,7 +163,7 @@ class MBRLMethod(Method):
         self.owed_max: int | None = None
         self._starts_pub = None
         self.resumed_from: int | None = None
-        self.resolved_before: dict[str, int] = {}
+        self.booked_before = Booked()  # what earlier incarnations booked (a restored checkpoint's)
         self.metrics: dict = {}
         self._checkpoint_due = False
 
@@ -244,14 +245,16 @@ class MBRLMethod(Method):
                 and chunk.qpos.shape[0] == chunk.steps + 1 and chunk.qvel.shape[0] == chunk.steps + 1):
             self.mpc_recent.append(chunk)
 
-    def _queue_for_ppo(self, chunk: TrajectoryChunk) -> None:
+    def _queue_for_ppo(self, chunk: TrajectoryChunk) -> bool:
+        """Queue an explore chunk for PPO; False (counted) for one too stale to use."""
         if self.intake.behind(self.policy_version, chunk.policy_version) > self.config.learner.max_policy_lag:
             self.intake.counts["ppo_stale_chunks"] += 1
-            return
+            return False
         self.ppo_queue.append(chunk)
         while sum(c.steps for c in self.ppo_queue) > self.ppo_capacity:
             self.ppo_queue.popleft()
             self.intake.counts["ppo_overflow_chunks"] += 1
+        return True
 
     # -------------------------------------------------------------------------- training
     def versions(self) -> dict[str, int]:
@@ -405,13 +408,18 @@ class MBRLMethod(Method):
         due, self._checkpoint_due = self._checkpoint_due, False
         return due
 
+    @property
+    def resolved_before(self) -> dict[str, int]:
+        """Per actor, the seq through which earlier incarnations booked every chunk."""
+        return self.booked_before.through()
+
+    def booked(self) -> Booked:
+        """Every chunk booked (each valid one is, on arrival), by this incarnation or the ones before it."""
+        return self.booked_before.union(self.intake.ledger.booked())
+
     def last_seq(self) -> dict[str, int]:
-        """Per actor, the seq through which chunks are booked (every valid chunk is consumed
-        on arrival), by this incarnation or the ones before it."""
-        through = dict(self.resolved_before)
-        for actor, seq in self.intake.ledger.last_seq().items():
-            through[actor] = max(seq, through.get(actor, -1))
-        return through
+        """Per actor, the seq through which every chunk is booked."""
+        return self.booked().through()
 
     def state(self) -> tuple[dict, dict]:
         model_opt, model_groups = optimizer_tensors(self.model_optimizer)
@@ -422,7 +430,9 @@ class MBRLMethod(Method):
             "frozen": self.frozen, "credit": self.credit, "received_steps": self.intake.received_steps,
             "received_chunks": self.intake.received_chunks, "behaviour_steps": dict(self.behaviour_steps),
             "model_optimizer_groups": model_groups, "policy_optimizer_groups": policy_groups,
-            "last_seq": self.last_seq(), "reward_scaler": self.scaler.state() if self.scaler else None,
+            **self.booked().checkpoint(), "reward_scaler": self.scaler.state() if self.scaler else None,
+            # The explore chunks booked and still waiting for PPO: on --resume they queue again.
+            "ppo_queue": [[c.actor, c.seq] for c in self.ppo_queue],
             "version_segments": self.intake.versions.segments, "starts_published": self.starts_published,
             "numpy_rng": self.rng.bit_generator.state,
         }
@@ -439,7 +449,7 @@ class MBRLMethod(Method):
                 self.intake.versions.resume(0, self.policy_version)
             log.info("resumed with no checkpoint: initial weights as model v%d, policy v%d; "
                      "rebuilding the replay buffer from the whole log", self.model_version, self.policy_version)
-            self.rebuild_from_log({})
+            self.rebuild_from_log(Booked())
             return
         saved = json_model(meta.get("model_config"))
         if saved != json_model(self.model.model_config):
@@ -466,42 +476,54 @@ class MBRLMethod(Method):
         self.resumed_from = meta["version"]
         self.intake.versions = VersionMap(meta.get("version_segments"))
         self.intake.versions.resume(saved_versions.get("policy", 0), self.policy_version)
-        self.resolved_before = dict(meta.get("last_seq", {}))
+        self.booked_before = Booked.from_checkpoint(meta)
         log.info("resumed from checkpoint model v%d (%d model updates, %d PPO updates); publishing model v%d, "
                  "policy v%d", self.resumed_from, self.model_updates, self.ppo_updates, self.model_version,
                  self.policy_version)
         # The received counts are the checkpoint's: what the rebuild books below adds to them,
         # the chunks it had booked already only refill the buffer.
-        self.rebuild_from_log(self.resolved_before)
+        self.rebuild_from_log(self.booked_before, frozenset(tuple(pair) for pair in meta.get("ppo_queue", [])))
+        self.intake.ledger.seen_before(self.booked_before)  # after the rebuild: it marks what it finds
 
-    def rebuild_from_log(self, last_seq: dict[str, int]) -> int:
+    def rebuild_from_log(self, booked: Booked, ppo_queued: frozenset[tuple[str, int]] = frozenset()) -> int:
         """Refill the replay buffer from the run's MCAP log (run_dir/log-*.mcap).
 
         Every chunk there that passes the actor checks goes into the buffer (oldest out past
-        its bound); one at or below ``last_seq`` of its actor was booked by the learner before
-        (counted trained, marked seen so that a live copy is a duplicate), one above it goes
-        through the live intake: booked, and queued for PPO. Returns how many were rebuilt."""
+        its bound); one in ``booked`` was booked by the learner before (counted trained, marked
+        seen so that a live copy is a duplicate; queued for PPO again if ``ppo_queued`` has it,
+        under the live rules: a stale one is counted instead), any other goes through the live
+        intake: booked, and queued for PPO. A chunk of ``ppo_queued`` that the log lacks counts
+        as ``ppo_unused_chunks``. Returns how many were rebuilt."""
         files = sorted(self.run_dir.glob("log-*.mcap"))
-        rebuilt = recovered = 0
+        rebuilt = recovered = found = requeued = 0
         if files:
             reader = read_log(files, topics=[Topics(self.config.name).traj()])
             for message in reader:
                 header = peek(message.payload)
                 if header is None or header.actor is None or header.seq is None:
                     continue  # the live intake counted this payload when it first came
-                if header.seq > last_seq.get(header.actor, -1):
-                    booked = self.offer(message.payload, key=message.key) is not None
-                    recovered += booked
-                    rebuilt += booked
+                if (header.actor, header.seq) not in booked:
+                    new = self.offer(message.payload, key=message.key) is not None
+                    recovered += new
+                    rebuilt += new
                     continue
                 chunk = self._booked_before(message.payload, message.key)
                 if chunk is not None:
                     self._store(chunk, trained=True)
                     rebuilt += 1
-            log.info("replay buffer rebuilt from %d log file(s): %d chunks (%d new to the ledger)%s", len(files),
-                     rebuilt, recovered, " (a file was cut short)" if reader.truncated else "")
+                    if (chunk.actor, chunk.seq) in ppo_queued:
+                        found += 1
+                        requeued += self._queue_for_ppo(chunk)
+            log.info("replay buffer rebuilt from %d log file(s): %d chunks (%d new to the ledger, %d queued for "
+                     "PPO again)%s", len(files), rebuilt, recovered, requeued,
+                     " (a file was cut short)" if reader.truncated else "")
         self.intake.counts["replay_rebuilt_chunks"] = rebuilt
         self.intake.counts["recovered_from_log"] = recovered
+        self.intake.counts["ppo_requeued_chunks"] = requeued
+        if len(ppo_queued) > found:
+            log.warning("%d explore chunks queued for PPO at the checkpoint are not in the log: unused",
+                        len(ppo_queued) - found)
+            self.intake.counts["ppo_unused_chunks"] += len(ppo_queued) - found
         return rebuilt
 
     def _booked_before(self, payload: bytes, key: str) -> TrajectoryChunk | None:

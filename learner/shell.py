@@ -210,8 +210,8 @@ def open_method(cls, config: RunConfig, run_dir: Path, resume: bool = False) -> 
 
 
 def write_checkpoint(method: Method, checkpoint_dir: Path, keep: int, journal: Journal | None = None) -> Path:
-    """The journal made durable first (every chunk at or below the checkpoint's ``last_seq`` is
-    then in some journal), then the method's state as a checkpoint."""
+    """The journal made durable first (every chunk the checkpoint records as booked is then in
+    some journal), then the method's state as a checkpoint."""
     if journal is not None:
         if method.ledger is not None:
             journal.write(method.ledger)

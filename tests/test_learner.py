@@ -12,7 +12,7 @@ from zforce.common.policy import GaussianPolicy
 from zforce.common.protocol import TrajectoryChunk, encode
 from zforce.common.weights import CheckpointError, load_checkpoint, note_published, save_checkpoint
 from zforce.learner import ppo
-from zforce.learner.intake import Intake
+from zforce.learner.intake import Booked, Intake
 
 OBS, ACT = 3, 2
 SPEC = EnvSpec("Fake-v0", (OBS,), (ACT,), -np.ones(ACT, np.float32), np.ones(ACT, np.float32), 50)
@@ -101,7 +101,7 @@ def test_intake_ledger_accounts_for_every_chunk():
     taken = intake.take(6)  # two chunks: 5 + 5 >= 6
     assert [c.seq for c in taken] == [0, 1]
     intake.consumed(taken)
-    assert intake.resolved_through() == {"a0.0": 1}  # seq 2 is still queued
+    assert Booked().union(intake.ledger.booked()).through() == {"a0.0": 1}  # seq 2 is still queued
     for seq in range(3, 6):  # 3 more chunks of 5 steps: queue holds 20 steps = capacity
         intake.offer(encode(make_chunk(seq, steps=5, version=1)), current_version=2)
     intake.offer(encode(make_chunk(6, steps=5, version=2)), current_version=2)  # overflow drops seq 2

@@ -98,6 +98,33 @@ def test_a_resumed_learners_ledger_holds_the_killed_ones_outcomes(tmp_path):
     assert open_method(PPOMethod, config, tmp_path, resume=True).last_seq()["a0.0"] >= 3
 
 
+def test_a_chunk_the_checkpoint_had_not_received_yet_is_re_read_on_resume(tmp_path):
+    """The checkpoint came while seq 2 was still on its way (3 had come and was consumed): the
+    resumed learner takes seq 2 from the log; what was consumed on both sides of it is not taken again."""
+    from zforce.common.recording import RunLog
+
+    config = from_dict(RunConfig, CONFIG)
+    first = open_method(PPOMethod, config, tmp_path)
+    log = RunLog(tmp_path)
+    for seq in range(6):
+        log.write(f"zforce/{config.name}/traj/a0.0", encode(reacher_chunk(first, seq)), log_time_ns=seq + 1,
+                  publish_time_ns=seq + 1)
+    log.close()
+    feed(first, [0, 1, 3, 4])
+    assert first.step() is not None  # 0, 1, 3, 4 consumed: 100 steps
+    write_checkpoint(first, tmp_path / "checkpoints", keep=3)
+
+    resumed = open_method(PPOMethod, config, tmp_path, resume=True)
+    assert resumed.last_seq() == {"a0.0": 1}
+    assert resumed.intake.counts["recovered_from_log"] == 2
+    assert [c.seq for c in resumed.intake.queue] == [2, 5]
+    # A copy of a chunk consumed above the gap is a duplicate; taking the gap's closes it.
+    feed(resumed, [3])
+    assert resumed.intake.rejected == {"duplicate": 1}
+    assert resumed.step(idle_s=100.0) is not None
+    assert resumed.last_seq() == {"a0.0": 5}
+
+
 def test_merge_prefers_the_later_incarnation(tmp_path):
     for instance, outcome in (("0", "consumed"), ("1", "stale")):
         ledger, journal = Ledger(), Journal(tmp_path, instance, None)

@@ -3,6 +3,7 @@ offline with chunks of a real Reacher-v5 rollout, and its resume from a checkpoi
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 
 import gymnasium as gym
@@ -476,6 +477,91 @@ def test_mbrl_resume_rebuilds_the_replay_buffer_from_the_log(tmp_path, rollout):
     for _ in range(5):
         resumed.step()
     assert resumed.model_updates == before + 5
+
+
+def test_mbrl_resume_books_a_chunk_the_checkpoint_had_not_received_yet(tmp_path, rollout):
+    """A checkpoint written while a gap is open (m0.0 seq 3 not arrived, seq 4 booked): the
+    resumed learner books seq 3 from the log like a new chunk (counted, owed its updates, fresh
+    in the buffer); what the checkpoint booked on both sides of the gap refills the buffer only."""
+    from zforce.common.recording import RunLog
+    from zforce.learner.journal import Journal, journal_paths, merge_journals
+    from zforce.learner.shell import open_method, write_checkpoint
+
+    config = mbrl_config()
+    log = RunLog(tmp_path)
+    for i, chunk in enumerate(rollout):
+        log.write(key_of(config, chunk), encode(chunk), log_time_ns=i + 1, publish_time_ns=i + 1)
+    log.close()
+    half = len(rollout) // 2
+    gap = next(c for c in rollout[:half] if c.actor == "m0.0" and c.seq == 3)
+    first = MBRLMethod(config, tmp_path)
+    journal = Journal(tmp_path, "0", None)
+    feed(first, config, [c for c in rollout[:half] if c is not gap])
+    assert first.model_updates > 0 and max(first.ledger.seen["m0.0"]) > 3
+    write_checkpoint(first, tmp_path / "checkpoints", keep=3, journal=journal)
+    journal.close()
+
+    resumed = open_method(MBRLMethod, config, tmp_path, resume=True)
+    assert resumed.ledger.to_json()["m0.0"]["consumed"][0] == 3
+    assert resumed.resolved_before["m0.0"] == 2   # the checkpoint did not pass the gap's chunk off as booked
+    assert resumed.intake.counts["recovered_from_log"] == len(rollout) - half + 1
+    assert resumed.intake.received_steps == sum(c.steps for c in rollout)
+    assert resumed.intake.received_chunks == len(rollout)
+    assert resumed.credit == first.credit + 2 * (len(rollout) - half + 1)
+    assert resumed.replay.fresh_steps == sum(c.steps for c in rollout[half:]) + gap.steps
+    assert resumed.behaviour_steps == collections.Counter(
+        {b: sum(c.steps for c in rollout if c.behaviour == b) for b in ("mpc", "explore")})
+    # Both incarnations' journals together book every chunk of the log, each once.
+    journal2 = Journal(tmp_path, "1", resumed.resumed_from)
+    journal2.write(resumed.ledger)
+    journal2.close()
+    union, _ = merge_journals(journal_paths(tmp_path))
+    for actor in ("m0.0", "e0.0"):
+        booked = sorted(s for seqs in union[actor].values() for s in seqs)
+        assert booked == sorted(c.seq for c in rollout if c.actor == actor)
+    # The chunks the checkpoint booked above the gap stay booked: a live copy is a duplicate, and
+    # the next checkpoint books the actor through its last seq.
+    above = next(c for c in rollout[:half] if c.actor == "m0.0" and c.seq == 4)
+    assert resumed.offer(encode(above), key=key_of(config, above)) is None
+    assert resumed.intake.rejected["duplicate"] == 1
+    assert resumed.last_seq()["m0.0"] == max(c.seq for c in rollout if c.actor == "m0.0")
+
+
+def test_mbrl_resume_gives_ppo_back_the_explore_chunks_it_had_not_used(tmp_path, rollout):
+    """Explore chunks booked before the checkpoint and still waiting for a PPO batch queue for
+    PPO again on --resume (from the log, in their order); one the log lacks is counted unused."""
+    from zforce.common.recording import RunLog
+    from zforce.learner.shell import open_method, write_checkpoint
+
+    config = mbrl_config()
+    config.ppo.batch_steps = 120
+    first = MBRLMethod(config, tmp_path)
+    stamped = []
+    for chunk in rollout:   # as the actors made them (explore chunks by the current policy)
+        if chunk.logp is not None:
+            chunk = dataclasses.replace(chunk, policy_version=first.policy_version)
+        stamped.append(chunk)
+        assert first.offer(encode(chunk), key=key_of(config, chunk)) is not None
+        first.step()
+    queued = [(c.actor, c.seq) for c in first.ppo_queue]
+    assert first.ppo_updates >= 1 and len(queued) >= 2
+    log = RunLog(tmp_path)   # the recorder's copy, lacking the last queued chunk (lost with a log cut short)
+    for i, chunk in enumerate(stamped):
+        if (chunk.actor, chunk.seq) != queued[-1]:
+            log.write(key_of(config, chunk), encode(chunk), log_time_ns=i + 1, publish_time_ns=i + 1)
+    log.close()
+    write_checkpoint(first, tmp_path / "checkpoints", keep=3)
+
+    resumed = open_method(MBRLMethod, config, tmp_path, resume=True)
+    assert [(c.actor, c.seq) for c in resumed.ppo_queue] == queued[:-1]
+    counts = resumed.intake.counts
+    assert counts["ppo_requeued_chunks"] == len(queued) - 1 and counts["ppo_unused_chunks"] == 1
+    assert counts["recovered_from_log"] == 0 and resumed.intake.received_chunks == len(rollout)
+    assert resumed.stats()["count/ppo_unused_chunks"] == 1
+    # PPO trains on them as on chunks that arrived live.
+    resumed.step(idle_s=100.0)
+    assert resumed.ppo_updates == first.ppo_updates + 1
+    assert counts["ppo_chunks"] == len(queued) - 1 and not resumed.ppo_queue
 
 
 def test_mbrl_model_update_in_bfloat16(tmp_path, rollout):
