@@ -252,6 +252,11 @@ class MbrlConfig:
     batch_size: int = 16            # sequences per model update
     seq_len: int = 50               # steps per training sequence (a window of an episode)
     fresh_fraction: float = 0.5     # share of each batch from chunks not trained on yet
+    # The replayed share's windows: steps, uniform over the buffer's env steps (a run weighs
+    # max(1, steps / seq_len)); windows, uniform over windows (a run weighs its start
+    # positions: long MPC runs dominate, a short exploration run's steps are drawn about
+    # seq_len times less often; less padding per batch). learner/replay.py.
+    replay_weighting: str = choice("steps", "windows", doc="what the replayed windows are uniform over")
     model_updates_per_chunk: float = 0.5  # model updates per arriving chunk (the replay ratio)
     # The model updates the learner may owe (arrived chunks x model_updates_per_chunk, not yet
     # made) before it holds its exploration actors and the next starts message (until half is

@@ -316,7 +316,7 @@ class MBRLMethod(Method):
     def _model_update(self) -> dict:
         cfg = self.config.mbrl
         start = time.perf_counter()
-        window = self.replay.sample(cfg.batch_size, cfg.seq_len, self.rng, cfg.fresh_fraction)
+        window = self.replay.sample(cfg.batch_size, cfg.seq_len, self.rng, cfg.fresh_fraction, cfg.replay_weighting)
         obs, actions, rewards, mask = (t.to(self.device) for t in
                                        (window.obs, window.actions, window.rewards, window.mask))
         extra = {"rewards": rewards} if self.config.model.reward_head else {}

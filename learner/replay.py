@@ -160,9 +160,11 @@ class ReplayBuffer:
         self.evicted_chunks += 1
 
     # ------------------------------------------------------------------ sampling
-    def sample(self, batch: int, seq_len: int, rng: np.random.Generator, fresh_fraction: float = 0.0) -> Window:
+    def sample(self, batch: int, seq_len: int, rng: np.random.Generator, fresh_fraction: float = 0.0,
+               weighting: str = "steps") -> Window:
         """``batch`` windows of ``seq_len`` steps (see the module docstring); the buffer must
-        not be empty."""
+        not be empty. ``weighting``: what the replayed windows are uniform over, "steps" or
+        "windows" (``mbrl.replay_weighting``)."""
         if not self._order:
             raise ValueError("sample from an empty replay buffer")
         runs = [run for group in self._runs.values() for run in group]
@@ -176,7 +178,12 @@ class ReplayBuffer:
         # weighs max(1, steps / L) and each of its steps is drawn as often as any other run's.
         # (Uniform over windows, before 2026-12-23, weighed a run by its start positions, and
         # drew a step of a 19-step exploration run about L times less often than an MPC step.)
-        weights = np.array([max(1.0, run.steps / seq_len) for run in runs], np.float64)
+        if weighting == "steps":
+            weights = np.array([max(1.0, run.steps / seq_len) for run in runs], np.float64)
+        elif weighting == "windows":
+            weights = np.array([max(1, run.steps - seq_len + 1) for run in runs], np.float64)
+        else:
+            raise ValueError(f"weighting {weighting!r}: expected 'steps' or 'windows'")
         for index in rng.choice(len(runs), size=batch - n_fresh, p=weights / weights.sum()):
             run = runs[index]
             picks.append((run, int(rng.integers(max(1, run.steps - seq_len + 1)))))

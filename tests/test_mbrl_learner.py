@@ -80,11 +80,16 @@ def test_replay_draws_the_steps_of_short_and_long_runs_alike():
         buffer.add(toy_chunk(seq, 25 * seq, steps=25, episode=0), trained=True)     # 1,000 steps
     for episode in range(1, 51):
         buffer.add(toy_chunk(100 + episode, 0, steps=20, episode=episode), trained=True)   # 50 x 20
-    window = buffer.sample(4000, 50, np.random.default_rng(0))
-    real = window.mask.sum(1).numpy()
-    long_run = window.obs[:, 0, 0].numpy() == 0
-    share = real[~long_run].sum() / real.sum()
-    assert 0.45 < share < 0.55, share   # uniform over windows gave 0.02
+    shares = {}
+    for weighting in ("steps", "windows"):
+        window = buffer.sample(4000, 50, np.random.default_rng(0), weighting=weighting)
+        real = window.mask.sum(1).numpy()
+        long_run = window.obs[:, 0, 0].numpy() == 0
+        shares[weighting] = real[~long_run].sum() / real.sum()
+    assert 0.45 < shares["steps"] < 0.55, shares
+    assert shares["windows"] < 0.05, shares   # mbrl.replay_weighting = "windows": the long run dominates
+    with pytest.raises(ValueError, match="weighting"):
+        buffer.sample(4, 50, np.random.default_rng(0), weighting="episodes")
 
 
 def test_replay_fresh_share_touches_untrained_chunks_then_they_count_as_trained():
