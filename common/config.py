@@ -277,7 +277,8 @@ class MbrlConfig:
     starts_per_message: int = 64    # states per starts message
     starts_from_last: int = 64      # pick start states from the newest this-many MPC chunks
     # The exploration reward: the negative regularised ELBO per step (the learner's own per-step
-    # loss terms, learner/elbo.py) times this.
+    # loss terms, learner/elbo.py) times this (-1 rewards what the model explains: the sign the
+    # code had before 2026-12-23, kept as an ablation).
     reward_scale: float = 1.0
     # auto: bf16 autocast where the learner's device multiplies in bf16 natively, else fp32.
     precision: str = choice(*PRECISIONS, doc="the model update's autocast precision")
@@ -294,6 +295,9 @@ class MbrlConfig:
         if self.max_updates_owed < 1:
             raise ConfigError(f"mbrl.max_updates_owed: >= 1 (the model updates the learner may owe before "
                               f"exploration waits for it), got {self.max_updates_owed}")
+        if not (math.isfinite(self.reward_scale) and self.reward_scale != 0):
+            raise ConfigError(f"mbrl.reward_scale: a finite, non-zero factor of the exploration reward, "
+                              f"got {self.reward_scale}")
         if not (math.isfinite(self.mpc_hold_factor) and self.mpc_hold_factor >= 1):
             raise ConfigError(f"mbrl.mpc_hold_factor: >= 1 (the MPC actors wait past this many times max_updates_owed, "
                               f"the exploration actors at it), got {self.mpc_hold_factor}")

@@ -153,6 +153,9 @@ def test_value_outside_choices_names_the_allowed_values():
     (["mbrl.mpc_hold_factor=nan"], "mbrl.mpc_hold_factor"),
     (["planner.method=cem", "planner.candidates=2048", "planner.iterations=3"], "planner.iterations"),  # 2048 % 3
     (["planner.method=mppi", "planner.candidates=100", "planner.iterations=8"], "planner.iterations"),
+    (["mbrl.reward_scale=nan"], "mbrl.reward_scale"),
+    (["mbrl.reward_scale=0"], "mbrl.reward_scale"),
+    (["mbrl.replay_weighting=episodes"], "mbrl.replay_weighting"),
     (["mbrl.finish_updates_s=50"], "mbrl.finish_updates_s"),
     (["mbrl.finish_updates_s=nan"], "mbrl.finish_updates_s"),
     (["model.conv_channels=[]"], "model.conv_channels"),
