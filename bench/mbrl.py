@@ -19,7 +19,9 @@ Variants (planner settings on the same preset): ``latent`` (random shooting over
 sequential prior, the paper), ``latent-cem`` (4 rounds of CEM, same rollout budget),
 ``latent-fixed-prior`` (z ~ N(0, I), SeCTAR), ``latent-context`` (each plan from h re-run over
 the last 50 real steps only, the windows the model trains on; ``planner.context``), ``action`` (shooting over actions, z from the
-prior), ``ppo`` (the runtime's PPO on the task's reward).
+prior), ``ppo`` (the runtime's PPO on the task's reward); two ablations of the latent planner's loop:
+``latent-replay-windows`` (replay uniform over windows, ``mbrl.replay_weighting``) and
+``latent-reward-plus-elbo`` (the exploration reward's sign flipped, ``mbrl.reward_scale = -1``).
 
     python bench/mbrl.py                                # both tasks, 5 variants, seeds 0 1 2, 20k steps
     python bench/mbrl.py --tasks HalfCheetah-v5 --env-steps 30000 --seeds 0
@@ -64,6 +66,10 @@ VARIANTS = {
     # plans from h re-run over the last mbrl.seq_len real steps only (planner.context)
     "latent-context": ["planner.context=50"],
     "action": ["planner.space=\"action\""],
+    # ablations of two of the audit's mends (2026-12-23): the replay weighting before them
+    # (uniform over windows), and the exploration reward's sign before them (+L)
+    "latent-replay-windows": ["mbrl.replay_weighting=\"windows\""],
+    "latent-reward-plus-elbo": ["mbrl.reward_scale=-1"],
     "ppo": None,
 }
 
