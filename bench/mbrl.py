@@ -72,6 +72,7 @@ VARIANTS = {
     "latent-reward-plus-elbo": ["mbrl.reward_scale=-1"],
     "ppo": None,
 }
+ABLATIONS = ("latent-replay-windows", "latent-reward-plus-elbo")   # run only when named
 
 
 def episodes(run_dir: Path) -> list[dict]:
@@ -220,7 +221,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="debug-mbrl sizes on Reacher-v5, 6k steps, seed 0")
     parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=list(TASKS))
-    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    parser.add_argument("--variants", nargs="+", default=[v for v in VARIANTS if v not in ABLATIONS],
+                        choices=list(VARIANTS))
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--env-steps", type=int, default=20_000)
     parser.add_argument("--last", type=int, default=5, help="score the last N episodes of each run")
