@@ -1,7 +1,9 @@
-"""Shared test helpers: run the real CLI in subprocesses, read back what a run left."""
+"""Shared test helpers: run the real CLI in subprocesses, read back what a run left, and an
+in-memory stand-in for the bus that an ``Actor`` runs on in one process."""
 
 from __future__ import annotations
 
+import collections
 import json
 import os
 import re
@@ -14,7 +16,10 @@ from pathlib import Path
 
 import msgpack
 
+from zforce.common.bus import Received
+from zforce.common.protocol import Weights, encode
 from zforce.common.recording import read_log
+from zforce.common.topics import Topics
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -165,3 +170,48 @@ def check_every_chunk_accounted(run_dir: Path, ledgers: list[dict] | None = None
 
 def launcher_summary(run_dir: Path) -> dict:
     return json.loads((Path(run_dir) / "summary.json").read_text())
+
+
+# ---------------------------------------------------------- an Actor's bus, in memory
+class MemorySubscription:
+    def __init__(self):
+        self.queue: collections.deque = collections.deque()
+
+    def drain(self, limit: int = 1 << 30):
+        while self.queue:
+            yield self.queue.popleft()
+
+
+class MemoryPublisher:
+    def __init__(self, sent: list):
+        self.sent = sent
+
+    def put(self, payload: bytes) -> bytes:
+        self.sent.append(payload)
+        return b"\0" * 8  # the time-stamp attachment it went out with
+
+
+class ActorBus:
+    """Just what ``Actor`` uses of ``Bus``, in memory: one weights reply to every query, the
+    subscriptions by key (``queue`` them by hand), every put captured in ``sent`` by key."""
+
+    def __init__(self, first: Weights):
+        self.topics = Topics("t")
+        self.first = first
+        self.subscriptions: dict[str, MemorySubscription] = {}
+        self.sent: dict[str, list] = collections.defaultdict(list)
+
+    def query(self, key, timeout_s=1.0):
+        return [Received(key, encode(self.first), time.time_ns(), time.time_ns())]
+
+    def subscribe(self, key, capacity=1024, ring=False, recover=False):
+        return self.subscriptions.setdefault(key, MemorySubscription())
+
+    def subscribe_dropping(self, key, capacity=16):   # the learner's hold (actors/hold.py)
+        return self.subscriptions.setdefault(key, MemorySubscription())
+
+    def publisher(self, key, reliable=True):
+        return MemoryPublisher(self.sent[key])
+
+    def serve_many(self, key, replies):
+        self.served = (key, replies)

@@ -4,7 +4,6 @@ a forged weights message in a real ``debug`` run."""
 
 from __future__ import annotations
 
-import collections
 import dataclasses
 import hashlib
 import time
@@ -27,9 +26,8 @@ from zforce.common.model import ModelConfig
 from zforce.common.policy import GaussianPolicy
 from zforce.common.protocol import Weights, decode, encode
 from zforce.common.recording import read_log
-from zforce.common.topics import Topics
 from zforce.common.weights import bytes_to_state, state_to_bytes, to_message
-from tests.helpers import final_actor_stats, free_port, kill_group, start_zforce, wait_for
+from tests.helpers import ActorBus as FakeBus, final_actor_stats, free_port, kill_group, start_zforce, wait_for
 
 REACHER_OBS, REACHER_ACT = 10, 2
 
@@ -210,46 +208,6 @@ def test_episode_versions_restart_only_the_rows_whose_episode_ended():
 
 
 # ---------------------------------------------------------- the actor loop counts what it refuses
-class _Sub:
-    def __init__(self):
-        self.queue: collections.deque = collections.deque()
-
-    def drain(self, limit: int = 1 << 30):
-        while self.queue:
-            yield self.queue.popleft()
-
-
-class _Pub:
-    def __init__(self, sent: list):
-        self.sent = sent
-
-    def put(self, payload: bytes) -> bytes:
-        self.sent.append(payload)
-        return b"\0" * 8  # the time-stamp attachment it went out with
-
-
-class FakeBus:
-    """Just what ``Actor`` uses of ``Bus``, in memory: one weights reply, captured puts."""
-
-    def __init__(self, first: Weights):
-        self.topics = Topics("t")
-        self.first = first
-        self.subscriptions: dict[str, _Sub] = {}
-        self.sent: dict[str, list] = collections.defaultdict(list)
-
-    def query(self, key, timeout_s=1.0):
-        return [Received(key, encode(self.first), time.time_ns(), time.time_ns())]
-
-    def subscribe(self, key, capacity=1024, ring=False):
-        return self.subscriptions.setdefault(key, _Sub())
-
-    def publisher(self, key, reliable=True):
-        return _Pub(self.sent[key])
-
-    def serve_many(self, key, replies):
-        self.served = (key, replies)
-
-
 class _TwoVersions(BaseBehaviour):
     """Env 0 switches from version 10 to 11 at its 4th step; env 1 stays on 20."""
     name = "two-versions"

@@ -176,45 +176,6 @@ def test_explore_waits_for_starts_once_it_played_its_seed_share():
 
 
 # ------------------------------------------------------------------------ the actor around a restore
-class Publisher:
-    def __init__(self):
-        self.payloads = []
-
-    def put(self, payload):
-        self.payloads.append(payload)
-        return b"\0" * 8
-
-
-class ActorBus:
-    """What an Actor with the explore behaviour asks of the bus, in one process: the learner's
-    policy on its queryable, start states delivered by hand, every publication kept."""
-
-    def __init__(self, name: str, policy_payload: bytes):
-        self.topics = Topics(name)
-        self.publishers, self.starts = {}, FakeSubscription()
-        self.policy_payload = policy_payload
-
-    def publisher(self, key, reliable=True):
-        return self.publishers.setdefault(key, Publisher())
-
-    def subscribe(self, key, capacity=1024, ring=False, recover=False):
-        return self.starts if key == self.topics.starts() else FakeSubscription()
-
-    def subscribe_dropping(self, key, capacity=16):   # the learner's hold (none here: never held)
-        return FakeSubscription()
-
-    def serve_many(self, key, replies):
-        pass
-
-    def query(self, key, timeout_s=1.0, every_reply=False):
-        if key == self.topics.latest("policy"):
-            return [Received(key, self.policy_payload, 1, 1)]
-        return []
-
-    def sent(self, key) -> list:
-        return [decode(p) for p in self.publishers[key].payloads]
-
-
 @pytest.mark.parametrize("seed_steps_per_env", [75, 72])   # a multiple of chunk_length (25), and not
 def test_a_restore_begins_a_new_episode_also_right_after_a_chunk_boundary(seed_steps_per_env):
     """When the seed share ends on a chunk boundary the open chunk is empty at the restore; the
@@ -225,12 +186,13 @@ def test_a_restore_begins_a_new_episode_also_right_after_a_chunk_boundary(seed_s
     from zforce.common.policy import make_policy
     from zforce.common.weights import to_message
     from zforce.deploy.configs import load
+    from tests.helpers import ActorBus
 
     config = load("debug-mbrl", ["actor.behaviour=explore", f"mbrl.seed_steps={2 * seed_steps_per_env}",
                                  "mbrl.explore_len=10"])
     spec = env_spec(config.env)
     policy = make_policy(spec, config.ppo)
-    bus = ActorBus(config.name, encode(to_message("policy", 0, policy, policy.model_config)))
+    bus = ActorBus(to_message("policy", 0, policy, policy.model_config))
     actor = Actor(config, "a1.0", seed=1, bus=bus)
     for _ in range(200):
         if not actor.behaviour.ready():
@@ -243,13 +205,13 @@ def test_a_restore_begins_a_new_episode_also_right_after_a_chunk_boundary(seed_s
                     qpos=np.stack([env.init_qpos + 0.01 * rng.normal(size=env.model.nq) for _ in range(4)]),
                     qvel=np.stack([env.init_qvel + 0.01 * rng.normal(size=env.model.nv) for _ in range(4)]),
                     sources=[["a0.0", s, 0] for s in range(4)])
-    bus.starts.items.append(Received(bus.topics.starts(), encode(states), 1, 1))
+    bus.subscriptions[bus.topics.starts()].queue.append(Received(bus.topics.starts(), encode(states), 1, 1))
     for _ in range(25):
         actor.step()
-    chunks = bus.sent(bus.topics.traj("a1.0"))
+    chunks = [decode(p) for p in bus.sent[bus.topics.traj("a1.0")]]
     keys = [(c.env_index, c.episode, c.t0) for c in chunks]
     assert len(keys) == len(set(keys)), keys
-    summaries = {(e.env_index, e.episode): e.length for e in bus.sent(bus.topics.episodes("a1.0"))}
+    summaries = {(e.env_index, e.episode): e.length for e in map(decode, bus.sent[bus.topics.episodes("a1.0")])}
     length = actor.pool.envs[0].spec.max_episode_steps   # Reacher-v5: 50
     for index in range(2):
         assert summaries[(index, 0)] == length
