@@ -79,12 +79,11 @@ def exploration_rewards(model: NormalisedModel, chunks: list[TrajectoryChunk], e
     of the model's own loss (learner/elbo.py: ``objective`` at ``iteration``), each chunk run as
     a sequence from its o_0. A trajectory the model explains badly pays more.
 
-    Chunks of one length run as one batch (no padding: the backward LSTM would read the
-    padding into b_t), the lengths in order of first appearance, each batch drawing its noise
-    from ``generator``; so for chunks of one length, ``-sum`` of the rewards over the batch
-    size equals ``objective``'s ELBO + auxiliary loss for the same forward pass (until
-    2026-12-23 the reward was the negative of this, +L: pi_omega was trained towards what the
-    model already explained)."""
+    Chunks of one length run as one batch (unpadded), the lengths in order of first
+    appearance, each batch drawing its noise from ``generator``; so for chunks of one length,
+    the sum of the rewards over the batch size equals ``objective``'s ELBO + auxiliary loss for
+    the same forward pass. Until 2026-12-23 the reward was the negative of that, +L: pi_omega
+    was trained towards what the model already explained."""
     weight = kl_weight(elbo_config, iteration)
     device = model.obs_mean.device
     groups: dict[int, list[int]] = {}
