@@ -27,6 +27,7 @@ prior), ``ppo`` (the runtime's PPO on the task's reward); two ablations of the l
     python bench/mbrl.py --tasks HalfCheetah-v5 --env-steps 30000 --seeds 0
     python bench/mbrl.py --quick                        # debug-mbrl sizes on Reacher-v5, seed 0
     python bench/mbrl.py --table a.json b.json          # the README's table of saved lines, merged
+    python bench/mbrl.py --replay-share RUN_DIR         # real steps per replay window, both weightings
 
 Beside the model updates, the ratio as run (updates per chunk taken, ``updates_per_chunk``) and
 what the learner still owed at the end (``updates_owed``): the learner holds the preset's
@@ -217,6 +218,24 @@ def table(paths: list[str]) -> str:
     return "\n".join(out)
 
 
+def replay_share(run_dir: Path, seq_len: int = 50, windows: int = 4000) -> dict:
+    """A run's logged chunks into one ReplayBuffer, then ``windows`` replayed windows of
+    ``seq_len`` under each ``mbrl.replay_weighting``: the real (unpadded) steps a window holds."""
+    from zforce.common.protocol import decode
+    from zforce.common.topics import Topics
+    from zforce.learner.replay import ReplayBuffer
+
+    name = json.loads((run_dir / "config.json").read_text())["name"]
+    buffer = ReplayBuffer(10**9)
+    for message in read_log(sorted(run_dir.glob("log-*.mcap")), topics=[Topics(name).traj()]):
+        buffer.add(decode(message.payload), trained=True)
+    out = {"run": str(run_dir), "buffer_steps": buffer.steps, "seq_len": seq_len, "windows": windows}
+    for weighting in ("steps", "windows"):
+        window = buffer.sample(windows, seq_len, np.random.default_rng(0), weighting=weighting)
+        out[f"real_steps_per_window_{weighting}"] = float(window.mask.sum(1).mean())
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="debug-mbrl sizes on Reacher-v5, 6k steps, seed 0")
@@ -230,7 +249,13 @@ def main() -> None:
     parser.add_argument("--json", default="", help="also write the result line here")
     parser.add_argument("--table", nargs="+", default=[], help="print the README table of saved result lines "
                                                              "(one or several files) and exit")
+    parser.add_argument("--replay-share", type=Path, metavar="RUN_DIR",
+                        help="print the real steps per replay window of a run's logged chunks under both "
+                             "replay weightings, and exit")
     args = parser.parse_args()
+    if args.replay_share:
+        emit(replay_share(args.replay_share))
+        return
     if args.table:
         print(table(args.table))
         return
