@@ -184,6 +184,9 @@ class Intake:
         self.received_chunks = 0
         self.counts = collections.Counter()
         self._stale_checked_version = -1
+        # What earlier incarnations of this run's learner booked (a restored checkpoint's):
+        # a copy of one of those chunks is a duplicate too (resume_after).
+        self.before = Booked()
 
     def offer(self, payload: bytes, current_version: int, key: str | None = None,
               attachment_error: str = "") -> TrajectoryChunk | None:
@@ -220,9 +223,19 @@ class Intake:
             # PPO's ratio needs the behaviour's log-probabilities (a random actor's
             # chunks have none): refused and counted, not queued.
             raise ProtocolError("missing_logp", f"{message.behaviour} chunk without logp; PPO needs it")
-        if message.seq in self.ledger.seen.get(message.actor, ()):
+        if message.seq in self.ledger.seen.get(message.actor, ()) or (message.actor, message.seq) in self.before:
             raise ProtocolError("duplicate", f"{message.actor} seq {message.seq}")
         return message
+
+    def resume_after(self, booked: Booked) -> None:
+        """Take as booked what a restored checkpoint booked: a later copy of any of those chunks
+        is refused as a duplicate. A resumed learner joins late, so the actors' publisher
+        history replays their recent chunks to it, and those at or below the checkpoint's
+        ``last_seq`` are in no ``seen`` set (the log's copies are skipped, not read, and the
+        log may lack one). The spans above ``last_seq`` are marked seen as well, for the gap
+        bookkeeping that starts from ``seen`` (learner/refill.py)."""
+        self.before = booked
+        self.ledger.seen_before(booked)
 
     def validate(self, payload: bytes, key: str | None = None, attachment_error: str = "") -> TrajectoryChunk | None:
         """The checks of :meth:`offer` without its queue (for a method that keeps its own, as

@@ -98,7 +98,7 @@ class PPOMethod(Method):
         log.info("resumed from checkpoint version %d (%d updates); publishing as version %d",
                  self.resumed_from, self.updates, self.version)
         self.recover_from_log(self.booked_before)
-        self.intake.ledger.seen_before(self.booked_before)
+        self.intake.resume_after(self.booked_before)
 
     @property
     def resolved_before(self) -> dict[str, int]:

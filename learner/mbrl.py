@@ -486,7 +486,7 @@ class MBRLMethod(Method):
         # The received counts are the checkpoint's: what the rebuild books below adds to them,
         # the chunks it had booked already only refill the buffer.
         self.rebuild_from_log(self.booked_before, frozenset(tuple(pair) for pair in meta.get("ppo_queue", [])))
-        self.intake.ledger.seen_before(self.booked_before)  # after the rebuild: it marks what it finds
+        self.intake.resume_after(self.booked_before)  # after the rebuild, whose checks would refuse them
 
     def rebuild_from_log(self, booked: Booked, ppo_queued: frozenset[tuple[str, int]] = frozenset()) -> int:
         """Refill the replay buffer from the run's MCAP log (run_dir/log-*.mcap).

@@ -217,3 +217,30 @@ def test_learner_resumes_optimizer_and_version(tmp_path):
     again = _ppo(tmp_path, resume=True)
     assert again.version == 7 and again.updates == 3
     assert [again.intake.behind(7, v) for v in (0, 1, 3, 4, 6, 7)] == [3, 2, 2, 2, 0, 0]
+
+
+def test_a_resumed_learner_refuses_a_live_copy_of_a_chunk_its_checkpoint_booked(tmp_path):
+    """A resumed learner is a late joiner: the actors' publisher history replays their recent
+    chunks to it, some of them booked (trained on) before the checkpoint. Such a copy is a
+    duplicate, not a second update's data, whether or not the log holds the chunk."""
+    learner = _ppo(tmp_path)
+    obs_dim, act_dim = learner.spec.obs_shape[0], learner.spec.act_shape[0]
+
+    def chunk_of(seq):
+        chunk = make_chunk(seq, steps=25, version=learner.version)
+        chunk.env_id = "Reacher-v5"
+        chunk.obs = np.random.default_rng(seq).normal(size=(26, obs_dim)).astype(np.float32)
+        chunk.actions = np.zeros((25, act_dim), np.float32)
+        return chunk
+
+    for seq in range(4):
+        learner.intake.offer(encode(chunk_of(seq)), learner.version)
+    assert learner.train_step() is not None
+    _publish(learner, tmp_path)
+    _checkpoint(learner, tmp_path)
+    resumed = _ppo(tmp_path, resume=True)   # no log: the copies come live only
+    assert resumed.resolved_before == {"a0.0": 3}
+    for seq in range(4):
+        assert resumed.intake.offer(encode(chunk_of(seq)), resumed.version) is None
+    assert resumed.intake.rejected["duplicate"] == 4 and resumed.intake.queued_steps == 0
+    assert resumed.intake.offer(encode(chunk_of(4)), resumed.version) is not None  # the next one is new

@@ -659,3 +659,25 @@ def test_pi_omega_waits_for_the_model_and_explore_chunks_without_logp_train_the_
     assert method.ppo_updates == 1 and method.policy_version == 1 and not method.ppo_queue
     assert method.intake.counts["ppo_steps"] == 50
     assert method.ledger.to_json()["e0.0"]["consumed"] == [c.seq for c in explore[:6]]
+
+
+def test_mbrl_resume_refuses_a_live_copy_of_a_booked_chunk_the_log_lacks(tmp_path, rollout):
+    """The publisher history replays recent chunks to a resumed learner; one its checkpoint had
+    booked is a duplicate even where the recorder never logged it (the rebuild cannot mark it)."""
+    from zforce.common.recording import RunLog
+    from zforce.learner.shell import open_method, write_checkpoint
+
+    config = mbrl_config()
+    RunLog(tmp_path).close()   # the recorder logged nothing
+    first = MBRLMethod(config, tmp_path)
+    half = len(rollout) // 2
+    feed(first, config, rollout[:half])
+    write_checkpoint(first, tmp_path / "checkpoints", keep=3)
+    resumed = open_method(MBRLMethod, config, tmp_path, resume=True)
+    assert resumed.intake.counts["replay_rebuilt_chunks"] == 0
+    for chunk in rollout[:half]:
+        assert resumed.offer(encode(chunk), key=key_of(config, chunk)) is None
+    assert resumed.intake.rejected["duplicate"] == half and len(resumed.replay) == 0
+    assert resumed.intake.received_chunks == half   # the checkpoint's count, not doubled
+    fresh = rollout[half]
+    assert resumed.offer(encode(fresh), key=key_of(config, fresh)) is not None
