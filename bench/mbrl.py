@@ -21,13 +21,17 @@ sequential prior, the paper), ``latent-cem`` (4 rounds of CEM, same rollout budg
 the last 50 real steps only, the windows the model trains on; ``planner.context``), ``action`` (shooting over actions, z from the
 prior), ``ppo`` (the runtime's PPO on the task's reward); two ablations of the latent planner's loop:
 ``latent-replay-windows`` (replay uniform over windows, ``mbrl.replay_weighting``) and
-``latent-reward-plus-elbo`` (the exploration reward's sign flipped, ``mbrl.reward_scale = -1``).
+``latent-reward-plus-elbo`` (the exploration reward's sign flipped, ``mbrl.reward_scale = -1``);
+and ``latent-h5`` (plans of T = 5 steps executed whole, k = 5: the same model compute per env
+step; its reward per step reads the last 100 segments, 500 steps against 1,900, and its gap is
+over 5-step segments). These three run only when named.
 
     python bench/mbrl.py                                # both tasks, 5 variants, seeds 0 1 2, 20k steps
     python bench/mbrl.py --tasks HalfCheetah-v5 --env-steps 30000 --seeds 0
     python bench/mbrl.py --quick                        # debug-mbrl sizes on Reacher-v5, seed 0
     python bench/mbrl.py --table a.json b.json          # the README's table of saved lines, merged
     python bench/mbrl.py --replay-share RUN_DIR         # real steps per replay window, both weightings
+    python bench/mbrl.py --last-steps RUN_DIR...        # reward per step of the MPC actors' last N steps
 
 Beside the model updates, the ratio as run (updates per chunk taken, ``updates_per_chunk``) and
 what the learner still owed at the end (``updates_owed``): the learner holds the preset's
@@ -71,9 +75,12 @@ VARIANTS = {
     # (uniform over windows), and the exploration reward's sign before them (+L)
     "latent-replay-windows": ["mbrl.replay_weighting=\"windows\""],
     "latent-reward-plus-elbo": ["mbrl.reward_scale=-1"],
+    # plans of 5 steps, each executed whole: the horizon over which bench/plan_ranking.py found
+    # the model still ranking candidates; the same model compute per env step (m T / k)
+    "latent-h5": ["planner.horizon=5", "planner.execute=5"],
     "ppo": None,
 }
-ABLATIONS = ("latent-replay-windows", "latent-reward-plus-elbo")   # run only when named
+ABLATIONS = ("latent-replay-windows", "latent-reward-plus-elbo", "latent-h5")   # run only when named
 
 
 def episodes(run_dir: Path) -> list[dict]:
@@ -236,6 +243,31 @@ def replay_share(run_dir: Path, seq_len: int = 50, windows: int = 4000) -> dict:
     return out
 
 
+def last_steps_score(run_dirs: list[Path], windows: list[int]) -> dict:
+    """Per run, the real reward per env step of the MPC actors' last N steps, for each N of
+    ``windows``, from the chunks in the run's log (in the order the recorder logged them): one
+    window for runs whose scores (``mpc/segment_real_return``, the last 100 segments) cover
+    different numbers of steps, as plans of other lengths k do. Also the run's finished MPC
+    episodes' return per step."""
+    from zforce.common.protocol import decode
+
+    out = {}
+    for run_dir in run_dirs:
+        chunks = []
+        for message in read_log(sorted(run_dir.glob("log-*.mcap")), topics=["zforce/*/traj/*"]):
+            chunk = decode(message.payload)
+            if chunk.behaviour == "mpc":
+                chunks.append((message.log_time_ns, chunk.rewards))
+        rewards = np.concatenate([r for _, r in sorted(chunks, key=lambda c: c[0])]) if chunks else np.zeros(0)
+        played = [e for e in episodes(run_dir) if e["behaviour"] == "mpc"]
+        out[str(run_dir)] = {
+            "mpc_steps": len(rewards),
+            **{f"last_{n}": float(rewards[-n:].mean()) if len(rewards) >= n else None for n in windows},
+            "episodes_reward_per_step": float(sum(e["return"] for e in played) / sum(e["length"] for e in played))
+            if played else None}
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="debug-mbrl sizes on Reacher-v5, 6k steps, seed 0")
@@ -252,7 +284,13 @@ def main() -> None:
     parser.add_argument("--replay-share", type=Path, metavar="RUN_DIR",
                         help="print the real steps per replay window of a run's logged chunks under both "
                              "replay weightings, and exit")
+    parser.add_argument("--last-steps", type=Path, nargs="+", metavar="RUN_DIR",
+                        help="print each run's real reward per step over its MPC actors' last 500, 1,900 "
+                             "and 3,800 env steps (from its log), and exit")
     args = parser.parse_args()
+    if args.last_steps:
+        emit(last_steps_score(args.last_steps, [500, 1900, 3800]))
+        return
     if args.replay_share:
         emit(replay_share(args.replay_share))
         return
