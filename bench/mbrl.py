@@ -24,7 +24,11 @@ prior), ``ppo`` (the runtime's PPO on the task's reward); two ablations of the l
 ``latent-reward-plus-elbo`` (the exploration reward's sign flipped, ``mbrl.reward_scale = -1``);
 and ``latent-h5`` (plans of T = 5 steps executed whole, k = 5: the same model compute per env
 step; its reward per step reads the last 100 segments, 500 steps against 1,900, and its gap is
-over 5-step segments). These three run only when named.
+over 5-step segments); ``latent-h10`` (the same with T = k = 10); ``latent-k5`` (T = 20 as the
+paper, replanned every 5 steps: 4x the model compute per env step); ``latent-kl1`` (the KL weight at 1 from the first update,
+``elbo.kl_start = 1``, where the default's warm-up reaches 1 only after 1,600 updates, about
+a run's whole budget: a prior held closer to the posterior); ``latent-kl-fast`` (the warm-up 4x as
+fast, ``elbo.kl_step = 0.002``: 1 at update 400). These seven run only when named.
 
     python bench/mbrl.py                                # both tasks, 5 variants, seeds 0 1 2, 20k steps
     python bench/mbrl.py --tasks HalfCheetah-v5 --env-steps 30000 --seeds 0
@@ -32,6 +36,7 @@ over 5-step segments). These three run only when named.
     python bench/mbrl.py --table a.json b.json          # the README's table of saved lines, merged
     python bench/mbrl.py --replay-share RUN_DIR         # real steps per replay window, both weightings
     python bench/mbrl.py --last-steps RUN_DIR...        # reward per step of the MPC actors' last N steps
+    python bench/mbrl.py --last-steps-table JSON...     # the README table of those result files
 
 Beside the model updates, the ratio as run (updates per chunk taken, ``updates_per_chunk``) and
 what the learner still owed at the end (``updates_owed``): the learner holds the preset's
@@ -78,9 +83,22 @@ VARIANTS = {
     # plans of 5 steps, each executed whole: the horizon over which bench/plan_ranking.py found
     # the model still ranking candidates; the same model compute per env step (m T / k)
     "latent-h5": ["planner.horizon=5", "planner.execute=5"],
+    # between the two: plans of 10 steps executed whole (the same compute per env step again)
+    "latent-h10": ["planner.horizon=10", "planner.execute=10"],
+    # the paper's horizon, replanned as often as latent-h5: which of the two buys what h5 earns
+    # (4x the model compute per env step)
+    "latent-k5": ["planner.execute=5"],
+    # the KL weight at 1 from update 0 (the default warm-up, 0.2 + 0.0005 i, reaches 1 at
+    # i = 1,600, about all a 20k-step run makes): does a tighter prior shrink the spread z puts
+    # on one action sequence's predicted return (bench/plan_ranking.py), and rank better
+    "latent-kl1": ["elbo.kl_start=1.0"],
+    # the warm-up 4x as fast (0.2 + 0.002 i: 1 at update 400): is latent-kl1's collapse of the
+    # posterior the weight at the start, before z is used, or the weight at 1 itself
+    "latent-kl-fast": ["elbo.kl_step=0.002"],
     "ppo": None,
 }
-ABLATIONS = ("latent-replay-windows", "latent-reward-plus-elbo", "latent-h5")   # run only when named
+ABLATIONS = ("latent-replay-windows", "latent-reward-plus-elbo", "latent-h5", "latent-k5",
+             "latent-h10", "latent-kl1", "latent-kl-fast")   # run only when named
 
 
 def episodes(run_dir: Path) -> list[dict]:
@@ -250,6 +268,7 @@ def last_steps_score(run_dirs: list[Path], windows: list[int]) -> dict:
     different numbers of steps, as plans of other lengths k do. Also the run's finished MPC
     episodes' return per step."""
     from zforce.common.protocol import decode
+    from zforce.planner.rewards import HalfCheetahReward
 
     out = {}
     for run_dir in run_dirs:
@@ -257,15 +276,68 @@ def last_steps_score(run_dirs: list[Path], windows: list[int]) -> dict:
         for message in read_log(sorted(run_dir.glob("log-*.mcap")), topics=["zforce/*/traj/*"]):
             chunk = decode(message.payload)
             if chunk.behaviour == "mpc":
-                chunks.append((message.log_time_ns, chunk.rewards))
-        rewards = np.concatenate([r for _, r in sorted(chunks, key=lambda c: c[0])]) if chunks else np.zeros(0)
+                chunks.append((message.log_time_ns, chunk.rewards, chunk.actions, chunk.env_id))
+        chunks.sort(key=lambda c: c[0])
+        rewards = np.concatenate([c[1] for c in chunks]) if chunks else np.zeros(0)
+        split = {}
+        if chunks and all(c[3].startswith("HalfCheetah") for c in chunks):
+            # HalfCheetah's reward is forward velocity - 0.1 |a|^2 with a as the env clips it: so
+            # the control cost is read off the recorded actions, and forward = reward + cost
+            # (a planner that stands still earns about 0, above a random policy's -0.235).
+            actions = np.clip(np.concatenate([c[2] for c in chunks]), -1.0, 1.0)
+            cost = HalfCheetahReward.CTRL_COST * (actions.astype(np.float64) ** 2).sum(-1)
+            for n in windows:
+                if len(rewards) >= n:
+                    split[f"last_{n}_ctrl_cost"] = float(cost[-n:].mean())
+                    split[f"last_{n}_forward"] = float((rewards[-n:] + cost[-n:]).mean())
         played = [e for e in episodes(run_dir) if e["behaviour"] == "mpc"]
         out[str(run_dir)] = {
             "mpc_steps": len(rewards),
             **{f"last_{n}": float(rewards[-n:].mean()) if len(rewards) >= n else None for n in windows},
+            **split,
             "episodes_reward_per_step": float(sum(e["return"] for e in played) / sum(e["length"] for e in played))
             if played else None}
     return out
+
+
+def last_steps_table(paths: list[str]) -> str:
+    """The README's table of ``--last-steps`` result files (one or several): a row per variant
+    (read off each run directory's name, ``<task>-<variant>-s<seed>``, in the files' order), each
+    window's mean ± std over the seeds that cover it and the per-seed figures ("–" where no
+    run has that many MPC steps or finished an episode), and the random policy's per step."""
+    runs: dict = {}
+    for path in paths:
+        runs.update(json.loads(Path(path).read_text()))
+    variants: dict = {}
+    for run_dir, row in runs.items():
+        task, _, rest = Path(run_dir).name.partition("-v")
+        variant = rest.split("-", 1)[1].rsplit("-s", 1)[0]
+        variants.setdefault((f"{task}-v{rest.split('-', 1)[0]}", variant), []).append(row)
+
+    def cell(rows: list[dict], key: str) -> str:
+        values = [r[key] for r in rows if r[key] is not None]
+        if not values:
+            return "–"
+        spread = f" ± {statistics.stdev(values):.3f}" if len(values) > 1 else ""
+        return f"**{statistics.mean(values):+.3f}{spread}** (" + " / ".join(f"{v:+.3f}" for v in values) + ")"
+
+    keys = [("last_500", "last 500 MPC steps"), ("last_1900", "last 1,900"), ("last_3800", "last 3,800"),
+            ("episodes_reward_per_step", "finished episodes")]
+    def split(rows: list[dict]) -> str:
+        """The last 500 steps' reward as forward reward / control cost (HalfCheetah), per seed."""
+        pairs = [(r["last_500_forward"], r["last_500_ctrl_cost"]) for r in rows if r.get("last_500_forward") is not None]
+        return " / ".join(f"{f:+.3f}, {c:.3f}" for f, c in pairs) if pairs else "–"
+
+    out = ["| variant | MPC steps a run | " + " | ".join(name for _, name in keys)
+           + " | last 500: forward reward, control cost (per seed) |",
+           "|---|---|" + "---|" * (len(keys) + 1)]
+    for (_, variant), rows in variants.items():
+        steps = [r["mpc_steps"] for r in rows]
+        out.append(f"| {variant} | {min(steps):,}–{max(steps):,} | " + " | ".join(cell(rows, k) for k, _ in keys)
+                   + f" | {split(rows)} |")
+    for task in dict.fromkeys(task for task, _ in variants):
+        out.append(f"| uniform-random policy ({task}) | |" + " |" * (len(keys) - 1) + f" {random_reward_per_step(task):+.3f} | |")
+    return "\n".join(out)
 
 
 def main() -> None:
@@ -287,7 +359,12 @@ def main() -> None:
     parser.add_argument("--last-steps", type=Path, nargs="+", metavar="RUN_DIR",
                         help="print each run's real reward per step over its MPC actors' last 500, 1,900 "
                              "and 3,800 env steps (from its log), and exit")
+    parser.add_argument("--last-steps-table", nargs="+", default=[], metavar="JSON",
+                        help="print the README table of saved --last-steps result files and exit")
     args = parser.parse_args()
+    if args.last_steps_table:
+        print(last_steps_table(args.last_steps_table))
+        return
     if args.last_steps:
         emit(last_steps_score(args.last_steps, [500, 1900, 3800]))
         return
