@@ -28,7 +28,8 @@ over 5-step segments); ``latent-h10`` (the same with T = k = 10); ``latent-k5`` 
 paper, replanned every 5 steps: 4x the model compute per env step); ``latent-kl1`` (the KL weight at 1 from the first update,
 ``elbo.kl_start = 1``, where the default's warm-up reaches 1 only after 1,600 updates, about
 a run's whole budget: a prior held closer to the posterior); ``latent-kl-fast`` (the warm-up 4x as
-fast, ``elbo.kl_step = 0.002``: 1 at update 400). These seven run only when named.
+fast, ``elbo.kl_step = 0.002``: 1 at update 400); ``action-kl-fast`` (action-space MPC on that
+warm-up). These eight run only when named.
 
     python bench/mbrl.py                                # both tasks, 5 variants, seeds 0 1 2, 20k steps
     python bench/mbrl.py --tasks HalfCheetah-v5 --env-steps 30000 --seeds 0
@@ -95,10 +96,13 @@ VARIANTS = {
     # the warm-up 4x as fast (0.2 + 0.002 i: 1 at update 400): is latent-kl1's collapse of the
     # posterior the weight at the start, before z is used, or the weight at 1 itself
     "latent-kl-fast": ["elbo.kl_step=0.002"],
+    # the action-space baseline on the same faster warm-up: does the paper's ordering (latent
+    # above action space) hold once the latent planner is above random
+    "action-kl-fast": ["planner.space=\"action\"", "elbo.kl_step=0.002"],
     "ppo": None,
 }
 ABLATIONS = ("latent-replay-windows", "latent-reward-plus-elbo", "latent-h5", "latent-k5",
-             "latent-h10", "latent-kl1", "latent-kl-fast")   # run only when named
+             "latent-h10", "latent-kl1", "latent-kl-fast", "action-kl-fast")   # run only when named
 
 
 def episodes(run_dir: Path) -> list[dict]:
