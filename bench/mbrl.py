@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import shutil
 import statistics
 import subprocess
@@ -314,9 +315,9 @@ def last_steps_table(paths: list[str]) -> str:
         runs.update(json.loads(Path(path).read_text()))
     variants: dict = {}
     for run_dir, row in runs.items():
-        task, _, rest = Path(run_dir).name.partition("-v")
-        variant = rest.split("-", 1)[1].rsplit("-s", 1)[0]
-        variants.setdefault((f"{task}-v{rest.split('-', 1)[0]}", variant), []).append(row)
+        # run_one's name: f"{task}-{variant}-s{seed}", the task ending in its version (-v5)
+        task, variant = re.fullmatch(r"(.+?-v\d+)-(.+)-s\d+", Path(run_dir).name).groups()
+        variants.setdefault((task, variant), []).append(row)
 
     def cell(rows: list[dict], key: str) -> str:
         values = [r[key] for r in rows if r[key] is not None]
@@ -327,6 +328,7 @@ def last_steps_table(paths: list[str]) -> str:
 
     keys = [("last_500", "last 500 MPC steps"), ("last_1900", "last 1,900"), ("last_3800", "last 3,800"),
             ("episodes_reward_per_step", "finished episodes")]
+
     def split(rows: list[dict]) -> str:
         """The last 500 steps' reward as forward reward / control cost (HalfCheetah), per seed."""
         pairs = [(r["last_500_forward"], r["last_500_ctrl_cost"]) for r in rows if r.get("last_500_forward") is not None]

@@ -60,16 +60,6 @@ def spearman(a: np.ndarray, b: np.ndarray) -> float:
     return float((ra * rb).sum() / denom) if denom > 0 else 0.0
 
 
-def load_model(run_dir: Path):
-    from zforce.common.imitation import NormalisedModel
-    from zforce.common.weights import load_checkpoint
-
-    meta, states = load_checkpoint(run_dir / "checkpoints", "model")
-    model = NormalisedModel.from_config(meta["model_config"])
-    model.load_state_dict(states["model"])
-    return model.eval(), meta
-
-
 class Probe:
     """The run's model, planner and env; one real env for the MPC episode, ``evaluate`` for the probes."""
 
@@ -78,11 +68,12 @@ class Probe:
         import torch
 
         from zforce.common.config import RunConfig, from_dict
+        from zforce.deploy.rollout import load_model
         from zforce.planner import Planner, task_reward
 
         self.torch = torch
         self.config = from_dict(RunConfig, json.loads((run_dir / "config.json").read_text()))
-        self.model, self.meta = load_model(run_dir)
+        self.model, self.meta = load_model(str(run_dir / "checkpoints"))
         env_id = self.config.env.id
         self.env = gym.make(env_id)
         self.probes = [gym.make(env_id) for _ in range(evaluate)]
