@@ -215,8 +215,10 @@ class PlannerConfig:
     # as the model is trained on windows (mbrl.seq_len) that start from the initial state.
     context: int = 0
     # task: the environment's reward written as a function of predicted observations
-    # (planner/rewards.py); learned: the model's reward head (model.reward_head = true).
-    reward: str = choice("task", "learned", doc="what scores a candidate")
+    # (planner/rewards.py); learned: the model's reward head (model.reward_head = true);
+    # shaped: the wheeled tasks' reward plus potential-based shaping toward the current goal
+    # (beyond the paper: its sparse reward lies beyond a plan's horizon).
+    reward: str = choice("task", "learned", "shaped", doc="what scores a candidate")
     # auto: bf16 where the device multiplies in bf16 natively (AMX, AVX512-BF16, CUDA), else
     # fp32 (common/precision.py: elsewhere a bf16 matmul runs 100x slower than fp32).
     precision: str = choice(*PRECISIONS, doc="the rollout's matmul precision")
@@ -421,6 +423,8 @@ class RunConfig:
              f"each one of {', '.join(behaviours)}"),
             (self.planner.reward != "learned" or self.model.reward_head, "planner.reward",
              "'learned' scores with the model's reward head: set model.reward_head = true"),
+            (self.planner.reward != "shaped" or self.env.id.startswith("zforce/WheeledGoals"), "planner.reward",
+             f"'shaped' is defined for the wheeled tasks (zforce/WheeledGoals*), not env.id {self.env.id!r}"),
             (self.learner.method in ("ppo", "mbrl") or bool(self.imitate.dataset), "imitate.dataset",
              f"learner.method {self.learner.method!r} trains from a dataset: set imitate.dataset"),
             (self.imitate.batch_size >= 1 and self.imitate.iterations >= 1 and self.imitate.publish_every >= 1,

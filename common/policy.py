@@ -77,10 +77,18 @@ class _MLPPolicy(nn.Module):
 
 
 class GaussianPolicy(_MLPPolicy):
-    """pi(a | o) = N(mu(o), diag(exp(log_std))^2), V(o) from a separate MLP."""
+    """pi(a | o) = N(mid + half mu(o), diag(half exp(log_std))^2), V(o) from a separate MLP.
+
+    ``act_bounds`` (low, high): the env's action box. The network's mu and log_std live in the
+    box scaled to [-1, 1] (mid, half: its centre and half-width per dimension), so that an
+    untrained policy explores the whole box, not a unit ball inside it: the wheeled task's wheel
+    speeds span +-20, where a unit Gaussian drove the car at a twentieth of its speed and no
+    exploration ever reached a goal. For the MuJoCo boxes of [-1, 1] (and without bounds, or with
+    infinite ones) it is the plain Gaussian. Actions are sampled, recorded and evaluated in the
+    env's units; the scale only adds log(half) to log pi, which PPO's ratio cancels."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: list[int], init_log_std: float = 0.0,
-                 obs_clip: float = 10.0, obs_shape=None):
+                 obs_clip: float = 10.0, obs_shape=None, act_bounds=None):
         super().__init__()
         self.model_config = {"kind": "gaussian_mlp", "obs_dim": obs_dim, "act_dim": act_dim,
                              "hidden": list(hidden), "init_log_std": init_log_std, "obs_clip": obs_clip}
@@ -91,24 +99,32 @@ class GaussianPolicy(_MLPPolicy):
         self._register_obs_stats(obs_dim, obs_shape)
         if obs_shape is not None:
             self.model_config["obs_shape"] = list(self.obs_shape)
+        mid, half = _box(act_bounds, act_dim)
+        # Not in the state dict: the box travels in the config (``act_bounds``), so the weights
+        # and the checkpoints of [-1, 1] policies are as before.
+        self.register_buffer("act_mid", torch.as_tensor(mid, dtype=torch.float32), persistent=False)
+        self.register_buffer("act_half", torch.as_tensor(half, dtype=torch.float32), persistent=False)
+        if act_bounds is not None and not (np.all(mid == 0) and np.all(half == 1)):
+            # only where it changes anything: a [-1, 1] policy's config is as before
+            self.model_config["act_bounds"] = [(mid - half).tolist(), (mid + half).tolist()]
 
     @classmethod
     def from_config(cls, config: dict) -> "GaussianPolicy":
         if config.get("kind") != "gaussian_mlp":
             raise ValueError(f"weights are for model kind {config.get('kind')!r}, not gaussian_mlp")
         return cls(config["obs_dim"], config["act_dim"], config["hidden"], config["init_log_std"],
-                   config["obs_clip"], config.get("obs_shape"))
+                   config["obs_clip"], config.get("obs_shape"), config.get("act_bounds"))
 
     def distribution(self, obs: torch.Tensor) -> torch.distributions.Normal:
-        mean = self.mean_net(self.normalize(obs))
-        return torch.distributions.Normal(mean, self.log_std.exp().expand_as(mean))
+        mean = self.act_mid + self.act_half * self.mean_net(self.normalize(obs))
+        return torch.distributions.Normal(mean, (self.act_half * self.log_std.exp()).expand_as(mean))
 
     def evaluate(self, obs: torch.Tensor, actions: torch.Tensor):
         """(log pi(a|o), entropy, V(o)) for training; the Gaussian written out, which is
         faster than ``torch.distributions`` for small batches."""
         normed = self.normalize(obs)
-        mean = self.mean_net(normed)
-        log_std = self.log_std
+        mean = self.act_mid + self.act_half * self.mean_net(normed)
+        log_std = self.log_std + self.act_half.log()
         z = (actions - mean) * torch.exp(-log_std)
         logp = (-0.5 * z.square() - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
         entropy = (log_std + 0.5 * (1.0 + math.log(2 * math.pi))).sum()
@@ -181,12 +197,29 @@ Policy = GaussianPolicy | CategoricalPolicy
 
 def make_policy(spec, config) -> Policy:
     """The PPO policy for an env (common/envs.EnvSpec: the state observation's size and the
-    action space) with the sizes of ``config`` (PPOConfig)."""
+    action space, whose box the Gaussian policy is scaled to) with the sizes of ``config`` (PPOConfig)."""
     obs_dim = int(np.prod(spec.state_shape))
     shape = None if len(spec.state_shape) == 1 else spec.state_shape  # vectors: the configs as before
     if spec.discrete:
         return CategoricalPolicy(obs_dim, spec.act_n, config.hidden, config.obs_clip, shape)
-    return GaussianPolicy(obs_dim, spec.act_dim, config.hidden, config.init_log_std, config.obs_clip, shape)
+    return GaussianPolicy(obs_dim, spec.act_dim, config.hidden, config.init_log_std, config.obs_clip, shape,
+                          act_bounds=(spec.act_low, spec.act_high))
+
+
+def _box(bounds, act_dim: int) -> tuple[np.ndarray, np.ndarray]:
+    """(mid, half) per action dimension of the box ``bounds`` = (low, high); (0, 1) where a
+    bound is missing or infinite. A box that is not (act_dim,) or has low >= high is a ValueError."""
+    mid, half = np.zeros(act_dim), np.ones(act_dim)
+    if bounds is None:
+        return mid, half
+    low, high = (np.asarray(b, np.float64).reshape(-1) for b in bounds)
+    if low.shape != (act_dim,) or high.shape != (act_dim,):
+        raise ValueError(f"action bounds of shapes {low.shape}, {high.shape} for {act_dim} action dimensions")
+    finite = np.isfinite(low) & np.isfinite(high)
+    if np.any(finite & ~(high > low)):
+        raise ValueError(f"action bounds with low >= high: {low.tolist()}, {high.tolist()}")
+    mid[finite], half[finite] = (low[finite] + high[finite]) / 2, (high[finite] - low[finite]) / 2
+    return mid, half
 
 
 def policy_from_config(config: dict) -> Policy:

@@ -42,6 +42,21 @@ def goal_step(xy, index, goals):
     return reward * 1.0, index + reached * 1
 
 
+GOAL_VALUE = 6.0  # metres of potential a reached goal is worth: more than the pen's diagonal (4 sqrt 2)
+
+
+def goal_potential(xy, index, goals):
+    """A shaping potential of the goal logic's state, batched like :func:`goal_step`:
+    ``GOAL_VALUE`` x goals reached - the distance to the current goal (0 once every goal is
+    reached). Reaching a goal raises it (by at least GOAL_VALUE - the pen's diagonal), and
+    between goals it rises as the car nears the current one: planner/rewards.py's shaped reward
+    adds its steps, Phi(after) - Phi(before), to the task's."""
+    count = goals.shape[0]
+    safe = index.clip(0, count - 1) if hasattr(index, "clip") else min(max(index, 0), count - 1)
+    distance = (((xy - goals[safe]) ** 2).sum(-1)) ** 0.5
+    return GOAL_VALUE * index - distance * (index < count)
+
+
 # ------------------------------------------------------------------------------ the environment
 ENV_ID = "zforce/WheeledGoals-v0"
 MAX_EPISODE_STEPS = 950        # SeCTAR's MPC episode: 50 segments of 19 steps

@@ -15,7 +15,8 @@ API::
   observations; everything in and out is in real units.
 - ``recurrent`` (h, c), each (N, H): the real state after the real observations so far.
 - ``reward_state`` (N, ...): ``reward.initial_state(N, **env_facts)`` (the wheeled task's
-  ``goal_index=array``); the planner repeats each env's row over its candidates.
+  ``goal_index=array``; its shaped reward, ``shaped_reward(env_id, goals)``, also ``obs=``
+  the current observations); the planner repeats each env's row over its candidates.
 - ``reward=None`` with ``config.reward = "learned"``: the model's reward head
   (``learned_reward()``); ``action_bounds`` (low, high): the env's action box (space = action).
 - ``Plan`` (float32 tensors on the planner's device): ``latents`` (N, k, Z) the best candidate's
@@ -32,9 +33,9 @@ one).
 """
 
 from zforce.planner.planner import Plan, Planner
-from zforce.planner.rewards import Reward, learned_reward, require_task_reward, task_reward
+from zforce.planner.rewards import Reward, learned_reward, require_task_reward, shaped_reward, task_reward
 from zforce.planner import kernels
 from zforce.planner.rollout import FusedRollout, macs_per_plan, macs_per_step
 
-__all__ = ["Plan", "Planner", "Reward", "task_reward", "require_task_reward", "learned_reward",
+__all__ = ["Plan", "Planner", "Reward", "task_reward", "require_task_reward", "learned_reward", "shaped_reward",
            "FusedRollout", "macs_per_plan", "macs_per_step", "kernels"]

@@ -14,9 +14,10 @@ root's x velocity qvel[0] at the end of the step, its closest stand-in (the test
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
-from zforce.common.wheeled import goal_step
+from zforce.common.wheeled import goal_potential, goal_step
 
 
 class Reward:
@@ -29,6 +30,14 @@ class Reward:
 
     def step(self, obs: torch.Tensor, action: torch.Tensor, state):
         raise NotImplementedError
+
+    def potential(self, obs: np.ndarray, **env_facts) -> np.ndarray | None:
+        """Phi of N real states (obs (N, D), the facts as for ``initial_state``) when this reward
+        adds potential-based shaping to the task's (a plan's score is then its task reward plus
+        Phi(end) - Phi(start)); None, the default: no shaping. The MPC behaviour adds the same
+        terms to the real steps, so that a plan's predicted score is checked against the real
+        one in the same units."""
+        return None
 
 
 class HalfCheetahReward(Reward):
@@ -82,6 +91,42 @@ class WheeledReward(Reward):
         return reward.to(obs.dtype), index
 
 
+class WheeledShapedReward(WheeledReward):
+    """The wheeled task's reward plus potential-based shaping toward the current goal (Ng, Harada
+    and Russell, 1999): r_t + Phi(s_t) - Phi(s_{t-1}), with Phi = common/wheeled.py's
+    goal_potential (6 m a reached goal, minus the distance to the current one). Over a plan the
+    shaping sums to Phi(s_T) - Phi(s_0): the candidate that reaches the most goals and ends
+    nearest the next scores highest. The sparse reward comes only for the third goal, metres
+    beyond a 20-step plan, so every candidate of the task's own reward scores 0 and the planner
+    has nothing to choose by (README, model-based RL). Beyond the paper (``planner.reward =
+    "shaped"``); the environment's reward, which every score in bench/ counts, stays the sparse one.
+
+    Its state (B, 2) float: the goal index (exact in float32 for any goal list) and Phi of the
+    last state; ``initial_state`` needs the current observations (``obs``) for Phi(s_0)."""
+
+    def initial_state(self, n: int, goal_index=None, obs=None, **env_facts) -> torch.Tensor:
+        if obs is None:
+            raise ValueError("the shaped wheeled reward needs the current observations: "
+                             "initial_state(n, goal_index=..., obs=(n, D))")
+        index = super().initial_state(n, goal_index)
+        xy = torch.as_tensor(np.asarray(obs, np.float32)[:, 0:2])
+        if xy.shape[0] != n:
+            raise ValueError(f"obs holds {xy.shape[0]} rows for {n} envs")
+        phi = goal_potential(xy, index, self.goals)
+        return torch.stack([index.float(), phi.float()], 1)
+
+    def step(self, obs, action, state):
+        goals = self.goals if self.goals.device == obs.device else self.goals.to(obs.device)
+        index, before = state[:, 0].long(), state[:, 1]
+        reward, index = goal_step(obs[:, 0:2], index, goals)
+        after = goal_potential(obs[:, 0:2].float(), index, goals)
+        return (reward + after - before).to(obs.dtype), torch.stack([index.to(state.dtype), after.to(state.dtype)], 1)
+
+    def potential(self, obs, goal_index=None, **env_facts):
+        index = np.zeros(len(obs), np.int64) if goal_index is None else np.asarray(goal_index, np.int64)
+        return goal_potential(np.asarray(obs, np.float64)[:, 0:2], index, self.goals.double().numpy())
+
+
 class LearnedReward(Reward):
     """The model's reward head p(r_t | h_{t-1}, z_t) (``model.model.reward_head``, a
     GaussianHead whose mean is the reward in real units): the planner evaluates it inside its
@@ -99,6 +144,21 @@ TASKS = {
     "zforce/WheeledGoals-v0": WheeledReward,
     "zforce/WheeledGoalsIndexed-v0": WheeledReward,   # the same task, goal one-hot in obs[9:]
 }
+
+
+SHAPED = {
+    "zforce/WheeledGoals-v0": WheeledShapedReward,
+    "zforce/WheeledGoalsIndexed-v0": WheeledShapedReward,
+}
+
+
+def shaped_reward(env_id: str, goals=None) -> Reward:
+    """``planner.reward = "shaped"``: the task's reward with potential-based shaping, defined
+    for the wheeled tasks (a ValueError for any other)."""
+    make = SHAPED.get(env_id)
+    if make is None:
+        raise ValueError(f"planner.reward = 'shaped' is defined for {', '.join(sorted(SHAPED))}, not {env_id!r}")
+    return make(goals)
 
 
 def task_reward(env_id: str, goals=None) -> Reward | None:

@@ -244,3 +244,47 @@ def test_a_resumed_learner_refuses_a_live_copy_of_a_chunk_its_checkpoint_booked(
         assert resumed.intake.offer(encode(chunk_of(seq)), resumed.version) is None
     assert resumed.intake.rejected["duplicate"] == 4 and resumed.intake.queued_steps == 0
     assert resumed.intake.offer(encode(chunk_of(4)), resumed.version) is not None  # the next one is new
+
+
+def test_the_gaussian_policy_acts_in_the_env_box_and_evaluates_what_it_sampled():
+    """The PPO policy's Gaussian is scaled to the env's action box: an untrained policy's samples
+    spread over the wheeled task's +-20 wheel speeds (a unit Gaussian there crawled at a
+    twentieth of the car's speed), ``evaluate`` gives the log-probability ``act`` sampled with,
+    the box rides in the config (not the state dict) through a weights round trip, and a [-1, 1]
+    box is the plain Gaussian, its config as before."""
+    from zforce.common.envs import EnvPool
+    from zforce.common.config import EnvConfig
+    from zforce.common.policy import make_policy, policy_from_config
+
+    pool = EnvPool(EnvConfig(id="zforce/WheeledGoals-v0", num_envs=1), 0)
+    spec = pool.spec
+    pool.close()
+    torch.manual_seed(0)
+    policy = make_policy(spec, PPOConfig())
+    obs = np.random.default_rng(0).normal(size=(4096, spec.state_shape[0])).astype(np.float32)
+    actions, logp = policy.act(obs, generator=torch.Generator().manual_seed(0))
+    # at init mu = 0 and log_std = 0 in the scaled box: about N(0, 20^2) per wheel (the pool clips to +-20)
+    np.testing.assert_allclose(actions.std(0), 20.0, rtol=0.05)
+    with torch.no_grad():
+        evaluated, entropy, _ = policy.evaluate(torch.as_tensor(obs), torch.as_tensor(actions))
+        dist = policy.distribution(torch.as_tensor(obs))
+    np.testing.assert_allclose(evaluated.numpy(), logp, rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(entropy.item(), dist.entropy().sum(-1).mean().item(), rtol=1e-6)
+    assert policy.model_config["act_bounds"] == [[-20.0, -20.0], [20.0, 20.0]]
+    assert set(policy.state_dict()) == set(GaussianPolicy(spec.state_shape[0], 2, PPOConfig().hidden).state_dict())
+    copy = policy_from_config(policy.model_config)
+    copy.load_state_dict(policy.state_dict())
+    with torch.no_grad():
+        np.testing.assert_allclose(copy.distribution(torch.as_tensor(obs)).mean.numpy(), dist.mean.numpy(), rtol=1e-6)
+    # [-1, 1] (the MuJoCo tasks): the plain Gaussian, and a config without act_bounds
+    plain = GaussianPolicy(OBS, ACT, PPOConfig().hidden, act_bounds=(SPEC.act_low, SPEC.act_high))
+    assert "act_bounds" not in plain.model_config
+    torch.manual_seed(1)
+    unscaled = GaussianPolicy(OBS, ACT, PPOConfig().hidden)
+    plain.load_state_dict(unscaled.state_dict())
+    x = torch.randn(8, OBS)
+    with torch.no_grad():
+        torch.testing.assert_close(plain.distribution(x).mean, unscaled.distribution(x).mean)
+        torch.testing.assert_close(plain.evaluate(x, torch.zeros(8, ACT))[0], unscaled.evaluate(x, torch.zeros(8, ACT))[0])
+    with pytest.raises(ValueError, match="low >= high"):
+        GaussianPolicy(OBS, ACT, [8], act_bounds=(np.ones(ACT), np.ones(ACT)))

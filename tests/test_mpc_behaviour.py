@@ -163,3 +163,58 @@ def test_with_a_context_each_plan_starts_from_the_last_real_steps_only():
     windowed = behaviour.recurrent[0][:1]
     torch.testing.assert_close(windowed, expected, rtol=1e-5, atol=1e-6)
     assert not torch.allclose(windowed, full)   # not the whole episode's state
+
+
+def test_a_shaped_reward_is_checked_against_the_real_states_in_its_own_units():
+    """planner.reward = "shaped" (the wheeled task): the plan's score includes the shaping terms
+    Phi(end) - Phi(start), so each executed segment's real figure gets the same terms from the
+    real states (goal index from the env), and the gap is taken against that; the env's reward,
+    segment_real_return, stays the sparse one."""
+    cfg = resolve({"env": {"id": "zforce/WheeledGoals-v0", "num_envs": 2}},
+                  ["model.embed=16", "model.hidden=16", "model.latent=4", "model.mlp=16", "planner.candidates=32",
+                   "planner.horizon=6", "planner.execute=4", 'planner.reward="shaped"'])
+    behaviour, pool = build(cfg)
+    reward, k = behaviour.reward, cfg.planner.execute
+
+    def potential():
+        return reward.potential(pool.obs.copy(), goal_index=[env.unwrapped.goal_index for env in pool.envs])
+
+    expected = []
+    for _ in range(3):
+        start = potential()
+        real = np.zeros(2)
+        for _ in range(k):
+            actions, _ = behaviour.act(pool.obs)
+            next_obs, rewards, term, trunc, _ = pool.step(actions)
+            assert not (term | trunc).any()
+            behaviour.observe(next_obs, term | trunc, rewards)
+            real += rewards
+        shaping = potential() - start
+        assert np.abs(shaping).max() > 0          # the car moved: the terms are not all 0
+        expected += [(r, r + s) for r, s in zip(real, shaping)]
+    # the segments come in env order at each boundary
+    got = [(r, s) for _, r, s in behaviour.segments]
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
+    metrics = behaviour.metrics()
+    predicted = np.array([p for p, _, _ in behaviour.segments])
+    np.testing.assert_allclose(metrics["mpc/segment_return_gap"], np.abs(predicted - np.array(expected)[:, 1]).mean(), rtol=1e-6)
+    np.testing.assert_allclose(metrics["mpc/segment_real_return"], np.mean([r for r, _ in expected]), rtol=1e-6)
+    np.testing.assert_allclose(metrics["mpc/segment_real_score"], np.mean([s for _, s in expected]), rtol=1e-6)
+    # A segment that the episode's end cuts: the pool has reset the env, its last state's Phi is
+    # gone, so the segment's real score is unknown (None) and left out of the gap; its env
+    # reward still counts.
+    before = len(behaviour.segments)
+    for step in range(k):
+        actions, _ = behaviour.act(pool.obs)
+        next_obs, rewards, term, trunc, _ = pool.step(actions)
+        done = term | trunc
+        if step == k - 1:
+            done[0] = True        # as if env 0's episode ended with the segment
+        behaviour.observe(next_obs, done, rewards)
+    last = list(behaviour.segments)[before:]
+    assert len(last) == 2 and last[0][2] is None and last[1][2] is not None
+    metrics = behaviour.metrics()
+    kept = [(p, s) for p, _, s in behaviour.segments if s is not None]
+    np.testing.assert_allclose(metrics["mpc/segment_return_gap"], np.mean([abs(p - s) for p, s in kept]), rtol=1e-6)
+    np.testing.assert_allclose(metrics["mpc/segment_real_return"], np.mean([r for _, r, _ in behaviour.segments]), rtol=1e-6)
+    pool.close()

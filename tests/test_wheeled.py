@@ -287,3 +287,86 @@ def test_the_indexed_id_appends_the_goal_one_hot_and_plans_with_the_same_reward(
     assert obs.shape == (9 + n_goals + 1,) and obs[9] == 1.0 and obs[9:].sum() == 1.0
     assert task_reward(ENV_ID_GOAL_IN_OBS, goals=env.unwrapped.goals) is not None
     env.close()
+
+
+# ------------------------------------------------------------------------------ the shaped planner reward
+def test_the_shaped_reward_telescopes_to_the_goal_potential_and_a_reached_goal_raises_it():
+    """planner.reward = "shaped": over a real rollout that reaches goals, the shaped steps sum to
+    the sparse reward plus Phi(last) - Phi(first); each reaching step is worth more than any
+    other; the torch steps, the numpy potential and the env's own goal index agree."""
+    from zforce.planner.rewards import shaped_reward
+
+    env = make(goal_seed=1)
+    try:
+        record, last_obs = _record(env, 400, seed=1)
+        goals = env.unwrapped.goals
+        final_index = env.unwrapped.goal_index
+    finally:
+        env.close()
+    reward = shaped_reward(ENV_ID, goals)
+    observations = [r[2] for r in record] + [last_obs]
+    state = reward.initial_state(1, goal_index=[0], obs=observations[0][None])
+    np.testing.assert_allclose(state[0, 1].item(), reward.potential(observations[0][None], goal_index=[0])[0], atol=1e-5)
+    shaped, sparse, index, reaching = [], 0.0, 0, []
+    for t in range(1, len(observations)):
+        obs = torch.as_tensor(observations[t][None])
+        r, state = reward.step(obs, torch.zeros(1, 2), state)
+        step_sparse, next_index = goal_step(observations[t][:2].astype(np.float64), index, goals)
+        assert int(state[0, 0]) == next_index
+        if t < len(record):
+            assert next_index == record[t][4]                      # the env's own goal index
+        reaching.append(next_index > index)
+        shaped.append(r.item())
+        sparse, index = sparse + step_sparse, next_index
+    assert index == final_index and index >= 3 and sparse >= 1     # the rollout reached goals, and the third
+    phi = reward.potential(np.stack([observations[0], observations[-1]]), goal_index=[0, index])
+    np.testing.assert_allclose(sum(shaped), sparse + phi[1] - phi[0], rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(state[0, 1].item(), phi[1], atol=1e-4)
+    shaped, reaching = np.array(shaped), np.array(reaching)
+    # a step moves the car at most 6 cm (2 m/s x 0.03 s); reaching a goal is worth at least 6 - 4 sqrt 2
+    assert shaped[~reaching].max() < 0.1 and shaped[reaching].min() > wheeled.GOAL_VALUE - 4 * np.sqrt(2)
+
+
+def test_the_shaped_reward_ranks_plans_toward_the_goal_where_the_sparse_one_is_flat():
+    """20-step straight drives from the origin in 16 headings: the task's reward scores every one
+    0 (goal 0 lies at least 1 m off, the reward comes at goal 2); the shaped one ranks them by how
+    near goal 0 they end, best the one aimed at it (goal_seed 0's goal 0 lies 2.13 m off, beyond
+    the 1 m drives: none reaches it)."""
+    from zforce.planner.rewards import shaped_reward, task_reward
+
+    goals = make_goals(0)
+    headings = np.linspace(0, 2 * np.pi, 16, endpoint=False)
+    speed = 0.05   # metres a step
+    steps = torch.arange(1, 21, dtype=torch.float32)[None, :, None]
+    direction = torch.as_tensor(np.stack([np.cos(headings), np.sin(headings)], 1), dtype=torch.float32)[:, None]
+    xy = steps * speed * direction                                  # (16, 20, 2)
+    obs = torch.zeros(16, 20, 9)
+    obs[..., 0:2] = xy
+    start = np.zeros((16, 9), np.float32)
+    scores = {}
+    for name, reward in (("task", task_reward(ENV_ID, goals)), ("shaped", shaped_reward(ENV_ID, goals))):
+        state = reward.initial_state(16, goal_index=np.zeros(16), obs=start)
+        total = torch.zeros(16)
+        for t in range(20):
+            r, state = reward.step(obs[:, t], torch.zeros(16, 2), state)
+            total += r
+        scores[name] = total.numpy()
+    assert (scores["task"] == 0).all()
+    end_distance = np.linalg.norm(xy[:, -1].numpy() - goals[0], axis=1)
+    np.testing.assert_allclose(scores["shaped"], np.linalg.norm(goals[0]) - end_distance, atol=1e-4)
+    aim = np.arctan2(goals[0][1], goals[0][0]) % (2 * np.pi)
+    best = headings[scores["shaped"].argmax()]
+    assert abs((best - aim + np.pi) % (2 * np.pi) - np.pi) <= np.pi / 16
+
+
+def test_the_shaped_reward_is_refused_off_the_wheeled_tasks():
+    from zforce.common.config import ConfigError, resolve
+    from zforce.planner.rewards import shaped_reward
+
+    with pytest.raises(ValueError, match="shaped"):
+        shaped_reward("HalfCheetah-v5")
+    with pytest.raises(ConfigError, match="planner.reward"):
+        resolve({"env": {"id": "HalfCheetah-v5"}}, ['planner.reward="shaped"'])
+    resolve({"env": {"id": ENV_ID}}, ['planner.reward="shaped"'])
+    with pytest.raises(ValueError, match="observations"):
+        shaped_reward(ENV_ID, make_goals(0)).initial_state(2, goal_index=[0, 0])

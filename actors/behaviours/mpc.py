@@ -72,7 +72,7 @@ class MPCBehaviour(BaseBehaviour):
         self.held = None
         self.held_steps = 0
         self.plan_latency_ms: collections.deque = collections.deque(maxlen=100)
-        self.segments: collections.deque = collections.deque(maxlen=100)  # (predicted, real) of executed segments
+        self.segments: collections.deque = collections.deque(maxlen=100)  # (predicted, real, real + shaping or None) of executed segments
         self.plans = 0
 
     def _load(self, weights: Weights, state: dict) -> None:
@@ -82,7 +82,7 @@ class MPCBehaviour(BaseBehaviour):
     def attach(self, pool, bus) -> None:
         self.pool = pool
         n = pool.num_envs
-        from zforce.planner import Planner, learned_reward, task_reward  # planner/ is the actors' only
+        from zforce.planner import Planner, learned_reward, shaped_reward, task_reward  # planner/ is the actors' only
 
         goals = getattr(pool.envs[0].unwrapped, "goals", None)
         if self.config.planner.reward == "task":
@@ -91,6 +91,11 @@ class MPCBehaviour(BaseBehaviour):
                 raise SystemExit(f"planner.reward = 'task': {self.spec.env_id} has no reward function "
                                  f"of its observations in planner/rewards.py; use planner.reward = 'learned' "
                                  f"with model.reward_head = true")
+        elif self.config.planner.reward == "shaped":
+            try:
+                self.reward = shaped_reward(self.spec.env_id, goals=None if goals is None else np.asarray(goals))
+            except ValueError as error:
+                raise SystemExit(str(error)) from None
         else:
             self.reward = learned_reward()
         self.planner = Planner(self.model, self.config.planner, reward=self.reward, device=self.device,
@@ -100,6 +105,10 @@ class MPCBehaviour(BaseBehaviour):
         self.actions = None            # (N, k, A) their actions (space = action: executed)
         self.predicted = np.zeros(n)   # the plan's predicted return of its first k steps
         self.real = np.zeros(n)        # the real return so far of the segment being executed
+        # A shaped reward's terms on the real states (Reward.potential): their sum so far over the
+        # segment, and Phi of each env's last state; the plan's score is checked against real + shaping.
+        self.shaping = np.zeros(n)
+        self.phi = np.zeros(n)
         self.history: list[list] = [[] for _ in range(n)]   # per env: (obs, z) of the episode so far
         self.hold = None if bus is None else LearnerHold(bus, "mpc", *hold_times(self.config))
 
@@ -154,7 +163,16 @@ class MPCBehaviour(BaseBehaviour):
         return torch.cat([r[0] for r in out]), torch.cat([r[1] for r in out])
 
     # ------------------------------------------------------------------ acting
-    def _plan(self, rows: np.ndarray) -> None:
+    def _facts(self, rows: np.ndarray, obs: np.ndarray) -> dict:
+        """What the reward needs of the real envs beyond the model's state: the current
+        observations, and the wheeled task's goal index (read from the envs)."""
+        envs = [self.pool.envs[i].unwrapped for i in rows]
+        facts = {"obs": obs[rows]}
+        if hasattr(envs[0], "goal_index"):
+            facts["goal_index"] = np.array([env.goal_index for env in envs])
+        return facts
+
+    def _plan(self, rows: np.ndarray, obs: np.ndarray) -> None:
         index = torch.as_tensor(rows, device=self.device)
         if self.config.planner.context:
             # The state a model trained on windows of that length from the initial state knows.
@@ -162,9 +180,9 @@ class MPCBehaviour(BaseBehaviour):
         recurrent = (self.recurrent[0][index], self.recurrent[1][index])
         # The task's own state that the reward carries along each candidate (the wheeled task's
         # goal index), read from the real envs.
-        envs = [self.pool.envs[i].unwrapped for i in rows]
-        facts = {"goal_index": np.array([env.goal_index for env in envs])} if hasattr(envs[0], "goal_index") else {}
+        facts = self._facts(rows, obs)
         reward_state = self.reward.initial_state(len(rows), **facts)
+        phi = self.reward.potential(**facts)
         start = time.perf_counter()
         plan = self.planner.plan(recurrent, reward_state=reward_state, generator=self.generator)
         self.plan_latency_ms.append((time.perf_counter() - start) * 1e3)
@@ -177,6 +195,9 @@ class MPCBehaviour(BaseBehaviour):
         self.actions[index] = plan.actions[:, : self.k]
         self.predicted[rows] = plan.predicted_return.cpu().numpy()
         self.real[rows] = 0.0
+        self.shaping[rows] = 0.0
+        if phi is not None:
+            self.phi[rows] = phi
         self.step_in_plan[rows] = 0
 
     def act(self, obs: np.ndarray):
@@ -186,7 +207,7 @@ class MPCBehaviour(BaseBehaviour):
             self.history = [[(obs_t[i], None)] for i in range(len(obs_t))]
         rows = np.flatnonzero(self.step_in_plan >= self.k)
         if len(rows):
-            self._plan(rows)
+            self._plan(rows, np.asarray(obs))
         step = torch.as_tensor(self.step_in_plan, device=self.device)
         arange = torch.arange(len(step), device=self.device)
         # The plan's z_t in both spaces: in action space the z its best candidate was scored
@@ -203,9 +224,16 @@ class MPCBehaviour(BaseBehaviour):
         obs_t = _own(next_obs, self.device)
         self.recurrent = self.model.observe(self.recurrent, obs_t, self.z)
         self.real += rewards
+        phi = self.reward.potential(**self._facts(np.arange(len(done)), np.asarray(next_obs)))
+        if phi is not None:
+            self.shaping += phi - self.phi
+            self.phi = phi
         self.step_in_plan += 1
         for i in np.flatnonzero(self.step_in_plan == self.k):
-            self.segments.append((float(self.predicted[i]), float(self.real[i])))
+            # Where the episode ended on this step the pool has reset the env, so its last state's
+            # Phi is gone: a shaped segment's real score is then unknown (None), not guessed.
+            score = None if phi is not None and done[i] else float(self.real[i] + self.shaping[i])
+            self.segments.append((float(self.predicted[i]), float(self.real[i]), score))
         for i in range(len(done)):
             self.history[i].append((obs_t[i], self.z[i]))
         if done.any():
@@ -222,8 +250,11 @@ class MPCBehaviour(BaseBehaviour):
 
     def metrics(self) -> dict:
         latency = sorted(self.plan_latency_ms)
-        predicted = [p for p, _ in self.segments]
-        real = [r for _, r in self.segments]
+        predicted = [p for p, _, _ in self.segments]
+        real = [r for _, r, _ in self.segments]
+        # real + a shaped reward's terms (= real unshaped), where known
+        checked = [(p, s) for p, _, s in self.segments if s is not None]
+        scored = [s for _, s in checked]
         return {
             "mpc/plans": self.plans,
             "mpc/plan_ms_p50": latency[len(latency) // 2] if latency else None,
@@ -234,8 +265,11 @@ class MPCBehaviour(BaseBehaviour):
             "mpc/segment_predicted_return": float(np.mean(predicted)) if predicted else None,
             "mpc/segment_real_return": float(np.mean(real)) if real else None,
             # The model's honesty: how far the plan's predicted return of the k executed steps
-            # is from what the environment paid for them (mean absolute gap).
-            "mpc/segment_return_gap": float(np.mean(np.abs(np.subtract(predicted, real)))) if real else None,
+            # is from what the environment paid for them (mean absolute gap); with a shaped
+            # reward, from what the environment paid plus the shaping terms of the real states.
+            "mpc/segment_return_gap": float(np.mean([abs(p - s) for p, s in checked])) if checked else None,
+            **({"mpc/segment_real_score": float(np.mean(scored)) if scored else None}
+               if self.config.planner.reward == "shaped" else {}),
             **(self.hold.metrics("mpc") if self.hold is not None else {}),
         }
 
