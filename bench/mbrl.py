@@ -29,7 +29,9 @@ paper, replanned every 5 steps: 4x the model compute per env step); ``latent-kl1
 ``elbo.kl_start = 1``, where the default's warm-up reaches 1 only after 1,600 updates, about
 a run's whole budget: a prior held closer to the posterior); ``latent-kl-fast`` (the warm-up 4x as
 fast, ``elbo.kl_step = 0.002``: 1 at update 400); ``action-kl-fast`` (action-space MPC on that
-warm-up). These eight run only when named.
+warm-up); ``latent-shaped`` (the wheeled task only: the planner scores the sparse reward plus
+potential-based shaping toward the current goal, ``planner.reward = "shaped"``; the run is
+scored on the env's sparse reward as every other). These nine run only when named.
 
     python bench/mbrl.py                                # both tasks, 5 variants, seeds 0 1 2, 20k steps
     python bench/mbrl.py --tasks HalfCheetah-v5 --env-steps 30000 --seeds 0
@@ -38,6 +40,9 @@ warm-up). These eight run only when named.
     python bench/mbrl.py --replay-share RUN_DIR         # real steps per replay window, both weightings
     python bench/mbrl.py --last-steps RUN_DIR...        # reward per step of the MPC actors' last N steps
     python bench/mbrl.py --last-steps-table JSON...     # the README table of those result files
+    python bench/mbrl.py --last-steps RUN_DIR... --curve 2000   # and each run's learning curve
+    python bench/mbrl.py --curve-table JSON...          # the README table of those curves
+    python bench/mbrl.py --motion RUN_DIR...            # wheeled: |action| and the car's speed per behaviour
 
 Beside the model updates, the ratio as run (updates per chunk taken, ``updates_per_chunk``) and
 what the learner still owed at the end (``updates_owed``): the learner holds the preset's
@@ -100,10 +105,16 @@ VARIANTS = {
     # the action-space baseline on the same faster warm-up: does the paper's ordering (latent
     # above action space) hold once the latent planner is above random
     "action-kl-fast": ["planner.space=\"action\"", "elbo.kl_step=0.002"],
+    # the wheeled task only: the planner scores the sparse reward plus potential-based shaping
+    # toward the current goal (planner/rewards.py: WheeledShapedReward), since every candidate
+    # of the sparse reward alone scores 0 within a 20-step plan; still scored on the env's reward
+    "latent-shaped": ["planner.reward=\"shaped\""],
     "ppo": None,
 }
 ABLATIONS = ("latent-replay-windows", "latent-reward-plus-elbo", "latent-h5", "latent-k5",
-             "latent-h10", "latent-kl1", "latent-kl-fast", "action-kl-fast")   # run only when named
+             "latent-h10", "latent-kl1", "latent-kl-fast", "action-kl-fast",
+             "latent-shaped")   # run only when named
+WHEELED_ONLY = ("latent-shaped",)
 
 
 def episodes(run_dir: Path) -> list[dict]:
@@ -115,9 +126,12 @@ def episodes(run_dir: Path) -> list[dict]:
     return sorted(out, key=lambda e: e["t"])
 
 
-def goals_reached(run_dir: Path) -> int | None:
-    """The wheeled task: the highest goal index any MPC episode reached, read from the marker
-    position in the recorded qpos (common/wheeled.py keeps the task state there)."""
+def goals_reached(run_dir: Path) -> dict | None:
+    """The wheeled task, from the marker position in the MPC chunks' recorded qpos (common/wheeled.py
+    keeps the task state there): the highest goal index any MPC episode reached
+    (``goal_index_reached``), and how many goals the MPC actors reached in all
+    (``goals_reached_mpc``: the steps on which the index rose; a chunk's qpos holds its T + 1
+    states, and a chunk never spans two episodes)."""
     from zforce.common.protocol import decode
     from zforce.common.wheeled import MARKER, make_goals
 
@@ -125,14 +139,34 @@ def goals_reached(run_dir: Path) -> int | None:
     if not config["env"]["id"].startswith("zforce/WheeledGoals"):
         return None
     goals = make_goals(0, 10)  # the env's defaults (goal_seed 0, 10 goals)
-    best = 0
+
+    def index(markers: np.ndarray) -> np.ndarray:
+        distance = ((markers[:, None, :] - goals[None]) ** 2).sum(-1)
+        return np.where(distance.min(1) < 1e-6, distance.argmin(1), len(goals))
+
+    best = reached = 0
     for message in read_log(sorted(run_dir.glob("log-*.mcap")), topics=["zforce/*/traj/*"]):
         chunk = decode(message.payload)
         if chunk.behaviour == "mpc" and chunk.qpos is not None:
-            marker = chunk.qpos[-1][MARKER]
-            distance = ((goals - marker) ** 2).sum(1)
-            best = max(best, int(distance.argmin()) if distance.min() < 1e-6 else len(goals))
-    return best
+            indices = index(np.asarray(chunk.qpos)[:, MARKER])
+            best = max(best, int(indices.max()))
+            reached += int((np.diff(indices) > 0).sum())
+    return {"goal_index_reached": best, "goals_reached_mpc": reached}
+
+
+def motion(run_dir: Path) -> dict:
+    """The wheeled task: per behaviour, the mean |action| (wheel speeds, rad/s in [-20, 20]) and
+    the car's mean (x, y) distance a step, in mm (obs[0:2]), over the run's logged chunks."""
+    from zforce.common.protocol import decode
+
+    actions: dict = {}
+    steps: dict = {}
+    for message in read_log(sorted(run_dir.glob("log-*.mcap")), topics=["zforce/*/traj/*"]):
+        chunk = decode(message.payload)
+        actions.setdefault(chunk.behaviour, []).append(np.abs(chunk.actions).mean(-1))
+        steps.setdefault(chunk.behaviour, []).append(np.linalg.norm(np.diff(chunk.obs[:, 0:2], axis=0), axis=1))
+    return {b: {"mean_abs_action": float(np.concatenate(actions[b]).mean()),
+                "mm_per_step": float(1e3 * np.concatenate(steps[b]).mean())} for b in actions}
 
 
 def run_one(env_id: str, variant: str, env_steps: int, seed: int, out_dir: Path, last: int,
@@ -170,7 +204,7 @@ def run_one(env_id: str, variant: str, env_steps: int, seed: int, out_dir: Path,
     row = {"seed": seed, "reward_per_step": per_step,
            "return_last": float(np.mean([e["return"] for e in played[-last:]])) if played else None,
            "episodes_finished": len(played), "gap": float(np.mean(gaps)) if gaps else None,
-           "goal_index_reached": goals_reached(run_dir),
+           **(goals_reached(run_dir) or {"goal_index_reached": None}),
            "wall_s": round(wall, 1), "env_steps_mpc": steps.get("mbrl/steps/mpc"),
            "env_steps_explore": steps.get("mbrl/steps/explore"), "model_updates": steps.get("learner/updates"),
            "updates_per_chunk": steps.get("mbrl/updates_per_chunk"), "updates_owed": steps.get("mbrl/updates_owed"),
@@ -216,9 +250,11 @@ def table(paths: list[str]) -> str:
     baselines = {k: v for line in lines for k, v in line.get("baseline_random_reward_per_step", {}).items()}
     # Runs since the learner holds its actors (2026-12-23) say how far: one more column.
     held = any("updates_owed_max" in r for variants in merged.values() for v in variants.values() for r in v["runs"])
+    # The wheeled runs since 2026-12-24 count the goals their MPC actors reached: one more column.
+    goals = any("goals_reached_mpc" in r for variants in merged.values() for v in variants.values() for r in v["runs"])
     out = ["| task | variant | real reward per step (mean ± std over seeds) | per seed | |predicted - real| per 19-step segment | MPC / explore env steps | model updates (a chunk) | wall per run |"
-           + (" most owed; MPC waited |" if held else ""),
-           "|---|---|---|---|---|---|---|---|" + ("---|" if held else "")]
+           + (" most owed; MPC waited |" if held else "") + (" goals the MPC actor reached (per seed; highest index) |" if goals else ""),
+           "|---|---|---|---|---|---|---|---|" + ("---|" if held else "") + ("---|" if goals else "")]
     for env_id, variants in merged.items():
         for variant, result in variants.items():
             runs = result["runs"]
@@ -240,11 +276,17 @@ def table(paths: list[str]) -> str:
                 waited = [(r.get("hold_waited_s") or {}).get("mpc") for r in runs]
                 hold = (" – |" if variant == "ppo" or None in most or None in waited else
                         f" {max(most)}; {min(waited):.0f}–{max(waited):.0f} s |")
+            reached = ""
+            if goals:
+                counts = [r.get("goals_reached_mpc") for r in runs]
+                reached = (" – |" if None in counts else
+                           " " + " / ".join(str(c) for c in counts) + f"; {max(r['goal_index_reached'] for r in runs)} |")
             out.append(f"| {env_id} | {variant} | {score} | {per_seed} | {gap_text} | {steps} | {updates} | "
-                       f"{min(walls):.0f}–{max(walls):.0f} s |" + hold)
+                       f"{min(walls):.0f}–{max(walls):.0f} s |" + hold + reached)
         baseline = baselines.get(env_id)
         baseline = random_reward_per_step(env_id) if baseline is None else baseline
-        out.append(f"| {env_id} | uniform-random policy | {baseline:.3f} | | | | | |" + (" |" if held else ""))
+        out.append(f"| {env_id} | uniform-random policy | {baseline:.3f} | | | | | |" + (" |" if held else "")
+                   + (" |" if goals else ""))
     return "\n".join(out)
 
 
@@ -266,12 +308,16 @@ def replay_share(run_dir: Path, seq_len: int = 50, windows: int = 4000) -> dict:
     return out
 
 
-def last_steps_score(run_dirs: list[Path], windows: list[int]) -> dict:
+def last_steps_score(run_dirs: list[Path], windows: list[int], curve: int = 0) -> dict:
     """Per run, the real reward per env step of the MPC actors' last N steps, for each N of
     ``windows``, from the chunks in the run's log (in the order the recorder logged them): one
     window for runs whose scores (``mpc/segment_real_return``, the last 100 segments) cover
     different numbers of steps, as plans of other lengths k do. Also the run's finished MPC
-    episodes' return per step."""
+    episodes' return per step. With ``curve`` > 0, the run's learning curve as well: the reward
+    per step of each consecutive ``curve`` MPC steps from the first, with the model version the
+    window's last chunk was planned with (a chunk's ``policy_version`` is the oldest model
+    version it was planned with; the learner broadcasts a version every ``mbrl.publish_every``
+    updates)."""
     from zforce.common.protocol import decode
     from zforce.planner.rewards import HalfCheetahReward
 
@@ -281,10 +327,10 @@ def last_steps_score(run_dirs: list[Path], windows: list[int]) -> dict:
         for message in read_log(sorted(run_dir.glob("log-*.mcap")), topics=["zforce/*/traj/*"]):
             chunk = decode(message.payload)
             if chunk.behaviour == "mpc":
-                chunks.append((message.log_time_ns, chunk.rewards, chunk.actions, chunk.env_id))
+                chunks.append((message.log_time_ns, chunk.rewards, chunk.actions, chunk.env_id, chunk.policy_version))
         chunks.sort(key=lambda c: c[0])
         rewards = np.concatenate([c[1] for c in chunks]) if chunks else np.zeros(0)
-        split = {}
+        split, cost = {}, None
         if chunks and all(c[3].startswith("HalfCheetah") for c in chunks):
             # HalfCheetah's reward is forward velocity - 0.1 |a|^2 with a as the env clips it: so
             # the control cost is read off the recorded actions, and forward = reward + cost
@@ -295,6 +341,17 @@ def last_steps_score(run_dirs: list[Path], windows: list[int]) -> dict:
                 if len(rewards) >= n:
                     split[f"last_{n}_ctrl_cost"] = float(cost[-n:].mean())
                     split[f"last_{n}_forward"] = float((rewards[-n:] + cost[-n:]).mean())
+        if curve > 0 and chunks:
+            versions = np.concatenate([np.full(len(c[1]), c[4]) for c in chunks])
+            points = []
+            for start in range(0, len(rewards) - curve + 1, curve):
+                point = {"steps": start + curve, "model_version": int(versions[start + curve - 1]),
+                         "reward_per_step": float(rewards[start:start + curve].mean())}
+                if cost is not None:
+                    point["forward"] = float((rewards[start:start + curve] + cost[start:start + curve]).mean())
+                points.append(point)
+            split["curve"] = points
+            split["curve_window"] = curve
         played = [e for e in episodes(run_dir) if e["behaviour"] == "mpc"]
         out[str(run_dir)] = {
             "mpc_steps": len(rewards),
@@ -305,11 +362,9 @@ def last_steps_score(run_dirs: list[Path], windows: list[int]) -> dict:
     return out
 
 
-def last_steps_table(paths: list[str]) -> str:
-    """The README's table of ``--last-steps`` result files (one or several): a row per variant
-    (read off each run directory's name, ``<task>-<variant>-s<seed>``, in the files' order), each
-    window's mean ± std over the seeds that cover it and the per-seed figures ("–" where no
-    run has that many MPC steps or finished an episode), and the random policy's per step."""
+def runs_by_variant(paths: list[str]) -> dict:
+    """Saved ``--last-steps`` result files (one or several, merged in order) as
+    {(task, variant): [row per run]}, read off each run directory's name."""
     runs: dict = {}
     for path in paths:
         runs.update(json.loads(Path(path).read_text()))
@@ -318,6 +373,48 @@ def last_steps_table(paths: list[str]) -> str:
         # run_one's name: f"{task}-{variant}-s{seed}", the task ending in its version (-v5)
         task, variant = re.fullmatch(r"(.+?-v\d+)-(.+)-s\d+", Path(run_dir).name).groups()
         variants.setdefault((task, variant), []).append(row)
+    return variants
+
+
+def curve_table(paths: list[str]) -> str:
+    """The README table of the learning curves in saved ``--last-steps --curve N`` files: a row
+    per window of N MPC steps, for each variant the reward per step's mean ± std over the seeds
+    whose run reached that window (how many, if not all) and the range of model versions the
+    windows ended on; the random policy's reward per step below."""
+    variants = {key: rows for key, rows in runs_by_variant(paths).items() if all("curve" in r for r in rows)}
+    if not variants:
+        raise SystemExit("no run in these files has a curve (made by --last-steps RUN_DIR... --curve N)")
+    windows = {r["curve_window"] for rows in variants.values() for r in rows}
+    if len(windows) != 1:
+        raise SystemExit(f"the curves were made with different windows {sorted(windows)}: one --curve N for all")
+    window = windows.pop()
+    longest = max(len(r["curve"]) for rows in variants.values() for r in rows)
+    out = ["| MPC steps | " + " | ".join(f"{variant}: reward per step (model versions)" for _, variant in variants) + " |",
+           "|---|" + "---|" * len(variants)]
+    for i in range(longest):
+        cells = []
+        for rows in variants.values():
+            points = [r["curve"][i] for r in rows if len(r["curve"]) > i]
+            if not points:
+                cells.append("–")
+                continue
+            values = [p["reward_per_step"] for p in points]
+            spread = f" ± {statistics.stdev(values):.3f}" if len(values) > 1 else ""
+            seeds = "" if len(points) == len(rows) else f", {len(points)} of {len(rows)} runs"
+            versions = [p["model_version"] for p in points]
+            cells.append(f"{statistics.mean(values):+.3f}{spread} (v{min(versions)}–{max(versions)}{seeds})")
+        out.append(f"| {i * window:,}–{(i + 1) * window:,} | " + " | ".join(cells) + " |")
+    for task in dict.fromkeys(task for task, _ in variants):
+        out.append(f"| uniform-random policy ({task}) | {random_reward_per_step(task):+.3f} |" + " |" * (len(variants) - 1))
+    return "\n".join(out)
+
+
+def last_steps_table(paths: list[str]) -> str:
+    """The README's table of ``--last-steps`` result files (one or several): a row per variant
+    (read off each run directory's name, ``<task>-<variant>-s<seed>``, in the files' order), each
+    window's mean ± std over the seeds that cover it and the per-seed figures ("–" where no
+    run has that many MPC steps or finished an episode), and the random policy's per step."""
+    variants = runs_by_variant(paths)
 
     def cell(rows: list[dict], key: str) -> str:
         values = [r[key] for r in rows if r[key] is not None]
@@ -365,14 +462,31 @@ def main() -> None:
     parser.add_argument("--last-steps", type=Path, nargs="+", metavar="RUN_DIR",
                         help="print each run's real reward per step over its MPC actors' last 500, 1,900 "
                              "and 3,800 env steps (from its log), and exit")
+    parser.add_argument("--motion", type=Path, nargs="+", metavar="RUN_DIR",
+                        help="the wheeled task: print each run's mean |action| and the car's mean distance a "
+                             "step per behaviour (from its log), and exit")
+    parser.add_argument("--curve", type=int, default=0, metavar="N",
+                        help="with --last-steps: each run's learning curve too, the reward per step of "
+                             "each consecutive N MPC steps")
     parser.add_argument("--last-steps-table", nargs="+", default=[], metavar="JSON",
                         help="print the README table of saved --last-steps result files and exit")
+    parser.add_argument("--curve-table", nargs="+", default=[], metavar="JSON",
+                        help="print the README table of the learning curves in saved --last-steps --curve "
+                             "files and exit")
     args = parser.parse_args()
+    if args.curve < 0:
+        parser.error(f"--curve: a window of N >= 1 MPC steps (0: none), got {args.curve}")
     if args.last_steps_table:
         print(last_steps_table(args.last_steps_table))
         return
+    if args.curve_table:
+        print(curve_table(args.curve_table))
+        return
     if args.last_steps:
-        emit(last_steps_score(args.last_steps, [500, 1900, 3800]))
+        emit(last_steps_score(args.last_steps, [500, 1900, 3800], curve=args.curve))
+        return
+    if args.motion:
+        emit({str(run_dir): motion(run_dir) for run_dir in args.motion})
         return
     if args.replay_share:
         emit(replay_share(args.replay_share))
@@ -386,6 +500,9 @@ def main() -> None:
     seeds = [0] if args.quick else args.seeds
     budget = 6000 if args.quick else args.env_steps
     results: dict = {}
+    wrong = [v for v in args.variants if v in WHEELED_ONLY and any(not t.startswith("zforce/Wheeled") for t in tasks)]
+    if wrong:
+        parser.error(f"--variants {' '.join(wrong)}: the wheeled task only (--tasks zforce/WheeledGoals-v0)")
     for env_id in tasks:
         for variant in args.variants:
             runs = [run_one(env_id, variant, budget, seed, out_dir, args.last, args.quick) for seed in seeds]
