@@ -104,7 +104,7 @@ class GaussianPolicy(_MLPPolicy):
         # and the checkpoints of [-1, 1] policies are as before.
         self.register_buffer("act_mid", torch.as_tensor(mid, dtype=torch.float32), persistent=False)
         self.register_buffer("act_half", torch.as_tensor(half, dtype=torch.float32), persistent=False)
-        if act_bounds is not None and not (np.all(mid == 0) and np.all(half == 1)):
+        if not (np.all(mid == 0) and np.all(half == 1)):
             # only where it changes anything: a [-1, 1] policy's config is as before
             self.model_config["act_bounds"] = [(mid - half).tolist(), (mid + half).tolist()]
 

@@ -24,6 +24,7 @@ class Reward:
     """A task's reward as a function of predicted observations (see the module docstring)."""
 
     learned = False  # True: the planner reads the model's reward head instead of calling step()
+    shaped = False   # True: step() adds potential-based shaping, and potential() gives Phi
 
     def initial_state(self, n: int, **env_facts) -> torch.Tensor | None:
         return None
@@ -31,13 +32,13 @@ class Reward:
     def step(self, obs: torch.Tensor, action: torch.Tensor, state):
         raise NotImplementedError
 
-    def potential(self, obs: np.ndarray, **env_facts) -> np.ndarray | None:
-        """Phi of N real states (obs (N, D), the facts as for ``initial_state``) when this reward
-        adds potential-based shaping to the task's (a plan's score is then its task reward plus
-        Phi(end) - Phi(start)); None, the default: no shaping. The MPC behaviour adds the same
-        terms to the real steps, so that a plan's predicted score is checked against the real
-        one in the same units."""
-        return None
+    def potential(self, obs: np.ndarray, **env_facts) -> np.ndarray:
+        """Phi of N real states (obs (N, D), the facts as for ``initial_state``) of a reward that
+        adds potential-based shaping to the task's (``shaped``; a plan's score is then its task
+        reward plus Phi(end) - Phi(start)). The MPC behaviour adds the same terms of the real
+        states to each executed segment, so that a plan's predicted score is checked against the
+        real one in the same units."""
+        raise TypeError(f"{type(self).__name__} adds no shaping: it has no potential")
 
 
 class HalfCheetahReward(Reward):
@@ -103,6 +104,8 @@ class WheeledShapedReward(WheeledReward):
 
     Its state (B, 2) float: the goal index (exact in float32 for any goal list) and Phi of the
     last state; ``initial_state`` needs the current observations (``obs``) for Phi(s_0)."""
+
+    shaped = True
 
     def initial_state(self, n: int, goal_index=None, obs=None, **env_facts) -> torch.Tensor:
         if obs is None:

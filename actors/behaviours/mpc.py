@@ -65,6 +65,7 @@ class MPCBehaviour(BaseBehaviour):
         self.version, self.sha = -1, ""
         self._load(weights, checked_state(weights, self.model))
         self.planner = None           # a zforce.planner.Planner, built in attach
+        self.reward = None            # its planner/rewards.py Reward, chosen in attach
         self.hold: LearnerHold | None = None   # the learner's ask to wait (actors/hold.py)
         self.pool = None
         self.recurrent = None
@@ -105,10 +106,10 @@ class MPCBehaviour(BaseBehaviour):
         self.actions = None            # (N, k, A) their actions (space = action: executed)
         self.predicted = np.zeros(n)   # the plan's predicted return of its first k steps
         self.real = np.zeros(n)        # the real return so far of the segment being executed
-        # A shaped reward's terms on the real states (Reward.potential): their sum so far over the
-        # segment, and Phi of each env's last state; the plan's score is checked against real + shaping.
-        self.shaping = np.zeros(n)
-        self.phi = np.zeros(n)
+        # A shaped reward (Reward.shaped): Phi of each env's real state where its segment began.
+        # Its terms over a segment sum to Phi(end) - Phi(start), so the plan's score is checked
+        # against real + that, Phi(end) taken where the segment ends.
+        self.phi_start = np.zeros(n)
         self.history: list[list] = [[] for _ in range(n)]   # per env: (obs, z) of the episode so far
         self.hold = None if bus is None else LearnerHold(bus, "mpc", *hold_times(self.config))
 
@@ -182,7 +183,8 @@ class MPCBehaviour(BaseBehaviour):
         # goal index), read from the real envs.
         facts = self._facts(rows, obs)
         reward_state = self.reward.initial_state(len(rows), **facts)
-        phi = self.reward.potential(**facts)
+        if self.reward.shaped:
+            self.phi_start[rows] = self.reward.potential(**facts)
         start = time.perf_counter()
         plan = self.planner.plan(recurrent, reward_state=reward_state, generator=self.generator)
         self.plan_latency_ms.append((time.perf_counter() - start) * 1e3)
@@ -195,9 +197,6 @@ class MPCBehaviour(BaseBehaviour):
         self.actions[index] = plan.actions[:, : self.k]
         self.predicted[rows] = plan.predicted_return.cpu().numpy()
         self.real[rows] = 0.0
-        self.shaping[rows] = 0.0
-        if phi is not None:
-            self.phi[rows] = phi
         self.step_in_plan[rows] = 0
 
     def act(self, obs: np.ndarray):
@@ -224,16 +223,16 @@ class MPCBehaviour(BaseBehaviour):
         obs_t = _own(next_obs, self.device)
         self.recurrent = self.model.observe(self.recurrent, obs_t, self.z)
         self.real += rewards
-        phi = self.reward.potential(**self._facts(np.arange(len(done)), np.asarray(next_obs)))
-        if phi is not None:
-            self.shaping += phi - self.phi
-            self.phi = phi
         self.step_in_plan += 1
-        for i in np.flatnonzero(self.step_in_plan == self.k):
+        ending = np.flatnonzero(self.step_in_plan == self.k)
+        scores = self.real[ending]
+        if self.reward.shaped and len(ending):
+            scores = scores + self.reward.potential(**self._facts(ending, np.asarray(next_obs))) - self.phi_start[ending]
+        for i, score in zip(ending, scores):
             # Where the episode ended on this step the pool has reset the env, so its last state's
             # Phi is gone: a shaped segment's real score is then unknown (None), not guessed.
-            score = None if phi is not None and done[i] else float(self.real[i] + self.shaping[i])
-            self.segments.append((float(self.predicted[i]), float(self.real[i]), score))
+            known = not (self.reward.shaped and done[i])
+            self.segments.append((float(self.predicted[i]), float(self.real[i]), float(score) if known else None))
         for i in range(len(done)):
             self.history[i].append((obs_t[i], self.z[i]))
         if done.any():
@@ -269,7 +268,7 @@ class MPCBehaviour(BaseBehaviour):
             # reward, from what the environment paid plus the shaping terms of the real states.
             "mpc/segment_return_gap": float(np.mean([abs(p - s) for p, s in checked])) if checked else None,
             **({"mpc/segment_real_score": float(np.mean(scored)) if scored else None}
-               if self.config.planner.reward == "shaped" else {}),
+               if self.reward is not None and self.reward.shaped else {}),
             **(self.hold.metrics("mpc") if self.hold is not None else {}),
         }
 
