@@ -109,12 +109,16 @@ VARIANTS = {
     # toward the current goal (planner/rewards.py: WheeledShapedReward), since every candidate
     # of the sparse reward alone scores 0 within a 20-step plan; still scored on the env's reward
     "latent-shaped": ["planner.reward=\"shaped\""],
+    # the same with pi_omega's exploration noise AR(1), rho = 0.95 (mbrl.explore_noise_correlation):
+    # the car needs a wheel command held for about 19 steps to reach speed, iid draws jitter it in
+    # place, so the model never sees it drive and the prior's plans do not either
+    "latent-shaped-ar": ["planner.reward=\"shaped\"", "mbrl.explore_noise_correlation=0.95"],
     "ppo": None,
 }
 ABLATIONS = ("latent-replay-windows", "latent-reward-plus-elbo", "latent-h5", "latent-k5",
              "latent-h10", "latent-kl1", "latent-kl-fast", "action-kl-fast",
-             "latent-shaped")   # run only when named
-WHEELED_ONLY = ("latent-shaped",)
+             "latent-shaped", "latent-shaped-ar")   # run only when named
+WHEELED_ONLY = ("latent-shaped", "latent-shaped-ar")
 
 
 def episodes(run_dir: Path) -> list[dict]:
@@ -154,19 +158,53 @@ def goals_reached(run_dir: Path) -> dict | None:
     return {"goal_index_reached": best, "goals_reached_mpc": reached}
 
 
+def motion_stats(pieces: list[tuple[np.ndarray, np.ndarray]], span: int = 19) -> dict:
+    """The wheeled car's motion over ``pieces`` of (x, y) (T + 1, 2) with their actions (T, A):
+    the mean |action| (wheel speeds, rad/s in [-20, 20]), the mean distance a step in mm, the net
+    displacement over ``span`` steps per step in mm (their ratio says how straight the car
+    drives: 1 straight, about 1/sqrt(span) for a random walk), and the correlation of each
+    wheel's action with its next one (0 for iid actions)."""
+    steps = [np.linalg.norm(np.diff(xy, axis=0), axis=1) for xy, _ in pieces]
+    net = [np.linalg.norm(xy[span:] - xy[:-span], axis=1) / span for xy, _ in pieces if len(xy) > span]
+    both = np.concatenate([np.stack([a[:-1], a[1:]], 0) for _, a in pieces], 1)   # (2, pairs, A)
+    lag1 = [np.corrcoef(both[0, :, i], both[1, :, i])[0, 1] for i in range(both.shape[-1])]
+    return {"mean_abs_action": float(np.concatenate([np.abs(a).mean(-1) for _, a in pieces]).mean()),
+            "mm_per_step": float(1e3 * np.concatenate(steps).mean()),
+            f"net_mm_per_step_over_{span}": float(1e3 * np.concatenate(net).mean()) if net else None,
+            "action_lag1_correlation": float(np.mean(lag1))}
+
+
 def motion(run_dir: Path) -> dict:
-    """The wheeled task: per behaviour, the mean |action| (wheel speeds, rad/s in [-20, 20]) and
-    the car's mean (x, y) distance a step, in mm (obs[0:2]), over the run's logged chunks."""
+    """:func:`motion_stats` per behaviour over the run's logged chunks (the wheeled task)."""
     from zforce.common.protocol import decode
 
-    actions: dict = {}
-    steps: dict = {}
+    pieces: dict = {}
     for message in read_log(sorted(run_dir.glob("log-*.mcap")), topics=["zforce/*/traj/*"]):
         chunk = decode(message.payload)
-        actions.setdefault(chunk.behaviour, []).append(np.abs(chunk.actions).mean(-1))
-        steps.setdefault(chunk.behaviour, []).append(np.linalg.norm(np.diff(chunk.obs[:, 0:2], axis=0), axis=1))
-    return {b: {"mean_abs_action": float(np.concatenate(actions[b]).mean()),
-                "mm_per_step": float(1e3 * np.concatenate(steps[b]).mean())} for b in actions}
+        pieces.setdefault(chunk.behaviour, []).append((np.asarray(chunk.obs)[:, 0:2], np.asarray(chunk.actions)))
+    return {b: motion_stats(p) for b, p in pieces.items()}
+
+
+def random_motion(env_id: str = "zforce/WheeledGoals-v0", episodes: int = 2, seed: int = 0) -> dict:
+    """:func:`motion_stats` of uniform-random actions on the wheeled task (the reference row)."""
+    import gymnasium as gym
+
+    import zforce.common.envs  # noqa: F401  (registers the wheeled task)
+
+    env = gym.make(env_id)
+    env.action_space.seed(seed)
+    pieces = []
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=seed + episode)
+        xy, actions, done = [obs[0:2]], [], False
+        while not done:
+            action = env.action_space.sample()
+            obs, _, terminated, truncated, _ = env.step(action)
+            xy.append(obs[0:2])
+            actions.append(action)
+            done = terminated or truncated
+        pieces.append((np.asarray(xy), np.asarray(actions)))
+    return motion_stats(pieces)
 
 
 def run_one(env_id: str, variant: str, env_steps: int, seed: int, out_dir: Path, last: int,
@@ -486,7 +524,7 @@ def main() -> None:
         emit(last_steps_score(args.last_steps, [500, 1900, 3800], curve=args.curve))
         return
     if args.motion:
-        emit({str(run_dir): motion(run_dir) for run_dir in args.motion})
+        emit({**{str(run_dir): motion(run_dir) for run_dir in args.motion}, "uniform-random": random_motion()})
         return
     if args.replay_share:
         emit(replay_share(args.replay_share))

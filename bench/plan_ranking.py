@@ -69,7 +69,7 @@ class Probe:
 
         from zforce.common.config import RunConfig, from_dict
         from zforce.deploy.rollout import load_model
-        from zforce.planner import Planner, task_reward
+        from zforce.planner import Planner, planner_reward
 
         self.torch = torch
         self.config = from_dict(RunConfig, json.loads((run_dir / "config.json").read_text()))
@@ -79,9 +79,12 @@ class Probe:
         self.probes = [gym.make(env_id) for _ in range(evaluate)]
         space = self.env.action_space
         self.low, self.high = space.low.astype(np.float32), space.high.astype(np.float32)
-        self.reward = task_reward(env_id)
-        if self.reward is None:
-            raise SystemExit(f"{env_id} has no task reward in planner/rewards.py")
+        # The reward the run's MPC actors planned with (planner.reward), as they build it.
+        goals = getattr(self.env.unwrapped, "goals", None)
+        try:
+            self.reward = planner_reward(self.config.planner.reward, env_id, goals=goals)
+        except ValueError as error:
+            raise SystemExit(str(error)) from None
         self.planner = Planner(self.model, self.config.planner, reward=self.reward, action_bounds=(self.low, self.high))
         self.k, self.m, self.T = self.config.planner.execute, self.config.planner.candidates, self.config.planner.horizon
         self.generator = torch.Generator().manual_seed(seed)
@@ -99,15 +102,36 @@ class Probe:
             recurrent = self.model.observe(recurrent, obs[None], z[None])
         return recurrent
 
-    def candidates(self, recurrent):
+    def facts(self):
+        """What the reward needs of the real env now (the MPC behaviour's ``_facts``): its
+        observation and, on the wheeled task, its goal index."""
+        env = self.env.unwrapped
+        facts = {"obs": env._get_obs()[None]}
+        if hasattr(env, "goal_index"):
+            facts["goal_index"] = np.array([env.goal_index])
+        return facts
+
+    def reward_state(self, facts, rows: int):
+        """The reward's state (the wheeled goal index; the shaped reward's Phi too) for ``rows``
+        candidates from the real state ``facts``, as a plan starts it; None for stateless rewards."""
+        state = self.reward.initial_state(1, **facts)
+        return None if state is None else state.repeat_interleave(rows, 0)
+
+    def potential(self, envs) -> np.ndarray:
+        """Phi of the probe envs' real states (a shaped reward): the MPC behaviour's real segment
+        score adds Phi(end) - Phi(start) to the env's reward, and so does :meth:`execute`."""
+        obs = np.stack([env.unwrapped._get_obs() for env in envs])
+        return self.reward.potential(obs, goal_index=np.array([env.unwrapped.goal_index for env in envs]))
+
+    def candidates(self, recurrent, facts):
         """The planner's m candidates from (h, c) (1, H): their latents (m, T, Z), predicted
         T-step returns (the plan's score) and k-step returns; the plan's choice is the argmax."""
         torch = self.torch
         h, c = recurrent
         cfg = self.planner.rollout.config
         eps = self.planner.noise((self.m, self.T, cfg.latent), self.generator)
-        result = self.planner.rollout.run((h.repeat(self.m, 1), c.repeat(self.m, 1)), eps, None, self.reward, None,
-                                          self.planner.bounds)
+        result = self.planner.rollout.run((h.repeat(self.m, 1), c.repeat(self.m, 1)), eps, None, self.reward,
+                                          self.reward_state(facts, self.m), self.planner.bounds)
         return (result.latents.clone(), result.actions[:, : self.k].clone(), result.returns.clone().numpy(),
                 result.rewards[:, : self.k].clone().numpy())
 
@@ -115,12 +139,12 @@ class Probe:
         """Real rewards (E, k) of executing each row of ``latents`` (E, >=k, Z) from the env
         state ``state`` = (qpos, qvel) and recurrent (1, H) as MPC does (each action decoded
         from h driven by the real observations); one probe env per row. With ``actions``
-        (E, k, A) those are executed instead, open loop: what the model predicted the rewards of."""
-        qpos, qvel = state
+        (E, k, A) those are executed instead, open loop: what the model predicted the rewards of.
+        For a shaped planner reward each step's real reward gains Phi(s_j) - Phi(s_{j-1}) of the
+        real states, so that real and predicted returns are in the planner's units."""
         rows = len(latents)
-        for env in self.probes[:rows]:
-            env.reset(seed=self.seed)
-            env.unwrapped.set_state(qpos, qvel)
+        envs = self.restore(state, rows)
+        phi = self.potential(envs) if self.reward.shaped else None
         h, c = (s.repeat(rows, 1) for s in recurrent)
         real = np.zeros((rows, self.k))
         for j in range(self.k):
@@ -129,10 +153,21 @@ class Probe:
             obs = np.empty((rows, self.env.observation_space.shape[0]), np.float32)
             for i, env in enumerate(self.probes[:rows]):
                 obs[i], real[i, j], *_ = env.step(np.clip(action[i], self.low, self.high))
+            if phi is not None:
+                phi, before = self.potential(envs), phi
+                real[:, j] += phi - before
             h, c = self.model.observe((h, c), self.tensor(obs), z)
         return real
 
-    def z_spread(self, recurrent, actions, draws: int = 16) -> dict:
+    def restore(self, state, rows: int) -> list:
+        """The first ``rows`` probe envs, each reset and restored to ``state`` = (qpos, qvel)."""
+        qpos, qvel = state
+        for env in self.probes[:rows]:
+            env.reset(seed=self.seed)
+            env.unwrapped.set_state(qpos, qvel)
+        return self.probes[:rows]
+
+    def z_spread(self, recurrent, facts, actions, draws: int = 16) -> dict:
         """The model's predicted k-step returns of the action sequences ``actions`` (E, k, A),
         each rolled out ``draws`` times with z_t from the prior (space = action): the std over
         draws (mean over sequences) and the std over sequences of their mean."""
@@ -140,29 +175,29 @@ class Probe:
 
         if self._action_rollout is None:
             cfg = self.config.planner
-            self._action_rollout = FusedRollout(self.model, cfg.precision, "cpu", "action", cfg.prior, native=cfg.native)
+            self._action_rollout = FusedRollout(self.model, cfg.precision, "cpu", "action", cfg.prior,
+                                                learned=self.reward.learned, native=cfg.native)
         rows, h, c = len(actions), *recurrent
         planned = actions.repeat_interleave(draws, 0)
         eps = self.planner.noise((rows * draws, self.k, self.planner.rollout.config.latent), self.generator)
         result = self._action_rollout.run((h.repeat(rows * draws, 1), c.repeat(rows * draws, 1)), eps, planned,
-                                          self.reward, None, self.planner.bounds)
+                                          self.reward, self.reward_state(facts, rows * draws), self.planner.bounds)
         returns = result.rewards.clone().numpy().sum(1).reshape(rows, draws)
         return ({"z_std_of_a_sequence": float(returns.std(1).mean()), "std_over_sequences": float(returns.mean(1).std())},
                 returns.mean(1))
 
     def random_actions(self, state, rows: int) -> np.ndarray:
-        qpos, qvel = state
-        real = np.zeros(rows)
-        for i, env in enumerate(self.probes[:rows]):
-            env.reset(seed=self.seed)
-            env.unwrapped.set_state(qpos, qvel)
+        """Real k-step returns of uniform-random actions from ``state`` (shaped: with Phi(end) - Phi(start))."""
+        envs = self.restore(state, rows)
+        real = -self.potential(envs) if self.reward.shaped else np.zeros(rows)
+        for i, env in enumerate(envs):
             for _ in range(self.k):
                 _, r, *_ = env.step(self.rng.uniform(self.low, self.high))
                 real[i] += r
-        return real
+        return real + self.potential(envs) if self.reward.shaped else real
 
-    def ask(self, state, recurrent, evaluate: int) -> dict:
-        latents, actions, scores, predicted_steps = self.candidates(recurrent)
+    def ask(self, state, facts, recurrent, evaluate: int) -> dict:
+        latents, actions, scores, predicted_steps = self.candidates(recurrent, facts)
         choice = int(scores.argmax())
         others = self.rng.choice(np.delete(np.arange(self.m), choice), evaluate - 1, replace=False)
         index = np.concatenate([[choice], others])
@@ -170,7 +205,7 @@ class Probe:
         planned_steps = self.execute(state, recurrent, latents[index], actions[index])
         real, planned, pred = real_steps.sum(1), planned_steps.sum(1), predicted_steps[index].sum(1)
         rand = self.random_actions(state, evaluate)
-        spread, averaged = self.z_spread(recurrent, actions[index[1:]])
+        spread, averaged = self.z_spread(recurrent, facts, actions[index[1:]])
         return {
             # The same candidates scored by their actions' predicted return averaged over z draws.
             "spearman_z_averaged": spearman(averaged, real[1:]),
@@ -214,7 +249,8 @@ class Probe:
 
     def collect(self, states: int, every: int) -> list[tuple]:
         """One MPC episode of the current model; at every ``every``-th plan boundary (the first at
-        step 0) a snapshot: (t, env state (qpos, qvel), the history of (obs, executed z))."""
+        step 0) a snapshot: (t, env state (qpos, qvel), the reward's facts of it, the history of
+        (obs, executed z))."""
         obs, _ = self.env.reset(seed=self.seed)
         obs_t = self.tensor(obs)
         recurrent = self.model.start(obs_t[None])
@@ -223,8 +259,9 @@ class Probe:
         while len(out) < states:
             if plan_index % every == 0:
                 data = self.env.unwrapped.data
-                out.append((t, (data.qpos.copy(), data.qvel.copy()), list(history)))
-            plan = self.planner.plan(recurrent, generator=self.generator)
+                out.append((t, (data.qpos.copy(), data.qvel.copy()), self.facts(), list(history)))
+            facts = self.facts()
+            plan = self.planner.plan(recurrent, reward_state=self.reward.initial_state(1, **facts), generator=self.generator)
             for j in range(self.k):
                 z = plan.latents[:, j]
                 action = self.model.imagine(recurrent, z=z).action.numpy()[0]
@@ -242,10 +279,10 @@ class Probe:
         """The current model asked at each snapshot, from h re-run over the history under it
         (the whole episode, or its last C steps), as an MPC actor's adoption does."""
         out = []
-        for t, state, history in snapshots:
+        for t, state, facts, history in snapshots:
             record = {"t": t}
             for context in contexts:
-                record[f"context_{context}"] = self.ask(state, self.rerun(history, context), evaluate)
+                record[f"context_{context}"] = self.ask(state, facts, self.rerun(history, context), evaluate)
             out.append(record)
             progress(f"t {t}: " + "; ".join(
                 f"context {c}: rho {record[f'context_{c}']['spearman']:+.2f}, choice {record[f'context_{c}']['choice_real']:+.2f}"

@@ -248,6 +248,11 @@ class MbrlConfig:
     """The model-based loop (learner.method = "mbrl"; paper, Algorithm 2, distributed)."""
 
     explore_len: int = 19           # mpc_explore_len: exploration steps from each start state
+    # Beyond the paper: pi_omega's exploration noise as AR(1) per action dimension,
+    # eps_t = rho eps_{t-1} + sqrt(1 - rho^2) xi_t (marginally N(0, 1), so log pi is the
+    # Gaussian's as before); fresh at each start state and episode. 0: the paper's iid draws.
+    # A wheeled car needs a command held for about 19 steps to reach speed; iid draws jitter it.
+    explore_noise_correlation: float = 0.0
     # Algorithm 2's first line: data from the random initial pi_omega before the model trains.
     seed_steps: int = 5_000
     replay_steps: int = 200_000     # the replay buffer's bound, in env steps (oldest out first)
@@ -294,6 +299,9 @@ class MbrlConfig:
                 and self.starts_from_last >= 1 and self.model_updates_per_chunk > 0):
             raise ConfigError("mbrl.publish_every: publish_every, starts_every, starts_per_message and "
                               "starts_from_last >= 1, model_updates_per_chunk > 0")
+        if not 0 <= self.explore_noise_correlation < 1:
+            raise ConfigError(f"mbrl.explore_noise_correlation: in [0, 1) (0: iid exploration noise), "
+                              f"got {self.explore_noise_correlation}")
         if self.max_updates_owed < 1:
             raise ConfigError(f"mbrl.max_updates_owed: >= 1 (the model updates the learner may owe before "
                               f"exploration waits for it), got {self.max_updates_owed}")

@@ -132,15 +132,20 @@ class GaussianPolicy(_MLPPolicy):
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, generator: torch.Generator | None = None,
-            deterministic: bool = False) -> tuple[np.ndarray, np.ndarray]:
-        """Sample actions for a batch of raw observations; returns (actions, log-probs)."""
+            deterministic: bool = False, noise: torch.Tensor | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Sample actions for a batch of raw observations; returns (actions, log-probs).
+        ``noise`` (batch, A): the standard-normal draws to use (else fresh ones from ``generator``):
+        the action is mean + std x noise, its log-probability the Gaussian's."""
         device = self.device
         dist = self.distribution(torch.as_tensor(obs, dtype=torch.float32, device=device))
         if deterministic:
             action = dist.mean
         else:
-            noise = torch.randn(dist.mean.shape, generator=generator, device=device)
-            action = dist.mean + dist.stddev * noise
+            if noise is None:
+                noise = torch.randn(dist.mean.shape, generator=generator, device=device)
+            elif tuple(noise.shape) != tuple(dist.mean.shape):
+                raise ValueError(f"noise of shape {tuple(noise.shape)} for actions of shape {tuple(dist.mean.shape)}")
+            action = dist.mean + dist.stddev * noise.to(device)
         logp = dist.log_prob(action).sum(-1)
         return action.cpu().numpy(), logp.cpu().numpy()
 

@@ -183,3 +183,20 @@ def require_task_reward(env_id: str, goals=None) -> Reward:
 
 def learned_reward() -> LearnedReward:
     return LearnedReward()
+
+
+def planner_reward(name: str, env_id: str, goals=None) -> Reward:
+    """The reward ``planner.reward = name`` plans with on ``env_id``: "task" (its reward of the
+    predicted observations), "shaped" (that, with the wheeled tasks' shaping) or "learned" (the
+    model's reward head). A ValueError, saying what to use instead, where the task has none."""
+    if name == "task":
+        reward = task_reward(env_id, goals)
+        if reward is None:
+            raise ValueError(f"planner.reward = 'task': {env_id} has no reward function of its observations "
+                             f"in planner/rewards.py; use planner.reward = 'learned' with model.reward_head = true")
+        return reward
+    if name == "shaped":
+        return shaped_reward(env_id, goals)
+    if name == "learned":
+        return learned_reward()
+    raise ValueError(f"planner.reward = {name!r}: expected 'task', 'shaped' or 'learned'")

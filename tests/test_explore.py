@@ -218,3 +218,95 @@ def test_a_restore_begins_a_new_episode_also_right_after_a_chunk_boundary(seed_s
         assert summaries[(index, 1)] == seed_steps_per_env - length   # the seed episode ends at the restore
         segment = [c for c in chunks if c.env_index == index and c.episode == 2]
         assert segment and segment[0].t0 == 0 and sum(c.steps for c in segment) >= 10   # its own episode
+
+
+def test_correlated_exploration_noise_is_ar1_fresh_at_each_restore_and_episode_and_logp_is_the_gaussians():
+    """mbrl.explore_noise_correlation = rho: eps_t = rho eps_{t-1} + sqrt(1 - rho^2) xi_t per env
+    and action dimension, each eps_t N(0, 1); a restored env and an env whose episode ended
+    draw afresh; the recorded log pi is the policy's own for the action taken."""
+    import torch
+
+    pool = EnvPool(EnvConfig(id="Reacher-v5", num_envs=2), 0, record_state=True)
+    policy = GaussianPolicy(pool.spec.state_shape[0], pool.spec.act_shape[0], [16], init_log_std=-0.5)
+    rho = 0.9
+    behaviour = ExploreBehaviour(PolicyBehaviour("ppo", policy, 0, False, "policy"), 5, seed=0,
+                                 noise_correlation=rho)
+    behaviour.attach(pool, FakeBus())
+    obs = np.zeros((2, pool.spec.state_shape[0]), np.float32)
+    mean, std = (t.detach().numpy() for t in (policy.distribution(torch.as_tensor(obs)).mean, policy.log_std.exp()))
+    done = np.zeros(2, bool)
+    noise = []
+    for _ in range(4000):
+        actions, logp = behaviour.act(obs)
+        eps = (actions - mean) / std
+        noise.append(eps)
+        logp_pi, _, _ = policy.evaluate(torch.as_tensor(obs), torch.as_tensor(actions))
+        np.testing.assert_allclose(logp, logp_pi.detach().numpy(), rtol=1e-5, atol=1e-5)
+        behaviour.observe(obs, done, np.zeros(2))
+    noise = np.stack(noise)                                          # (steps, envs, A)
+    lag1 = np.corrcoef(noise[:-1].reshape(-1), noise[1:].reshape(-1))[0, 1]
+    assert abs(lag1 - rho) < 0.03 and abs(noise.std() - 1) < 0.1, (lag1, noise.std())
+    # Residuals of the AR(1) recursion are sqrt(1 - rho^2) x N(0, 1), independent of eps_{t-1}.
+    residual = noise[1:] - rho * noise[:-1]
+    np.testing.assert_allclose(residual.std(), np.sqrt(1 - rho ** 2), rtol=0.05)
+    # An episode end marks its env (a restore does too: the next test); a marked env's next draw
+    # no longer follows rho x its last one, and the unmarked one's still does.
+    behaviour.observe(obs, np.array([True, False]), np.zeros(2))
+    assert behaviour.fresh.tolist() == [True, False]
+    pairs = []
+    for _ in range(400):
+        last = behaviour.noise.clone()
+        behaviour.fresh[0] = True
+        behaviour.act(obs)
+        pairs.append((last.numpy(), behaviour.noise.numpy()))
+    a, b = (np.stack(x) for x in zip(*pairs))                     # (400, envs, A)
+    assert abs(np.corrcoef(a[:, 1].reshape(-1), b[:, 1].reshape(-1))[0, 1] - rho) < 0.06
+    a, b = a[:, 0].reshape(-1), b[:, 0].reshape(-1)
+    assert abs(np.corrcoef(a, b)[0, 1]) < 0.1
+    pool.close()
+
+
+def test_a_restore_marks_the_env_for_fresh_noise():
+    pool = EnvPool(EnvConfig(id="Reacher-v5", num_envs=2), 0, record_state=True)
+    policy = GaussianPolicy(pool.spec.state_shape[0], pool.spec.act_shape[0], [16])
+    behaviour = ExploreBehaviour(PolicyBehaviour("ppo", policy, 0, False, "policy"), 3, seed=0,
+                                 noise_correlation=0.5)
+    bus = FakeBus()
+    behaviour.attach(pool, bus)
+    behaviour.act(pool.obs)
+    assert not behaviour.fresh.any()
+    model = pool.envs[0].unwrapped.model
+    bus.subscription.items.append(received(encode(starts(count=1, nq=model.nq, nv=model.nv))))
+    for _ in range(3):
+        behaviour.observe(pool.obs, np.zeros(2, bool), np.zeros(2))
+    restored = behaviour.restores()
+    assert len(restored) == 1 and behaviour.fresh[restored[0][0]] and not behaviour.fresh[1 - restored[0][0]]
+    pool.close()
+
+
+def test_iid_exploration_draws_as_the_ppo_behaviour_does_and_bad_correlations_are_refused():
+    from zforce.common.config import ConfigError, MbrlConfig
+
+    pool = EnvPool(EnvConfig(id="Reacher-v5", num_envs=2), 0)
+    policy = GaussianPolicy(pool.spec.state_shape[0], pool.spec.act_shape[0], [16])
+    iid = ExploreBehaviour(PolicyBehaviour("ppo", policy, 0, False, "policy"), 5, seed=0)
+    plain = PolicyBehaviour("ppo", policy, 0, False, "policy")
+    for _ in range(3):
+        np.testing.assert_array_equal(iid.act(pool.obs)[0], plain.act(pool.obs)[0])
+    for bad in (-0.1, 1.0, 2.0):
+        with pytest.raises(ConfigError, match="explore_noise_correlation"):
+            MbrlConfig(explore_noise_correlation=bad)
+    pool.close()
+
+
+def test_the_explore_factory_passes_the_configured_noise_correlation():
+    from zforce.actors.behaviours import make_behaviour
+    from zforce.common.config import resolve
+    from zforce.common.envs import env_spec
+    from zforce.common.weights import to_message
+
+    cfg = resolve({"env": {"id": "Reacher-v5"}}, ["actor.behaviour=\"explore\"", "mbrl.explore_noise_correlation=0.8"])
+    spec = env_spec(cfg.env)
+    policy = GaussianPolicy(spec.state_shape[0], spec.act_shape[0], [8])
+    behaviour = make_behaviour(cfg, spec, 0, fetch=lambda stream: to_message(stream, 0, policy, policy.model_config))
+    assert isinstance(behaviour, ExploreBehaviour) and behaviour.rho == 0.8

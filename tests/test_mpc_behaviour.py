@@ -218,3 +218,16 @@ def test_a_shaped_reward_is_checked_against_the_real_states_in_its_own_units():
     np.testing.assert_allclose(metrics["mpc/segment_return_gap"], np.mean([abs(p - s) for p, s in kept]), rtol=1e-6)
     np.testing.assert_allclose(metrics["mpc/segment_real_return"], np.mean([r for _, r, _ in behaviour.segments]), rtol=1e-6)
     pool.close()
+
+
+def test_a_task_without_a_reward_function_is_refused_at_attach_with_what_to_use_instead():
+    """planner.reward = "task" on an env planner/rewards.py defines no reward for: the actor
+    exits saying so (the config cannot check it: common/ does not import planner/)."""
+    cfg = resolve({"env": {"id": "InvertedPendulum-v5", "num_envs": 1}},
+                  ["model.embed=16", "model.hidden=16", "model.latent=4", "model.mlp=16", "planner.candidates=8"])
+    pool = EnvPool(cfg.env, 0)
+    message, _ = weights(cfg, pool)
+    behaviour = MPCBehaviour(message, cfg, pool.spec, seed=0)
+    with pytest.raises(SystemExit, match="InvertedPendulum-v5 has no reward function.*planner.reward = 'learned'"):
+        behaviour.attach(pool, None)
+    pool.close()

@@ -14,10 +14,10 @@ from zforce.common.config import PlannerConfig
 from zforce.common.imitation import NormalisedModel
 from zforce.common.model import GaussianHead, ModelConfig
 from zforce.common.wheeled import REACH
-from zforce.planner import (FusedRollout, Planner, Reward, kernels, macs_per_plan, macs_per_step,
+from zforce.planner import (FusedRollout, Planner, Reward, kernels, macs_per_plan, macs_per_step, planner_reward,
                             require_task_reward, task_reward)
 from zforce.planner import rollout as rollout_module
-from zforce.planner.rewards import WheeledReward
+from zforce.planner.rewards import HalfCheetahReward, LearnedReward, WheeledReward, WheeledShapedReward
 
 
 def random_model(obs_dim=5, act_dim=2, reward_head=False, seed=0, **sizes) -> NormalisedModel:
@@ -195,6 +195,22 @@ def test_refused_models_and_rewards():
     assert task_reward("Nonexistent-v0") is None
     with pytest.raises(ValueError, match="HalfCheetah-v5"):
         require_task_reward("Nonexistent-v0")
+
+
+def test_planner_reward_builds_what_each_config_value_names_and_refuses_the_rest():
+    """What the MPC behaviour and bench/plan_ranking.py plan with (planner.reward)."""
+    goals = np.array([[1.0, 0.0], [0.0, 1.0]])
+    assert type(planner_reward("task", "HalfCheetah-v5")) is HalfCheetahReward
+    assert type(planner_reward("task", "zforce/WheeledGoals-v0", goals)) is WheeledReward
+    shaped = planner_reward("shaped", "zforce/WheeledGoals-v0", goals)
+    assert type(shaped) is WheeledShapedReward and shaped.shaped
+    assert type(planner_reward("learned", "Nonexistent-v0")) is LearnedReward
+    with pytest.raises(ValueError, match="reward_head = true"):
+        planner_reward("task", "Nonexistent-v0")
+    with pytest.raises(ValueError, match="not 'HalfCheetah-v5'"):
+        planner_reward("shaped", "HalfCheetah-v5")
+    with pytest.raises(ValueError, match="expected 'task', 'shaped' or 'learned'"):
+        planner_reward("sparse", "HalfCheetah-v5")
 
 
 # ----------------------------------------------------------------------------------- choice

@@ -18,17 +18,25 @@ the steps after it can be checked against the log.
 
 Starts messages are checked where they arrive: kind, environment, state sizes; a bad one is
 counted under ``rejected/starts_<reason>`` and the newest good one stays in use.
+
+With ``mbrl.explore_noise_correlation`` = rho > 0 (beyond the paper) pi_omega's noise is AR(1)
+per env and action dimension, eps_t = rho eps_{t-1} + sqrt(1 - rho^2) xi_t, drawn fresh at each
+restore and episode start; each eps_t is N(0, 1), so the recorded log pi is the policy's
+Gaussian one (for PPO an approximation: given the past noise the action is not drawn from pi).
 """
 
 from __future__ import annotations
 
 import logging
+import math
 
 import numpy as np
+import torch
 
 from zforce.actors.behaviours import register
 from zforce.actors.behaviours.policy import PolicyBehaviour, _check_obs
 from zforce.actors.hold import LearnerHold, hold_times
+from zforce.common.policy import GaussianPolicy
 from zforce.common.protocol import ProtocolError, Starts, decode
 
 log = logging.getLogger(__name__)
@@ -40,8 +48,13 @@ class ExploreBehaviour(PolicyBehaviour):
     record_state = True
 
     def __init__(self, policy_behaviour: PolicyBehaviour, explore_len: int, seed: int, seed_steps: int = 0,
-                 hold: tuple[float, float] | None = None):
+                 hold: tuple[float, float] | None = None, noise_correlation: float = 0.0):
         super().__init__("explore", policy_behaviour.policy, seed, deterministic=False, weights_stream="policy")
+        if noise_correlation and not isinstance(self.policy, GaussianPolicy):
+            raise SystemExit("mbrl.explore_noise_correlation needs a Box action space (a Gaussian pi_omega)")
+        self.rho = float(noise_correlation)
+        self.noise = None                        # (N, A) the AR(1) noise; None: draw fresh next step
+        self.fresh: np.ndarray | None = None     # per env: its noise starts over (restore, episode end)
         self.version, self.sha = policy_behaviour.version, policy_behaviour.sha
         self.explore_len = explore_len
         self.seed_steps = seed_steps    # plain env steps before the first starts (0: no limit)
@@ -61,6 +74,7 @@ class ExploreBehaviour(PolicyBehaviour):
 
     def attach(self, pool, bus) -> None:
         self.segment_steps = np.zeros(pool.num_envs, np.int64)
+        self.fresh = np.ones(pool.num_envs, bool)
         self.waiting = np.zeros(pool.num_envs, bool)
         self.env_id = pool.spec.env_id
         model = getattr(pool.envs[0].unwrapped, "model", None)
@@ -107,7 +121,21 @@ class ExploreBehaviour(PolicyBehaviour):
             ready = not self.waiting.any()
         return ready and (self.hold is None or not self.hold.waiting())
 
+    def act(self, obs: np.ndarray):
+        if not self.rho:
+            return super().act(obs)
+        xi = torch.randn((len(obs), *self.policy.log_std.shape), generator=self.generator, device=self.device)
+        if self.noise is None:
+            self.noise = xi
+        else:
+            fresh = torch.as_tensor(self.fresh, device=self.device)[:, None]
+            self.noise = torch.where(fresh, xi, self.rho * self.noise + math.sqrt(1 - self.rho ** 2) * xi)
+        self.fresh[:] = False
+        actions, logp = self.policy.act(obs, noise=self.noise)
+        return actions.astype(np.float32), logp.astype(np.float32)
+
     def observe(self, next_obs: np.ndarray, done: np.ndarray, rewards: np.ndarray) -> None:
+        self.fresh |= done
         if self.starts is None:
             self.plain_steps += len(done)
         self.segment_steps += 1
@@ -131,6 +159,7 @@ class ExploreBehaviour(PolicyBehaviour):
             pick = int(self.unused.pop())
             out.append((int(index), self.starts.qpos[pick], self.starts.qvel[pick]))
             self.segment_steps[index] = 0
+            self.fresh[index] = True
             self.waiting[index] = False
             self.counts["restores"] += 1
         return out
@@ -147,4 +176,4 @@ class ExploreBehaviour(PolicyBehaviour):
 def explore_behaviour(config, spec, seed: int, fetch) -> ExploreBehaviour:
     policy = _check_obs(PolicyBehaviour.from_learner(fetch("policy"), config.actor.device, seed), spec)
     return ExploreBehaviour(policy, config.mbrl.explore_len, seed, seed_steps=config.mbrl.seed_steps,
-                            hold=hold_times(config))
+                            hold=hold_times(config), noise_correlation=config.mbrl.explore_noise_correlation)

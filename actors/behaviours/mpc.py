@@ -83,22 +83,14 @@ class MPCBehaviour(BaseBehaviour):
     def attach(self, pool, bus) -> None:
         self.pool = pool
         n = pool.num_envs
-        from zforce.planner import Planner, learned_reward, shaped_reward, task_reward  # planner/ is the actors' only
+        from zforce.planner import Planner, planner_reward  # planner/ is the actors' only
 
         goals = getattr(pool.envs[0].unwrapped, "goals", None)
-        if self.config.planner.reward == "task":
-            self.reward = task_reward(self.spec.env_id, goals=None if goals is None else np.asarray(goals))
-            if self.reward is None:
-                raise SystemExit(f"planner.reward = 'task': {self.spec.env_id} has no reward function "
-                                 f"of its observations in planner/rewards.py; use planner.reward = 'learned' "
-                                 f"with model.reward_head = true")
-        elif self.config.planner.reward == "shaped":
-            try:
-                self.reward = shaped_reward(self.spec.env_id, goals=None if goals is None else np.asarray(goals))
-            except ValueError as error:
-                raise SystemExit(str(error)) from None
-        else:
-            self.reward = learned_reward()
+        try:
+            self.reward = planner_reward(self.config.planner.reward, self.spec.env_id,
+                                         goals=None if goals is None else np.asarray(goals))
+        except ValueError as error:
+            raise SystemExit(str(error)) from None
         self.planner = Planner(self.model, self.config.planner, reward=self.reward, device=self.device,
                                action_bounds=(self.spec.act_low, self.spec.act_high))
         self.step_in_plan = np.full(n, self.k, np.int64)   # k: needs a plan
