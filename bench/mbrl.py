@@ -31,7 +31,9 @@ a run's whole budget: a prior held closer to the posterior); ``latent-kl-fast`` 
 fast, ``elbo.kl_step = 0.002``: 1 at update 400); ``action-kl-fast`` (action-space MPC on that
 warm-up); ``latent-shaped`` (the wheeled task only: the planner scores the sparse reward plus
 potential-based shaping toward the current goal, ``planner.reward = "shaped"``; the run is
-scored on the env's sparse reward as every other). These nine run only when named.
+scored on the env's sparse reward as every other); ``latent-shaped-ar`` (the same, with the
+exploration policy's noise AR(1) over time, ``mbrl.explore_noise_correlation = 0.95``, so that
+exploration holds its wheel commands long enough for the car to drive). These ten run only when named.
 
     python bench/mbrl.py                                # both tasks, 5 variants, seeds 0 1 2, 20k steps
     python bench/mbrl.py --tasks HalfCheetah-v5 --env-steps 30000 --seeds 0
@@ -43,6 +45,7 @@ scored on the env's sparse reward as every other). These nine run only when name
     python bench/mbrl.py --last-steps RUN_DIR... --curve 2000   # and each run's learning curve
     python bench/mbrl.py --curve-table JSON...          # the README table of those curves
     python bench/mbrl.py --motion RUN_DIR...            # wheeled: |action| and the car's speed per behaviour
+    python bench/mbrl.py --motion-table JSON...         # the README table of those files
 
 Beside the model updates, the ratio as run (updates per chunk taken, ``updates_per_chunk``) and
 what the learner still owed at the end (``updates_owed``): the learner holds the preset's
@@ -149,12 +152,16 @@ def goals_reached(run_dir: Path) -> dict | None:
         return np.where(distance.min(1) < 1e-6, distance.argmin(1), len(goals))
 
     best = reached = 0
+    seen = False
     for message in read_log(sorted(run_dir.glob("log-*.mcap")), topics=["zforce/*/traj/*"]):
         chunk = decode(message.payload)
         if chunk.behaviour == "mpc" and chunk.qpos is not None:
             indices = index(np.asarray(chunk.qpos)[:, MARKER])
             best = max(best, int(indices.max()))
             reached += int((np.diff(indices) > 0).sum())
+            seen = True
+    if not seen:   # no MPC actor (a ppo run): nothing to count, not zero goals
+        return {"goal_index_reached": None, "goals_reached_mpc": None}
     return {"goal_index_reached": best, "goals_reached_mpc": reached}
 
 
@@ -163,15 +170,22 @@ def motion_stats(pieces: list[tuple[np.ndarray, np.ndarray]], span: int = 19) ->
     the mean |action| (wheel speeds, rad/s in [-20, 20]), the mean distance a step in mm, the net
     displacement over ``span`` steps per step in mm (their ratio says how straight the car
     drives: 1 straight, about 1/sqrt(span) for a random walk), and the correlation of each
-    wheel's action with its next one (0 for iid actions)."""
+    wheel's action with its next one (0 for iid actions; None where every wheel's command is
+    constant); for two wheels also the share of steps whose commands differ by more than 20
+    rad/s, half their range (``turn_share``: the car turning hard or spinning in place rather
+    than driving)."""
     steps = [np.linalg.norm(np.diff(xy, axis=0), axis=1) for xy, _ in pieces]
     net = [np.linalg.norm(xy[span:] - xy[:-span], axis=1) / span for xy, _ in pieces if len(xy) > span]
     both = np.concatenate([np.stack([a[:-1], a[1:]], 0) for _, a in pieces], 1)   # (2, pairs, A)
-    lag1 = [np.corrcoef(both[0, :, i], both[1, :, i])[0, 1] for i in range(both.shape[-1])]
+    actions = np.concatenate([a for _, a in pieces])
+    lag1 = [np.corrcoef(both[0, :, i], both[1, :, i])[0, 1] for i in range(both.shape[-1])
+            if both[0, :, i].std() > 0 and both[1, :, i].std() > 0]   # undefined for a held command
     return {"mean_abs_action": float(np.concatenate([np.abs(a).mean(-1) for _, a in pieces]).mean()),
             "mm_per_step": float(1e3 * np.concatenate(steps).mean()),
             f"net_mm_per_step_over_{span}": float(1e3 * np.concatenate(net).mean()) if net else None,
-            "action_lag1_correlation": float(np.mean(lag1))}
+            "action_lag1_correlation": float(np.mean(lag1)) if lag1 else None,
+            **({"turn_share": float(np.mean(np.abs(actions[:, 0] - actions[:, 1]) > 20.0))}
+               if actions.shape[-1] == 2 else {})}
 
 
 def motion(run_dir: Path) -> dict:
@@ -185,26 +199,48 @@ def motion(run_dir: Path) -> dict:
     return {b: motion_stats(p) for b, p in pieces.items()}
 
 
-def random_motion(env_id: str = "zforce/WheeledGoals-v0", episodes: int = 2, seed: int = 0) -> dict:
-    """:func:`motion_stats` of uniform-random actions on the wheeled task (the reference row)."""
+def random_motion(env_id: str = "zforce/WheeledGoals-v0", episodes: int = 2, seed: int = 0,
+                  rho: float | None = None) -> dict:
+    """:func:`motion_stats` of random actions on the wheeled task (the reference rows): uniform
+    over the box (``rho`` None), or the initial exploration policy's draws, mid + half eps clipped
+    to the box with eps N(0, 1) per wheel, iid (``rho`` 0) or AR(1) over time,
+    eps_t = rho eps_{t-1} + sqrt(1 - rho^2) xi_t, as the explore behaviour draws them with
+    ``mbrl.explore_noise_correlation`` = rho."""
     import gymnasium as gym
 
     import zforce.common.envs  # noqa: F401  (registers the wheeled task)
 
     env = gym.make(env_id)
     env.action_space.seed(seed)
+    rng = np.random.default_rng(seed)
+    low, high = env.action_space.low, env.action_space.high
+    mid, half = (high + low) / 2, (high - low) / 2
     pieces = []
     for episode in range(episodes):
         obs, _ = env.reset(seed=seed + episode)
         xy, actions, done = [obs[0:2]], [], False
+        eps = rng.standard_normal(low.shape)
         while not done:
-            action = env.action_space.sample()
+            if rho is None:
+                action = env.action_space.sample()
+            else:
+                action = np.clip(mid + half * eps, low, high).astype(low.dtype)
+                eps = rho * eps + np.sqrt(1 - rho ** 2) * rng.standard_normal(low.shape)
             obs, _, terminated, truncated, _ = env.step(action)
             xy.append(obs[0:2])
             actions.append(action)
             done = terminated or truncated
         pieces.append((np.asarray(xy), np.asarray(actions)))
     return motion_stats(pieces)
+
+
+def random_motions() -> dict:
+    """The reference rows of ``--motion``: uniform-random actions, and the Gaussian draws of an
+    untrained exploration policy, iid and AR(1) at rho 0.8, 0.9, 0.95."""
+    rows = {"uniform-random": random_motion()}
+    for rho in (0.0, 0.8, 0.9, 0.95):
+        rows[f"gaussian-random-rho{rho:g}"] = random_motion(rho=rho)
+    return rows
 
 
 def run_one(env_id: str, variant: str, env_steps: int, seed: int, out_dir: Path, last: int,
@@ -317,7 +353,7 @@ def table(paths: list[str]) -> str:
             reached = ""
             if goals:
                 counts = [r.get("goals_reached_mpc") for r in runs]
-                reached = (" – |" if None in counts else
+                reached = (" – |" if variant == "ppo" or None in counts else
                            " " + " / ".join(str(c) for c in counts) + f"; {max(r['goal_index_reached'] for r in runs)} |")
             out.append(f"| {env_id} | {variant} | {score} | {per_seed} | {gap_text} | {steps} | {updates} | "
                        f"{min(walls):.0f}–{max(walls):.0f} s |" + hold + reached)
@@ -481,6 +517,45 @@ def last_steps_table(paths: list[str]) -> str:
     return "\n".join(out)
 
 
+def motion_table(paths: list[str]) -> str:
+    """The README table of saved ``--motion`` files: a row per variant (its runs' seeds merged:
+    the range over seeds of each figure; per output folder where the runs lie in several) with each behaviour's mean |action|, mm a step, net mm a
+    step over 19, lag-1 correlation and turn share, then the random reference rows."""
+    merged: dict = {}
+    for path in paths:
+        record = json.loads(Path(path).read_text().strip().splitlines()[-1])
+        for key, behaviours in record.items():
+            if not isinstance(behaviours, dict) or not behaviours:
+                continue
+            name = Path(key).name
+            variant = re.sub(r"-s\d+$", "", name.split("-v0-", 1)[-1]) if "/" in key else key
+            merged.setdefault((Path(key).parent.name if "/" in key else "", variant), []).append(
+                behaviours if "/" in key else {"random": behaviours})
+    folders = {folder for folder, _ in merged if folder}
+    fields = ("mean_abs_action", "mm_per_step", "net_mm_per_step_over_19", "action_lag1_correlation", "turn_share")
+    formats = ("{:.1f}", "{:.1f}", "{:.1f}", "{:.2f}", "{:.2f}")
+
+    def cell(rows: list[dict], field: str, form: str) -> str:
+        values = [r[field] for r in rows if r.get(field) is not None]
+        if not values:
+            return "–"
+        low, high = form.format(min(values)), form.format(max(values))
+        return low if low == high else f"{low} to {high}" if min(values) < 0 else f"{low}–{high}"
+
+    names = ("mean abs action", "mm a step", "net mm a step over 19", "lag-1 correlation", "turn share")
+    out = ["| variant (seeds) | " + " | ".join(f"{b}: {n}" for b in ("exploration", "MPC") for n in names) + " |",
+           "|---|" + "---|" * 2 * len(names)]
+    for (folder, variant), runs in merged.items():
+        cells = []
+        for behaviour in (("explore", "random"), ("mpc",)):
+            rows = [r[b] for r in runs for b in behaviour if b in r]
+            cells += [cell(rows, f, form) if rows else "" for f, form in zip(fields, formats)]
+        label = variant if len(runs) == 1 and "random" in runs[0] else (
+            f"{variant} ({len(runs)}" + (f", {folder})" if len(folders) > 1 else ")"))
+        out.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(out)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="debug-mbrl sizes on Reacher-v5, 6k steps, seed 0")
@@ -503,6 +578,8 @@ def main() -> None:
     parser.add_argument("--motion", type=Path, nargs="+", metavar="RUN_DIR",
                         help="the wheeled task: print each run's mean |action| and the car's mean distance a "
                              "step per behaviour (from its log), and exit")
+    parser.add_argument("--motion-table", nargs="+", default=[], metavar="JSON",
+                        help="print the README table of saved --motion files and exit")
     parser.add_argument("--curve", type=int, default=0, metavar="N",
                         help="with --last-steps: each run's learning curve too, the reward per step of "
                              "each consecutive N MPC steps")
@@ -520,11 +597,14 @@ def main() -> None:
     if args.curve_table:
         print(curve_table(args.curve_table))
         return
+    if args.motion_table:
+        print(motion_table(args.motion_table))
+        return
     if args.last_steps:
         emit(last_steps_score(args.last_steps, [500, 1900, 3800], curve=args.curve))
         return
     if args.motion:
-        emit({**{str(run_dir): motion(run_dir) for run_dir in args.motion}, "uniform-random": random_motion()})
+        emit({**{str(run_dir): motion(run_dir) for run_dir in args.motion}, **random_motions()})
         return
     if args.replay_share:
         emit(replay_share(args.replay_share))

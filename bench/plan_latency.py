@@ -33,6 +33,7 @@ averaged over several start states.
     python bench/plan_latency.py --out bench/results/plan_latency.json
     python bench/plan_latency.py --quick
     python bench/plan_latency.py --compare-native   # + the same plans on the torch ops (native_speedup)
+    python bench/plan_latency.py --table bench/results/plan_latency.json   # the README table of a saved run
 
 On a device without native bf16 (common/precision.py) the bf16 rows are skipped and the JSON's
 ``bf16`` says why (``--force-bf16`` times them anyway: minutes a plan on an AVX2 CPU).
@@ -168,6 +169,42 @@ def choice_quality(model, config: PlannerConfig, device: str, states: int = 4) -
             "note": "random-init model; HalfCheetah reward; ratio = fp32 return of bf16 pick / fp32 pick's"}
 
 
+def table(path: Path) -> str:
+    """The README table of a saved result line: per size and thread count, each precision's plan
+    (median), bound (the matmul's GFLOP/s) and fraction of it (the minima's in brackets), the
+    LSTM's nonlinearities alone, bf16's speedup (the matmul's own in brackets) and, where the
+    run had ``--compare-native``, the compiled loops' speedup over the torch ops."""
+    record = json.loads(Path(path).read_text().strip().splitlines()[-1])
+    configs, native = record["configs"], record.get("native_speedup", {})
+    labels = {"presets": "presets", "authors": "authors'"}
+    out = ["| sizes, threads | GFLOP per plan | fp32 plan | fp32 bound (matmul GFLOP/s) | fp32 of bound | bf16 plan | "
+           "bf16 bound (matmul GFLOP/s) | bf16 of bound | LSTM sigmoid/tanh alone | bf16 speedup (matmul's own) | "
+           "compiled loops, fp32 / bf16 |", "|---|" + "---|" * 10]
+    for name, row in configs.items():
+        size, precision, threads = name.rsplit("-", 2)
+        if precision != "fp32":
+            continue
+        bf16 = configs.get(f"{size}-bf16-{threads}")
+        cells = [f"{labels.get(size, size)}, {threads[:-1]}", f"{row['plan_gflop']:.1f}",
+                 f"{row['plan_s'] * 1e3:.0f} ms", f"{row['bound_s'] * 1e3:.0f} ms ({row['matmul_gflops']:.0f})",
+                 f"**{row['fraction']:.2f}** ({row['fraction_min']:.2f})"]
+        if bf16:
+            cells += [f"{bf16['plan_s'] * 1e3:.0f} ms", f"{bf16['bound_s'] * 1e3:.0f} ms ({bf16['matmul_gflops']:.0f})",
+                      f"**{bf16['fraction']:.2f}** ({bf16['fraction_min']:.2f})"]
+        else:
+            cells += ["–", "–", "–"]
+        cells.append(f"{row['lstm_nonlinearity_s'] * 1e3:.0f} ms")
+        cells.append(f"**{row['plan_s'] / bf16['plan_s']:.2f}x** ({bf16['matmul_gflops'] / row['matmul_gflops']:.2f}x)"
+                     if bf16 else "–")
+        loops = [native.get(f"{size}-{p}-{threads}") for p in ("fp32", "bf16")]
+        cells.append(" / ".join(f"{x:.2f}x" for x in loops if x is not None) or "–")
+        out.append("| " + " | ".join(cells) + " |")
+    targets = record.get("targets", {})
+    out.append(f"| target | | | | >= {targets.get('fp32_fraction', 0.85)} | | | >= {targets.get('bf16_fraction', 0.8)} "
+               f"| | >= {targets.get('bf16_speedup', 3.5)}x | |")
+    return "\n".join(out)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="m = 256, T = 5, 2 rounds: a smoke run")
@@ -179,9 +216,13 @@ def main() -> None:
     parser.add_argument("--compare-native", action="store_true",
                         help="also time each configuration with planner.native = false (the torch ops for the "
                              "cell, the prior's sample and the noise), in the same turns: native_speedup")
+    parser.add_argument("--table", type=Path, metavar="JSON", help="print the README table of a saved result and exit")
     parser.add_argument("--force-bf16", action="store_true",
                         help="time the bf16 rows on a device without native bf16 too (minutes a plan)")
     args = parser.parse_args()
+    if args.table:
+        print(table(args.table))
+        return
     bf16 = bf16_rows(args.device, args.force_bf16)
     precisions = {p: v for p, v in PRECISIONS.items() if p == "fp32" or bf16["run"]}
     candidates, horizon, rounds = (256, 5, 2) if args.quick else (2048, 20, args.rounds)

@@ -370,3 +370,52 @@ def test_the_shaped_reward_is_refused_off_the_wheeled_tasks():
     resolve({"env": {"id": ENV_ID}}, ['planner.reward="shaped"'])
     with pytest.raises(ValueError, match="observations"):
         shaped_reward(ENV_ID, make_goals(0)).initial_state(2, goal_index=[0, 0])
+
+
+def load_bench_mbrl():
+    """bench/mbrl.py as a module (its motion measures are what the README's car figures use)."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    bench = Path(__file__).resolve().parent.parent / "bench"
+    sys.path.insert(0, str(bench))
+    try:
+        spec = importlib.util.spec_from_file_location("bench_mbrl", bench / "mbrl.py")
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    finally:
+        sys.path.remove(str(bench))
+    return module
+
+
+def test_motion_stats_tell_a_straight_drive_from_jitter_in_place():
+    mbrl = load_bench_mbrl()
+    t = np.arange(41, dtype=float)[:, None]
+    straight = (np.concatenate([t * 0.01, t * 0.0], 1), np.full((40, 2), 20.0))
+    signs = np.where(np.arange(40)[:, None] % 2, -20.0, 20.0) * np.ones((40, 2))
+    back_and_forth = (np.concatenate([(t % 2) * 0.01, t * 0.0], 1), signs)
+    line = mbrl.motion_stats([straight])
+    jitter = mbrl.motion_stats([back_and_forth])
+    assert line["mm_per_step"] == pytest.approx(10.0)
+    assert line["net_mm_per_step_over_19"] == pytest.approx(10.0)
+    assert line["mean_abs_action"] == pytest.approx(20.0)
+    assert line["action_lag1_correlation"] is None   # a held command has no correlation
+    assert jitter["mm_per_step"] == pytest.approx(10.0)
+    assert jitter["net_mm_per_step_over_19"] == pytest.approx(10.0 / 19)   # 19 steps: one net step
+    assert jitter["action_lag1_correlation"] == pytest.approx(-1.0)
+    assert line["turn_share"] == 0.0 and jitter["turn_share"] == 0.0
+    spin = (np.zeros((41, 2)), np.array([[20.0, -20.0]] * 30 + [[20.0, 10.0]] * 10))
+    assert mbrl.motion_stats([spin])["turn_share"] == pytest.approx(0.75)
+
+
+def test_held_commands_drive_the_car_where_iid_ones_leave_it_jittering():
+    """The wheels are velocity servos: the same Gaussian draws, AR(1) over time at rho 0.95 (what
+    ``mbrl.explore_noise_correlation`` gives the explore behaviour), take the car more than twice
+    as far in net over 19 steps as iid ones, at the same marginal |action|."""
+    mbrl = load_bench_mbrl()
+    iid = mbrl.random_motion(episodes=1, rho=0.0)
+    held = mbrl.random_motion(episodes=1, rho=0.95)
+    assert abs(iid["action_lag1_correlation"]) < 0.1 and held["action_lag1_correlation"] > 0.85
+    assert held["mean_abs_action"] == pytest.approx(iid["mean_abs_action"], rel=0.2)
+    assert held["net_mm_per_step_over_19"] > 2 * iid["net_mm_per_step_over_19"]
