@@ -23,6 +23,11 @@ from zforce.common.topics import Topics
 
 REPO = Path(__file__).resolve().parent.parent
 
+# Env steps for a debug run that a test breaks (kill -9, SIGSTOP, garbage) while it goes on: long
+# enough to outlast the test's waits on a fast machine, where the debug preset makes about 9,000
+# env steps/s (a 2-core AVX-512 VM, 2026-12-24: an 8,000-step run had ended before its kill).
+MID_RUN_BUDGET = 40_000
+
 
 def zforce_cmd(*args: str) -> list[str]:
     return [sys.executable, "-m", "zforce.deploy.cli", *args]

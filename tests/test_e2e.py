@@ -17,8 +17,9 @@ import pytest
 from zforce.common.bus import Bus
 from zforce.common.config import BusConfig
 from zforce.common.recording import read_log, summarize
-from tests.helpers import (check_every_chunk_accounted, free_port, kill_group, launcher_summary,
-                           ledger, pid_of, pids_of, run_zforce, start_zforce, stop, traj_chunks, wait_for)
+from tests.helpers import (MID_RUN_BUDGET, check_every_chunk_accounted, free_port, kill_group,
+                           launcher_summary, ledger, pid_of, pids_of, run_zforce, start_zforce, stop,
+                           traj_chunks, wait_for)
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -89,7 +90,7 @@ def test_debug_run_records_and_accounts_for_every_chunk(debug_run):
 def test_killed_actor_is_restarted_and_run_completes(tmp_path):
     run_dir = tmp_path / "run"
     log_path = tmp_path / "launch.log"
-    launcher = start_zforce("launch", "debug", "--run-dir", str(run_dir), "--env-steps", "8000",
+    launcher = start_zforce("launch", "debug", "--run-dir", str(run_dir), "--env-steps", str(MID_RUN_BUDGET),
                             log_path=log_path)
     try:
         pid = wait_for(lambda: pid_of(log_path.read_text(), "a0.0"), 60, "actor a0.0 to start")
@@ -97,6 +98,7 @@ def test_killed_actor_is_restarted_and_run_completes(tmp_path):
                  any(int(n.replace(",", "")) > 0 for n in
                      re.findall(r"learner received ([\d,]+)", log_path.read_text())),
                  60, "the learner to receive data")
+        assert launcher.poll() is None, "the run ended before the actor was killed: raise MID_RUN_BUDGET"
         os.kill(pid, signal.SIGKILL)
         assert launcher.wait(180) == 0, log_path.read_text()
     finally:
@@ -112,7 +114,7 @@ def test_garbage_on_trajectory_topic_is_rejected_and_training_goes_on(tmp_path):
     run_dir = tmp_path / "run"
     port = free_port()
     log_path = tmp_path / "launch.log"
-    launcher = start_zforce("launch", "debug", "--run-dir", str(run_dir), "--env-steps", "8000",
+    launcher = start_zforce("launch", "debug", "--run-dir", str(run_dir), "--env-steps", str(MID_RUN_BUDGET),
                             "--set", f"launch.port={port}", log_path=log_path)
     bus = None
     try:
@@ -123,6 +125,7 @@ def test_garbage_on_trajectory_topic_is_rejected_and_training_goes_on(tmp_path):
         payloads = [b"", b"\x00garbage", os.urandom(300),
                     msgpack.packb({"v": 1, "kind": "traj", "actor": "evil", "seq": 0}),
                     msgpack.packb({"v": 1, "kind": "stats", "role": "x", "id": "y", "metrics": {}, "time_ns": 1})]
+        assert launcher.poll() is None, "the run ended before the garbage was sent: raise MID_RUN_BUDGET"
         for payload in payloads * 4:
             evil.put(payload)
         assert launcher.wait(180) == 0, log_path.read_text()
@@ -134,7 +137,7 @@ def test_garbage_on_trajectory_topic_is_rejected_and_training_goes_on(tmp_path):
     assert sum(book["rejected"].values()) == len(payloads) * 4, book["rejected"]
     assert {"malformed", "missing_field", "wrong_kind"} <= set(book["rejected"])
     assert "evil" not in book["actors"]
-    assert book["counts"]["consumed_steps"] >= 8000
+    assert book["counts"]["consumed_steps"] >= MID_RUN_BUDGET
     check_every_chunk_accounted(run_dir, [book])
     assert summarize(run_dir)["undecodable"] >= 4  # the recorder kept the garbage, as received
 

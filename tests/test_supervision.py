@@ -20,8 +20,8 @@ from zforce.common.bus import Bus, Received
 from zforce.common.config import BusConfig
 from zforce.common.protocol import EpisodeSummary, Stats, encode
 from zforce.deploy.watch import RunView
-from tests.helpers import (check_every_chunk_accounted, free_port, gone, instance_of, kill_group, launcher_summary,
-                           pids_of, run_zforce, start_zforce, stop, wait_for)
+from tests.helpers import (MID_RUN_BUDGET, check_every_chunk_accounted, free_port, gone, instance_of,
+                           kill_group, launcher_summary, pids_of, run_zforce, start_zforce, stop, wait_for)
 
 pytestmark = pytest.mark.timeout(400)
 
@@ -205,7 +205,7 @@ def test_a_child_whose_token_goes_after_its_final_stats_is_exiting_not_hung(tmp_
 # ------------------------------------------------------------------------------------ kill -9
 def test_killed_learner_is_restarted_with_resume_and_the_run_completes(tmp_path):
     run_dir, log_path = tmp_path / "run", tmp_path / "launch.log"
-    launcher = start_debug(run_dir, log_path, env_steps=12_000)
+    launcher = start_debug(run_dir, log_path, env_steps=MID_RUN_BUDGET)
     try:
         pid = wait_for(lambda: pids_of(log_path.read_text(), "learner"), 60, "the learner to start")[0]
         first = instance_of(log_path.read_text(), "learner")
@@ -219,7 +219,7 @@ def test_killed_learner_is_restarted_with_resume_and_the_run_completes(tmp_path)
     summary = launcher_summary(run_dir)
     assert summary["restarts"]["learner"] == 1 and summary["lost"] == {}
     assert summary["instances"]["learner"][0] == first and len(summary["instances"]["learner"]) == 2
-    assert summary["counts"]["learner_received_steps"] >= 12_000
+    assert summary["counts"]["learner_received_steps"] >= MID_RUN_BUDGET
     assert "the learner finished its training budget" in summary["stop_reason"]
     assert list(run_dir.glob("learner-ledger-resumed-*.json"))
     check_every_chunk_accounted(run_dir)
@@ -233,7 +233,7 @@ def test_killed_recorder_is_restarted_and_the_run_completes_with_nothing_lost(tm
     # must see it hung (its token outlives it by Zenoh's lease, its stats do not), kill and
     # restart it, and only then stop the actors.
     run_dir, log_path = tmp_path / "run", tmp_path / "launch.log"
-    budget = 10_000 if when == "mid-run" else 1_000_000
+    budget = MID_RUN_BUDGET if when == "mid-run" else 1_000_000
     launcher = start_debug(run_dir, log_path, "--set", "recorder.flush_interval_s=0.2",
                            "--set", "launch.progress_interval_s=0.1", env_steps=budget)
     try:
@@ -266,7 +266,7 @@ def test_killed_recorder_is_restarted_and_the_run_completes_with_nothing_lost(tm
 
 def test_sigstopped_learner_is_killed_restarted_and_the_run_completes(tmp_path):
     run_dir, log_path = tmp_path / "run", tmp_path / "launch.log"
-    launcher = start_debug(run_dir, log_path, env_steps=12_000)
+    launcher = start_debug(run_dir, log_path, env_steps=MID_RUN_BUDGET)
     try:
         pid = wait_for(lambda: pids_of(log_path.read_text(), "learner"), 60, "the learner to start")[0]
         wait_for(lambda: len(list((run_dir / "checkpoints").glob("policy-v*.json"))) >= 2, 90, "two checkpoints")
@@ -283,7 +283,7 @@ def test_sigstopped_learner_is_killed_restarted_and_the_run_completes(tmp_path):
         kill_group(launcher) if launcher.poll() is None else None
     summary = launcher_summary(run_dir)
     assert summary["restarts"]["learner"] == 1 and summary["exit_codes"][f"learner/{summary['instances']['learner'][0]}"] == -9
-    assert summary["counts"]["learner_received_steps"] >= 12_000
+    assert summary["counts"]["learner_received_steps"] >= MID_RUN_BUDGET
     check_every_chunk_accounted(run_dir)
 
 
