@@ -33,7 +33,9 @@ warm-up); ``latent-shaped`` (the wheeled task only: the planner scores the spars
 potential-based shaping toward the current goal, ``planner.reward = "shaped"``; the run is
 scored on the env's sparse reward as every other); ``latent-shaped-ar`` (the same, with the
 exploration policy's noise AR(1) over time, ``mbrl.explore_noise_correlation = 0.95``, so that
-exploration holds its wheel commands long enough for the car to drive). These ten run only when named.
+exploration holds its wheel commands long enough for the car to drive); ``latent-fp32`` (the paper's
+planner with the rollout and the model update in fp32, where the presets' ``precision = "auto"``
+takes bf16 on a device with native bf16). These eleven run only when named.
 
     python bench/mbrl.py                                # both tasks, 5 variants, seeds 0 1 2, 20k steps
     python bench/mbrl.py --tasks HalfCheetah-v5 --env-steps 30000 --seeds 0
@@ -116,11 +118,15 @@ VARIANTS = {
     # the car needs a wheel command held for about 19 steps to reach speed, iid draws jitter it in
     # place, so the model never sees it drive and the prior's plans do not either
     "latent-shaped-ar": ["planner.reward=\"shaped\"", "mbrl.explore_noise_correlation=0.95"],
+    # the paper's planner with every matmul in fp32 (planner.precision, mbrl.precision), where
+    # "auto" takes bf16 on a device with native bf16: does bf16 planning and training change
+    # what the loop earns (the same machine and seeds as a "latent" run there)
+    "latent-fp32": ["planner.precision=\"float32\"", "mbrl.precision=\"float32\""],
     "ppo": None,
 }
 ABLATIONS = ("latent-replay-windows", "latent-reward-plus-elbo", "latent-h5", "latent-k5",
              "latent-h10", "latent-kl1", "latent-kl-fast", "action-kl-fast",
-             "latent-shaped", "latent-shaped-ar")   # run only when named
+             "latent-shaped", "latent-shaped-ar", "latent-fp32")   # run only when named
 WHEELED_ONLY = ("latent-shaped", "latent-shaped-ar")
 
 
