@@ -29,6 +29,7 @@ with more compute would have had on the same data.
     python bench/plan_ranking.py bench/out/mbrl/HalfCheetah-v5-latent-s0 --json out.json
     python bench/plan_ranking.py RUN_DIR --train-more 4000     # also after 4,000 more updates
     python bench/plan_ranking.py --table a.json b.json         # the README table of saved records
+    python bench/plan_ranking.py --table a.json --table-model trained_more   # their --train-more probes
 
 Progress on stderr; the last stdout line is the JSON record.
 """
@@ -332,7 +333,8 @@ def summarise(records: list[dict], contexts: list[int]) -> dict:
 def table(paths: list[str], model: str = "final") -> str:
     """The README's table of saved records (one or several): a row per run, the means over its
     probed states of the ``model`` ("final", or "trained_more" for ``--train-more``)."""
-    out = ["| run (final model) | rank correlation, predicted vs real return | same, h from the last 50 steps "
+    label = "final model" if model == "final" else "after --train-more"
+    out = [f"| run ({label}) | rank correlation, predicted vs real return | same, h from the last 50 steps "
            "| choice's percentile among the candidates (real) | choice, real return | candidates' mean, real "
            "| best of 63 candidates, real | uniform-random actions, real | choice, predicted "
            "| z std of one action sequence / std between sequences | rank correlation of the first j steps' return, j = 1 → k |",
@@ -343,13 +345,14 @@ def table(paths: list[str], model: str = "final") -> str:
                 continue
             mean = run[model]["mean"]
             whole, last = mean["context_0"], mean.get("context_50")
-            horizon = whole["horizon_spearman_planned_actions"]
+            horizon = whole.get("horizon_spearman_planned_actions")   # absent from records before 2026-12-23
             out.append(
                 f"| {Path(run_dir).name.split('-', 2)[-1]} | {whole['spearman']:+.2f} | "
                 + ("–" if last is None else f"{last['spearman']:+.2f}")
                 + f" | {whole['choice_percentile']:.2f} | {whole['choice_real']:+.2f} | {whole['candidates_real_mean']:+.2f}"
                 f" | {whole['candidates_real_best']:+.2f} | {whole['random_actions_real_mean']:+.2f} | {whole['choice_predicted']:+.2f}"
-                f" | {whole['z_std_of_a_sequence']:.2f} / {whole['std_over_sequences']:.2f} | {horizon[0]:+.2f} → {horizon[-1]:+.2f} |")
+                f" | {whole['z_std_of_a_sequence']:.2f} / {whole['std_over_sequences']:.2f} | "
+                + ("–" if not horizon else f"{horizon[0]:+.2f} → {horizon[-1]:+.2f}") + " |")
     return "\n".join(out)
 
 
@@ -357,6 +360,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--table", nargs="+", default=[], metavar="JSON",
                         help="print the README table of saved records (final models) and exit")
+    parser.add_argument("--table-model", choices=["final", "trained_more"], default="final",
+                        help="with --table: the final models' probes or those after --train-more")
     parser.add_argument("run_dirs", nargs="*", type=Path, help="mbrl run directories (each has checkpoints/ and config.json)")
     parser.add_argument("--states", type=int, default=8, help="probed states per run")
     parser.add_argument("--every", type=int, default=5, help="probe every this many plans of the MPC episode")
@@ -369,7 +374,7 @@ def main() -> None:
     parser.add_argument("--json", type=Path, help="also write the record here")
     args = parser.parse_args()
     if args.table:
-        print(table(args.table))
+        print(table(args.table, args.table_model))
         return
     if not args.run_dirs:
         parser.error("give run directories to probe, or --table JSON...")
