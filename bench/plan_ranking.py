@@ -103,14 +103,14 @@ class Probe:
             recurrent = self.model.observe(recurrent, obs[None], z[None])
         return recurrent
 
-    def facts(self):
-        """What the reward needs of the real env now (the MPC behaviour's ``_facts``): its
-        observation and, on the wheeled task, its goal index."""
-        env = self.env.unwrapped
-        facts = {"obs": env._get_obs()[None]}
-        if hasattr(env, "goal_index"):
-            facts["goal_index"] = np.array([env.goal_index])
-        return facts
+    def facts(self, envs=None) -> dict:
+        """What the reward needs of real envs now (planner/rewards.py: env_facts, as the MPC
+        behaviour reads it; ``envs`` unwrapped, default the episode's env): their observations
+        and, on the wheeled task, their goal index."""
+        from zforce.planner import env_facts
+
+        envs = [self.env.unwrapped] if envs is None else envs
+        return env_facts(envs, np.stack([env._get_obs() for env in envs]))
 
     def reward_state(self, facts, rows: int):
         """The reward's state (the wheeled goal index; the shaped reward's Phi too) for ``rows``
@@ -121,8 +121,7 @@ class Probe:
     def potential(self, envs) -> np.ndarray:
         """Phi of the probe envs' real states (a shaped reward): the MPC behaviour's real segment
         score adds Phi(end) - Phi(start) to the env's reward, and so does :meth:`execute`."""
-        obs = np.stack([env.unwrapped._get_obs() for env in envs])
-        return self.reward.potential(obs, goal_index=np.array([env.unwrapped.goal_index for env in envs]))
+        return self.reward.potential(**self.facts([env.unwrapped for env in envs]))
 
     def candidates(self, recurrent, facts):
         """The planner's m candidates from (h, c) (1, H): their latents (m, T, Z), predicted
@@ -258,10 +257,10 @@ class Probe:
         history = [(obs_t, None)]
         out, plan_index, t = [], 0, 0
         while len(out) < states:
+            facts = self.facts()
             if plan_index % every == 0:
                 data = self.env.unwrapped.data
-                out.append((t, (data.qpos.copy(), data.qvel.copy()), self.facts(), list(history)))
-            facts = self.facts()
+                out.append((t, (data.qpos.copy(), data.qvel.copy()), facts, list(history)))
             plan = self.planner.plan(recurrent, reward_state=self.reward.initial_state(1, **facts), generator=self.generator)
             for j in range(self.k):
                 z = plan.latents[:, j]

@@ -33,10 +33,10 @@ one).
 """
 
 from zforce.planner.planner import Plan, Planner
-from zforce.planner.rewards import (Reward, learned_reward, planner_reward, require_task_reward, shaped_reward,
-                                    task_reward)
+from zforce.planner.rewards import (Reward, env_facts, learned_reward, planner_reward, require_task_reward,
+                                    shaped_reward, task_reward)
 from zforce.planner import kernels
 from zforce.planner.rollout import FusedRollout, macs_per_plan, macs_per_step
 
-__all__ = ["Plan", "Planner", "Reward", "task_reward", "require_task_reward", "learned_reward", "shaped_reward",
+__all__ = ["Plan", "Planner", "Reward", "env_facts", "task_reward", "require_task_reward", "learned_reward", "shaped_reward",
            "planner_reward", "FusedRollout", "macs_per_plan", "macs_per_step", "kernels"]

@@ -41,6 +41,16 @@ class Reward:
         raise TypeError(f"{type(self).__name__} adds no shaping: it has no potential")
 
 
+def env_facts(envs, obs: np.ndarray) -> dict:
+    """What a reward needs of N real envs (unwrapped) beyond the model's state, as
+    ``initial_state`` and ``potential`` take it: their observations ``obs`` (N, D) and, on the
+    wheeled task, their goal index (read from the envs)."""
+    facts = {"obs": obs}
+    if hasattr(envs[0], "goal_index"):
+        facts["goal_index"] = np.array([env.goal_index for env in envs])
+    return facts
+
+
 class HalfCheetahReward(Reward):
     """forward velocity - 0.1 * |a|^2 (HalfCheetah-v5's defaults)."""
 

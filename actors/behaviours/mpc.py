@@ -157,13 +157,10 @@ class MPCBehaviour(BaseBehaviour):
 
     # ------------------------------------------------------------------ acting
     def _facts(self, rows: np.ndarray, obs: np.ndarray) -> dict:
-        """What the reward needs of the real envs beyond the model's state: the current
-        observations, and the wheeled task's goal index (read from the envs)."""
-        envs = [self.pool.envs[i].unwrapped for i in rows]
-        facts = {"obs": obs[rows]}
-        if hasattr(envs[0], "goal_index"):
-            facts["goal_index"] = np.array([env.goal_index for env in envs])
-        return facts
+        """What the reward needs of the real envs ``rows`` (planner/rewards.py: env_facts)."""
+        from zforce.planner import env_facts
+
+        return env_facts([self.pool.envs[i].unwrapped for i in rows], obs[rows])
 
     def _plan(self, rows: np.ndarray, obs: np.ndarray) -> None:
         index = torch.as_tensor(rows, device=self.device)
