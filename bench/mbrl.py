@@ -35,7 +35,9 @@ scored on the env's sparse reward as every other); ``latent-shaped-ar`` (the sam
 exploration policy's noise AR(1) over time, ``mbrl.explore_noise_correlation = 0.95``, so that
 exploration holds its wheel commands long enough for the car to drive); ``latent-fp32`` (the paper's
 planner with the rollout and the model update in fp32, where the presets' ``precision = "auto"``
-takes bf16 on a device with native bf16). These eleven run only when named.
+takes bf16 on a device with native bf16); ``latent-residual`` (the observation decoder predicting
+o_t - o_{t-1}, ``model.obs_residual``) and ``latent-shaped-ar-residual`` (that with the shaped
+planner and held exploration, wheeled only). These thirteen run only when named.
 
     python bench/mbrl.py                                # both tasks, 5 variants, seeds 0 1 2, 20k steps
     python bench/mbrl.py --tasks HalfCheetah-v5 --env-steps 30000 --seeds 0
@@ -122,12 +124,19 @@ VARIANTS = {
     # "auto" takes bf16 on a device with native bf16: does bf16 planning and training change
     # what the loop earns (the same machine and seeds as a "latent" run there)
     "latent-fp32": ["planner.precision=\"float32\"", "mbrl.precision=\"float32\""],
+    # the observation decoder predicting o_t - o_{t-1} (model.obs_residual, beyond the paper),
+    # where the paper's decoder of o_t itself placed the car to within 3 cm; with the shaped
+    # planner and held exploration on the wheeled task, and alone on either task
+    "latent-shaped-ar-residual": ["planner.reward=\"shaped\"", "mbrl.explore_noise_correlation=0.95",
+                                  "model.obs_residual=true"],
+    "latent-residual": ["model.obs_residual=true"],
     "ppo": None,
 }
 ABLATIONS = ("latent-replay-windows", "latent-reward-plus-elbo", "latent-h5", "latent-k5",
              "latent-h10", "latent-kl1", "latent-kl-fast", "action-kl-fast",
-             "latent-shaped", "latent-shaped-ar", "latent-fp32")   # run only when named
-WHEELED_ONLY = ("latent-shaped", "latent-shaped-ar")
+             "latent-shaped", "latent-shaped-ar", "latent-fp32", "latent-shaped-ar-residual",
+             "latent-residual")   # run only when named
+WHEELED_ONLY = ("latent-shaped", "latent-shaped-ar", "latent-shaped-ar-residual")
 
 
 def episodes(run_dir: Path) -> list[dict]:

@@ -28,6 +28,7 @@ with more compute would have had on the same data.
 
     python bench/plan_ranking.py bench/out/mbrl/HalfCheetah-v5-latent-s0 --json out.json
     python bench/plan_ranking.py RUN_DIR --train-more 4000     # also after 4,000 more updates
+    python bench/plan_ranking.py RUN_DIR --noise-correlation 0.95   # candidates held over the plan
     python bench/plan_ranking.py --table a.json b.json         # the README table of saved records
     python bench/plan_ranking.py --table a.json --table-model trained_more   # their --train-more probes
 
@@ -37,6 +38,7 @@ Progress on stderr; the last stdout line is the JSON record.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -64,7 +66,7 @@ def spearman(a: np.ndarray, b: np.ndarray) -> float:
 class Probe:
     """The run's model, planner and env; one real env for the MPC episode, ``evaluate`` for the probes."""
 
-    def __init__(self, run_dir: Path, evaluate: int, seed: int):
+    def __init__(self, run_dir: Path, evaluate: int, seed: int, noise_correlation: float | None = None):
         import gymnasium as gym
         import torch
 
@@ -74,6 +76,8 @@ class Probe:
 
         self.torch = torch
         self.config = from_dict(RunConfig, json.loads((run_dir / "config.json").read_text()))
+        if noise_correlation is not None:   # the run's model asked with candidates drawn otherwise
+            self.config.planner = dataclasses.replace(self.config.planner, noise_correlation=noise_correlation)
         self.model, self.meta = load_model(str(run_dir / "checkpoints"))
         env_id = self.config.env.id
         self.env = gym.make(env_id)
@@ -123,6 +127,11 @@ class Probe:
         score adds Phi(end) - Phi(start) to the env's reward, and so does :meth:`execute`."""
         return self.reward.potential(**self.facts([env.unwrapped for env in envs]))
 
+    def start_obs(self, facts, rows: int):
+        """The real observation a plan from ``facts`` starts at, for ``rows`` candidates (what a
+        model with ``obs_residual`` predicts o_1 from)."""
+        return self.tensor(facts["obs"]).reshape(1, -1).repeat(rows, 1)
+
     def candidates(self, recurrent, facts):
         """The planner's m candidates from (h, c) (1, H): their latents (m, T, Z), predicted
         T-step returns (the plan's score) and k-step returns; the plan's choice is the argmax."""
@@ -131,7 +140,8 @@ class Probe:
         cfg = self.planner.rollout.config
         eps = self.planner.noise((self.m, self.T, cfg.latent), self.generator)
         result = self.planner.rollout.run((h.repeat(self.m, 1), c.repeat(self.m, 1)), eps, None, self.reward,
-                                          self.reward_state(facts, self.m), self.planner.bounds)
+                                          self.reward_state(facts, self.m), self.planner.bounds,
+                                          self.start_obs(facts, self.m))
         return (result.latents.clone(), result.actions[:, : self.k].clone(), result.returns.clone().numpy(),
                 result.rewards[:, : self.k].clone().numpy())
 
@@ -147,9 +157,11 @@ class Probe:
         phi = self.potential(envs) if self.reward.shaped else None
         h, c = (s.repeat(rows, 1) for s in recurrent)
         real = np.zeros((rows, self.k))
+        obs = np.stack([env.unwrapped._get_obs() for env in envs]).astype(np.float32)
         for j in range(self.k):
             z = latents[:, j]
-            action = (self.model.imagine((h, c), z=z).action if actions is None else actions[:, j]).numpy()
+            action = (self.model.imagine((h, c), z=z, last_obs=self.tensor(obs)).action
+                      if actions is None else actions[:, j]).numpy()
             obs = np.empty((rows, self.env.observation_space.shape[0]), np.float32)
             for i, env in enumerate(self.probes[:rows]):
                 obs[i], real[i, j], *_ = env.step(np.clip(action[i], self.low, self.high))
@@ -181,7 +193,8 @@ class Probe:
         planned = actions.repeat_interleave(draws, 0)
         eps = self.planner.noise((rows * draws, self.k, self.planner.rollout.config.latent), self.generator)
         result = self._action_rollout.run((h.repeat(rows * draws, 1), c.repeat(rows * draws, 1)), eps, planned,
-                                          self.reward, self.reward_state(facts, rows * draws), self.planner.bounds)
+                                          self.reward, self.reward_state(facts, rows * draws), self.planner.bounds,
+                                          self.start_obs(facts, rows * draws))
         returns = result.rewards.clone().numpy().sum(1).reshape(rows, draws)
         return ({"z_std_of_a_sequence": float(returns.std(1).mean()), "std_over_sequences": float(returns.mean(1).std())},
                 returns.mean(1))
@@ -261,10 +274,11 @@ class Probe:
             if plan_index % every == 0:
                 data = self.env.unwrapped.data
                 out.append((t, (data.qpos.copy(), data.qvel.copy()), facts, list(history)))
-            plan = self.planner.plan(recurrent, reward_state=self.reward.initial_state(1, **facts), generator=self.generator)
+            plan = self.planner.plan(recurrent, reward_state=self.reward.initial_state(1, **facts), generator=self.generator,
+                                     obs=obs_t[None])
             for j in range(self.k):
                 z = plan.latents[:, j]
-                action = self.model.imagine(recurrent, z=z).action.numpy()[0]
+                action = self.model.imagine(recurrent, z=z, last_obs=obs_t[None]).action.numpy()[0]
                 obs, _, terminated, truncated, _ = self.env.step(np.clip(action, self.low, self.high))
                 obs_t = self.tensor(obs)
                 recurrent = self.model.observe(recurrent, obs_t[None], z)
@@ -345,8 +359,10 @@ def table(paths: list[str], model: str = "final") -> str:
             mean = run[model]["mean"]
             whole, last = mean["context_0"], mean.get("context_50")
             horizon = whole.get("horizon_spearman_planned_actions")   # absent from records before 2026-12-23
+            rho = run["planner"].get("noise_correlation", 0.0)
             out.append(
-                f"| {Path(run_dir).name.split('-', 2)[-1]} | {whole['spearman']:+.2f} | "
+                f"| {Path(run_dir).name.split('-', 2)[-1]}{f' (planner noise held, rho {rho})' if rho else ''}"
+                f" | {whole['spearman']:+.2f} | "
                 + ("–" if last is None else f"{last['spearman']:+.2f}")
                 + f" | {whole['choice_percentile']:.2f} | {whole['choice_real']:+.2f} | {whole['candidates_real_mean']:+.2f}"
                 f" | {whole['candidates_real_best']:+.2f} | {whole['random_actions_real_mean']:+.2f} | {whole['choice_predicted']:+.2f}"
@@ -369,6 +385,8 @@ def main() -> None:
                         help="h from the whole episode (0) and from the last C real steps")
     parser.add_argument("--train-more", type=int, default=0, metavar="N",
                         help="also probe the run's model after N more learner updates on the run's own logged data")
+    parser.add_argument("--noise-correlation", type=float, default=None, metavar="RHO",
+                        help="plan with planner.noise_correlation = RHO instead of the run's (held candidates)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", type=Path, help="also write the record here")
     args = parser.parse_args()
@@ -383,7 +401,7 @@ def main() -> None:
     torch.set_num_threads(max(1, torch.get_num_threads()))
     runs = {}
     for run_dir in args.run_dirs:
-        probe = Probe(run_dir, args.evaluate, args.seed)
+        probe = Probe(run_dir, args.evaluate, args.seed, args.noise_correlation)
         cfg = probe.config.planner
         progress(f"{run_dir}: model v{probe.meta['version']} ({probe.meta['updates']} updates), "
                  f"{cfg.space} {cfg.method} over the {cfg.prior} prior")

@@ -188,6 +188,12 @@ class ModelSizes:
     # A learned reward head p(r_t | h_{t-1}, z_t), trained with the model (its -log p added to
     # the ELBO); the planner scores candidates with its mean when planner.reward = "learned".
     reward_head: bool = False
+    # Beyond the paper: the observation decoder predicts o_t - o_{t-1} (its mean added to the
+    # previous observation, in normalised units), as PETS and mbrl-lib predict state deltas. The
+    # paper's decoder predicts o_t itself, which on the wheeled task left the car's position
+    # to within 3 cm when it moves at most 6 cm a step (README, "The position the model could
+    # not hold"). State observations only.
+    obs_residual: bool = False
 
 
 @dataclass
@@ -226,8 +232,16 @@ class PlannerConfig:
     # (planner/kernels.py), built on first use with the machine's C compiler; false, or no
     # compiler: torch ops (and torch.randn).
     native: bool = True
+    # Beyond the paper: the search's standard-normal draws AR(1) over the plan's steps,
+    # eps_t = rho eps_{t-1} + sqrt(1 - rho^2) xi_t, each still N(0, 1) (colored-noise sampling,
+    # as iCEM's): in latent space the noise of z_t, in action space round one's uniform draws
+    # through the normal CDF (so each stays uniform). 0: iid draws (the paper's). A wheeled
+    # car needs a command held for about 19 steps to reach speed.
+    noise_correlation: float = 0.0
 
     def __post_init__(self):
+        if not 0.0 <= self.noise_correlation < 1.0:
+            raise ConfigError(f"planner.noise_correlation: {self.noise_correlation} is not in [0, 1)")
         if not (self.candidates >= 1 and self.horizon >= 1 and 1 <= self.execute <= self.horizon):
             raise ConfigError("planner.execute: need candidates >= 1, horizon >= 1 and 1 <= execute <= horizon")
         if not (self.iterations >= 1 and self.candidates // self.iterations >= max(2, min(self.elites, 2))):

@@ -250,12 +250,15 @@ class NormalisedModel(nn.Module):
         return self.model.observe(recurrent, self.normalise_obs(obs), z)
 
     @torch.no_grad()
-    def imagine(self, recurrent, z=None, action: torch.Tensor | None = None, generator=None) -> Imagined:
-        """The inner model's one-step ``imagine`` (common/model.py) in real units: ``action``
-        and the returned action and observation are denormalised (frames: [0, 255] floats); the
-        reward head's ``reward`` is in real units already and passes through as it is."""
+    def imagine(self, recurrent, z=None, action: torch.Tensor | None = None, generator=None,
+                last_obs: torch.Tensor | None = None) -> Imagined:
+        """The inner model's one-step ``imagine`` (common/model.py) in real units: ``action``,
+        ``last_obs`` (o_{t-1}, which a model with ``obs_residual`` needs) and the returned action
+        and observation are real units (frames: [0, 255] floats); the reward head's ``reward``
+        is in real units already and passes through as it is."""
         step = self.model.imagine(recurrent, z=z, action=None if action is None else self.normalise_actions(action),
-                                  generator=generator)
+                                  generator=generator,
+                                  last_obs=None if last_obs is None else self.normalise_obs(last_obs))
         return dataclasses.replace(step, action=self.real_actions(step.action),
                                    obs=step.obs * self.obs_std + self.obs_mean)
 

@@ -70,6 +70,8 @@ class ModelConfig(ModelSizes):
             raise ValueError(f"ModelConfig.obs {self.obs!r}: expected 'state', 'pixels' or 'grid'")
         if self.obs != "state" and self.obs_dim != 3 * self.image_size ** 2:
             raise ValueError(f"{self.obs} model: obs_dim {self.obs_dim} != 3 x image_size^2 ({self.image_size})")
+        if self.obs_residual and self.obs != "state":
+            raise ValueError(f"model.obs_residual predicts state deltas: not for {self.obs} observations")
         if self.act_n and (self.act_n < 2 or self.act_dim != self.act_n):
             raise ValueError(f"Discrete actions: act_n {self.act_n} must be >= 2 and equal act_dim ({self.act_dim})")
 
@@ -283,6 +285,18 @@ def observation_nll(obs: torch.Tensor, mean: torch.Tensor, log_var: torch.Tensor
     return gaussian_nll(obs.flatten(2), mean.flatten(2), log_var.flatten(2))
 
 
+def predicted_obs(config: "ModelConfig", mean: torch.Tensor, last_obs: torch.Tensor | None) -> torch.Tensor:
+    """The observation decoder's mean as o_t: itself, or with ``obs_residual`` o_{t-1} + it.
+    ``last_obs`` is that o_{t-1}, in the same (normalised) units, with the mean's shape."""
+    if not config.obs_residual:
+        return mean
+    if last_obs is None:
+        raise ValueError("model.obs_residual: the model predicts o_t - o_{t-1}, so imagine needs last_obs (o_{t-1})")
+    if last_obs.shape != mean.shape:
+        raise ValueError(f"last_obs has shape {tuple(last_obs.shape)}, the prediction {tuple(mean.shape)}")
+    return mean + last_obs
+
+
 @dataclasses.dataclass
 class ModelOutput:
     """Per-step terms, each (B, T); the loss weighs and sums them."""
@@ -400,6 +414,7 @@ class LatentModel(nn.Module):
             hz, z_aux = torch.cat([h_prev, z], -1), z
         prior_mean, prior_log_var = full_precision(*self.prior(h_prev))
         obs_mean, obs_log_var = full_precision(*self.obs_decoder(torch.cat([actions, hz], -1)))
+        obs_mean = predicted_obs(c, obs_mean, obs[:, :-1].to(obs_mean.dtype))
         # Auxiliary cost p(b_t | z_t). The target is detached; the path through z_t's
         # posterior is cut in learner/elbo.py: backpropagate().
         aux_mean, aux_log_var = full_precision(*self.aux(z_aux))
@@ -464,13 +479,14 @@ class LatentModel(nn.Module):
 
     @torch.no_grad()
     def imagine(self, recurrent, z: torch.Tensor | None = None, action: torch.Tensor | None = None,
-                generator: torch.Generator | None = None) -> "Imagined":
+                generator: torch.Generator | None = None, last_obs: torch.Tensor | None = None) -> "Imagined":
         """One model step with no environment, batched over the rows of ``recurrent``:
         z_t (given, or from the prior with ``generator``), a_{t-1} the action decoder's mean
         for (h_{t-1}, z_t), o_t the observation decoder's mean for (a, h_{t-1}, z_t) where a is
         ``action`` if given (an open-loop test on recorded actions) else the decoded one, and
         h_t = f(o_t, h_{t-1}, z_t) advanced with that predicted o_t, and with a reward head
-        r_t its mean for (h_{t-1}, z_t). The planner calls it on (N envs x m candidates) rows
+        r_t its mean for (h_{t-1}, z_t). With ``obs_residual`` o_t is ``last_obs`` (o_{t-1},
+        required) plus the decoder's mean. The planner calls it on (N envs x m candidates) rows
         at once; nothing loops over the batch."""
         h, _ = recurrent                                                   # (B, H)
         if z is None:
@@ -478,6 +494,7 @@ class LatentModel(nn.Module):
         hz = torch.cat([h, z], -1)
         decoded = self.action_decoder.mode(hz)                             # (B, A)
         obs, _ = self.obs_decoder(torch.cat([decoded if action is None else action, hz], -1))  # (B, *obs)
+        obs = predicted_obs(self.config, obs, last_obs)
         reward = None if self.reward_head is None else self.reward_head(hz)[0].squeeze(-1)  # (B,)
         return Imagined(action=decoded, obs=obs, z=z, recurrent=self.observe(recurrent, obs, z), reward=reward)
 
@@ -519,6 +536,7 @@ class RecurrentBaseline(nn.Module):
         zeros = actions.new_zeros(actions.shape[:2])
         if self.obs_decoder is not None:
             obs_mean, obs_log_var = full_precision(*self.obs_decoder(torch.cat([h, actions], -1)))
+            obs_mean = predicted_obs(self.config, obs_mean, obs[:, :-1].to(obs_mean.dtype))
             obs_nll = observation_nll(obs[:, 1:], obs_mean, obs_log_var)
         else:
             obs_nll = zeros
@@ -543,7 +561,7 @@ class RecurrentBaseline(nn.Module):
 
     @torch.no_grad()
     def imagine(self, recurrent, z=None, action: torch.Tensor | None = None,
-                generator: torch.Generator | None = None) -> Imagined:
+                generator: torch.Generator | None = None, last_obs: torch.Tensor | None = None) -> Imagined:
         """:meth:`LatentModel.imagine` without a latent: a_t from h_t, o_{t+1} from (h_t, a),
         the LSTM advanced on the prediction. Only the recurrent decoder predicts observations."""
         if self.obs_decoder is None:
@@ -551,6 +569,7 @@ class RecurrentBaseline(nn.Module):
         h = recurrent[0]
         decoded = self.action_decoder.mode(h)
         obs, _ = self.obs_decoder(torch.cat([h, decoded if action is None else action], -1))
+        obs = predicted_obs(self.config, obs, last_obs)
         return Imagined(action=decoded, obs=obs, z=None, recurrent=self.observe(recurrent, obs))
 
 

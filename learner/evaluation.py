@@ -51,10 +51,11 @@ def _open_loop_errors(wrapper, dataset, prefix, horizons, samples, seed):
             state = model(obs[:, : prefix + 1], actions[:, :prefix], generator=generator).state
         else:
             state = model.start(obs[:, 0])
+        last = obs[:, prefix]   # o_{t-1} of the first predicted step, then the predictions
         for k in range(steps):
-            step = model.imagine(state, action=actions[:, prefix + k], generator=generator)
+            step = model.imagine(state, action=actions[:, prefix + k], generator=generator, last_obs=last)
             errors[sample, k] = (step.obs - obs[:, prefix + k + 1]).square().mean().item()
-            state = step.recurrent
+            state, last = step.recurrent, step.obs
     mean = errors.mean(0)
     return {k: (float(mean[k - 1]) if k <= steps else None) for k in horizons}
 

@@ -42,6 +42,18 @@ class Plan:
     rollouts: int                  # one-step model evaluations per env spent on this plan
 
 
+def held(eps: torch.Tensor, rho: float) -> torch.Tensor:
+    """Independent standard normals (..., T, D) made AR(1) over T in place and returned:
+    eps_t = rho eps_{t-1} + sqrt(1 - rho^2) xi_t, so every eps_t is still N(0, 1) and the lag-j
+    correlation is rho^j. rho = 0: the draws unchanged."""
+    if rho:
+        scale = (1.0 - rho * rho) ** 0.5
+        steps = eps.unbind(-2)
+        for before, now in zip(steps, steps[1:]):
+            now.mul_(scale).add_(before, alpha=rho)
+    return eps
+
+
 class Planner:
     """MPC with a NormalisedModel of a LatentModel (real units); see the module docstring.
 
@@ -88,12 +100,15 @@ class Planner:
         generator's state (None: torch's default generator). On CPU with the compiled loops
         (planner/kernels.py): Philox4x32-10 keyed by one 63-bit draw from ``generator``, so that
         a seeded generator gives the same noise (torch.randn there is one serial Mersenne
-        Twister, 4 % of a plan); elsewhere torch.randn."""
+        Twister, 4 % of a plan); elsewhere torch.randn. With ``noise_correlation`` rho > 0 the
+        draws are AR(1) over the steps (``shape``'s second-to-last dimension): :func:`held`."""
         native = self.rollout.native
         if native is None:
-            return torch.randn(shape, generator=generator, device=self.device)
-        seed = int(torch.randint(0, 2 ** 63 - 1, (), generator=generator))
-        return native.normal(torch.empty(shape), seed)
+            eps = torch.randn(shape, generator=generator, device=self.device)
+        else:
+            seed = int(torch.randint(0, 2 ** 63 - 1, (), generator=generator))
+            eps = native.normal(torch.empty(shape), seed)
+        return held(eps, self.config.noise_correlation)
 
     def _sample(self, shape, mean, std, round_index, generator):
         """Candidates (N, m', T, D) for one round: the first from the search's prior, later
@@ -102,7 +117,11 @@ class Planner:
         if round_index == 0:
             if latent:
                 return self.noise(shape, generator)
-            u = torch.rand(shape, generator=generator, device=self.device)
+            if self.config.noise_correlation:
+                # Uniform draws held over the steps: the correlated normals through their CDF.
+                u = torch.special.ndtr(self.noise(shape, generator))
+            else:
+                u = torch.rand(shape, generator=generator, device=self.device)
             return self.low + (self.high - self.low) * u
         x = mean + std * self.noise(shape, generator)
         return x if latent else torch.maximum(torch.minimum(x, self.high), self.low)
@@ -124,9 +143,12 @@ class Planner:
         return mean, std
 
     @torch.no_grad()
-    def plan(self, recurrent, reward_state=None, generator: torch.Generator | None = None) -> Plan:
+    def plan(self, recurrent, reward_state=None, generator: torch.Generator | None = None,
+             obs: torch.Tensor | None = None) -> Plan:
         """Plan for N envs from their real states ``recurrent`` (h, c), each (N, H);
-        ``reward_state`` (N, ...) the reward's state (``Reward.initial_state``; None: its default)."""
+        ``reward_state`` (N, ...) the reward's state (``Reward.initial_state``; None: its default);
+        ``obs`` (N, O) their current real observations, which a model with ``obs_residual``
+        needs (it predicts each o_t from o_{t-1}); others ignore it."""
         cfg, c = self.config, self.rollout.config
         h, cell = (s.to(self.device, torch.float32) for s in recurrent)
         n, m, steps = h.shape[0], self.per_round, cfg.horizon
@@ -136,6 +158,8 @@ class Planner:
         if reward_state is None:  # the reward's own default (the wheeled task: goal 0)
             reward_state = self.reward.initial_state(n)
         state_rows = None if reward_state is None else reward_state.to(self.device).repeat_interleave(m, 0)
+        obs_rows = None if obs is None or not c.obs_residual else \
+            torch.as_tensor(obs, dtype=torch.float32, device=self.device).repeat_interleave(m, 0)
         best_score = torch.full((n,), -torch.inf, device=self.device)
         best_latents = torch.zeros(n, steps, c.latent, device=self.device)
         best_actions = torch.zeros(n, steps, c.act_dim, device=self.device)
@@ -149,7 +173,7 @@ class Planner:
             else:
                 eps = self.noise((n * m, steps, c.latent), generator)
                 planned = flat
-            result = self.rollout.run((h_rows, c_rows), eps, planned, self.reward, state_rows, self.bounds)
+            result = self.rollout.run((h_rows, c_rows), eps, planned, self.reward, state_rows, self.bounds, obs_rows)
             scores = result.returns.reshape(n, m)
             score, index = scores.max(1)
             rows = torch.arange(n, device=self.device) * m + index

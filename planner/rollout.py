@@ -5,7 +5,7 @@ One step, per row (real units throughout, ``hz`` = [h_{t-1}, z_t], e_t = embed(o
 
     z_t     = mu(h_{t-1}) + sigma(h_{t-1}) * eps_t      (prior = "fixed": z_t = eps_t)
     a_{t-1} = action decoder mean (hz)                  (space = "action": the planned action)
-    o_t     = observation decoder mean (a, hz)
+    o_t     = observation decoder mean (a, hz)         (obs_residual: o_{t-1} + it, in fp32)
     r_t     = reward(o_t, a_{t-1})                      (learned: reward head mean (hz))
     h_t     = LSTM cell(e_t, z_t; h_{t-1}, c_{t-1})
 
@@ -218,7 +218,8 @@ class FusedRollout:
         w["obs1_act"] = w_a / act_std
         w["obs1_b"] = first.bias - w["obs1_act"] @ act_mean
         mean_w, mean_b = _mean_rows(inner.obs_decoder.net[2], O)
-        w["obs2"], w["obs2_b"] = mean_w * obs_std[:, None], mean_b * obs_std + obs_mean
+        # With obs_residual the output is o_t - o_{t-1} in real units (the run adds o_{t-1} in fp32).
+        w["obs2"], w["obs2_b"] = mean_w * obs_std[:, None], mean_b * obs_std + (0.0 if c.obs_residual else obs_mean)
         # Action decoder (latent space): first layer on [h, z], mean rows in real units.
         if self.space == "latent":
             w["act1"], w["act1_b"] = inner.action_decoder.net[0].weight, inner.action_decoder.net[0].bias
@@ -331,24 +332,35 @@ class FusedRollout:
                 "actions": new(steps, rows, c.act_dim, dtype=torch.float32),
                 "rewards": new(steps, rows, dtype=torch.float32),
                 "clipped": new(rows, c.act_dim, dtype=torch.float32),   # the action the reward is charged
+                # obs_residual: o_{t-1}, then o_t, in fp32 (bf16's 8-bit mantissa would round a
+                # position of 1-2 m to 8 mm, more than a slow step's move).
+                "last_obs": new(rows, c.obs_dim, dtype=torch.float32) if c.obs_residual else None,
             }}
         return self._buffers[key]
 
     @torch.no_grad()
     def run(self, recurrent, eps: torch.Tensor, planned: torch.Tensor | None = None,
-            reward=None, reward_state=None, bounds=None) -> RolloutResult:
+            reward=None, reward_state=None, bounds=None, obs: torch.Tensor | None = None) -> RolloutResult:
         """Roll B rows forward T steps. ``recurrent`` (h, c) (B, H) each; ``eps`` (B, T, Z) the
         standard-normal noise of z_t; ``planned`` (B, T, A) real-unit actions (space = action);
         ``reward`` a planner/rewards.py Reward (ignored when learned), ``reward_state`` its (B, ...)
         state; ``bounds`` (low, high) (A,) fp32: the env's action bounds, the action ``reward``
         is given clipped to them, as the env charges its control cost on the action it clips
         (common/envs.py), while the observation decoder reads the decoded one, as the model was
-        trained on the actions the actors recorded. The returned tensors are views of reused
-        buffers: copy what you keep."""
+        trained on the actions the actors recorded. ``obs`` (B, O) real units: the observation
+        each row starts from, o_0, which a model with ``obs_residual`` needs (it predicts
+        o_t - o_{t-1}). The returned tensors are views of reused buffers: copy what you keep."""
         w, c = self.w, self.config
         H = c.hidden
         rows, steps = eps.shape[:2]
+        if c.obs_residual and (obs is None or tuple(obs.shape) != (rows, c.obs_dim)):
+            raise ValueError(f"model.obs_residual: the rollout needs obs, the ({rows}, {c.obs_dim}) observations "
+                             f"its rows start from (it predicts o_t - o_{{t-1}}); got "
+                             f"{None if obs is None else tuple(obs.shape)}")
         b = self._buffers_for(rows, steps)
+        last_obs = b["last_obs"]
+        if last_obs is not None:
+            last_obs.copy_(obs)
         full, cell = b["row"], b["cell"]
         h_part, z_part, e_part = full.split([H, c.latent, c.embed], dim=1)
         width = H + c.latent
@@ -388,6 +400,13 @@ class FusedRollout:
                 action = b["actions"][t].to(self.dtype)
             obs1 = heads["obs1"].addmm_(action, w["obs1_act"])
             obs = self._second(obs1, "obs1", "obs2", b["obs"])
+            if last_obs is not None:
+                # o_t = o_{t-1} + the decoded delta, kept in fp32; the embedding reads it in the
+                # compute precision.
+                obs = last_obs.add_(obs)
+                embed_in = obs.to(self.dtype) if low else obs
+            else:
+                embed_in = obs
             if self.learned:
                 self._second(heads["rew1"], "rew1", "rew2", b["rewards"][t][:, None])
             else:
@@ -398,7 +417,7 @@ class FusedRollout:
             if t + 1 == steps:
                 break  # h_T: no output reads it (macs_per_plan counts the plan without it)
             # e_t = embed(o_t) into the row, then the gates over [h_{t-1}, z_t, e_t] in one matmul.
-            embedded = self._linear(obs, "embed", True, e_part)
+            embedded = self._linear(embed_in, "embed", True, e_part)
             if embedded.data_ptr() != e_part.data_ptr():
                 e_part.copy_(embedded)                # oneDNN's linear has no out=
             gates = self._first(full, "gates", width + c.embed, False, b["gates"])

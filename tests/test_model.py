@@ -746,3 +746,50 @@ def test_chunks_leave_out_finished_rows_and_train_exactly_as_the_whole_padded_ba
         state = tuple(s.detach() for s in out.state)
     for (name, got), want in zip(model.state_dict().items(), reference.state_dict().values()):
         torch.testing.assert_close(got, want, msg=name)
+
+
+@pytest.mark.parametrize("kind", ["latent", "recurrent-decoder"])
+def test_a_delta_decoder_scores_and_imagines_o_t_as_the_previous_observation_plus_its_mean(kind):
+    """model.obs_residual: the observation decoder's mean is o_t - o_{t-1}. Its NLL is the
+    Gaussian's at (o_{t-1} + mean, the same variance), on the teacher-forced o_{t-1}; imagine
+    adds the given last_obs (and refuses to guess one); NormalisedModel's real units carry it."""
+    from zforce.common.imitation import NormalisedModel
+
+    torch.manual_seed(0)
+    model = build_model(ModelConfig(**SMALL, kind=kind, obs_residual=True))
+    obs, actions = _batch(batch=4, steps=6)
+    seen = []  # the observation decoder's outputs (mean, log_var) in the teacher-forced pass
+    hook = model.obs_decoder.register_forward_hook(lambda module, args, out: seen.append(out))
+    with torch.no_grad():
+        out = model(obs, actions, generator=torch.Generator().manual_seed(3))
+    hook.remove()
+    mean, log_var = seen[0]
+    want = gaussian_nll(obs[:, 1:], obs[:, :-1] + mean, log_var)
+    torch.testing.assert_close(out.obs_nll, want)
+    assert not torch.allclose(out.obs_nll, gaussian_nll(obs[:, 1:], mean, log_var))
+    recurrent = model.start(obs[:, 0])
+    z = None if kind != "latent" else torch.randn(4, SMALL["latent"])
+    with pytest.raises(ValueError, match="last_obs"):
+        model.imagine(recurrent, z=z)
+    with pytest.raises(ValueError, match="shape"):
+        model.imagine(recurrent, z=z, last_obs=obs[:, 0, :3])
+    step = model.imagine(recurrent, z=z, action=actions[:, 0], last_obs=obs[:, 0])
+    hz = recurrent[0] if kind != "latent" else torch.cat([recurrent[0], z], -1)
+    decoder_in = torch.cat([actions[:, 0], hz], -1) if kind == "latent" else torch.cat([hz, actions[:, 0]], -1)
+    torch.testing.assert_close(step.obs, obs[:, 0] + model.obs_decoder(decoder_in)[0])
+    torch.testing.assert_close(step.recurrent[0], model.observe(recurrent, step.obs, z)[0])
+    # In real units: o_t = o_{t-1} + std x mean (the statistics' mean cancels in a delta).
+    wrapper = NormalisedModel(ModelConfig(**SMALL, kind=kind, obs_residual=True))
+    wrapper.model.load_state_dict(model.state_dict())
+    wrapper.set_statistics({"obs_mean": torch.full((5,), 3.0), "obs_std": torch.full((5,), 0.5),
+                            "act_mean": torch.zeros(2), "act_std": torch.ones(2)})
+    real_last = obs[:, 0] * 0.5 + 3.0
+    real = wrapper.imagine(wrapper.start(real_last), z=z, action=actions[:, 0], last_obs=real_last)
+    torch.testing.assert_close(real.obs, real_last + 0.5 * model.obs_decoder(decoder_in)[0])
+
+
+def test_a_delta_decoder_is_for_state_observations_only():
+    with pytest.raises(ValueError, match="obs_residual"):
+        ModelConfig(obs_dim=3 * 16 ** 2, act_dim=2, obs="pixels", image_size=16, obs_residual=True)
+    with pytest.raises(ValueError, match="obs_residual"):
+        ModelConfig(obs_dim=3 * 7 ** 2, act_dim=7, act_n=7, obs="grid", image_size=7, obs_residual=True)

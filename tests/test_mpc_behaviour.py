@@ -17,9 +17,9 @@ from zforce.common.model import ModelConfig
 from zforce.common.weights import to_message
 
 
-def config(**planner) -> RunConfig:
+def config(model: tuple = (), **planner) -> RunConfig:
     overrides = ["model.embed=16", "model.hidden=16", "model.latent=4", "model.mlp=16",
-                 "planner.candidates=32", "planner.horizon=6", "planner.execute=4"]
+                 "planner.candidates=32", "planner.horizon=6", "planner.execute=4", *model]
     overrides += [f"planner.{k}={v!r}".replace("'", '"') for k, v in planner.items()]
     return resolve({"env": {"id": "Reacher-v5", "num_envs": 2}}, overrides)
 
@@ -37,9 +37,10 @@ class Recording:
     def __init__(self, planner):
         self.planner, self.calls = planner, []
 
-    def plan(self, recurrent, reward_state=None, generator=None):
-        plan = self.planner.plan(recurrent, reward_state=reward_state, generator=generator)
+    def plan(self, recurrent, reward_state=None, generator=None, obs=None):
+        plan = self.planner.plan(recurrent, reward_state=reward_state, generator=generator, obs=obs)
         self.calls.append((recurrent[0].shape[0], plan))
+        self.obs = obs
         return plan
 
     def __getattr__(self, name):
@@ -55,26 +56,32 @@ def build(cfg: RunConfig):
     return behaviour, pool
 
 
-def test_plans_every_k_real_steps_executes_its_latents_in_order_and_real_obs_drive_h():
-    cfg = config()
+@pytest.mark.parametrize("residual", [False, True], ids=["obs", "obs-delta"])
+def test_plans_every_k_real_steps_executes_its_latents_in_order_and_real_obs_drive_h(residual):
+    """(obs-delta: a model with model.obs_residual, which plans from the real o_t it is given.)"""
+    cfg = config(model=("model.obs_residual=true",) if residual else ())
     behaviour, pool = build(cfg)
+    assert behaviour.model.config.obs_residual is residual
     k = cfg.planner.execute
     model = behaviour.model
     for step in range(3 * k + 2):
         before = behaviour.recurrent
+        obs_now = torch.as_tensor(pool.obs.copy())
         actions, logp = behaviour.act(pool.obs)
         assert logp is None and actions.shape == (2, *pool.spec.act_shape)
         assert len(behaviour.planner.calls) == step // k + 1, step   # a plan at steps 0, k, 2k, ...
         rows, plan = behaviour.planner.calls[-1]
         assert rows == 2                                               # both envs in one batched plan
+        if step % k == 0:
+            torch.testing.assert_close(behaviour.planner.obs, obs_now)  # the real o_t the plan starts from
         # The action is the decoder's mean for (h_{t-1}, z_t), z_t the plan's latent for this step.
         z = plan.latents[:, step % k]
         torch.testing.assert_close(behaviour.z, z)
         recurrent = behaviour.recurrent if before is None else before
-        expected = model.imagine(recurrent, z=z).action.numpy()
+        expected = model.imagine(recurrent, z=z, last_obs=obs_now).action.numpy()
         np.testing.assert_allclose(actions, expected, rtol=1e-5, atol=1e-6)
         next_obs, rewards, terminated, truncated, _ = pool.step(actions)
-        predicted = model.imagine(recurrent, z=z).recurrent
+        predicted = model.imagine(recurrent, z=z, last_obs=obs_now).recurrent
         behaviour.observe(next_obs, terminated | truncated, rewards)
         # h_t = f(o_t, h_{t-1}, z_t) with the REAL o_t: not the state the prediction would give.
         real = model.observe(recurrent, torch.as_tensor(next_obs), z)

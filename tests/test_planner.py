@@ -105,23 +105,26 @@ def take_path(path: str, monkeypatch) -> None:
         monkeypatch.setattr(rollout_module, "_onednn_fp32", lambda: True)
 
 
+@pytest.mark.parametrize("residual", [False, True], ids=["obs", "obs-delta"])
 @pytest.mark.parametrize("native", [True, False], ids=["compiled-cell", "torch-cell"])
 @pytest.mark.parametrize("path", ["onednn", "plain"])
 @pytest.mark.parametrize("space,prior", [("latent", "sequential"), ("latent", "fixed"), ("action", "sequential")])
-def test_rollout_equals_repeated_imagine(space, prior, path, native, monkeypatch):
+def test_rollout_equals_repeated_imagine(space, prior, path, native, residual, monkeypatch):
     take_path(path, monkeypatch)
-    model = random_model()
+    model = random_model(obs_residual=residual)
     rows, steps = 7, 5
     generator = torch.Generator().manual_seed(1)
     h, c = (0.5 * torch.randn(rows, 16, generator=generator) for _ in range(2))
     eps = torch.randn(rows, steps, 6, generator=generator)
     planned = torch.randn(rows, steps, 2, generator=generator) if space == "action" else None
+    # o_0 of each row: a model with obs_residual predicts o_t - o_{t-1}; others ignore it.
+    last = torch.randn(rows, 5, generator=generator) * 3.0
     reward = Recording()
     fused = FusedRollout(model, space=space, prior=prior, native=native)
     assert (fused.native is not None) == native, kernels.unavailable()  # CI's machines have a C compiler
     assert bool(fused.onednn) == (path == "onednn" and rollout_module._ONEDNN_LINEAR is not None)
     assert fused.folded == (path == "plain" and native)  # bare sgemms, the biases in the compiled loops
-    result = fused.run((h, c), eps, planned, reward)
+    result = fused.run((h, c), eps, planned, reward, obs=last)
     recurrent, worst = (h, c), 0.0
     for t in range(steps):
         if prior == "sequential":
@@ -129,15 +132,45 @@ def test_rollout_equals_repeated_imagine(space, prior, path, native, monkeypatch
             z = mean + torch.exp(0.5 * log_var) * eps[:, t]
         else:
             z = eps[:, t]
-        step = model.imagine(recurrent, z=z, action=None if planned is None else planned[:, t])
+        step = model.imagine(recurrent, z=z, action=None if planned is None else planned[:, t],
+                             last_obs=last if residual else None)
         obs, action = reward.seen[t]
         expected_action = step.action if planned is None else planned[:, t]
         for got, want in ((result.latents[:, t], z), (obs, step.obs), (action, expected_action),
                           (result.actions[:, t], expected_action), (result.rewards[:, t], step.obs[:, 0])):
             worst = max(worst, (got - want).abs().max().item())
-        recurrent = step.recurrent
+        recurrent, last = step.recurrent, step.obs
     assert worst < 1e-5
     assert torch.allclose(result.returns, result.rewards.sum(1))
+
+
+def test_a_delta_model_needs_the_start_observation_and_keeps_it_in_fp32():
+    """With model.obs_residual the rollout refuses to run without o_0 (or with the wrong shape),
+    and in bf16 it adds the decoded deltas to o_{t-1} in fp32: a position of 1.5 m is not rounded
+    to bf16's 8 mm, so o_1 - o_0 is the fp32 rollout's delta to bf16's relative error."""
+    model = random_model(obs_residual=True, seed=5)
+    rows, steps = 16, 4
+    generator = torch.Generator().manual_seed(6)
+    h, c = (0.5 * torch.randn(rows, 16, generator=generator) for _ in range(2))
+    eps = torch.randn(rows, steps, 6, generator=generator)
+    with pytest.raises(ValueError, match="obs_residual"):
+        FusedRollout(model).run((h, c), eps, None, Recording())
+    with pytest.raises(ValueError, match="obs_residual"):
+        FusedRollout(model).run((h, c), eps, None, Recording(), obs=torch.zeros(rows, 4))
+    with pytest.raises(ValueError, match="last_obs"):
+        model.imagine((h, c), z=eps[:, 0])
+    with torch.no_grad():
+        model.obs_std.fill_(0.01)   # deltas of about a centimetre
+    start = 1.5 + 1e-3 * torch.randn(rows, 5, generator=generator)
+    want, got = Recording(), Recording()
+    FusedRollout(model, precision="float32").run((h, c), eps, None, want, obs=start)
+    FusedRollout(model, precision="bfloat16").run((h, c), eps, None, got, obs=start)
+    delta_want, delta_got = want.seen[0][0] - start, got.seen[0][0] - start
+    assert got.seen[0][0].dtype == torch.float32
+    assert (delta_got - delta_want).abs().max() < 0.03 * delta_want.abs().max()
+    # What o_1 held in bf16 would have given: off by a good part of the delta itself.
+    rounded = (start + delta_want).bfloat16().float() - start
+    assert (rounded - delta_want).abs().max() > 0.1 * delta_want.abs().max()
 
 
 @pytest.mark.parametrize("native", [True, False], ids=["compiled-loops", "torch-ops"])
@@ -524,3 +557,47 @@ def test_wheeled_reward_is_the_envs_when_registered():
         if terminated or truncated:
             break
     env.close()
+
+
+@pytest.mark.parametrize("native", [True, False], ids=["philox", "torch-randn"])
+def test_held_noise_is_ar1_over_the_steps_with_unit_marginals(native):
+    """planner.noise_correlation = rho: the search's normals are AR(1) over the plan's steps
+    (lag-1 correlation rho, lag-j rho^j, each step still N(0, 1), rows and dimensions
+    independent); rho = 0 gives exactly the iid draws; in action space round one's draws
+    stay uniform over the box and are held too."""
+    model = random_model()
+    rho = 0.9
+    draws = {}
+    for value in (0.0, rho):
+        planner = Planner(model, PlannerConfig(candidates=64, horizon=12, execute=4, noise_correlation=value,
+                                               native=native), reward=ObsReward([1.0]))
+        draws[value] = planner.noise((4000, 12, 3), torch.Generator().manual_seed(0))
+    iid, held = draws[0.0], draws[rho]
+    torch.testing.assert_close(held[:, 0], iid[:, 0])          # the first step is the iid draw
+    assert not torch.allclose(held[:, 1], iid[:, 1])
+    flat = lambda x: x.permute(1, 0, 2).reshape(12, -1)   # noqa: E731  (step, row x dim)
+    steps = flat(held)
+    assert (steps.std(1) - 1).abs().max() < 0.04 and steps.mean(1).abs().max() < 0.04
+    corr = torch.corrcoef(steps)
+    assert abs(corr[5, 6] - rho) < 0.02 and abs(corr[2, 5] - rho ** 3) < 0.03
+    assert abs(torch.corrcoef(flat(iid))[5, 6]) < 0.03
+    # across rows and across dimensions: independent
+    assert abs(torch.corrcoef(torch.stack([held[:, 6, 0], held[:, 6, 1]]))[0, 1]) < 0.05
+    # action space: round one uniform over the box, held over the steps
+    planner = Planner(model, PlannerConfig(candidates=64, horizon=12, execute=4, space="action",
+                                           noise_correlation=rho, native=native),
+                      reward=ObsReward([1.0]), action_bounds=(-np.ones(2), np.ones(2)))
+    u = planner._sample((1, 4000, 12, 2), None, None, 0, torch.Generator().manual_seed(1))[0]
+    low, high = planner.low, planner.high
+    assert (u >= low).all() and (u <= high).all()
+    unit = ((u - low) / (high - low)).permute(1, 0, 2).reshape(12, -1)
+    assert (unit.mean(1) - 0.5).abs().max() < 0.02 and (unit.std(1) - 12 ** -0.5).abs().max() < 0.02
+    assert torch.corrcoef(unit)[5, 6] > 0.8
+
+
+def test_held_noise_outside_zero_to_one_is_refused():
+    from zforce.common.config import ConfigError
+
+    for bad in (-0.1, 1.0, 1.5):
+        with pytest.raises(ConfigError, match="noise_correlation"):
+            PlannerConfig(noise_correlation=bad)

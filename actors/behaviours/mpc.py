@@ -175,7 +175,8 @@ class MPCBehaviour(BaseBehaviour):
         if self.reward.shaped:
             self.phi_start[rows] = self.reward.potential(**facts)
         start = time.perf_counter()
-        plan = self.planner.plan(recurrent, reward_state=reward_state, generator=self.generator)
+        plan = self.planner.plan(recurrent, reward_state=reward_state, generator=self.generator,
+                                 obs=_own(obs[rows], self.device))
         self.plan_latency_ms.append((time.perf_counter() - start) * 1e3)
         self.plans += 1
         if self.latents is None:
@@ -202,7 +203,7 @@ class MPCBehaviour(BaseBehaviour):
         # under (drawn from the prior in the rollout), so that h follows what was planned.
         self.z = self.latents[arange, step]
         if self.space == "latent":
-            action = self.model.imagine(self.recurrent, z=self.z).action
+            action = self.model.imagine(self.recurrent, z=self.z, last_obs=obs_t).action
         else:
             action = self.actions[arange, step]
         return action.cpu().numpy().astype(np.float32), None
