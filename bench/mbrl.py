@@ -37,7 +37,11 @@ exploration holds its wheel commands long enough for the car to drive); ``latent
 planner with the rollout and the model update in fp32, where the presets' ``precision = "auto"``
 takes bf16 on a device with native bf16); ``latent-residual`` (the observation decoder predicting
 o_t - o_{t-1}, ``model.obs_residual``) and ``latent-shaped-ar-residual`` (that with the shaped
-planner and held exploration, wheeled only). These thirteen run only when named.
+planner and held exploration, wheeled only); ``latent-shaped-ar-residual-drawn`` (that with each
+candidate's actions drawn from the action decoder, ``planner.action_sample``) and
+``latent-shaped-ar-residual-drawn-held`` (that with the search noise held over the plan,
+``planner.noise_correlation = 0.95``); ``latent-shaped-ar-drawn-held`` (that without the
+observation deltas). These sixteen run only when named.
 
     python bench/mbrl.py                                # both tasks, 5 variants, seeds 0 1 2, 20k steps
     python bench/mbrl.py --tasks HalfCheetah-v5 --env-steps 30000 --seeds 0
@@ -50,6 +54,8 @@ planner and held exploration, wheeled only). These thirteen run only when named.
     python bench/mbrl.py --curve-table JSON...          # the README table of those curves
     python bench/mbrl.py --motion RUN_DIR...            # wheeled: |action| and the car's speed per behaviour
     python bench/mbrl.py --motion-table JSON...         # the README table of those files
+    python bench/mbrl.py --episode-returns RUN_DIR...   # each run's MPC episode returns in order
+    python bench/mbrl.py --episode-returns-table JSON... # the README table of those files
 
 Beside the model updates, the ratio as run (updates per chunk taken, ``updates_per_chunk``) and
 what the learner still owed at the end (``updates_owed``): the learner holds the preset's
@@ -130,13 +136,26 @@ VARIANTS = {
     "latent-shaped-ar-residual": ["planner.reward=\"shaped\"", "mbrl.explore_noise_correlation=0.95",
                                   "model.obs_residual=true"],
     "latent-residual": ["model.obs_residual=true"],
+    # ... and the planner's candidates drawn as the action decoder draws (planner.action_sample:
+    # its mean is nearly the same for every z there), then also held over the plan
+    # (planner.noise_correlation = 0.95)
+    "latent-shaped-ar-residual-drawn": ["planner.reward=\"shaped\"", "mbrl.explore_noise_correlation=0.95",
+                                        "model.obs_residual=true", "planner.action_sample=true"],
+    # the same without the observation deltas: what the candidates alone buy
+    "latent-shaped-ar-drawn-held": ["planner.reward=\"shaped\"", "mbrl.explore_noise_correlation=0.95",
+                                    "planner.action_sample=true", "planner.noise_correlation=0.95"],
+    "latent-shaped-ar-residual-drawn-held": ["planner.reward=\"shaped\"", "mbrl.explore_noise_correlation=0.95",
+                                             "model.obs_residual=true", "planner.action_sample=true",
+                                             "planner.noise_correlation=0.95"],
     "ppo": None,
 }
 ABLATIONS = ("latent-replay-windows", "latent-reward-plus-elbo", "latent-h5", "latent-k5",
              "latent-h10", "latent-kl1", "latent-kl-fast", "action-kl-fast",
              "latent-shaped", "latent-shaped-ar", "latent-fp32", "latent-shaped-ar-residual",
-             "latent-residual")   # run only when named
-WHEELED_ONLY = ("latent-shaped", "latent-shaped-ar", "latent-shaped-ar-residual")
+             "latent-residual", "latent-shaped-ar-residual-drawn",
+             "latent-shaped-ar-residual-drawn-held", "latent-shaped-ar-drawn-held")   # run only when named
+WHEELED_ONLY = ("latent-shaped", "latent-shaped-ar", "latent-shaped-ar-residual", "latent-shaped-ar-residual-drawn",
+                "latent-shaped-ar-residual-drawn-held", "latent-shaped-ar-drawn-held")
 
 
 def episodes(run_dir: Path) -> list[dict]:
@@ -146,6 +165,39 @@ def episodes(run_dir: Path) -> list[dict]:
         out.append({"t": message.log_time_ns, "behaviour": body["behaviour"], "return": float(body["episode_return"]),
                     "length": int(body["length"])})
     return sorted(out, key=lambda e: e["t"])
+
+
+def episode_returns(run_dirs: list[Path]) -> dict:
+    """Each run's finished MPC episodes' returns, in the order they ended (from its log): on a
+    sparse reward the per-step figures round to 0, and a learning curve is the episodes'."""
+    return {portable(str(run_dir)): [e["return"] for e in episodes(run_dir) if e["behaviour"] == "mpc"]
+            for run_dir in run_dirs}
+
+
+def episode_returns_table(paths: list[str], halves: int = 2) -> str:
+    """The README table of saved ``--episode-returns`` files: per variant, the mean return of
+    each run's finished MPC episodes in ``halves`` consecutive parts (mean ± std over runs), the
+    per-seed returns in order beside it."""
+    runs: dict = {}
+    for path in paths:
+        runs.update(json.loads(Path(path).read_text().strip().splitlines()[-1]))
+    variants: dict = {}
+    for run_dir, returns in runs.items():
+        task, variant = re.fullmatch(r"(.+?-v\d+)-(.+)-s\d+", Path(run_dir).name).groups()
+        variants.setdefault(variant, []).append(returns)
+    parts = ["first", "second"] if halves == 2 else [f"part {i + 1}" for i in range(halves)]
+    out = ["| variant | MPC episodes a run | " + " | ".join(f"{p} {'half' if halves == 2 else ''} of the episodes: return".replace("  ", " ")
+                                                        for p in parts) + " | returns per seed, in order |",
+           "|---|---|" + "---|" * halves + "---|"]
+    for variant, rows in variants.items():
+        cells = []
+        for i in range(halves):
+            means = [float(np.mean(np.array_split(np.array(r), halves)[i])) for r in rows if len(r) >= halves]
+            cells.append(f"**{np.mean(means):.2f} ± {np.std(means):.2f}**" if means else "–")
+        counts = sorted(len(r) for r in rows)
+        per_seed = " / ".join("".join(str(int(round(x))) for x in r) for r in rows)
+        out.append(f"| {variant} | {counts[0]}–{counts[-1]} | " + " | ".join(cells) + f" | {per_seed} |")
+    return "\n".join(out)
 
 
 def goals_reached(run_dir: Path) -> dict | None:
@@ -461,6 +513,7 @@ def runs_by_variant(paths: list[str]) -> dict:
     for run_dir, row in runs.items():
         # run_one's name: f"{task}-{variant}-s{seed}", the task ending in its version (-v5)
         task, variant = re.fullmatch(r"(.+?-v\d+)-(.+)-s\d+", Path(run_dir).name).groups()
+        task = {env_id.replace("/", "_"): env_id for env_id in TASKS}.get(task, task)   # the name's "_" for "/"
         variants.setdefault((task, variant), []).append(row)
     return variants
 
@@ -595,6 +648,10 @@ def main() -> None:
                              "step per behaviour (from its log), and exit")
     parser.add_argument("--motion-table", nargs="+", default=[], metavar="JSON",
                         help="print the README table of saved --motion files and exit")
+    parser.add_argument("--episode-returns", type=Path, nargs="+", metavar="RUN_DIR",
+                        help="print each run's finished MPC episodes' returns in order (from its log), and exit")
+    parser.add_argument("--episode-returns-table", nargs="+", default=[], metavar="JSON",
+                        help="print the README table of saved --episode-returns files and exit")
     parser.add_argument("--curve", type=int, default=0, metavar="N",
                         help="with --last-steps: each run's learning curve too, the reward per step of "
                              "each consecutive N MPC steps")
@@ -606,27 +663,22 @@ def main() -> None:
     args = parser.parse_args()
     if args.curve < 0:
         parser.error(f"--curve: a window of N >= 1 MPC steps (0: none), got {args.curve}")
-    if args.last_steps_table:
-        print(last_steps_table(args.last_steps_table))
-        return
-    if args.curve_table:
-        print(curve_table(args.curve_table))
-        return
-    if args.motion_table:
-        print(motion_table(args.motion_table))
-        return
-    if args.last_steps:
-        emit(last_steps_score(args.last_steps, [500, 1900, 3800], curve=args.curve))
-        return
-    if args.motion:
-        emit({**{str(run_dir): motion(run_dir) for run_dir in args.motion}, **random_motions()})
-        return
-    if args.replay_share:
-        emit(replay_share(args.replay_share))
-        return
-    if args.table:
-        print(table(args.table))
-        return
+    # The reading modes, each exclusive: a README table of saved files printed, or a record of
+    # finished runs emitted as the last stdout line.
+    printed = {"last_steps_table": last_steps_table, "curve_table": curve_table, "motion_table": motion_table,
+               "episode_returns_table": episode_returns_table, "table": table}
+    emitted = {"episode_returns": episode_returns,
+               "last_steps": lambda runs: last_steps_score(runs, [500, 1900, 3800], curve=args.curve),
+               "motion": lambda runs: {**{str(run_dir): motion(run_dir) for run_dir in runs}, **random_motions()},
+               "replay_share": replay_share}
+    for name, reader in printed.items():
+        if getattr(args, name):
+            print(reader(getattr(args, name)))
+            return
+    for name, reader in emitted.items():
+        if getattr(args, name):
+            emit(reader(getattr(args, name)))
+            return
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     tasks = ["Reacher-v5"] if args.quick else args.tasks

@@ -29,6 +29,7 @@ with more compute would have had on the same data.
     python bench/plan_ranking.py bench/out/mbrl/HalfCheetah-v5-latent-s0 --json out.json
     python bench/plan_ranking.py RUN_DIR --train-more 4000     # also after 4,000 more updates
     python bench/plan_ranking.py RUN_DIR --noise-correlation 0.95   # candidates held over the plan
+    python bench/plan_ranking.py RUN_DIR --action-sample            # the decoded actions drawn
     python bench/plan_ranking.py --table a.json b.json         # the README table of saved records
     python bench/plan_ranking.py --table a.json --table-model trained_more   # their --train-more probes
 
@@ -66,7 +67,8 @@ def spearman(a: np.ndarray, b: np.ndarray) -> float:
 class Probe:
     """The run's model, planner and env; one real env for the MPC episode, ``evaluate`` for the probes."""
 
-    def __init__(self, run_dir: Path, evaluate: int, seed: int, noise_correlation: float | None = None):
+    def __init__(self, run_dir: Path, evaluate: int, seed: int, noise_correlation: float | None = None,
+                 action_sample: bool | None = None):
         import gymnasium as gym
         import torch
 
@@ -76,8 +78,11 @@ class Probe:
 
         self.torch = torch
         self.config = from_dict(RunConfig, json.loads((run_dir / "config.json").read_text()))
-        if noise_correlation is not None:   # the run's model asked with candidates drawn otherwise
+        # The run's model asked with candidates drawn otherwise than its planner drew them.
+        if noise_correlation is not None:
             self.config.planner = dataclasses.replace(self.config.planner, noise_correlation=noise_correlation)
+        if action_sample is not None:
+            self.config.planner = dataclasses.replace(self.config.planner, action_sample=action_sample)
         self.model, self.meta = load_model(str(run_dir / "checkpoints"))
         env_id = self.config.env.id
         self.env = gym.make(env_id)
@@ -134,24 +139,28 @@ class Probe:
 
     def candidates(self, recurrent, facts):
         """The planner's m candidates from (h, c) (1, H): their latents (m, T, Z), predicted
-        T-step returns (the plan's score) and k-step returns; the plan's choice is the argmax."""
+        T-step returns (the plan's score) and k-step returns, and with planner.action_sample
+        their actions' noise (m, T, A), else None; the plan's choice is the argmax."""
         torch = self.torch
         h, c = recurrent
         cfg = self.planner.rollout.config
-        eps = self.planner.noise((self.m, self.T, cfg.latent), self.generator)
-        result = self.planner.rollout.run((h.repeat(self.m, 1), c.repeat(self.m, 1)), eps, None, self.reward,
-                                          self.reward_state(facts, self.m), self.planner.bounds,
-                                          self.start_obs(facts, self.m))
+        sampled = self.config.planner.action_sample   # the decoded actions' noise searched beside z's
+        eps = self.planner.noise((self.m, self.T, cfg.latent + (cfg.act_dim if sampled else 0)), self.generator)
+        noise = eps[..., cfg.latent:].clone() if sampled else None
+        result = self.planner.rollout.run((h.repeat(self.m, 1), c.repeat(self.m, 1)), eps[..., : cfg.latent], None,
+                                          self.reward, self.reward_state(facts, self.m), self.planner.bounds,
+                                          self.start_obs(facts, self.m), noise)
         return (result.latents.clone(), result.actions[:, : self.k].clone(), result.returns.clone().numpy(),
-                result.rewards[:, : self.k].clone().numpy())
+                result.rewards[:, : self.k].clone().numpy(), noise)
 
-    def execute(self, state, recurrent, latents, actions=None) -> np.ndarray:
+    def execute(self, state, recurrent, latents, actions=None, noise=None) -> np.ndarray:
         """Real rewards (E, k) of executing each row of ``latents`` (E, >=k, Z) from the env
         state ``state`` = (qpos, qvel) and recurrent (1, H) as MPC does (each action decoded
         from h driven by the real observations); one probe env per row. With ``actions``
         (E, k, A) those are executed instead, open loop: what the model predicted the rewards of.
         For a shaped planner reward each step's real reward gains Phi(s_j) - Phi(s_{j-1}) of the
-        real states, so that real and predicted returns are in the planner's units."""
+        real states, so that real and predicted returns are in the planner's units. ``noise``
+        (E, >=k, A): the decoded actions' noise of planner.action_sample, drawn as planned."""
         rows = len(latents)
         envs = self.restore(state, rows)
         phi = self.potential(envs) if self.reward.shaped else None
@@ -160,7 +169,8 @@ class Probe:
         obs = np.stack([env.unwrapped._get_obs() for env in envs]).astype(np.float32)
         for j in range(self.k):
             z = latents[:, j]
-            action = (self.model.imagine((h, c), z=z, last_obs=self.tensor(obs)).action
+            action = (self.model.imagine((h, c), z=z, last_obs=self.tensor(obs),
+                                         action_noise=None if noise is None else noise[:, j]).action
                       if actions is None else actions[:, j]).numpy()
             obs = np.empty((rows, self.env.observation_space.shape[0]), np.float32)
             for i, env in enumerate(self.probes[:rows]):
@@ -210,16 +220,19 @@ class Probe:
         return real + self.potential(envs) if self.reward.shaped else real
 
     def ask(self, state, facts, recurrent, evaluate: int) -> dict:
-        latents, actions, scores, predicted_steps = self.candidates(recurrent, facts)
+        latents, actions, scores, predicted_steps, noise = self.candidates(recurrent, facts)
         choice = int(scores.argmax())
         others = self.rng.choice(np.delete(np.arange(self.m), choice), evaluate - 1, replace=False)
         index = np.concatenate([[choice], others])
-        real_steps = self.execute(state, recurrent, latents[index])
+        real_steps = self.execute(state, recurrent, latents[index], noise=None if noise is None else noise[index])
         planned_steps = self.execute(state, recurrent, latents[index], actions[index])
         real, planned, pred = real_steps.sum(1), planned_steps.sum(1), predicted_steps[index].sum(1)
         rand = self.random_actions(state, evaluate)
         spread, averaged = self.z_spread(recurrent, facts, actions[index[1:]])
         return {
+            # How far apart the candidates' decoded actions are: their std over the m candidates
+            # (mean over the k steps and the action dimensions), in the env's units.
+            "candidates_action_std": float(actions.std(0).mean()),
             # The same candidates scored by their actions' predicted return averaged over z draws.
             "spearman_z_averaged": spearman(averaged, real[1:]),
             "spearman_z_averaged_planned_actions": spearman(averaged, planned[1:]),
@@ -278,7 +291,8 @@ class Probe:
                                      obs=obs_t[None])
             for j in range(self.k):
                 z = plan.latents[:, j]
-                action = self.model.imagine(recurrent, z=z, last_obs=obs_t[None]).action.numpy()[0]
+                action_noise = None if plan.action_noise is None else plan.action_noise[:, j]
+                action = self.model.imagine(recurrent, z=z, last_obs=obs_t[None], action_noise=action_noise).action.numpy()[0]
                 obs, _, terminated, truncated, _ = self.env.step(np.clip(action, self.low, self.high))
                 obs_t = self.tensor(obs)
                 recurrent = self.model.observe(recurrent, obs_t[None], z)
@@ -350,8 +364,9 @@ def table(paths: list[str], model: str = "final") -> str:
     out = [f"| run ({label}) | rank correlation, predicted vs real return | same, h from the last 50 steps "
            "| choice's percentile among the candidates (real) | choice, real return | candidates' mean, real "
            "| best of 63 candidates, real | uniform-random actions, real | choice, predicted "
-           "| z std of one action sequence / std between sequences | rank correlation of the first j steps' return, j = 1 → k |",
-           "|---|---|---|---|---|---|---|---|---|---|---|"]
+           "| z std of one action sequence / std between sequences | rank correlation of the first j steps' return, j = 1 → k "
+           "| candidates' actions, std between them |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for path in paths:
         for run_dir, run in json.loads(Path(path).read_text())["runs"].items():
             if model not in run:
@@ -360,14 +375,16 @@ def table(paths: list[str], model: str = "final") -> str:
             whole, last = mean["context_0"], mean.get("context_50")
             horizon = whole.get("horizon_spearman_planned_actions")   # absent from records before 2026-12-23
             rho = run["planner"].get("noise_correlation", 0.0)
+            drawn = ", actions drawn" if run["planner"].get("action_sample") else ""
             out.append(
-                f"| {Path(run_dir).name.split('-', 2)[-1]}{f' (planner noise held, rho {rho})' if rho else ''}"
+                f"| {Path(run_dir).name.split('-', 2)[-1]}{f' (planner noise held, rho {rho}{drawn})' if rho else f' ({drawn[2:]})' if drawn else ''}"
                 f" | {whole['spearman']:+.2f} | "
                 + ("–" if last is None else f"{last['spearman']:+.2f}")
                 + f" | {whole['choice_percentile']:.2f} | {whole['choice_real']:+.2f} | {whole['candidates_real_mean']:+.2f}"
                 f" | {whole['candidates_real_best']:+.2f} | {whole['random_actions_real_mean']:+.2f} | {whole['choice_predicted']:+.2f}"
                 f" | {whole['z_std_of_a_sequence']:.2f} / {whole['std_over_sequences']:.2f} | "
-                + ("–" if not horizon else f"{horizon[0]:+.2f} → {horizon[-1]:+.2f}") + " |")
+                + ("–" if not horizon else f"{horizon[0]:+.2f} → {horizon[-1]:+.2f}")
+                + (f" | {whole['candidates_action_std']:.2f} |" if "candidates_action_std" in whole else " | – |"))
     return "\n".join(out)
 
 
@@ -387,6 +404,8 @@ def main() -> None:
                         help="also probe the run's model after N more learner updates on the run's own logged data")
     parser.add_argument("--noise-correlation", type=float, default=None, metavar="RHO",
                         help="plan with planner.noise_correlation = RHO instead of the run's (held candidates)")
+    parser.add_argument("--action-sample", action="store_true",
+                        help="plan with planner.action_sample = true (the decoded actions drawn, their noise searched)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", type=Path, help="also write the record here")
     args = parser.parse_args()
@@ -401,7 +420,7 @@ def main() -> None:
     torch.set_num_threads(max(1, torch.get_num_threads()))
     runs = {}
     for run_dir in args.run_dirs:
-        probe = Probe(run_dir, args.evaluate, args.seed, args.noise_correlation)
+        probe = Probe(run_dir, args.evaluate, args.seed, args.noise_correlation, args.action_sample or None)
         cfg = probe.config.planner
         progress(f"{run_dir}: model v{probe.meta['version']} ({probe.meta['updates']} updates), "
                  f"{cfg.space} {cfg.method} over the {cfg.prior} prior")

@@ -238,8 +238,15 @@ class PlannerConfig:
     # through the normal CDF (so each stays uniform). 0: iid draws (the paper's). A wheeled
     # car needs a command held for about 19 steps to reach speed.
     noise_correlation: float = 0.0
+    # Beyond the paper: in latent space each candidate's actions are the action decoder's draws,
+    # mean + std x eps^a with eps^a searched beside z's noise (and executed as planned), not its
+    # mean. Where z carries little of the action, the decoder's mean is nearly the same for
+    # every candidate (the wheeled runs: 1 rad/s apart on a +-20 box), so there is nothing to choose.
+    action_sample: bool = False
 
     def __post_init__(self):
+        if self.action_sample and self.space != "latent":
+            raise ConfigError("planner.action_sample draws the decoded action: for space = 'latent' only")
         if not 0.0 <= self.noise_correlation < 1.0:
             raise ConfigError(f"planner.noise_correlation: {self.noise_correlation} is not in [0, 1)")
         if not (self.candidates >= 1 and self.horizon >= 1 and 1 <= self.execute <= self.horizon):

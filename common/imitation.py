@@ -251,14 +251,16 @@ class NormalisedModel(nn.Module):
 
     @torch.no_grad()
     def imagine(self, recurrent, z=None, action: torch.Tensor | None = None, generator=None,
-                last_obs: torch.Tensor | None = None) -> Imagined:
+                last_obs: torch.Tensor | None = None, action_noise: torch.Tensor | None = None) -> Imagined:
         """The inner model's one-step ``imagine`` (common/model.py) in real units: ``action``,
         ``last_obs`` (o_{t-1}, which a model with ``obs_residual`` needs) and the returned action
         and observation are real units (frames: [0, 255] floats); the reward head's ``reward``
-        is in real units already and passes through as it is."""
+        is in real units already and passes through as it is. ``action_noise``: standard normals,
+        unit-free (the inner model's draw of the action, then de-standardised)."""
         step = self.model.imagine(recurrent, z=z, action=None if action is None else self.normalise_actions(action),
                                   generator=generator,
-                                  last_obs=None if last_obs is None else self.normalise_obs(last_obs))
+                                  last_obs=None if last_obs is None else self.normalise_obs(last_obs),
+                                  action_noise=action_noise)
         return dataclasses.replace(step, action=self.real_actions(step.action),
                                    obs=step.obs * self.obs_std + self.obs_mean)
 

@@ -121,6 +121,12 @@ class GaussianActions(GaussianHead):
     def mode(self, x: torch.Tensor) -> torch.Tensor:
         return self(x)[0]
 
+    def with_noise(self, x: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """The draw mean + std x ``noise`` for given standard-normal ``noise`` (the planner's
+        searched action noise, planner.action_sample)."""
+        mean, log_var = self(x)
+        return mean + torch.exp(0.5 * log_var) * noise
+
     def choose(self, x: torch.Tensor, sample: bool, generator: torch.Generator | None = None) -> torch.Tensor:
         """The mode, or with ``sample`` a draw from the Gaussian."""
         if not sample:
@@ -143,6 +149,9 @@ class CategoricalActions(nn.Module):
     def nll(self, x: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """-log p(a | x) for one-hot ``actions`` (..., n); all-zero rows (padding) score 0."""
         return -(actions * self.log_probs(x)).sum(-1)
+
+    def with_noise(self, x: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        raise ValueError("a draw from given standard-normal noise is for Box actions, not Discrete ones")
 
     def mode(self, x: torch.Tensor) -> torch.Tensor:
         logits = self.net(x)
@@ -479,20 +488,24 @@ class LatentModel(nn.Module):
 
     @torch.no_grad()
     def imagine(self, recurrent, z: torch.Tensor | None = None, action: torch.Tensor | None = None,
-                generator: torch.Generator | None = None, last_obs: torch.Tensor | None = None) -> "Imagined":
+                generator: torch.Generator | None = None, last_obs: torch.Tensor | None = None,
+                action_noise: torch.Tensor | None = None) -> "Imagined":
         """One model step with no environment, batched over the rows of ``recurrent``:
         z_t (given, or from the prior with ``generator``), a_{t-1} the action decoder's mean
         for (h_{t-1}, z_t), o_t the observation decoder's mean for (a, h_{t-1}, z_t) where a is
         ``action`` if given (an open-loop test on recorded actions) else the decoded one, and
         h_t = f(o_t, h_{t-1}, z_t) advanced with that predicted o_t, and with a reward head
         r_t its mean for (h_{t-1}, z_t). With ``obs_residual`` o_t is ``last_obs`` (o_{t-1},
-        required) plus the decoder's mean. The planner calls it on (N envs x m candidates) rows
+        required) plus the decoder's mean. With ``action_noise`` (B, A) standard normals a_{t-1}
+        is the action decoder's draw mean + std x noise instead of its mean (Box actions only:
+        the planner's ``action_sample``). The planner calls it on (N envs x m candidates) rows
         at once; nothing loops over the batch."""
         h, _ = recurrent                                                   # (B, H)
         if z is None:
             z = self.prior_sample(h, generator)                            # (B, Z)
         hz = torch.cat([h, z], -1)
-        decoded = self.action_decoder.mode(hz)                             # (B, A)
+        decoded = self.action_decoder.mode(hz) if action_noise is None else \
+            self.action_decoder.with_noise(hz, action_noise)               # (B, A)
         obs, _ = self.obs_decoder(torch.cat([decoded if action is None else action, hz], -1))  # (B, *obs)
         obs = predicted_obs(self.config, obs, last_obs)
         reward = None if self.reward_head is None else self.reward_head(hz)[0].squeeze(-1)  # (B,)
@@ -561,13 +574,14 @@ class RecurrentBaseline(nn.Module):
 
     @torch.no_grad()
     def imagine(self, recurrent, z=None, action: torch.Tensor | None = None,
-                generator: torch.Generator | None = None, last_obs: torch.Tensor | None = None) -> Imagined:
+                generator: torch.Generator | None = None, last_obs: torch.Tensor | None = None,
+                action_noise: torch.Tensor | None = None) -> Imagined:
         """:meth:`LatentModel.imagine` without a latent: a_t from h_t, o_{t+1} from (h_t, a),
         the LSTM advanced on the prediction. Only the recurrent decoder predicts observations."""
         if self.obs_decoder is None:
             raise ValueError("only the latent model and the recurrent decoder predict observations")
         h = recurrent[0]
-        decoded = self.action_decoder.mode(h)
+        decoded = self.action_decoder.mode(h) if action_noise is None else self.action_decoder.with_noise(h, action_noise)
         obs, _ = self.obs_decoder(torch.cat([h, decoded if action is None else action], -1))
         obs = predicted_obs(self.config, obs, last_obs)
         return Imagined(action=decoded, obs=obs, z=None, recurrent=self.observe(recurrent, obs))

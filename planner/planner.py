@@ -8,7 +8,10 @@ best candidate evaluated in any round.
 
 What is searched over (``space``): in latent space the noise eps of z_t (z_t = eps_t under the
 fixed prior, mu(h) + sigma(h) eps_t under the sequential one); round one draws eps ~ N(0, I),
-so shooting is Algorithm 1 exactly. In action space the action sequences: round one uniform in
+so shooting is Algorithm 1 exactly. With ``action_sample`` (beyond the paper) also the noise
+eps^a of each decoded action, a_{t-1} = mean + std eps^a of the action decoder, clipped to the
+env's bounds when given (as the actor executes and records it), which the actor executes as
+planned (``Plan.action_noise``). In action space the action sequences: round one uniform in
 the box act_mean +- 3 act_std (the model's action statistics), clipped to the env's bounds when
 given; later rounds Gaussian from the refit, clipped to the same box; z_t comes from the prior
 as in latent space, not searched; the best candidate's z_1..z_k come back with its actions,
@@ -40,6 +43,9 @@ class Plan:
     rewards: torch.Tensor          # (N, T): the best candidate's predicted rewards
     predicted_return: torch.Tensor  # (N,) = rewards[:, :k].sum(1)
     rollouts: int                  # one-step model evaluations per env spent on this plan
+    # action_sample: the standard-normal noise of the best candidate's decoded actions (N, k, A),
+    # which the actor executes with (a = mean + std x noise for h driven by the real o_t)
+    action_noise: torch.Tensor | None = None
 
 
 def held(eps: torch.Tensor, rho: float) -> torch.Tensor:
@@ -73,7 +79,8 @@ class Planner:
         self.rounds = 1 if config.method == "shooting" else config.iterations
         self.per_round = config.candidates // self.rounds
         self.rollout = FusedRollout(model, config.precision, device, config.space, config.prior,
-                                    learned=isinstance(reward, LearnedReward), native=config.native)
+                                    learned=isinstance(reward, LearnedReward), native=config.native,
+                                    sampled=config.action_sample)
         self._box(model)
 
     def set_model(self, model) -> None:
@@ -153,7 +160,8 @@ class Planner:
         h, cell = (s.to(self.device, torch.float32) for s in recurrent)
         n, m, steps = h.shape[0], self.per_round, cfg.horizon
         latent = cfg.space == "latent"
-        dims = c.latent if latent else c.act_dim
+        # latent space searches z's noise (and with action_sample the decoded actions' noise beside it)
+        dims = (c.latent + (c.act_dim if cfg.action_sample else 0)) if latent else c.act_dim
         h_rows, c_rows = h.repeat_interleave(m, 0), cell.repeat_interleave(m, 0)
         if reward_state is None:  # the reward's own default (the wheeled task: goal 0)
             reward_state = self.reward.initial_state(n)
@@ -164,16 +172,21 @@ class Planner:
         best_latents = torch.zeros(n, steps, c.latent, device=self.device)
         best_actions = torch.zeros(n, steps, c.act_dim, device=self.device)
         best_rewards = torch.zeros(n, steps, device=self.device)
+        best_noise = torch.zeros(n, steps, c.act_dim, device=self.device) if cfg.action_sample else None
         mean = std = None
         for round_index in range(self.rounds):
             candidates = self._sample((n, m, steps, dims), mean, std, round_index, generator)
             flat = candidates.reshape(n * m, steps, dims)
+            action_eps = None
             if latent:
-                eps, planned = flat, None
+                eps, planned = flat[..., : c.latent], None
+                if cfg.action_sample:
+                    action_eps = flat[..., c.latent:]
             else:
                 eps = self.noise((n * m, steps, c.latent), generator)
                 planned = flat
-            result = self.rollout.run((h_rows, c_rows), eps, planned, self.reward, state_rows, self.bounds, obs_rows)
+            result = self.rollout.run((h_rows, c_rows), eps, planned, self.reward, state_rows, self.bounds, obs_rows,
+                                      action_eps)
             scores = result.returns.reshape(n, m)
             score, index = scores.max(1)
             rows = torch.arange(n, device=self.device) * m + index
@@ -182,10 +195,13 @@ class Planner:
             best_latents[better] = result.latents[rows][better]
             best_actions[better] = result.actions[rows][better]
             best_rewards[better] = result.rewards[rows][better]
+            if best_noise is not None:
+                best_noise[better] = action_eps[rows][better]
             if round_index + 1 < self.rounds:
                 mean, std = self._refit(candidates, scores)
         k = cfg.execute
         return Plan(latents=best_latents[:, :k].clone(),
                     actions=best_actions[:, :k].clone(), rewards=best_rewards,
                     predicted_return=best_rewards[:, :k].sum(1),
-                    rollouts=self.rounds * m * steps)
+                    rollouts=self.rounds * m * steps,
+                    action_noise=None if best_noise is None else best_noise[:, :k].clone())

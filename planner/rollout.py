@@ -4,7 +4,8 @@ repeated T times, rewritten so that it runs at the machine's matmul bound.
 One step, per row (real units throughout, ``hz`` = [h_{t-1}, z_t], e_t = embed(o_t))::
 
     z_t     = mu(h_{t-1}) + sigma(h_{t-1}) * eps_t      (prior = "fixed": z_t = eps_t)
-    a_{t-1} = action decoder mean (hz)                  (space = "action": the planned action)
+    a_{t-1} = action decoder mean (hz)                  (space = "action": the planned action;
+                                                         sampled: mean + std eps^a_t, eps^a searched)
     o_t     = observation decoder mean (a, hz)         (obs_residual: o_{t-1} + it, in fp32)
     r_t     = reward(o_t, a_{t-1})                      (learned: reward head mean (hz))
     h_t     = LSTM cell(e_t, z_t; h_{t-1}, c_{t-1})
@@ -134,8 +135,10 @@ def _recurrence_macs(config) -> int:
     return c.embed * c.obs_dim + 4 * c.hidden * (c.hidden + c.latent + c.embed)
 
 
-def macs_per_step(config, space: str = "latent", prior: str = "sequential", learned: bool = False) -> int:
-    """Multiply-adds of one rollout step for one row, counted from the fused layers' shapes."""
+def macs_per_step(config, space: str = "latent", prior: str = "sequential", learned: bool = False,
+                  sampled: bool = False) -> int:
+    """Multiply-adds of one rollout step for one row, counted from the fused layers' shapes
+    (``sampled``: the action decoder's log-variance too, planner.action_sample)."""
     c = config
     hz = c.hidden + c.latent
     macs = _recurrence_macs(c)                                # embed(o_t), the gates from [h, z, e]
@@ -145,16 +148,17 @@ def macs_per_step(config, space: str = "latent", prior: str = "sequential", lear
     if prior == "sequential":
         macs += c.mlp * c.hidden + 2 * c.latent * c.mlp       # prior: mean and log-variance
     if space == "latent":
-        macs += c.mlp * hz + c.act_dim * c.mlp                # action decoder, mean only
+        macs += c.mlp * hz + c.act_dim * c.mlp * (2 if sampled else 1)   # action decoder: mean (and log-variance)
     if learned:
         macs += c.mlp * hz + c.mlp                            # reward head, mean only
     return macs
 
 
-def macs_per_plan(config, steps: int, space: str = "latent", prior: str = "sequential", learned: bool = False) -> int:
+def macs_per_plan(config, steps: int, space: str = "latent", prior: str = "sequential", learned: bool = False,
+                  sampled: bool = False) -> int:
     """Multiply-adds of a ``steps``-step rollout for one row, as :meth:`FusedRollout.run` does
     them: ``steps`` steps, less the last step's recurrence, whose h_T no output reads."""
-    return steps * macs_per_step(config, space, prior, learned) - (_recurrence_macs(config) if steps else 0)
+    return steps * macs_per_step(config, space, prior, learned, sampled) - (_recurrence_macs(config) if steps else 0)
 
 
 def _mean_rows(linear: torch.nn.Linear, outputs: int):
@@ -166,12 +170,17 @@ class FusedRollout:
     """The rollout of :meth:`run` on one model's weights, fused (see the module docstring)."""
 
     def __init__(self, model, precision: str = "float32", device="cpu", space: str = "latent",
-                 prior: str = "sequential", learned: bool = False, native: bool = True):
+                 prior: str = "sequential", learned: bool = False, native: bool = True, sampled: bool = False):
         self.device = torch.device(device)
         # "auto": bf16 where this device multiplies in it natively, else fp32 (common/precision.py).
         precision = resolve_precision(precision, self.device, "planner.precision")
         self.dtype = torch.bfloat16 if precision == "bfloat16" else torch.float32
         self.space, self.prior, self.learned = space, prior, learned
+        # planner.action_sample: in latent space a_{t-1} is the action decoder's draw with the
+        # candidate's own noise (run's action_eps), not its mean.
+        if sampled and space != "latent":
+            raise ValueError("planner.action_sample draws the decoded action: for space = 'latent' only")
+        self.sampled = sampled
         # On CPU the LSTM cell step and the prior's sample as compiled loops (planner/kernels.py)
         # where they build; else (CUDA, no compiler, native = False) torch ops.
         self.native = kernels.load() if native and self.device.type == "cpu" else None
@@ -225,6 +234,11 @@ class FusedRollout:
             w["act1"], w["act1_b"] = inner.action_decoder.net[0].weight, inner.action_decoder.net[0].bias
             mean_w, mean_b = _mean_rows(inner.action_decoder.net[2], A)
             w["act2"], w["act2_b"] = mean_w * act_std[:, None], mean_b * act_std + act_mean
+            if self.sampled:  # the log-variance rows too, unscaled: std = exp(lv / 2) x act_std
+                out = inner.action_decoder.net[2]
+                w["act2"] = torch.cat([w["act2"], out.weight[A:]], 0)
+                w["act2_b"] = torch.cat([w["act2_b"], out.bias[A:]], 0)
+                self.act_std = act_std.to(self.device)
         if self.learned:
             head = inner.reward_head
             w["rew1"], w["rew1_b"] = head.net[0].weight, head.net[0].bias
@@ -332,6 +346,9 @@ class FusedRollout:
                 "actions": new(steps, rows, c.act_dim, dtype=torch.float32),
                 "rewards": new(steps, rows, dtype=torch.float32),
                 "clipped": new(rows, c.act_dim, dtype=torch.float32),   # the action the reward is charged
+                # action_sample: the action decoder's mean and log-variance, then its std (fp32)
+                "act_out": new(rows, 2 * c.act_dim, dtype=torch.float32) if self.sampled else None,
+                "act_std": new(rows, c.act_dim, dtype=torch.float32) if self.sampled else None,
                 # obs_residual: o_{t-1}, then o_t, in fp32 (bf16's 8-bit mantissa would round a
                 # position of 1-2 m to 8 mm, more than a slow step's move).
                 "last_obs": new(rows, c.obs_dim, dtype=torch.float32) if c.obs_residual else None,
@@ -340,7 +357,8 @@ class FusedRollout:
 
     @torch.no_grad()
     def run(self, recurrent, eps: torch.Tensor, planned: torch.Tensor | None = None,
-            reward=None, reward_state=None, bounds=None, obs: torch.Tensor | None = None) -> RolloutResult:
+            reward=None, reward_state=None, bounds=None, obs: torch.Tensor | None = None,
+            action_eps: torch.Tensor | None = None) -> RolloutResult:
         """Roll B rows forward T steps. ``recurrent`` (h, c) (B, H) each; ``eps`` (B, T, Z) the
         standard-normal noise of z_t; ``planned`` (B, T, A) real-unit actions (space = action);
         ``reward`` a planner/rewards.py Reward (ignored when learned), ``reward_state`` its (B, ...)
@@ -349,7 +367,9 @@ class FusedRollout:
         (common/envs.py), while the observation decoder reads the decoded one, as the model was
         trained on the actions the actors recorded. ``obs`` (B, O) real units: the observation
         each row starts from, o_0, which a model with ``obs_residual`` needs (it predicts
-        o_t - o_{t-1}). The returned tensors are views of reused buffers: copy what you keep."""
+        o_t - o_{t-1}). ``action_eps`` (B, T, A): with ``sampled``, the standard-normal noise of
+        each decoded action's draw. The returned tensors are views of reused buffers: copy what
+        you keep."""
         w, c = self.w, self.config
         H = c.hidden
         rows, steps = eps.shape[:2]
@@ -357,6 +377,9 @@ class FusedRollout:
             raise ValueError(f"model.obs_residual: the rollout needs obs, the ({rows}, {c.obs_dim}) observations "
                              f"its rows start from (it predicts o_t - o_{{t-1}}); got "
                              f"{None if obs is None else tuple(obs.shape)}")
+        if self.sampled and (action_eps is None or tuple(action_eps.shape) != (rows, steps, c.act_dim)):
+            raise ValueError(f"planner.action_sample: the rollout needs action_eps ({rows}, {steps}, {c.act_dim}), got "
+                             f"{None if action_eps is None else tuple(action_eps.shape)}")
         b = self._buffers_for(rows, steps)
         last_obs = b["last_obs"]
         if last_obs is not None:
@@ -393,7 +416,18 @@ class FusedRollout:
             # The heads on [h_{t-1}, z_t], one matmul.
             heads = dict(zip(self.heads, self._first(full, "heads", width, False, b["heads"], hz_copy)
                              .split(self.head_widths, dim=1)))
-            if self.space == "latent":
+            if self.sampled:
+                self._second(heads["act1"], "act1", "act2", b["act_out"])   # written into act_out (fp32)
+                mean, log_var = b["act_out"].split(c.act_dim, dim=1)
+                std = torch.clamp(log_var, -LOG_VAR_CLAMP, LOG_VAR_CLAMP, out=b["act_std"]).mul_(0.5).exp_()
+                torch.addcmul(mean, std.mul_(self.act_std), action_eps[:, t], out=b["actions"][t])
+                if bounds is not None:
+                    # a draw the env would clip is executed (and recorded) clipped by the actor:
+                    # the decoder reads it as executed (an unbounded draw's tail, recorded and
+                    # trained on, widened the decoder's std run after run: 90-320 rad/s on +-20)
+                    torch.clamp(b["actions"][t], bounds[0], bounds[1], out=b["actions"][t])
+                action = b["actions"][t].to(self.dtype)
+            elif self.space == "latent":
                 action = self._second(heads["act1"], "act1", "act2", b["actions"][t])
             else:
                 b["actions"][t].copy_(planned[:, t])

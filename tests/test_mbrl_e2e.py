@@ -24,6 +24,16 @@ def start_mbrl(run_dir, log_path, *extra: str, env_steps: int = 8000):
                         *extra, log_path=log_path)
 
 
+def finish_mbrl(run_dir, log_path, *extra: str, env_steps: int = 4000) -> dict:
+    """A debug-mbrl run to its end (exit 0 within 240 s); its launcher summary."""
+    launcher = start_mbrl(run_dir, log_path, *extra, env_steps=env_steps)
+    try:
+        assert launcher.wait(240) == 0, log_path.read_text()
+    finally:
+        kill_group(launcher) if launcher.poll() is None else None
+    return launcher_summary(run_dir)
+
+
 def messages(run_dir, segment: str) -> list:
     out = []
     for message in read_log(sorted(run_dir.glob("log-*.mcap"))):
@@ -110,12 +120,7 @@ def test_a_learner_slower_than_its_actors_holds_them_and_the_replay_ratio_holds(
     and the MPC actor took 3,662 of the 4,000 steps); with it the learner caught up after
     the seed phase and stayed within about 3x mbrl.max_updates_owed (100, limit 32)."""
     run_dir, log_path = tmp_path / "run", tmp_path / "launch.log"
-    launcher = start_mbrl(run_dir, log_path, "--set", "mbrl.model_updates_per_chunk=4", env_steps=4000)
-    try:
-        assert launcher.wait(240) == 0, log_path.read_text()
-    finally:
-        kill_group(launcher) if launcher.poll() is None else None
-    summary = launcher_summary(run_dir)
+    summary = finish_mbrl(run_dir, log_path, "--set", "mbrl.model_updates_per_chunk=4")
     assert summary["lost"] == {}
     check_every_chunk_accounted(run_dir)
     learner = summary["learner"]
@@ -263,13 +268,25 @@ def test_the_loop_plans_with_the_learned_reward_head(tmp_path):
     """planner.reward = "learned": the learner trains the model's reward head with the ELBO and
     the MPC actor scores its candidates with it (no reward function of the observations)."""
     run_dir, log_path = tmp_path / "run", tmp_path / "launch.log"
-    launcher = start_mbrl(run_dir, log_path, "--set", "model.reward_head=true", "--set", 'planner.reward="learned"',
-                          env_steps=4000)
-    try:
-        assert launcher.wait(240) == 0, log_path.read_text()
-    finally:
-        kill_group(launcher) if launcher.poll() is None else None
-    summary = launcher_summary(run_dir)
+    summary = finish_mbrl(run_dir, log_path, "--set", "model.reward_head=true", "--set", 'planner.reward="learned"')
     assert summary["lost"] == {} and summary["learner"]["loss/reward_nll"] is not None
     planner = [s for s in summary["actors"].values() if s.get("mpc/plans")]
     assert planner and planner[0]["mpc/segment_predicted_return"] is not None
+
+
+def test_the_loop_runs_with_observation_deltas_and_drawn_held_candidates(tmp_path):
+    """The options beyond the paper that first earned the wheeled reward, through the whole loop:
+    the learner trains a model that predicts o_t - o_{t-1} (model.obs_residual), its weights
+    carry that to the MPC actor, which plans from the real o_t with candidates whose actions are
+    drawn from the action decoder (planner.action_sample) and whose noise is held over the plan
+    (planner.noise_correlation)."""
+    import json
+
+    run_dir, log_path = tmp_path / "run", tmp_path / "launch.log"
+    summary = finish_mbrl(run_dir, log_path, "--set", "model.obs_residual=true", "--set", "planner.action_sample=true",
+                          "--set", "planner.noise_correlation=0.9")
+    assert summary["lost"] == {}
+    planner = [s for s in summary["actors"].values() if s.get("mpc/plans")]
+    assert planner and planner[0]["mpc/segment_predicted_return"] is not None
+    meta = max((run_dir / "checkpoints").glob("model-v*.json"))
+    assert json.loads(meta.read_text())["model_config"]["model"]["obs_residual"] is True

@@ -17,9 +17,9 @@ from zforce.common.model import ModelConfig
 from zforce.common.weights import to_message
 
 
-def config(model: tuple = (), **planner) -> RunConfig:
+def config(extra: tuple = (), **planner) -> RunConfig:
     overrides = ["model.embed=16", "model.hidden=16", "model.latent=4", "model.mlp=16",
-                 "planner.candidates=32", "planner.horizon=6", "planner.execute=4", *model]
+                 "planner.candidates=32", "planner.horizon=6", "planner.execute=4", *extra]
     overrides += [f"planner.{k}={v!r}".replace("'", '"') for k, v in planner.items()]
     return resolve({"env": {"id": "Reacher-v5", "num_envs": 2}}, overrides)
 
@@ -56,10 +56,12 @@ def build(cfg: RunConfig):
     return behaviour, pool
 
 
-@pytest.mark.parametrize("residual", [False, True], ids=["obs", "obs-delta"])
-def test_plans_every_k_real_steps_executes_its_latents_in_order_and_real_obs_drive_h(residual):
-    """(obs-delta: a model with model.obs_residual, which plans from the real o_t it is given.)"""
-    cfg = config(model=("model.obs_residual=true",) if residual else ())
+@pytest.mark.parametrize("residual,sampled", [(False, False), (True, False), (False, True)],
+                         ids=["obs", "obs-delta", "sampled-actions"])
+def test_plans_every_k_real_steps_executes_its_latents_in_order_and_real_obs_drive_h(residual, sampled):
+    """(obs-delta: a model with model.obs_residual, which plans from the real o_t it is given;
+    sampled-actions: planner.action_sample, each action the decoder's draw with the plan's noise.)"""
+    cfg = config(("model.obs_residual=true",) * residual + ("planner.action_sample=true",) * sampled)
     behaviour, pool = build(cfg)
     assert behaviour.model.config.obs_residual is residual
     k = cfg.planner.execute
@@ -78,7 +80,13 @@ def test_plans_every_k_real_steps_executes_its_latents_in_order_and_real_obs_dri
         z = plan.latents[:, step % k]
         torch.testing.assert_close(behaviour.z, z)
         recurrent = behaviour.recurrent if before is None else before
-        expected = model.imagine(recurrent, z=z, last_obs=obs_now).action.numpy()
+        noise = plan.action_noise[:, step % k] if sampled else None
+        assert (plan.action_noise is None) is not sampled
+        expected = model.imagine(recurrent, z=z, last_obs=obs_now, action_noise=noise).action.numpy()
+        if sampled:  # a drawn action is executed, and recorded, inside the env's box
+            expected = np.clip(expected, pool.spec.act_low, pool.spec.act_high)
+        if sampled:  # not the decoder's mean
+            assert not np.allclose(expected, model.imagine(recurrent, z=z).action.numpy(), atol=1e-3)
         np.testing.assert_allclose(actions, expected, rtol=1e-5, atol=1e-6)
         next_obs, rewards, terminated, truncated, _ = pool.step(actions)
         predicted = model.imagine(recurrent, z=z, last_obs=obs_now).recurrent

@@ -195,9 +195,10 @@ def test_learned_reward_reads_the_head_on_h_and_z(path, native, monkeypatch):
     assert planner.plan(model.model.initial_state(2)).rewards.shape == (2, 3)
 
 
-@pytest.mark.parametrize("space,prior,learned", [("latent", "sequential", False), ("latent", "fixed", False),
-                                                 ("action", "sequential", False), ("latent", "sequential", True)])
-def test_the_plans_multiply_adds_are_the_ones_the_rollout_does(space, prior, learned, monkeypatch):
+@pytest.mark.parametrize("space,prior,learned,sampled", [
+    ("latent", "sequential", False, False), ("latent", "fixed", False, False), ("action", "sequential", False, False),
+    ("latent", "sequential", True, False), ("latent", "sequential", False, True)])
+def test_the_plans_multiply_adds_are_the_ones_the_rollout_does(space, prior, learned, sampled, monkeypatch):
     """macs_per_plan (the bench's compute bound counts it) against torch's FLOP counter over the
     rollout's matmuls on the plain path: T steps less the last one's recurrence, which it skips."""
     take_path("plain", monkeypatch)
@@ -207,14 +208,18 @@ def test_the_plans_multiply_adds_are_the_ones_the_rollout_does(space, prior, lea
 
     model = random_model(reward_head=learned, embed=24, hidden=12, latent=5, mlp=20)
     rows, steps = 3, 4
-    fused = FusedRollout(model, space=space, prior=prior, learned=learned, native=False)
+    fused = FusedRollout(model, space=space, prior=prior, learned=learned, native=False, sampled=sampled)
     recurrent = model.model.initial_state(rows)
     eps, planned = torch.randn(rows, steps, 5), torch.randn(rows, steps, 2) if space == "action" else None
+    action_eps = torch.randn(rows, steps, 2) if sampled else None
     with FlopCounterMode(display=False, custom_mapping={torch.ops.aten.addmm_: addmm_in_place}) as counter:
-        fused.run(recurrent, eps, planned, None if learned else Recording())
-    assert counter.get_total_flops() == 2 * rows * macs_per_plan(model.config, steps, space, prior, learned)
-    full = steps * macs_per_step(model.config, space, prior, learned)
-    assert macs_per_plan(model.config, steps, space, prior, learned) == full - 24 * 5 - 4 * 12 * (12 + 5 + 24)
+        fused.run(recurrent, eps, planned, None if learned else Recording(), action_eps=action_eps)
+    macs = macs_per_plan(model.config, steps, space, prior, learned, sampled)
+    assert counter.get_total_flops() == 2 * rows * macs
+    full = steps * macs_per_step(model.config, space, prior, learned, sampled)
+    assert macs == full - 24 * 5 - 4 * 12 * (12 + 5 + 24)
+    if sampled:  # the action decoder's log-variance rows: 2 x 20 more a step
+        assert macs == macs_per_plan(model.config, steps, space, prior, learned) + steps * 2 * 20
 
 
 def test_refused_models_and_rewards():
@@ -601,3 +606,85 @@ def test_held_noise_outside_zero_to_one_is_refused():
     for bad in (-0.1, 1.0, 1.5):
         with pytest.raises(ConfigError, match="noise_correlation"):
             PlannerConfig(noise_correlation=bad)
+
+
+@pytest.mark.parametrize("native", [True, False], ids=["compiled-cell", "torch-cell"])
+@pytest.mark.parametrize("path", ["onednn", "plain"])
+def test_sampled_actions_roll_out_as_imagine_draws_them(path, native, monkeypatch):
+    """planner.action_sample: each decoded action is the action decoder's draw mean + std x
+    eps^a for the candidate's own eps^a, in the rollout as in ``imagine(action_noise=)``; with
+    eps^a = 0 it is the mean, as without; the rollout refuses to run without eps^a."""
+    take_path(path, monkeypatch)
+    model = random_model()
+    rows, steps = 7, 5
+    generator = torch.Generator().manual_seed(2)
+    h, c = (0.5 * torch.randn(rows, 16, generator=generator) for _ in range(2))
+    eps = torch.randn(rows, steps, 6, generator=generator)
+    action_eps = torch.randn(rows, steps, 2, generator=generator)
+    fused = FusedRollout(model, native=native, sampled=True)
+    with pytest.raises(ValueError, match="action_eps"):
+        fused.run((h, c), eps, None, Recording())
+    reward = Recording()
+    result = fused.run((h, c), eps, None, reward, action_eps=action_eps)
+    recurrent, worst = (h, c), 0.0
+    for t in range(steps):
+        mean, log_var = model.model.prior(recurrent[0])
+        z = mean + torch.exp(0.5 * log_var) * eps[:, t]
+        step = model.imagine(recurrent, z=z, action_noise=action_eps[:, t])
+        for got, want in ((result.actions[:, t], step.action), (reward.seen[t][0], step.obs)):
+            worst = max(worst, (got - want).abs().max().item())
+        recurrent = step.recurrent
+    assert worst < 1e-5
+    drawn = result.actions.clone()   # the result is a view of buffers the next run reuses
+    mean_actions = FusedRollout(model, native=native).run((h, c), eps, None, Recording()).actions.clone()
+    zero = fused.run((h, c), eps, None, Recording(), action_eps=torch.zeros(rows, steps, 2)).actions
+    torch.testing.assert_close(zero, mean_actions, rtol=1e-5, atol=1e-5)
+    assert (drawn - mean_actions).abs().max() > 0.1
+    # With the env's bounds the draws are clipped to them, and the decoder reads them clipped.
+    low, high = -0.3 * torch.ones(2), 0.3 * torch.ones(2)
+    bounded = Recording()
+    clipped = fused.run((h, c), eps, None, bounded, bounds=(low, high), action_eps=action_eps).actions
+    torch.testing.assert_close(clipped[:, 0], drawn[:, 0].clamp(-0.3, 0.3))
+    assert clipped.abs().max() <= 0.3 + 1e-6 and drawn.abs().max() > 0.3
+    step = model.imagine((h, c), z=result.latents[:, 0], action=drawn[:, 0].clamp(-0.3, 0.3))
+    torch.testing.assert_close(bounded.seen[0][0], step.obs, rtol=1e-5, atol=1e-5)
+
+
+def test_a_sampled_plan_returns_the_noise_of_its_best_candidate():
+    """The plan's action_noise is the eps^a its best candidate was scored under: re-rolling that
+    candidate alone gives the plan's predicted rewards. Action space refuses action_sample."""
+    from zforce.common.config import ConfigError
+
+    model = random_model(seed=4)
+    planner = Planner(model, PlannerConfig(candidates=64, horizon=5, execute=3, action_sample=True),
+                      reward=ObsReward([1.0, -0.5]))
+    recurrent = zero_state(model, 2)
+    plan = planner.plan(recurrent, generator=torch.Generator().manual_seed(5))
+    assert plan.action_noise.shape == (2, 3, 2) and plan.latents.shape == (2, 3, 6)
+    assert plan.rollouts == 64 * 5
+    # The best candidate replayed: its z come from the prior with its latents as given, its actions
+    # from its noise; the predicted rewards of the first k steps are the plan's.
+    state, rewards = recurrent, []
+    for t in range(3):
+        step = model.imagine(state, z=plan.latents[:, t], action_noise=plan.action_noise[:, t])
+        rewards.append(step.obs[:, 0] - 0.5 * step.obs[:, 1])
+        state = step.recurrent
+    torch.testing.assert_close(torch.stack(rewards, 1), plan.rewards[:, :3], rtol=1e-4, atol=1e-4)
+    with pytest.raises(ConfigError, match="action_sample"):
+        PlannerConfig(space="action", action_sample=True)
+    assert Planner(model, PlannerConfig(candidates=8, horizon=3, execute=2), reward=ObsReward([1.0])) \
+        .plan(recurrent).action_noise is None
+
+
+def test_bf16_sampled_actions_track_fp32():
+    model = random_model(seed=3, embed=24, hidden=32, latent=8, mlp=32)
+    rows, steps = 96, 6
+    generator = torch.Generator().manual_seed(4)
+    h, c = (0.5 * torch.randn(rows, 32, generator=generator) for _ in range(2))
+    eps, action_eps = torch.randn(rows, steps, 8, generator=generator), torch.randn(rows, steps, 2, generator=generator)
+    want = FusedRollout(model, native=False, sampled=True).run((h, c), eps, None, Recording(), action_eps=action_eps)
+    want = want.actions.clone()
+    for native in (True, False):
+        got = FusedRollout(model, precision="bfloat16", native=native, sampled=True).run(
+            (h, c), eps, None, Recording(), action_eps=action_eps).actions
+        assert (got - want).abs().max() < 0.05 * want.abs().max() + 0.05, native

@@ -95,6 +95,9 @@ class MPCBehaviour(BaseBehaviour):
                                action_bounds=(self.spec.act_low, self.spec.act_high))
         self.step_in_plan = np.full(n, self.k, np.int64)   # k: needs a plan
         self.latents = None            # (N, k, Z) the executed plans' latents (both spaces)
+        self.action_noise = None       # (N, k, A) their decoded actions' noise (planner.action_sample)
+        self.action_box = tuple(torch.as_tensor(np.asarray(v, np.float32), device=self.device)
+                                for v in (self.spec.act_low, self.spec.act_high))
         self.actions = None            # (N, k, A) their actions (space = action: executed)
         self.predicted = np.zeros(n)   # the plan's predicted return of its first k steps
         self.real = np.zeros(n)        # the real return so far of the segment being executed
@@ -183,7 +186,11 @@ class MPCBehaviour(BaseBehaviour):
             n = self.pool.num_envs
             self.actions = torch.zeros(n, self.k, plan.actions.shape[-1], device=self.device)
             self.latents = torch.zeros(n, self.k, plan.latents.shape[-1], device=self.device)
+            if plan.action_noise is not None:
+                self.action_noise = torch.zeros(n, self.k, plan.action_noise.shape[-1], device=self.device)
         self.latents[index] = plan.latents[:, : self.k]
+        if plan.action_noise is not None:
+            self.action_noise[index] = plan.action_noise[:, : self.k]
         self.actions[index] = plan.actions[:, : self.k]
         self.predicted[rows] = plan.predicted_return.cpu().numpy()
         self.real[rows] = 0.0
@@ -203,7 +210,12 @@ class MPCBehaviour(BaseBehaviour):
         # under (drawn from the prior in the rollout), so that h follows what was planned.
         self.z = self.latents[arange, step]
         if self.space == "latent":
-            action = self.model.imagine(self.recurrent, z=self.z, last_obs=obs_t).action
+            noise = None if self.action_noise is None else self.action_noise[arange, step]
+            action = self.model.imagine(self.recurrent, z=self.z, last_obs=obs_t, action_noise=noise).action
+            if noise is not None:
+                # A drawn action, clipped to the env's box as the plan's rollout clipped it, so the
+                # recorded action is the executed one (planner/rollout.py, action_sample).
+                action = torch.clamp(action, *self.action_box)
         else:
             action = self.actions[arange, step]
         return action.cpu().numpy().astype(np.float32), None
