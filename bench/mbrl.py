@@ -41,7 +41,8 @@ planner and held exploration, wheeled only); ``latent-shaped-ar-residual-drawn``
 candidate's actions drawn from the action decoder, ``planner.action_sample``) and
 ``latent-shaped-ar-residual-drawn-held`` (that with the search noise held over the plan,
 ``planner.noise_correlation = 0.95``); ``latent-shaped-ar-drawn-held`` (that without the
-observation deltas). These sixteen run only when named.
+observation deltas); ``latent-residual-drawn-held`` (the deltas and the drawn, held candidates on
+the task's own reward, for HalfCheetah). These seventeen run only when named.
 
     python bench/mbrl.py                                # both tasks, 5 variants, seeds 0 1 2, 20k steps
     python bench/mbrl.py --tasks HalfCheetah-v5 --env-steps 30000 --seeds 0
@@ -141,6 +142,9 @@ VARIANTS = {
     # (planner.noise_correlation = 0.95)
     "latent-shaped-ar-residual-drawn": ["planner.reward=\"shaped\"", "mbrl.explore_noise_correlation=0.95",
                                         "model.obs_residual=true", "planner.action_sample=true"],
+    # HalfCheetah (or any task) with the deltas and the drawn, held candidates, on its task reward
+    "latent-residual-drawn-held": ["model.obs_residual=true", "planner.action_sample=true",
+                                   "planner.noise_correlation=0.95"],
     # the same without the observation deltas: what the candidates alone buy
     "latent-shaped-ar-drawn-held": ["planner.reward=\"shaped\"", "mbrl.explore_noise_correlation=0.95",
                                     "planner.action_sample=true", "planner.noise_correlation=0.95"],
@@ -153,7 +157,8 @@ ABLATIONS = ("latent-replay-windows", "latent-reward-plus-elbo", "latent-h5", "l
              "latent-h10", "latent-kl1", "latent-kl-fast", "action-kl-fast",
              "latent-shaped", "latent-shaped-ar", "latent-fp32", "latent-shaped-ar-residual",
              "latent-residual", "latent-shaped-ar-residual-drawn",
-             "latent-shaped-ar-residual-drawn-held", "latent-shaped-ar-drawn-held")   # run only when named
+             "latent-shaped-ar-residual-drawn-held", "latent-shaped-ar-drawn-held",
+             "latent-residual-drawn-held")   # run only when named
 WHEELED_ONLY = ("latent-shaped", "latent-shaped-ar", "latent-shaped-ar-residual", "latent-shaped-ar-residual-drawn",
                 "latent-shaped-ar-residual-drawn-held", "latent-shaped-ar-drawn-held")
 
