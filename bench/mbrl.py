@@ -159,8 +159,8 @@ ABLATIONS = ("latent-replay-windows", "latent-reward-plus-elbo", "latent-h5", "l
              "latent-residual", "latent-shaped-ar-residual-drawn",
              "latent-shaped-ar-residual-drawn-held", "latent-shaped-ar-drawn-held",
              "latent-residual-drawn-held")   # run only when named
-WHEELED_ONLY = ("latent-shaped", "latent-shaped-ar", "latent-shaped-ar-residual", "latent-shaped-ar-residual-drawn",
-                "latent-shaped-ar-residual-drawn-held", "latent-shaped-ar-drawn-held")
+# The shaped planner reward is the wheeled task's (planner/rewards.py), so are the variants with it.
+WHEELED_ONLY = tuple(v for v, sets in VARIANTS.items() if sets and 'planner.reward="shaped"' in sets)
 
 
 def episodes(run_dir: Path) -> list[dict]:
@@ -179,26 +179,15 @@ def episode_returns(run_dirs: list[Path]) -> dict:
             for run_dir in run_dirs}
 
 
-def episode_returns_table(paths: list[str], halves: int = 2) -> str:
+def episode_returns_table(paths: list[str]) -> str:
     """The README table of saved ``--episode-returns`` files: per variant, the mean return of
-    each run's finished MPC episodes in ``halves`` consecutive parts (mean ± std over runs), the
-    per-seed returns in order beside it."""
-    runs: dict = {}
-    for path in paths:
-        runs.update(json.loads(Path(path).read_text().strip().splitlines()[-1]))
-    variants: dict = {}
-    for run_dir, returns in runs.items():
-        task, variant = re.fullmatch(r"(.+?-v\d+)-(.+)-s\d+", Path(run_dir).name).groups()
-        variants.setdefault(variant, []).append(returns)
-    parts = ["first", "second"] if halves == 2 else [f"part {i + 1}" for i in range(halves)]
-    out = ["| variant | MPC episodes a run | " + " | ".join(f"{p} {'half' if halves == 2 else ''} of the episodes: return".replace("  ", " ")
-                                                        for p in parts) + " | returns per seed, in order |",
-           "|---|---|" + "---|" * halves + "---|"]
-    for variant, rows in variants.items():
-        cells = []
-        for i in range(halves):
-            means = [float(np.mean(np.array_split(np.array(r), halves)[i])) for r in rows if len(r) >= halves]
-            cells.append(f"**{np.mean(means):.2f} ± {np.std(means):.2f}**" if means else "–")
+    the first and the second half of each run's finished MPC episodes (mean ± std over runs),
+    the per-seed returns in order beside it."""
+    out = ["| variant | MPC episodes a run | first half of the episodes: return | second half of the episodes: "
+           "return | returns per seed, in order |", "|---|---|---|---|---|"]
+    for (_, variant), rows in runs_by_variant(paths).items():
+        halves = [[float(np.mean(np.array_split(np.array(r), 2)[i])) for r in rows if len(r) >= 2] for i in (0, 1)]
+        cells = [f"**{np.mean(h):.2f} ± {np.std(h):.2f}**" if h else "–" for h in halves]
         counts = sorted(len(r) for r in rows)
         per_seed = " / ".join("".join(str(int(round(x))) for x in r) for r in rows)
         out.append(f"| {variant} | {counts[0]}–{counts[-1]} | " + " | ".join(cells) + f" | {per_seed} |")
@@ -509,8 +498,8 @@ def last_steps_score(run_dirs: list[Path], windows: list[int], curve: int = 0) -
 
 
 def runs_by_variant(paths: list[str]) -> dict:
-    """Saved ``--last-steps`` result files (one or several, merged in order) as
-    {(task, variant): [row per run]}, read off each run directory's name."""
+    """Saved ``--last-steps`` (or ``--episode-returns``) result files (one or several, merged in
+    order) as {(task, variant): [row per run]}, read off each run directory's name."""
     runs: dict = {}
     for path in paths:
         runs.update(json.loads(Path(path).read_text()))

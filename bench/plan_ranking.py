@@ -374,10 +374,12 @@ def table(paths: list[str], model: str = "final") -> str:
             mean = run[model]["mean"]
             whole, last = mean["context_0"], mean.get("context_50")
             horizon = whole.get("horizon_spearman_planned_actions")   # absent from records before 2026-12-23
+            # How the candidates were drawn, where not as the paper draws them.
             rho = run["planner"].get("noise_correlation", 0.0)
-            drawn = ", actions drawn" if run["planner"].get("action_sample") else ""
+            tags = [f"planner noise held, rho {rho}"] * bool(rho) + ["actions drawn"] * bool(run["planner"].get("action_sample"))
+            drawn = f" ({', '.join(tags)})" if tags else ""
             out.append(
-                f"| {Path(run_dir).name.split('-', 2)[-1]}{f' (planner noise held, rho {rho}{drawn})' if rho else f' ({drawn[2:]})' if drawn else ''}"
+                f"| {Path(run_dir).name.split('-', 2)[-1]}{drawn}"
                 f" | {whole['spearman']:+.2f} | "
                 + ("–" if last is None else f"{last['spearman']:+.2f}")
                 + f" | {whole['choice_percentile']:.2f} | {whole['choice_real']:+.2f} | {whole['candidates_real_mean']:+.2f}"

@@ -96,8 +96,6 @@ class MPCBehaviour(BaseBehaviour):
         self.step_in_plan = np.full(n, self.k, np.int64)   # k: needs a plan
         self.latents = None            # (N, k, Z) the executed plans' latents (both spaces)
         self.action_noise = None       # (N, k, A) their decoded actions' noise (planner.action_sample)
-        self.action_box = tuple(torch.as_tensor(np.asarray(v, np.float32), device=self.device)
-                                for v in (self.spec.act_low, self.spec.act_high))
         self.actions = None            # (N, k, A) their actions (space = action: executed)
         self.predicted = np.zeros(n)   # the plan's predicted return of its first k steps
         self.real = np.zeros(n)        # the real return so far of the segment being executed
@@ -215,7 +213,7 @@ class MPCBehaviour(BaseBehaviour):
             if noise is not None:
                 # A drawn action, clipped to the env's box as the plan's rollout clipped it, so the
                 # recorded action is the executed one (planner/rollout.py, action_sample).
-                action = torch.clamp(action, *self.action_box)
+                action = torch.clamp(action, *self.planner.bounds)
         else:
             action = self.actions[arange, step]
         return action.cpu().numpy().astype(np.float32), None
