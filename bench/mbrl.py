@@ -151,6 +151,12 @@ VARIANTS = {
     "latent-shaped-ar-residual-drawn-held": ["planner.reward=\"shaped\"", "mbrl.explore_noise_correlation=0.95",
                                              "model.obs_residual=true", "planner.action_sample=true",
                                              "planner.noise_correlation=0.95"],
+    # leave-one-out of the five values above (the 2026-12-24 ablation): without the held
+    # exploration noise, and without the shaped planner reward (the env's sparse reward alone)
+    "latent-shaped-residual-drawn-held": ["planner.reward=\"shaped\"", "model.obs_residual=true",
+                                          "planner.action_sample=true", "planner.noise_correlation=0.95"],
+    "latent-ar-residual-drawn-held": ["mbrl.explore_noise_correlation=0.95", "model.obs_residual=true",
+                                      "planner.action_sample=true", "planner.noise_correlation=0.95"],
     "ppo": None,
 }
 ABLATIONS = ("latent-replay-windows", "latent-reward-plus-elbo", "latent-h5", "latent-k5",
@@ -158,7 +164,8 @@ ABLATIONS = ("latent-replay-windows", "latent-reward-plus-elbo", "latent-h5", "l
              "latent-shaped", "latent-shaped-ar", "latent-fp32", "latent-shaped-ar-residual",
              "latent-residual", "latent-shaped-ar-residual-drawn",
              "latent-shaped-ar-residual-drawn-held", "latent-shaped-ar-drawn-held",
-             "latent-residual-drawn-held")   # run only when named
+             "latent-residual-drawn-held", "latent-shaped-residual-drawn-held",
+             "latent-ar-residual-drawn-held")   # run only when named
 # The shaped planner reward is the wheeled task's (planner/rewards.py), so are the variants with it.
 WHEELED_ONLY = tuple(v for v, sets in VARIANTS.items() if sets and 'planner.reward="shaped"' in sets)
 

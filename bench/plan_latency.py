@@ -34,6 +34,14 @@ averaged over several start states.
     python bench/plan_latency.py --quick
     python bench/plan_latency.py --compare-native   # + the same plans on the torch ops (native_speedup)
     python bench/plan_latency.py --table bench/results/plan_latency.json   # the README table of a saved run
+    # the options beyond the paper (the wheeled task's winning set): deltas, drawn and held candidates
+    python bench/plan_latency.py --model-set obs_residual=true --planner-set action_sample=true \
+        --planner-set noise_correlation=0.95
+
+``--model-set`` and ``--planner-set`` (KEY=VALUE, TOML values) change ModelConfig and
+PlannerConfig fields; the multiply-adds follow (``macs_per_plan``, ``sampled=``), a model with
+``obs_residual`` plans from a zero observation, and the bf16 choice quality is left out (its
+scoring rollout is the paper's).
 
 On a device without native bf16 (common/precision.py) the bf16 rows are skipped and the JSON's
 ``bf16`` says why (``--force-bf16`` times them anyway: minutes a plan on an AVX2 CPU).
@@ -48,6 +56,7 @@ import os
 import statistics
 import sys
 import time
+import tomllib
 from pathlib import Path
 
 import torch
@@ -68,10 +77,26 @@ PRECISIONS = {"fp32": "float32", "bf16": "bfloat16"}
 ENV_ID, OBS_DIM, ACT_DIM = "HalfCheetah-v5", 17, 6
 
 
-def build_model(sizes: dict, seed: int = 0) -> NormalisedModel:
+def build_model(sizes: dict, seed: int = 0, options: dict | None = None) -> NormalisedModel:
     torch.manual_seed(seed)
-    fields = {**{k: getattr(ModelSizes(), k) for k in ("embed", "hidden", "latent", "mlp")}, **sizes}
+    fields = {**{k: getattr(ModelSizes(), k) for k in ("embed", "hidden", "latent", "mlp")}, **sizes,
+              **(options or {})}
     return NormalisedModel(ModelConfig(obs_dim=OBS_DIM, act_dim=ACT_DIM, **fields))
+
+
+def parse_sets(pairs: list[str], cls, flag: str) -> dict:
+    """``KEY=VALUE`` pairs (TOML values: true, 0.95, "cem") naming fields of dataclass ``cls``."""
+    fields = {f.name for f in dataclasses.fields(cls)}
+    options = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or key not in fields:
+            raise SystemExit(f"{flag} {pair!r}: want KEY=VALUE with KEY one of {cls.__name__}'s fields")
+        try:
+            options[key] = tomllib.loads(f"v = {value}")["v"]
+        except tomllib.TOMLDecodeError:
+            options[key] = value    # a bare word: a string
+    return options
 
 
 def sync(device: str) -> None:
@@ -175,7 +200,7 @@ def table(path: Path) -> str:
     LSTM's nonlinearities alone, bf16's speedup (the matmul's own in brackets) and, where the
     run had ``--compare-native``, the compiled loops' speedup over the torch ops."""
     record = json.loads(Path(path).read_text().strip().splitlines()[-1])
-    configs, native = record["configs"], record.get("native_speedup", {})
+    configs, native = record["configs"], record.get("native_speedup") or {}
     labels = {"presets": "presets", "authors": "authors'"}
     out = ["| sizes, threads | GFLOP per plan | fp32 plan | fp32 bound (matmul GFLOP/s) | fp32 of bound | bf16 plan | "
            "bf16 bound (matmul GFLOP/s) | bf16 of bound | LSTM sigmoid/tanh alone | bf16 speedup (matmul's own) | "
@@ -202,6 +227,10 @@ def table(path: Path) -> str:
     targets = record.get("targets", {})
     out.append(f"| target | | | | >= {targets.get('fp32_fraction', 0.85)} | | | >= {targets.get('bf16_fraction', 0.8)} "
                f"| | >= {targets.get('bf16_speedup', 3.5)}x | |")
+    options = [f"model.{k} = {json.dumps(v)}" for k, v in record.get("model_options", {}).items()] + \
+        [f"planner.{k} = {json.dumps(v)}" for k, v in record.get("planner_options", {}).items()]
+    if options:
+        out.insert(0, "With " + ", ".join(options) + ":\n")
     return "\n".join(out)
 
 
@@ -219,6 +248,10 @@ def main() -> None:
     parser.add_argument("--table", type=Path, metavar="JSON", help="print the README table of a saved result and exit")
     parser.add_argument("--force-bf16", action="store_true",
                         help="time the bf16 rows on a device without native bf16 too (minutes a plan)")
+    parser.add_argument("--model-set", action="append", default=[], metavar="KEY=VALUE",
+                        help="a ModelConfig field for every model timed (e.g. obs_residual=true)")
+    parser.add_argument("--planner-set", action="append", default=[], metavar="KEY=VALUE",
+                        help="a PlannerConfig field for every plan timed (e.g. action_sample=true)")
     args = parser.parse_args()
     if args.table:
         print(table(args.table))
@@ -226,15 +259,22 @@ def main() -> None:
     bf16 = bf16_rows(args.device, args.force_bf16)
     precisions = {p: v for p, v in PRECISIONS.items() if p == "fp32" or bf16["run"]}
     candidates, horizon, rounds = (256, 5, 2) if args.quick else (2048, 20, args.rounds)
-    planner_config = {p: PlannerConfig(candidates=candidates, horizon=horizon, execute=horizon - 1 or 1,
-                                       precision=precision) for p, precision in precisions.items()}
+    model_options = parse_sets(args.model_set, ModelConfig, "--model-set")
+    planner_options = parse_sets(args.planner_set, PlannerConfig, "--planner-set")
+    planner_config = {p: PlannerConfig(**{"candidates": candidates, "horizon": horizon, "execute": horizon - 1 or 1,
+                                          "precision": precision, **planner_options})
+                      for p, precision in precisions.items()}
+    some = planner_config["fp32"]
     threads = sorted({int(t) for t in args.threads.split(",") if t})
     reward = task_reward(ENV_ID)
     rows, fractions, fractions_min, speedups, quality, native_speedup = {}, {}, {}, {}, {}, {}
     for size_name in args.sizes.split(","):
-        model = build_model(SIZES[size_name]).to(args.device)
+        model = build_model(SIZES[size_name], options=model_options).to(args.device)
         config = model.config
-        macs = macs_per_plan(config, horizon) * candidates
+        macs = macs_per_plan(config, horizon, some.space, some.prior, learned=some.reward == "learned",
+                             sampled=some.action_sample) * candidates
+        # a delta model plans from an observation (any: the time does not depend on it)
+        obs = torch.zeros(1, config.obs_dim, device=args.device) if config.obs_residual else None
         planners = {p: Planner(model, planner_config[p], reward=reward, device=args.device) for p in precisions}
         if args.compare_native:  # the same plans with the torch ops instead of planner/kernels.py
             planners.update({f"{p}-torch-ops": Planner(model, dataclasses.replace(planner_config[p], native=False),
@@ -247,13 +287,13 @@ def main() -> None:
                                      args.device) for p in precisions}
             probe_times = {p: [] for p in precisions}
             for p, planner in planners.items():
-                planner.plan(state)  # warm-up: buffers, oneDNN kernels
+                planner.plan(state, obs=obs)  # warm-up: buffers, oneDNN kernels
             for _ in range(rounds):
                 for p, planner in planners.items():
                     generator = torch.Generator(device=args.device).manual_seed(len(times[p]))
                     sync(args.device)
                     start = time.perf_counter()
-                    planner.plan(state, generator=generator)
+                    planner.plan(state, generator=generator, obs=obs)
                     sync(args.device)
                     times[p].append(time.perf_counter() - start)
                     if p in probes:
@@ -294,12 +334,13 @@ def main() -> None:
                 speedups[key] = fp32_s / bf16_s
                 progress(f"{key}: bf16 {speedups[key]:.2f}x faster than fp32")
         torch.set_num_threads(max(threads))
-        if "bf16" in precisions:
+        if "bf16" in precisions and not (model_options or planner_options):
             quality[size_name] = choice_quality(model, planner_config["fp32"], args.device)
             progress(f"{size_name}: bf16 choice quality {quality[size_name]}")
     result = {
         "bench": "plan_latency", "quick": args.quick, "candidates": candidates, "horizon": horizon, "envs": 1,
         "rounds": rounds, "env_id": ENV_ID, "device": args.device,
+        "model_options": model_options, "planner_options": planner_options,
         "compute_bound_fraction": fractions, "compute_bound_fraction_min": fractions_min,
         "bf16_speedup_vs_fp32": speedups or None, "bf16_choice_quality": quality or None, "bf16": bf16,
         "native_speedup": native_speedup or None, "native": kernels.load() is not None,
