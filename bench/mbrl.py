@@ -47,6 +47,7 @@ the task's own reward, for HalfCheetah). These seventeen run only when named.
     python bench/mbrl.py                                # both tasks, 5 variants, seeds 0 1 2, 20k steps
     python bench/mbrl.py --tasks HalfCheetah-v5 --env-steps 30000 --seeds 0
     python bench/mbrl.py --quick                        # debug-mbrl sizes on Reacher-v5, seed 0
+    python bench/mbrl.py --set mbrl.model_actions='"sampled"' ...   # a config value for every model-based run
     python bench/mbrl.py --table a.json b.json          # the README's table of saved lines, merged
     python bench/mbrl.py --replay-share RUN_DIR         # real steps per replay window, both weightings
     python bench/mbrl.py --last-steps RUN_DIR...        # reward per step of the MPC actors' last N steps
@@ -312,7 +313,7 @@ def random_motions() -> dict:
 
 
 def run_one(env_id: str, variant: str, env_steps: int, seed: int, out_dir: Path, last: int,
-            quick: bool) -> dict:
+            quick: bool, extra: tuple[str, ...] = ()) -> dict:
     mbrl_preset, ppo_preset = ("debug-mbrl", "debug") if quick else TASKS[env_id]
     name = f"{env_id.replace('/', '_')}-{variant}-s{seed}"
     run_dir = out_dir / name
@@ -323,7 +324,7 @@ def run_one(env_id: str, variant: str, env_steps: int, seed: int, out_dir: Path,
         sets += [f'env.id="{env_id}"']
     else:
         preset = mbrl_preset
-        sets += VARIANTS[variant]
+        sets += VARIANTS[variant] + list(extra)
     argv = [sys.executable, "-m", "zforce.deploy.cli", "launch", preset, "--run-dir", str(run_dir),
             "--env-steps", str(env_steps)] + [a for s in sets for a in ("--set", s)]
     print(f"[mbrl] {' '.join(argv[3:])}", file=sys.stderr, flush=True)
@@ -355,6 +356,9 @@ def run_one(env_id: str, variant: str, env_steps: int, seed: int, out_dir: Path,
            "updates_owed_max": steps.get("mbrl/updates_owed_max"),
            "hold_waited_s": {b: round(sum(s.get(f"{b}/hold_waited_s") or 0 for s in summary.get("actors", {}).values()), 1)
                              for b in ("mpc", "explore")},
+           # steps whose recorded action lay outside the env's box, which the env clipped (learner
+           # stats since 2026-12-24; mbrl.model_actions says whether the model saw them clipped)
+           "outside_box_steps": {b: steps.get(f"mbrl/outside_box_steps/{b}") for b in ("mpc", "explore")},
            "lost": summary.get("lost"), "run_dir": portable(str(run_dir))}
     print(f"[mbrl] {name}: reward/step {row['reward_per_step']}, return {row['return_last']} over "
           f"{len(played)} episodes, gap {row['gap']}, "
@@ -634,6 +638,9 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--env-steps", type=int, default=20_000)
     parser.add_argument("--last", type=int, default=5, help="score the last N episodes of each run")
+    parser.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                        help="a config value for every model-based run, after its variant's (e.g. "
+                             "mbrl.model_actions='\"sampled\"', the behaviour of the runs before 2026-12-24)")
     parser.add_argument("--out", default=str(REPO / "bench" / "out" / "mbrl"))
     parser.add_argument("--json", default="", help="also write the result line here")
     parser.add_argument("--table", nargs="+", default=[], help="print the README table of saved result lines "
@@ -691,7 +698,8 @@ def main() -> None:
         parser.error(f"--variants {' '.join(wrong)}: the wheeled task only (--tasks zforce/WheeledGoals-v0)")
     for env_id in tasks:
         for variant in args.variants:
-            runs = [run_one(env_id, variant, budget, seed, out_dir, args.last, args.quick) for seed in seeds]
+            runs = [run_one(env_id, variant, budget, seed, out_dir, args.last, args.quick, tuple(args.sets))
+                    for seed in seeds]
             finals = [r["reward_per_step"] for r in runs if r["reward_per_step"] is not None]
             gaps = [r["gap"] for r in runs if r["gap"] is not None]
             results.setdefault(env_id, {})[variant] = {
@@ -702,7 +710,7 @@ def main() -> None:
                 "wall_s_mean": statistics.mean(r["wall_s"] for r in runs),
             }
     line = {"bench": "mbrl", "quick": args.quick, "env_steps": budget, "seeds": seeds, "last": args.last,
-            "results": results,
+            "sets": args.sets, "results": results,
             "baseline_random_reward_per_step": {env_id: random_reward_per_step(env_id) for env_id in tasks}, "command": command(), "machine": machine(), "date": now_iso()}
     if args.json:
         Path(args.json).write_text(json.dumps(line, indent=1))

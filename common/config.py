@@ -310,6 +310,14 @@ class MbrlConfig:
     reward_scale: float = 1.0
     # auto: bf16 autocast where the learner's device multiplies in bf16 natively, else fp32.
     precision: str = choice(*PRECISIONS, doc="the model update's autocast precision")
+    # The actions the model trains on and the exploration reward scores: executed, each chunk's
+    # recorded actions clipped to the env's box, as the env applied them (common/envs.py clips
+    # before it steps); sampled, the actions as recorded, pi_omega's Gaussian draws, which PPO
+    # still trains on either way. Until 2026-12-24 the model had the sampled ones: 54 % of a
+    # wheeled run's exploration steps lay outside the box at its start and 84 % at its end
+    # (|a| up to 132 on +-20), an action beyond the box paying the ELBO reward for what the env
+    # never did (learner/mbrl.py, ``executed``).
+    model_actions: str = choice("executed", "sampled", doc="what the model sees of each step's action")
 
     def __post_init__(self):
         if not (self.explore_len >= 1 and self.batch_size >= 1 and self.seq_len >= 2

@@ -3,7 +3,8 @@
 The shell (``learner/shell.py``) runs it; what :class:`MBRLMethod` does there::
 
     every valid chunk (MPC actors: behaviour "mpc"; exploration actors: "explore") goes into
-    the replay buffer (learner/replay.py) and is booked "consumed" in the ledger
+    the replay buffer (learner/replay.py), its actions clipped to the env's box as the env ran
+    them (mbrl.model_actions = "executed": ``executed``), and is booked "consumed" in the ledger
     once mbrl.seed_steps have arrived: the model's normalisation is fixed from them (frozen)
     per arriving chunk, mbrl.model_updates_per_chunk model updates (fractions accumulate):
         a batch of mbrl.batch_size windows of mbrl.seq_len from the buffer, fresh_fraction of
@@ -19,8 +20,9 @@ The shell (``learner/shell.py``) runs it; what :class:`MBRLMethod` does there::
     data unless they alone outrun it (what is owed is in the stats, mbrl/updates_owed)
     at the budget's end, the updates still owed (up to mbrl.finish_updates_s), then the final
     weights as a version of their own and the final checkpoint
-    explore chunks with log-probs queue for PPO; once the model has trained and ppo.batch_steps
-    are queued, their reward is the negative regularised ELBO per step under the current model
+    explore chunks with log-probs queue for PPO (as recorded: the draws their log-probs are of);
+    once the model has trained and ppo.batch_steps are queued, their reward is the negative
+    regularised ELBO per step under the current model of the chunks as the model sees them
     (``exploration_rewards``) and PPO updates pi_omega: weights/policy version + 1
 
 Before the model has trained, no PPO update runs (there is no ELBO reward yet): the explore
@@ -107,6 +109,16 @@ def exploration_rewards(model: NormalisedModel, chunks: list[TrajectoryChunk], e
     return out
 
 
+def executed(chunk: TrajectoryChunk, low: np.ndarray, high: np.ndarray) -> TrajectoryChunk:
+    """The chunk as the env ran it: its actions clipped to the box [low, high], as the env
+    wrapper clips them before it steps (common/envs.py), so that the model learns p(a | h, z)
+    and the effect of the actions applied, not of pi_omega's Gaussian draws beyond the box
+    (mbrl.model_actions = "executed"). The same object where every action lies inside."""
+    if ((chunk.actions >= low) & (chunk.actions <= high)).all():
+        return chunk
+    return dataclasses.replace(chunk, actions=np.clip(chunk.actions, low, high).astype(chunk.actions.dtype))
+
+
 # ------------------------------------------------------------------------ the method
 class MBRLMethod(Method):
     """Trains the latent model (``model`` stream) and the exploration policy pi_omega (``policy``)."""
@@ -150,6 +162,14 @@ class MBRLMethod(Method):
         self.frozen = False         # normalisation fixed from the first seed_steps
         self.credit = 0.0           # model updates owed to arrived chunks
         self.behaviour_steps: collections.Counter[str] = collections.Counter()
+        # Per behaviour, the arrived steps with an action outside the env's box (the env clipped it).
+        self.outside_box_steps: collections.Counter[str] = collections.Counter()
+        box = (np.asarray(self.spec.act_low, np.float32), np.asarray(self.spec.act_high, np.float32))
+        self.box = box
+        # What the model and the exploration reward see of a chunk (mbrl.model_actions); PPO
+        # trains pi_omega on the chunk as recorded (its Gaussian draws and their log-probs).
+        self.model_view: Callable[[TrajectoryChunk], TrajectoryChunk] = \
+            (lambda chunk: executed(chunk, *box)) if config.mbrl.model_actions == "executed" else (lambda chunk: chunk)
         self.starts_published = 0
         self.starts_id = 0          # per incarnation, from 0 (protocol.Starts)
         self.last_starts: Starts | None = None
@@ -231,6 +251,8 @@ class MBRLMethod(Method):
         self.intake.counts["consumed_chunks"] += 1
         self.intake.counts["consumed_steps"] += chunk.steps
         self.behaviour_steps[chunk.behaviour] += chunk.steps
+        self.outside_box_steps[chunk.behaviour] += int(
+            ((chunk.actions < self.box[0]) | (chunk.actions > self.box[1])).any(axis=-1).sum())
         self.credit += self.config.mbrl.model_updates_per_chunk
         if self.owed_max is not None:
             self.owed_max = max(self.owed_max, int(self.credit))
@@ -243,7 +265,7 @@ class MBRLMethod(Method):
         return chunk
 
     def _store(self, chunk: TrajectoryChunk, trained: bool) -> None:
-        self.replay.add(chunk, trained=trained)
+        self.replay.add(self.model_view(chunk), trained=trained)
         if (chunk.behaviour == "mpc" and chunk.qpos is not None and chunk.qvel is not None
                 and chunk.qpos.shape[0] == chunk.steps + 1 and chunk.qvel.shape[0] == chunk.steps + 1):
             self.mpc_recent.append(chunk)
@@ -355,7 +377,7 @@ class MBRLMethod(Method):
             chunks.append(self.ppo_queue.popleft())
             total += chunks[-1].steps
         start = time.perf_counter()
-        rewards = exploration_rewards(self.model, chunks, self.config.elbo, self.model_updates, self.generator,
+        rewards = exploration_rewards(self.model, [self.model_view(c) for c in chunks], self.config.elbo, self.model_updates, self.generator,
                                       self.config.mbrl.reward_scale)
         rewarded = [dataclasses.replace(c, rewards=r) for c, r in zip(chunks, rewards)]
         if cfg.norm_obs:
@@ -432,6 +454,7 @@ class MBRLMethod(Method):
             "run_config": to_dict(self.config), "updates": self.model_updates, "ppo_updates": self.ppo_updates,
             "frozen": self.frozen, "credit": self.credit, "received_steps": self.intake.received_steps,
             "received_chunks": self.intake.received_chunks, "behaviour_steps": dict(self.behaviour_steps),
+            "outside_box_steps": dict(self.outside_box_steps),
             "model_optimizer_groups": model_groups, "policy_optimizer_groups": policy_groups,
             **self.booked().checkpoint(), "reward_scaler": self.scaler.state() if self.scaler else None,
             # The explore chunks booked and still waiting for PPO: on --resume they queue again.
@@ -474,6 +497,7 @@ class MBRLMethod(Method):
         self.intake.received_steps = meta.get("received_steps", 0)
         self.intake.received_chunks = meta.get("received_chunks", 0)
         self.behaviour_steps = collections.Counter(meta.get("behaviour_steps", {}))
+        self.outside_box_steps = collections.Counter(meta.get("outside_box_steps", {}))
         self.starts_published = meta.get("starts_published", 0)
         saved_versions = meta.get("versions", {})
         self.resumed_from = meta["version"]
@@ -546,6 +570,8 @@ class MBRLMethod(Method):
             "learner/ppo_updates": self.ppo_updates,
             **self.intake.metrics(self.config.learner.env_steps),
             **{f"mbrl/steps/{b}": n for b, n in self.behaviour_steps.items()},
+            # steps whose recorded action the env clipped (mbrl.model_actions says what the model saw)
+            **{f"mbrl/outside_box_steps/{b}": n for b, n in self.outside_box_steps.items()},
             "mbrl/replay_steps": self.replay.steps, "mbrl/replay_chunks": len(self.replay),
             "mbrl/replay_fresh_steps": self.replay.fresh_steps,
             "mbrl/ppo_queued_steps": sum(c.steps for c in self.ppo_queue),

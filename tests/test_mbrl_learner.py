@@ -661,6 +661,53 @@ def test_pi_omega_waits_for_the_model_and_explore_chunks_without_logp_train_the_
     assert method.ledger.to_json()["e0.0"]["consumed"] == [c.seq for c in explore[:6]]
 
 
+@pytest.mark.parametrize("model_actions", ["executed", "sampled"])
+def test_the_model_sees_the_actions_the_env_executed_and_ppo_the_ones_drawn(tmp_path, rollout, monkeypatch,
+                                                                            model_actions):
+    """pi_omega's Gaussian draws beyond the box (Reacher-v5: +-1) are clipped by the env before it
+    steps: with mbrl.model_actions = "executed" the replay, the normalisation and the exploration
+    reward see them clipped, PPO the draws as recorded; "sampled" keeps them as recorded for all."""
+    config = mbrl_config(model_actions=model_actions)
+    method = MBRLMethod(config, tmp_path)
+    # every action times 3: about two thirds of them lie outside the box
+    wide = [dataclasses.replace(c, actions=3 * c.actions) for c in rollout]
+    outside = {b: sum(int((np.abs(c.actions) > 1).any(-1).sum()) for c in wide if c.behaviour == b)
+               for b in ("mpc", "explore")}
+    assert min(outside.values()) > 0
+    scored = []
+    real_rewards = exploration_rewards
+
+    def spy(model, chunks, *args, **kwargs):
+        scored.extend(chunks)
+        return real_rewards(model, chunks, *args, **kwargs)
+
+    monkeypatch.setattr("zforce.learner.mbrl.exploration_rewards", spy)
+    feed(method, config, wide[:30])
+    method.step(idle_s=100.0)
+    assert method.frozen and method.ppo_updates >= 1 and scored
+    by_seq = {(c.actor, c.seq): c for c in wide}
+    box = np.abs(np.concatenate([c.actions for c in method.replay.chunks])).max()
+    if model_actions == "executed":
+        assert box <= 1.0
+        for chunk in list(method.replay.chunks) + scored:
+            np.testing.assert_array_equal(chunk.actions, np.clip(by_seq[chunk.actor, chunk.seq].actions, -1, 1))
+        assert float(method.model.act_std.max()) < 1.0      # the normalisation of the clipped actions
+    else:
+        assert box > 2.0
+        for chunk in list(method.replay.chunks) + scored:
+            np.testing.assert_array_equal(chunk.actions, by_seq[chunk.actor, chunk.seq].actions)
+    # PPO's queue keeps the draws as recorded (their log-probs are theirs)
+    for chunk in method.ppo_queue:
+        np.testing.assert_array_equal(chunk.actions, by_seq[chunk.actor, chunk.seq].actions)
+    stats = method.stats()
+    fed = {b: sum(int((np.abs(c.actions) > 1).any(-1).sum()) for c in wide[:30] if c.behaviour == b)
+           for b in ("mpc", "explore")}
+    assert {b: stats[f"mbrl/outside_box_steps/{b}"] for b in fed} == fed
+    # ... and they survive a checkpoint
+    _, meta = method.state()
+    assert meta["outside_box_steps"] == fed
+
+
 def test_mbrl_resume_refuses_a_live_copy_of_a_booked_chunk_the_log_lacks(tmp_path, rollout):
     """The publisher history replays recent chunks to a resumed learner; one its checkpoint had
     booked is a duplicate even where the recorder never logged it (the rebuild cannot mark it)."""
