@@ -95,7 +95,8 @@ class Probe:
             self.reward = planner_reward(self.config.planner.reward, env_id, goals=goals)
         except ValueError as error:
             raise SystemExit(str(error)) from None
-        self.planner = Planner(self.model, self.config.planner, reward=self.reward, action_bounds=(self.low, self.high))
+        self.planner = Planner(self.model, self.config.planner, reward=self.reward, action_bounds=(self.low, self.high),
+                               model_actions=self.config.mbrl.model_actions)
         self.k, self.m, self.T = self.config.planner.execute, self.config.planner.candidates, self.config.planner.horizon
         self.generator = torch.Generator().manual_seed(seed)
         self.rng = np.random.default_rng(seed)
@@ -270,7 +271,8 @@ class Probe:
         from zforce.planner import Planner
 
         self.model = model.eval()
-        self.planner = Planner(self.model, self.config.planner, reward=self.reward, action_bounds=(self.low, self.high))
+        self.planner = Planner(self.model, self.config.planner, reward=self.reward, action_bounds=(self.low, self.high),
+                               model_actions=self.config.mbrl.model_actions)
         self._action_rollout = None
 
     def collect(self, states: int, every: int) -> list[tuple]:

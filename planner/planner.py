@@ -18,7 +18,9 @@ as in latent space, not searched; the best candidate's z_1..z_k come back with i
 so that the actor's h follows the latents the candidate was scored under.
 
 The task reward's action is clipped to the env's bounds (``action_bounds``), as the env clips
-the action before charging its control cost; the model's decoder reads the decoded one.
+the action before charging its control cost; the model's observation decoder reads it clipped
+as well where the model was trained on the executed actions (``model_actions = "executed"``,
+mbrl.model_actions' default), else as decoded.
 
 ``Plan.rollouts`` counts one-step model evaluations per environment: rounds x candidates per
 round x horizon (m x T for shooting). Every variant spends the same at the same config.
@@ -66,9 +68,12 @@ class Planner:
     ``reward``: a planner/rewards.py Reward; None picks from ``config.reward`` ("learned": the
     model's reward head; "task": an error, since the task's reward needs the env id).
     ``action_bounds``: (low, high) arrays of the env's action space: the box of space = action,
-    and what the task reward's action is clipped to."""
+    and what the task reward's action is clipped to. ``model_actions``: what the model was
+    trained on (``mbrl.model_actions``); "executed", the actions clipped to the box, so that
+    with bounds the observation decoder reads each decoded action clipped as well."""
 
-    def __init__(self, model, config, reward: Reward | None = None, device="cpu", action_bounds=None):
+    def __init__(self, model, config, reward: Reward | None = None, device="cpu", action_bounds=None,
+                 model_actions: str = "executed"):
         if reward is None:
             if config.reward != "learned":
                 raise ValueError("planner.reward = 'task' needs the task's reward: "
@@ -80,7 +85,7 @@ class Planner:
         self.per_round = config.candidates // self.rounds
         self.rollout = FusedRollout(model, config.precision, device, config.space, config.prior,
                                     learned=isinstance(reward, LearnedReward), native=config.native,
-                                    sampled=config.action_sample)
+                                    sampled=config.action_sample, model_actions=model_actions)
         self._box(model)
 
     def set_model(self, model) -> None:

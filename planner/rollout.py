@@ -170,7 +170,8 @@ class FusedRollout:
     """The rollout of :meth:`run` on one model's weights, fused (see the module docstring)."""
 
     def __init__(self, model, precision: str = "float32", device="cpu", space: str = "latent",
-                 prior: str = "sequential", learned: bool = False, native: bool = True, sampled: bool = False):
+                 prior: str = "sequential", learned: bool = False, native: bool = True, sampled: bool = False,
+                 model_actions: str = "executed"):
         self.device = torch.device(device)
         # "auto": bf16 where this device multiplies in it natively, else fp32 (common/precision.py).
         precision = resolve_precision(precision, self.device, "planner.precision")
@@ -181,6 +182,13 @@ class FusedRollout:
         if sampled and space != "latent":
             raise ValueError("planner.action_sample draws the decoded action: for space = 'latent' only")
         self.sampled = sampled
+        # What the model was trained on (mbrl.model_actions): "executed", the actions clipped to
+        # the env's box, so that with bounds the observation decoder reads a decoded action
+        # clipped as the env applies it; "sampled", the actions as recorded (a decoded mean beyond
+        # the box among them), read as decoded.
+        if model_actions not in ("executed", "sampled"):
+            raise ValueError(f"model_actions: 'executed' or 'sampled', not {model_actions!r}")
+        self.clip_decoded = model_actions == "executed"
         # On CPU the LSTM cell step and the prior's sample as compiled loops (planner/kernels.py)
         # where they build; else (CUDA, no compiler, native = False) torch ops.
         self.native = kernels.load() if native and self.device.type == "cpu" else None
@@ -364,8 +372,8 @@ class FusedRollout:
         ``reward`` a planner/rewards.py Reward (ignored when learned), ``reward_state`` its (B, ...)
         state; ``bounds`` (low, high) (A,) fp32: the env's action bounds, the action ``reward``
         is given clipped to them, as the env charges its control cost on the action it clips
-        (common/envs.py), while the observation decoder reads the decoded one, as the model was
-        trained on the actions the actors recorded. ``obs`` (B, O) real units: the observation
+        (common/envs.py), and the observation decoder reads it clipped too where the model was
+        trained on the executed actions (``model_actions``), as recorded where it was not. ``obs`` (B, O) real units: the observation
         each row starts from, o_0, which a model with ``obs_residual`` needs (it predicts
         o_t - o_{t-1}). ``action_eps`` (B, T, A): with ``sampled``, the standard-normal noise of
         each decoded action's draw. The returned tensors are views of reused buffers: copy what
@@ -429,6 +437,10 @@ class FusedRollout:
                 action = b["actions"][t].to(self.dtype)
             elif self.space == "latent":
                 action = self._second(heads["act1"], "act1", "act2", b["actions"][t])
+                if bounds is not None and self.clip_decoded:
+                    # the model learned the next observation from the action the env applied
+                    torch.clamp(b["actions"][t], bounds[0], bounds[1], out=b["actions"][t])
+                    action = b["actions"][t].to(self.dtype)
             else:
                 b["actions"][t].copy_(planned[:, t])
                 action = b["actions"][t].to(self.dtype)

@@ -246,3 +246,18 @@ def test_a_task_without_a_reward_function_is_refused_at_attach_with_what_to_use_
     with pytest.raises(SystemExit, match="InvertedPendulum-v5 has no reward function.*planner.reward = 'learned'"):
         behaviour.attach(pool, None)
     pool.close()
+
+
+@pytest.mark.parametrize("model_actions", ["executed", "sampled"])
+def test_the_planner_reads_decoded_actions_as_the_model_was_trained_on_them(model_actions):
+    """mbrl.model_actions says what the learner's model saw of each action; the MPC actor's
+    planner gets it with the env's bounds, so that its decoder reads a decoded action clipped to
+    the box where the model learned from the clipped ones (planner/rollout.py, clip_decoded)."""
+    behaviour, pool = build(config((f'mbrl.model_actions="{model_actions}"',)))
+    try:
+        assert behaviour.planner.rollout.clip_decoded is (model_actions == "executed")
+        low, high = behaviour.planner.bounds
+        np.testing.assert_array_equal(low.numpy(), pool.spec.act_low)
+        np.testing.assert_array_equal(high.numpy(), pool.spec.act_high)
+    finally:
+        pool.close()

@@ -386,29 +386,46 @@ def _kept(result):
     return type(result)(*(t.clone() for t in (result.returns, result.rewards, result.latents, result.actions)))
 
 
-@pytest.mark.parametrize("space", ["latent", "action"])
-def test_the_task_reward_is_charged_the_action_the_env_would_clip(space):
+@pytest.mark.parametrize("space, model_actions", [("latent", "executed"), ("latent", "sampled"), ("action", "executed")])
+def test_the_task_reward_is_charged_the_action_the_env_would_clip(space, model_actions):
     """The env clips an action to its bounds before charging its control cost (common/envs.py),
-    so the reward reads the decoded (or planned) action clipped to the planner's bounds, while
-    the observation decoder reads it as decoded (rollout and ``imagine`` still agree)."""
+    so the reward reads the decoded (or planned) action clipped to the planner's bounds. The
+    observation decoder reads a decoded action clipped as well where the model was trained on
+    the executed actions (mbrl.model_actions = "executed"; rollout and ``imagine`` on the clipped
+    action agree), as decoded where it was trained on the draws (the same observations as with
+    no bounds), and a planned action (space = action) as given."""
     model = random_model()
     bound = 0.2
     reward = Recording()
     planner = Planner(model, PlannerConfig(candidates=16, horizon=3, execute=3, space=space), reward=reward,
-                      action_bounds=(-bound * np.ones(2), bound * np.ones(2)))
+                      action_bounds=(-bound * np.ones(2), bound * np.ones(2)), model_actions=model_actions)
     h, c = zero_state(model, 16)
     eps = torch.randn(16, 3, 6)
     planned = 3 * torch.randn(16, 3, 2) if space == "action" else None   # far outside: the rollout takes them as given
-    result = planner.rollout.run((h, c), eps, planned, reward, None, planner.bounds)
-    actions = result.actions.transpose(0, 1)
-    assert actions.abs().max() > 2 * bound                        # the model's actions leave the bounds
+    actions = planner.rollout.run((h, c), eps, planned, reward, None, planner.bounds).actions.transpose(0, 1).clone()
+    unbounded = Recording()
+    free = planner.rollout.run((h, c), eps, planned, unbounded, None).actions.transpose(0, 1).clone()
+    assert free.abs().max() > 2 * bound                           # the model's actions leave the bounds
     for t, (_, charged) in enumerate(reward.seen):
         torch.testing.assert_close(charged, actions[t].clamp(-bound, bound))
-    # The decoder read the unclipped action: the same observations as a rollout with no bounds.
-    unbounded = Recording()
-    planner.rollout.run((h, c), eps, planned, unbounded, None)
-    for (obs, _), (want, _) in zip(reward.seen, unbounded.seen):
-        torch.testing.assert_close(obs, want)
+    if space == "latent" and model_actions == "executed":
+        assert actions.abs().max() <= bound + 1e-6
+        recurrent = (h, c)
+        for t, (obs, _) in enumerate(reward.seen):
+            mean, log_var = model.model.prior(recurrent[0])
+            z = mean + torch.exp(0.5 * log_var) * eps[:, t]
+            decoded = model.imagine(recurrent, z=z).action
+            step = model.imagine(recurrent, z=z, action=decoded.clamp(-bound, bound))
+            torch.testing.assert_close(actions[t], decoded.clamp(-bound, bound), rtol=1e-5, atol=1e-5)
+            torch.testing.assert_close(obs, step.obs, rtol=1e-5, atol=1e-5)
+            recurrent = step.recurrent
+        assert max((obs - want).abs().max().item() for (obs, _), (want, _) in zip(reward.seen, unbounded.seen)) > 1e-3
+    else:
+        torch.testing.assert_close(actions, free)
+        for (obs, _), (want, _) in zip(reward.seen, unbounded.seen):
+            torch.testing.assert_close(obs, want)
+    with pytest.raises(ValueError, match="model_actions"):
+        Planner(model, PlannerConfig(space=space), reward=reward, model_actions="drawn")
 
 
 def test_bf16_chooses_as_well_as_fp32():

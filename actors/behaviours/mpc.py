@@ -92,7 +92,8 @@ class MPCBehaviour(BaseBehaviour):
         except ValueError as error:
             raise SystemExit(str(error)) from None
         self.planner = Planner(self.model, self.config.planner, reward=self.reward, device=self.device,
-                               action_bounds=(self.spec.act_low, self.spec.act_high))
+                               action_bounds=(self.spec.act_low, self.spec.act_high),
+                               model_actions=self.config.mbrl.model_actions)
         self.step_in_plan = np.full(n, self.k, np.int64)   # k: needs a plan
         self.latents = None            # (N, k, Z) the executed plans' latents (both spaces)
         self.action_noise = None       # (N, k, A) their decoded actions' noise (planner.action_sample)
