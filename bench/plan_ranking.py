@@ -74,7 +74,7 @@ class Probe:
 
         from zforce.common.config import RunConfig, from_dict
         from zforce.deploy.rollout import load_model
-        from zforce.planner import Planner, planner_reward
+        from zforce.planner import planner_reward
 
         self.torch = torch
         self.config = from_dict(RunConfig, json.loads((run_dir / "config.json").read_text()))
@@ -95,13 +95,11 @@ class Probe:
             self.reward = planner_reward(self.config.planner.reward, env_id, goals=goals)
         except ValueError as error:
             raise SystemExit(str(error)) from None
-        self.planner = Planner(self.model, self.config.planner, reward=self.reward, action_bounds=(self.low, self.high),
-                               model_actions=self.config.mbrl.model_actions)
+        self.use(self.model)   # the planner, as the run's MPC actors built it
         self.k, self.m, self.T = self.config.planner.execute, self.config.planner.candidates, self.config.planner.horizon
         self.generator = torch.Generator().manual_seed(seed)
         self.rng = np.random.default_rng(seed)
         self.seed = seed
-        self._action_rollout = None
 
     def tensor(self, obs):
         return self.torch.tensor(np.asarray(obs), dtype=self.torch.float32)
