@@ -158,6 +158,11 @@ VARIANTS = {
                                           "planner.action_sample=true", "planner.noise_correlation=0.95"],
     "latent-ar-residual-drawn-held": ["mbrl.explore_noise_correlation=0.95", "model.obs_residual=true",
                                       "planner.action_sample=true", "planner.noise_correlation=0.95"],
+    # the winning set's action-space counterpart (planner.action_sample is latent space's): the
+    # paper's claim, latent above action space, on the task and options where a planner earns
+    "action-shaped-ar-residual-held": ["planner.space=\"action\"", "planner.reward=\"shaped\"",
+                                       "mbrl.explore_noise_correlation=0.95", "model.obs_residual=true",
+                                       "planner.noise_correlation=0.95"],
     "ppo": None,
 }
 ABLATIONS = ("latent-replay-windows", "latent-reward-plus-elbo", "latent-h5", "latent-k5",
@@ -166,7 +171,7 @@ ABLATIONS = ("latent-replay-windows", "latent-reward-plus-elbo", "latent-h5", "l
              "latent-residual", "latent-shaped-ar-residual-drawn",
              "latent-shaped-ar-residual-drawn-held", "latent-shaped-ar-drawn-held",
              "latent-residual-drawn-held", "latent-shaped-residual-drawn-held",
-             "latent-ar-residual-drawn-held")   # run only when named
+             "latent-ar-residual-drawn-held", "action-shaped-ar-residual-held")   # run only when named
 # The shaped planner reward is the wheeled task's (planner/rewards.py), so are the variants with it.
 WHEELED_ONLY = tuple(v for v, sets in VARIANTS.items() if sets and 'planner.reward="shaped"' in sets)
 
