@@ -11,7 +11,8 @@ in its stats and otherwise ignores (it keeps acting with what it holds):
                             config (``iteration``, ``final``) are not compared
 ``bad_model_config``        a first message whose config builds no model (a behaviour's start)
 ``bad_safetensors``         the bytes do not parse as a safetensors file
-``wrong_tensor_names``      other tensors than the held module's ``state_dict``
+``wrong_tensor_names``      other tensors than the held module's acting state (its
+                            ``state_dict`` less the training-only tensors)
 ``wrong_shape``             a tensor of another shape than the held one
 ``wrong_dtype``             a tensor of another dtype than the held one
 ``non_finite``              a NaN or an infinity in any floating-point tensor
@@ -31,7 +32,7 @@ from safetensors import SafetensorError
 from torch import nn
 
 from zforce.common.protocol import Weights
-from zforce.common.weights import bytes_to_state
+from zforce.common.weights import acting_state, bytes_to_state
 
 
 class WeightsRejected(ValueError):
@@ -49,8 +50,10 @@ def _as_json(value):
 
 def checked_state(weights: Weights, module: nn.Module) -> dict[str, torch.Tensor]:
     """The tensors of ``weights`` if they fit ``module`` (which has a ``model_config`` dict)
-    exactly: same model config, tensor names, shapes and dtypes as its ``state_dict``, all
-    finite. Raises :class:`WeightsRejected` otherwise; ``module`` is not touched either way."""
+    exactly: same model config, tensor names, shapes and dtypes as its acting state (its
+    ``state_dict`` less what only training reads, ``common/weights.py``: ``acting_state``), all
+    finite. Raises :class:`WeightsRejected` otherwise; ``module`` is not touched either way.
+    Load what it returns with ``load_acting_state``."""
     held_config = module.model_config
     offered = {key: weights.config.get(key) for key in held_config} if isinstance(weights.config, dict) else None
     if offered is None or _as_json(offered) != _as_json(held_config):
@@ -60,7 +63,7 @@ def checked_state(weights: Weights, module: nn.Module) -> dict[str, torch.Tensor
         state = bytes_to_state(weights.data)
     except (SafetensorError, ValueError, TypeError) as exc:
         raise WeightsRejected("bad_safetensors", str(exc)) from None
-    held = module.state_dict()
+    held = acting_state(module)
     if set(state) != set(held):
         extra, missing = sorted(set(state) - set(held)), sorted(set(held) - set(state))
         raise WeightsRejected("wrong_tensor_names", f"unexpected {extra[:3]}, missing {missing[:3]}")

@@ -328,6 +328,11 @@ class LatentModel(nn.Module):
     """The z-forcing latent model: forward LSTM with latent input, backward LSTM, posterior,
     prior, observation and action decoders, auxiliary model p(b | z)."""
 
+    # What only training reads (the ELBO's posterior over the backward LSTM, and the auxiliary
+    # cost): an actor runs the forward LSTM, the prior and the decoders, so the weights streams
+    # leave these out (common/weights.py, acting_state), about half the model's tensors.
+    TRAINING_ONLY = ("backward_embed", "backward_lstm", "post_h", "post_b", "post_out", "aux")
+
     def __init__(self, config: ModelConfig):
         super().__init__()
         self.config = config

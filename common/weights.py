@@ -32,8 +32,34 @@ def bytes_to_state(data: bytes) -> dict[str, torch.Tensor]:
     return st_load(data)
 
 
+def training_only_keys(module: torch.nn.Module) -> set[str]:
+    """The keys of ``module.state_dict()`` under a child that a submodule names in its
+    ``TRAINING_ONLY`` (the latent model's posterior and auxiliary model): what no actor runs."""
+    prefixes = tuple(f"{path}.{child}." if path else f"{child}."
+                     for path, sub in module.named_modules() for child in getattr(sub, "TRAINING_ONLY", ()))
+    return {key for key in module.state_dict() if key.startswith(prefixes)} if prefixes else set()
+
+
+def acting_state(module: torch.nn.Module) -> dict[str, torch.Tensor]:
+    """The tensors an actor runs: ``module.state_dict()`` less :func:`training_only_keys`."""
+    skip = training_only_keys(module)
+    return {key: value for key, value in module.state_dict().items() if key not in skip}
+
+
+def load_acting_state(module: torch.nn.Module, state: dict[str, torch.Tensor]) -> None:
+    """Load what :func:`acting_state` gives into ``module``: every key but the training-only
+    ones, which keep what they hold (nothing an actor runs reads them)."""
+    skip = training_only_keys(module)
+    wrong = sorted(set(state) ^ (set(module.state_dict()) - skip))
+    if wrong:
+        raise ValueError(f"not the acting state: {wrong[:3]} (of {len(wrong)}) unexpected or missing")
+    module.load_state_dict(state, strict=False)
+
+
 def to_message(name: str, version: int, module: torch.nn.Module, model_config: dict) -> Weights:
-    data = state_to_bytes(module.state_dict())
+    """``module``'s weights as a message: its acting state (:func:`acting_state`; a checkpoint
+    holds the whole of it)."""
+    data = state_to_bytes(acting_state(module))
     return Weights(name=name, version=version, sha256=hashlib.sha256(data).hexdigest(), data=data,
                    config=model_config)
 

@@ -22,11 +22,11 @@ from zforce.actors.behaviours.recurrent import EpisodeVersions
 from zforce.common.bus import Bus, Received
 from zforce.common.config import ActorConfig, BusConfig, RunConfig
 from zforce.common.imitation import NormalisedModel
-from zforce.common.model import ModelConfig
+from zforce.common.model import LatentModel, ModelConfig
 from zforce.common.policy import GaussianPolicy
 from zforce.common.protocol import Weights, decode, encode
 from zforce.common.recording import read_log
-from zforce.common.weights import bytes_to_state, state_to_bytes, to_message
+from zforce.common.weights import bytes_to_state, load_acting_state, state_to_bytes, to_message
 from tests.helpers import ActorBus as FakeBus, final_actor_stats, free_port, kill_group, start_zforce, wait_for
 
 REACHER_OBS, REACHER_ACT = 10, 2
@@ -119,6 +119,35 @@ def model_weights(version: int, seed: int, config: ModelConfig = SMALL_MODEL, **
     torch.manual_seed(seed)
     model = NormalisedModel(config)
     return to_message("model", version, model, {**model.model_config, "iteration": version, **extra})
+
+
+def test_the_model_stream_carries_what_an_actor_runs_and_it_acts_as_the_learners_model():
+    """weights/model leaves out the posterior, the backward LSTM and the auxiliary model (only
+    the ELBO reads them; the checkpoint keeps them): half the bytes. An actor adopts it and
+    acts as the learner's model does; the full state_dict offered instead is refused."""
+    torch.manual_seed(3)
+    config = dataclasses.replace(SMALL_MODEL, embed=16, hidden=32, latent=8, mlp=16)
+    learner_model = NormalisedModel(config)
+    message = to_message("model", 1, learner_model, learner_model.model_config)
+    sent = bytes_to_state(message.data)
+    full = learner_model.state_dict()
+    skipped = set(full) - set(sent)
+    assert skipped and all(k.startswith(tuple(f"model.{c}." for c in LatentModel.TRAINING_ONLY)) for k in skipped)
+    assert set(sent) < set(full) and {"model.cell.weight_ih", "model.prior.net.0.weight", "obs_mean"} <= set(sent)
+    full_bytes = len(state_to_bytes(full))
+    assert len(message.data) < 0.6 * full_bytes, (len(message.data), full_bytes)
+    behaviour = ImitationBehaviour(message, "cpu", seed=0)
+    acting = behaviour.model
+    recurrent = learner_model.start(torch.zeros(2, 3))
+    assert all(torch.equal(a, b) for a, b in zip(recurrent, acting.start(torch.zeros(2, 3))))
+    draws = [model.act(recurrent, generator=torch.Generator().manual_seed(0)) for model in (learner_model, acting)]
+    assert all(torch.equal(a, b) for a, b in zip(*draws))   # the same action and z
+    whole = dataclasses.replace(message, version=2, data=state_to_bytes(full),
+                                sha256=hashlib.sha256(state_to_bytes(full)).hexdigest())
+    with pytest.raises(WeightsRejected, match="wrong_tensor_names: unexpected"):
+        checked_state(whole, acting)
+    with pytest.raises(ValueError, match="not the acting state"):
+        load_acting_state(acting, full)
 
 
 def test_evaluation_policy_plays_each_episode_with_the_version_it_started_under():

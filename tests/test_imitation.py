@@ -295,7 +295,9 @@ def test_imitation_learner_killed_and_resumed_finishes_with_versions_rising(data
     # It published the checkpoint's weights first, as a version above any the killed learner used.
     assert resumed[0]["version"] == published_before + 1 and resumed[0]["config"]["iteration"] == saved["iteration"]
     first_weights = bytes_to_state(resumed[0]["data"])
-    assert all(torch.equal(first_weights[k], saved_states["model"][k]) for k in saved_states["model"])
+    # (the stream carries the acting state: the checkpoint's model less its training-only tensors)
+    assert set(first_weights) < set(saved_states["model"])
+    assert all(torch.equal(first_weights[k], saved_states["model"][k]) for k in first_weights)
     assert resumed[-1]["config"]["iteration"] == budget
     # Restored random streams: an iteration published before the kill and again after it has the same weights.
     before = {w["config"]["iteration"]: w["sha256"] for w in _weights(run_dir / "log-000.mcap")}

@@ -23,6 +23,7 @@ from zforce.actors.behaviours import BaseBehaviour, register
 from zforce.actors.behaviours.recurrent import EpisodeVersions
 from zforce.common.imitation import NormalisedModel
 from zforce.common.protocol import Weights
+from zforce.common.weights import load_acting_state
 
 
 class ImitationBehaviour(BaseBehaviour):
@@ -37,7 +38,7 @@ class ImitationBehaviour(BaseBehaviour):
             model = NormalisedModel.from_config(weights.config).to(self.device).eval()
         except (KeyError, TypeError, ValueError) as exc:
             raise WeightsRejected("bad_model_config", str(exc)) from None
-        model.load_state_dict(checked_state(weights, model))
+        load_acting_state(model, checked_state(weights, model))
         self.generator = torch.Generator(device=self.device).manual_seed(seed)
         self.episodes = EpisodeVersions(model, weights.version)
         self._take(weights)
@@ -69,7 +70,7 @@ class ImitationBehaviour(BaseBehaviour):
             return False
         state = checked_state(weights, self.model)
         model = copy.deepcopy(self.model)
-        model.load_state_dict(state)
+        load_acting_state(model, state)
         self.episodes.add(weights.version, model)
         self._take(weights)
         return True

@@ -39,6 +39,7 @@ from zforce.actors.behaviours import BaseBehaviour, register
 from zforce.actors.hold import LearnerHold, hold_times
 from zforce.common.imitation import NormalisedModel
 from zforce.common.protocol import Weights
+from zforce.common.weights import load_acting_state
 
 log = logging.getLogger(__name__)
 
@@ -77,7 +78,7 @@ class MPCBehaviour(BaseBehaviour):
         self.plans = 0
 
     def _load(self, weights: Weights, state: dict) -> None:
-        self.model.load_state_dict(state)
+        load_acting_state(self.model, state)
         self.version, self.sha = weights.version, weights.sha256
 
     def attach(self, pool, bus) -> None:

@@ -20,6 +20,7 @@ from zforce.actors.adoption import WeightsRejected, checked_state
 from zforce.actors.behaviours import BaseBehaviour, register
 from zforce.common.policy import CategoricalPolicy, Policy, policy_from_config
 from zforce.common.protocol import Weights
+from zforce.common.weights import load_acting_state
 
 
 MAX_ENV_OPTIONS = 8
@@ -76,7 +77,7 @@ class PolicyBehaviour(BaseBehaviour):
             return False
         state = checked_state(weights, self.policy)
         options = env_options(weights.config)
-        self.policy.load_state_dict(state)
+        load_acting_state(self.policy, state)
         self.version, self.sha = weights.version, weights.sha256
         self.env_options = options
         return True
