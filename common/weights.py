@@ -32,25 +32,23 @@ def bytes_to_state(data: bytes) -> dict[str, torch.Tensor]:
     return st_load(data)
 
 
-def training_only_keys(module: torch.nn.Module) -> set[str]:
-    """The keys of ``module.state_dict()`` under a child that a submodule names in its
-    ``TRAINING_ONLY`` (the latent model's posterior and auxiliary model): what no actor runs."""
-    prefixes = tuple(f"{path}.{child}." if path else f"{child}."
-                     for path, sub in module.named_modules() for child in getattr(sub, "TRAINING_ONLY", ()))
-    return {key for key in module.state_dict() if key.startswith(prefixes)} if prefixes else set()
+def _training_only(module: torch.nn.Module) -> tuple[str, ...]:
+    """The key prefixes of the children that a submodule names in its ``TRAINING_ONLY`` (the
+    latent model's posterior and auxiliary model): what no actor runs."""
+    return tuple(f"{path}.{child}." if path else f"{child}."
+                 for path, sub in module.named_modules() for child in getattr(sub, "TRAINING_ONLY", ()))
 
 
 def acting_state(module: torch.nn.Module) -> dict[str, torch.Tensor]:
-    """The tensors an actor runs: ``module.state_dict()`` less :func:`training_only_keys`."""
-    skip = training_only_keys(module)
-    return {key: value for key, value in module.state_dict().items() if key not in skip}
+    """The tensors an actor runs: ``module.state_dict()`` less the training-only ones."""
+    skip = _training_only(module)
+    return {key: value for key, value in module.state_dict().items() if not key.startswith(skip)}
 
 
 def load_acting_state(module: torch.nn.Module, state: dict[str, torch.Tensor]) -> None:
     """Load what :func:`acting_state` gives into ``module``: every key but the training-only
     ones, which keep what they hold (nothing an actor runs reads them)."""
-    skip = training_only_keys(module)
-    wrong = sorted(set(state) ^ (set(module.state_dict()) - skip))
+    wrong = sorted(set(state) ^ set(acting_state(module)))
     if wrong:
         raise ValueError(f"not the acting state: {wrong[:3]} (of {len(wrong)}) unexpected or missing")
     module.load_state_dict(state, strict=False)
